@@ -1,0 +1,241 @@
+"""The batched physics core: equations of motion, RK4 with zero-order-hold torque, energy.
+
+State rows are x = [θ, q_1..q_n, θ̇, q̇_1..q̇_n] (SI units); a batch is (B, 2+2n). Each row uses
+its own coefficient row of `coef` (R, P) with R = B, or one shared row with R = 1, so a batch can
+mix payloads, damping ratios and hub inertias. Coefficient rows are made by `pack(LinkModel)`.
+
+The mass matrix [[J0 + qᵀM_c q, cᵀ], [c, M]] is inverted by its Schur complement with M⁻¹ and
+S0 = J0 − cᵀM⁻¹c precomputed, so an evaluation costs O(n²) and no linear solve. S0 > 0 needs a
+positive hub inertia.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+from numba import njit, prange
+
+from .model import LinkModel
+
+# Fixed scalar slots of a coefficient row; vectors and matrices follow (see `layout`).
+_J0, _S0, _G, _GRAV = 0, 1, 2, 3
+
+PARALLEL_MIN_BATCH = 256  # rows from which the two-thread kernel pays for its start-up
+
+
+def layout(n: int) -> dict[str, slice]:
+    """Slices of a coefficient row for n elastic coordinates."""
+    names_vec = ("c", "Minv_c", "gamma", "tip", "tip_slope", "static")
+    names_mat = ("Minv", "M_c", "K", "C", "M")
+    out, k = {}, 4
+    for name in names_vec:
+        out[name] = slice(k, k + n)
+        k += n
+    for name in names_mat:
+        out[name] = slice(k, k + n * n)
+        k += n * n
+    out["size"] = slice(0, k)
+    return out
+
+
+def row_size(n: int) -> int:
+    return 4 + 6 * n + 5 * n * n
+
+
+def n_from_row_size(size: int) -> int:
+    n = int(round((-6 + math.sqrt(36 - 20 * (4 - size))) / 10))
+    if row_size(n) != size:
+        raise ValueError(f"coefficient row size {size} does not match any number of coordinates")
+    return n
+
+
+def pack(model: LinkModel) -> np.ndarray:
+    """One coefficient row (P,) for `model`."""
+    n = model.n
+    lay = layout(n)
+    row = np.zeros(row_size(n))
+    Minv = np.linalg.inv(model.M)
+    Minv = 0.5 * (Minv + Minv.T)
+    Minv_c = Minv @ model.c
+    S0 = model.J0 - model.c @ Minv_c
+    if not S0 > 0:
+        raise ValueError(f"hub_inertia={model.params.hub_inertia!r} leaves no positive hub inertia (S0={S0:.3g})")
+    row[_J0], row[_S0], row[_G], row[_GRAV] = model.J0, S0, model.G, model.g
+    row[lay["c"]] = model.c
+    row[lay["Minv_c"]] = Minv_c
+    row[lay["gamma"]] = model.gamma
+    row[lay["tip"]] = model.tip
+    row[lay["tip_slope"]] = model.tip_slope
+    row[lay["static"]] = model.static_coordinates
+    row[lay["Minv"]] = Minv.ravel()
+    row[lay["M_c"]] = model.M_c.ravel()
+    row[lay["K"]] = model.K.ravel()
+    row[lay["C"]] = model.C.ravel()
+    row[lay["M"]] = model.M.ravel()
+    return row
+
+
+@njit(cache=True, fastmath=False, inline="always")
+def _accel(x, tau, cf, n, out, Mca, fa):
+    """Writes ẋ of one row into out. x (2+2n,), cf (P,), Mca, fa scratch (n,)."""
+    o_c = 4
+    o_mic = o_c + n
+    o_gam = o_mic + n
+    o_minv = 4 + 6 * n
+    o_mc = o_minv + n * n
+    o_k = o_mc + n * n
+    o_cd = o_k + n * n
+    th = x[0]
+    thd = x[n + 1]
+    cth = math.cos(th)
+    sth = math.sin(th)
+    g = cf[_GRAV]
+    aMca = 0.0
+    aMcad = 0.0
+    gta = 0.0
+    for i in range(n):
+        s = 0.0
+        for j in range(n):
+            s += cf[o_mc + i * n + j] * x[1 + j]
+        Mca[i] = s
+        aMca += x[1 + i] * s
+        aMcad += x[n + 2 + i] * s
+        gta += cf[o_gam + i] * x[1 + i]
+    f_th = tau - 2.0 * thd * aMcad - cf[_G] * cth + g * sth * gta
+    thd2 = thd * thd
+    mic_fa = 0.0
+    for i in range(n):
+        s = thd2 * Mca[i] - g * cth * cf[o_gam + i]
+        for j in range(n):
+            s -= cf[o_k + i * n + j] * x[1 + j] + cf[o_cd + i * n + j] * x[n + 2 + j]
+        fa[i] = s
+        mic_fa += cf[o_mic + i] * s
+    thdd = (f_th - mic_fa) / (cf[_S0] + aMca)
+    out[0] = thd
+    out[n + 1] = thdd
+    for i in range(n):
+        out[1 + i] = x[n + 2 + i]
+        s = -cf[o_mic + i] * thdd
+        for j in range(n):
+            s += cf[o_minv + i * n + j] * fa[j]
+        out[n + 2 + i] = s
+
+
+def _rk4_rows(x, tau, h, substeps, coef):
+    B, S = x.shape
+    n = (S - 2) // 2
+    shared = coef.shape[0] == 1
+    for b in prange(B):
+        cf = coef[0] if shared else coef[b]
+        xb = x[b]
+        t = tau[b]
+        k1 = np.empty(S)
+        k2 = np.empty(S)
+        k3 = np.empty(S)
+        k4 = np.empty(S)
+        y = np.empty(S)
+        Mca = np.empty(n)
+        fa = np.empty(n)
+        for _ in range(substeps):
+            _accel(xb, t, cf, n, k1, Mca, fa)
+            for i in range(S):
+                y[i] = xb[i] + 0.5 * h * k1[i]
+            _accel(y, t, cf, n, k2, Mca, fa)
+            for i in range(S):
+                y[i] = xb[i] + 0.5 * h * k2[i]
+            _accel(y, t, cf, n, k3, Mca, fa)
+            for i in range(S):
+                y[i] = xb[i] + h * k3[i]
+            _accel(y, t, cf, n, k4, Mca, fa)
+            for i in range(S):
+                xb[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+
+
+_rk4_serial = njit(cache=True)(_rk4_rows)
+_rk4_parallel = njit(cache=True, parallel=True)(_rk4_rows)
+
+
+@njit(cache=True)
+def _derivative_rows(x, tau, coef, out):
+    B, S = x.shape
+    n = (S - 2) // 2
+    shared = coef.shape[0] == 1
+    Mca = np.empty(n)
+    fa = np.empty(n)
+    for b in range(B):
+        _accel(x[b], tau[b], coef[0] if shared else coef[b], n, out[b], Mca, fa)
+
+
+@njit(cache=True)
+def _energy_rows(x, coef, out):
+    B, S = x.shape
+    n = (S - 2) // 2
+    shared = coef.shape[0] == 1
+    for b in range(B):
+        cf = coef[0] if shared else coef[b]
+        o_gam = 4 + 2 * n
+        o_mc = 4 + 6 * n + n * n
+        o_k = o_mc + n * n
+        o_m = o_k + 2 * n * n
+        th, thd = x[b, 0], x[b, n + 1]
+        aMca = 0.0
+        cad = 0.0
+        adMad = 0.0
+        aKa = 0.0
+        gta = 0.0
+        for i in range(n):
+            ai, adi = x[b, 1 + i], x[b, n + 2 + i]
+            cad += cf[4 + i] * adi
+            gta += cf[o_gam + i] * ai
+            for j in range(n):
+                aMca += ai * cf[o_mc + i * n + j] * x[b, 1 + j]
+                adMad += adi * cf[o_m + i * n + j] * x[b, n + 2 + j]
+                aKa += ai * cf[o_k + i * n + j] * x[b, 1 + j]
+        kinetic = 0.5 * (cf[_J0] + aMca) * thd * thd + thd * cad + 0.5 * adMad
+        potential = 0.5 * aKa + cf[_G] * math.sin(th) + cf[_GRAV] * math.cos(th) * gta
+        out[b] = kinetic + potential
+
+
+def _as_batch(x: np.ndarray, torque, coef: np.ndarray):
+    x = np.ascontiguousarray(x, dtype=np.float64)
+    single = x.ndim == 1
+    x2 = x[None, :] if single else x
+    tau = np.ascontiguousarray(np.broadcast_to(np.asarray(torque, dtype=np.float64), (x2.shape[0],)))
+    coef = np.ascontiguousarray(np.atleast_2d(coef), dtype=np.float64)
+    if coef.shape[0] not in (1, x2.shape[0]) or coef.shape[1] != row_size((x2.shape[1] - 2) // 2):
+        raise ValueError(f"coef of shape {coef.shape} does not fit states of shape {x2.shape}")
+    return x2, tau, coef, single
+
+
+def step_inplace(x: np.ndarray, torque: np.ndarray, dt: float, substeps: int, coef: np.ndarray) -> None:
+    """Advance C-contiguous float64 states x (B, S) in place by `substeps` RK4 steps of dt/substeps.
+
+    torque (B,) [N·m] is held over the whole interval (zero-order hold). No checks: hot path.
+    """
+    kernel = _rk4_parallel if x.shape[0] >= PARALLEL_MIN_BATCH else _rk4_serial
+    kernel(x, torque, dt / substeps, substeps, coef)
+
+
+def step(x: np.ndarray, torque, dt: float, substeps: int, coef: np.ndarray) -> np.ndarray:
+    """RK4 over dt in `substeps` equal steps with torque held; x (B, S) or (S,). Returns new states."""
+    x2, tau, coef, single = _as_batch(x, torque, coef)
+    out = x2.copy()
+    step_inplace(out, tau, float(dt), int(substeps), coef)
+    return out[0] if single else out
+
+
+def derivative(x: np.ndarray, torque, coef: np.ndarray) -> np.ndarray:
+    """ẋ = f(x, τ) for states (B, S) or (S,)."""
+    x2, tau, coef, single = _as_batch(x, torque, coef)
+    out = np.empty_like(x2)
+    _derivative_rows(x2, tau, coef, out)
+    return out[0] if single else out
+
+
+def energy(x: np.ndarray, coef: np.ndarray) -> np.ndarray:
+    """Kinetic + strain + gravitational energy [J] (datum at hub height) of states (B, S) or (S,)."""
+    x2, _, coef, single = _as_batch(x, 0.0, coef)
+    out = np.empty(x2.shape[0])
+    _energy_rows(x2, coef, out)
+    return out[0] if single else out

@@ -1,0 +1,217 @@
+"""`FlexibleLink`: the paper's assumed-modes model, with simulation, equilibrium and linearisation."""
+
+from __future__ import annotations
+
+import math
+from dataclasses import dataclass
+from typing import Callable, Union
+
+import numpy as np
+from scipy.linalg import eig, eigh
+
+from . import core
+from .model import LinkModel, build_link_model
+from .modes import AssumedModes, gauss_points
+from .params import LinkParams
+
+Torque = Union[Callable[[float], float], np.ndarray]
+
+
+@dataclass(frozen=True)
+class Trajectory:
+    """A simulated run; K steps give K+1 samples (the torque has one value per step)."""
+
+    t: np.ndarray  # (K+1,) [s]
+    x: np.ndarray  # (K+1, 2+2n) full states
+    torque: np.ndarray  # (K,) [N·m], held over each step
+    tip_deflection: np.ndarray  # (K+1,) v_t = w(L, t) [m]
+    tip_slope: np.ndarray  # (K+1,) φ_t = w'(L, t) [rad]
+    static_tip_deflection: np.ndarray  # (K+1,) v_s(θ), static sag at the current hub angle [m]
+    energy: np.ndarray  # (K+1,) [J]
+
+    @property
+    def n(self) -> int:
+        return (self.x.shape[1] - 2) // 2
+
+    @property
+    def theta(self) -> np.ndarray:
+        return self.x[:, 0]
+
+    @property
+    def theta_dot(self) -> np.ndarray:
+        return self.x[:, self.n + 1]
+
+    @property
+    def a(self) -> np.ndarray:
+        """Elastic coordinates (K+1, n) [m]: modal amplitudes, or nodal dofs of the FE model."""
+        return self.x[:, 1 : self.n + 1]
+
+    @property
+    def a_dot(self) -> np.ndarray:
+        return self.x[:, self.n + 2 :]
+
+
+@dataclass(frozen=True)
+class Linearization:
+    """ẋ ≈ A (x − x_eq) + B (τ − torque_eq) about a held equilibrium."""
+
+    A: np.ndarray  # (2+2n, 2+2n)
+    B: np.ndarray  # (2+2n, 1)
+    x_eq: np.ndarray  # (2+2n,)
+    torque_eq: float  # [N·m]
+    frequencies: np.ndarray  # (n,) natural frequencies of the flexible free-hub modes [rad/s]
+    damping_ratios: np.ndarray  # (n,) their damping ratios
+
+
+class LinkSimulator:
+    """Simulation, equilibrium, energy and linearisation for any discretised link (LinkModel)."""
+
+    #: largest ω_max·h allowed when choosing RK4 substeps automatically
+    max_omega_h: float = 0.5
+
+    def __init__(self, model: LinkModel):
+        self.model = model
+        self.params = model.params
+        self.n = model.n
+        self.coef = core.pack(model)[None, :]
+        self.highest_frequency = float(np.max(self._undamped_free_hub(0.0)))
+
+    # --- fields --------------------------------------------------------------------------
+    @property
+    def natural_frequencies(self) -> np.ndarray:
+        """(n,) [rad/s]: frequencies of the clamped-hub modes of (K, M), payload included."""
+        return self.model.clamped_frequencies
+
+    def static_state(self, theta: float = 0.0) -> np.ndarray:
+        """Rest at hub angle θ with the link in static equilibrium under gravity, (2+2n,)."""
+        x = np.zeros(2 + 2 * self.n)
+        x[0] = theta
+        x[1 : self.n + 1] = math.cos(theta) * self.model.static_coordinates
+        return x
+
+    def holding_torque(self, theta: float) -> float:
+        """Hub torque [N·m] that holds the static equilibrium at θ."""
+        q = math.cos(theta) * self.model.static_coordinates
+        return float(self.model.G * math.cos(theta) - self.model.g * math.sin(theta) * self.model.gamma @ q)
+
+    def energy(self, x: np.ndarray) -> np.ndarray:
+        return core.energy(x, self.coef)
+
+    def tip_deflection(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(x)[..., 1 : self.n + 1] @ self.model.tip
+
+    def tip_slope(self, x: np.ndarray) -> np.ndarray:
+        return np.asarray(x)[..., 1 : self.n + 1] @ self.model.tip_slope
+
+    def static_tip_deflection(self, theta: np.ndarray) -> np.ndarray:
+        """v_s(θ) = cos θ · v_s(0), the static tip sag at hub angle θ [m]."""
+        return np.cos(theta) * float(self.model.tip @ self.model.static_coordinates)
+
+    def deflection(self, x_points: np.ndarray, q: np.ndarray) -> np.ndarray:
+        """w(x) [m] at points x_points for elastic coordinates q (n,)."""
+        return self.model.basis(np.asarray(x_points, dtype=float))[0] @ q
+
+    # --- time integration ----------------------------------------------------------------
+    def substeps_for(self, dt: float) -> int:
+        return max(1, math.ceil(dt * self.highest_frequency / self.max_omega_h - 1e-9))
+
+    def simulate(
+        self, torque: Torque, t_final: float = 1.0, dt: float = 1e-3, theta0: float = 0.0,
+        substeps: int | None = None, x0: np.ndarray | None = None,
+    ) -> Trajectory:
+        """Simulate from rest in static equilibrium at θ0 (or from x0).
+
+        torque: callable τ(t) [N·m] sampled at each step start, or an array of one torque per step;
+        it is held over the step (zero-order hold). substeps: RK4 steps per dt (default: enough for
+        ω_max·h ≤ max_omega_h).
+        """
+        if not (math.isfinite(dt) and dt > 0):
+            raise ValueError(f"dt={dt!r} is invalid: expected a finite number > 0")
+        if not (math.isfinite(t_final) and t_final >= dt):
+            raise ValueError(f"t_final={t_final!r} is invalid: expected a finite number >= dt={dt}")
+        steps = int(round(t_final / dt))
+        if abs(steps * dt - t_final) > 1e-9 * max(1.0, t_final):
+            raise ValueError(f"t_final={t_final!r} is not a whole number of steps dt={dt!r}")
+        t = np.arange(steps + 1) * dt
+        if callable(torque):
+            tau = np.array([float(torque(tk)) for tk in t[:-1]])
+        else:
+            tau = np.asarray(torque, dtype=float).ravel()
+            if tau.shape != (steps,):
+                raise ValueError(f"torque has {tau.size} values: expected one per step ({steps})")
+        if not np.all(np.isfinite(tau)):
+            raise ValueError("torque has non-finite values: expected finite torques [N·m]")
+        substeps = self.substeps_for(dt) if substeps is None else int(substeps)
+        if substeps < 1:
+            raise ValueError(f"substeps={substeps!r} is invalid: expected an integer >= 1")
+        xs = np.empty((steps + 1, 2 + 2 * self.n))
+        xs[0] = self.static_state(theta0) if x0 is None else x0
+        state = xs[0:1].copy()
+        tau_buf = np.empty(1)
+        for k in range(steps):
+            tau_buf[0] = tau[k]
+            core.step_inplace(state, tau_buf, dt, substeps, self.coef)
+            xs[k + 1] = state[0]
+        return Trajectory(
+            t=t, x=xs, torque=tau, tip_deflection=self.tip_deflection(xs), tip_slope=self.tip_slope(xs),
+            static_tip_deflection=self.static_tip_deflection(xs[:, 0]), energy=self.energy(xs),
+        )
+
+    # --- linearisation -------------------------------------------------------------------
+    def _linear_matrices(self, theta: float):
+        m, n = self.model, self.n
+        q = math.cos(theta) * m.static_coordinates
+        s, c = math.sin(theta), math.cos(theta)
+        mass = np.zeros((n + 1, n + 1))
+        mass[0, 0] = m.J0 + q @ m.M_c @ q
+        mass[0, 1:] = mass[1:, 0] = m.c
+        mass[1:, 1:] = m.M
+        stiff = np.zeros((n + 1, n + 1))
+        stiff[0, 0] = -(m.G * s + m.g * c * (m.gamma @ q))
+        stiff[0, 1:] = stiff[1:, 0] = -m.g * s * m.gamma
+        stiff[1:, 1:] = m.K
+        damp = np.zeros((n + 1, n + 1))
+        damp[1:, 1:] = m.C
+        return mass, stiff, damp
+
+    def _undamped_free_hub(self, theta: float) -> np.ndarray:
+        mass, stiff, _ = self._linear_matrices(theta)
+        w2 = eigh(stiff, mass, eigvals_only=True)
+        return np.sqrt(np.maximum(w2[1:], 0.0))
+
+    def linearize(self, theta: float = 0.0) -> Linearization:
+        """Linearise about rest in static equilibrium at θ with the holding torque applied."""
+        n = self.n
+        mass, stiff, damp = self._linear_matrices(theta)
+        mass_inv = np.linalg.inv(mass)
+        A = np.zeros((2 * n + 2, 2 * n + 2))
+        A[: n + 1, n + 1 :] = np.eye(n + 1)
+        A[n + 1 :, : n + 1] = -mass_inv @ stiff
+        A[n + 1 :, n + 1 :] = -mass_inv @ damp
+        B = np.zeros((2 * n + 2, 1))
+        B[n + 1 :, 0] = mass_inv[:, 0]
+        lam = eig(A, right=False)
+        osc = lam[lam.imag > 1e-9]
+        osc = osc[np.argsort(np.abs(osc))][-n:]
+        if osc.size < n:
+            raise ValueError("some flexible free-hub modes are overdamped: no frequencies to report")
+        return Linearization(
+            A=A, B=B, x_eq=self.static_state(theta), torque_eq=self.holding_torque(theta),
+            frequencies=np.abs(osc), damping_ratios=-osc.real / np.abs(osc),
+        )
+
+
+class FlexibleLink(LinkSimulator):
+    """The assumed-modes model of DESIGN §4 with n clamped-free (or clamped-mass) modes.
+
+    >>> link = FlexibleLink(LinkParams())
+    >>> traj = link.simulate(lambda t: 5.4, t_final=0.1)
+    """
+
+    def __init__(self, params: LinkParams | dict | None = None):
+        params = LinkParams.coerce(params)
+        mass_ratio = params.payload_ratio if params.mode_shapes == "clamped-mass" else 0.0
+        self.modes = AssumedModes(params.n_modes, params.length, mass_ratio)
+        xq, wq = gauss_points(0.0, params.length)
+        model = build_link_model(params, self.modes, xq, wq, params.damping_ratios())
+        super().__init__(model)
