@@ -52,28 +52,31 @@ def n_from_row_size(size: int) -> int:
 
 def pack(model: LinkModel) -> np.ndarray:
     """One coefficient row (P,) for `model`."""
-    n = model.n
+    m = model
+    return pack_rows(
+        np.array([m.J0]), m.M[None], m.M_c[None], m.K[None], m.C[None], m.c[None], m.gamma[None],
+        np.array([m.G]), np.array([m.g]), m.tip[None], m.tip_slope[None], hub_inertia=m.params.hub_inertia,
+    )[0]
+
+
+def pack_rows(J0, M, M_c, K, C, c, gamma, G, g, tip, tip_slope, hub_inertia=None) -> np.ndarray:
+    """Coefficient rows (B, P) from stacked model coefficients (scalars (B,), vectors (B, n), matrices (B, n, n))."""
+    B, n = c.shape
     lay = layout(n)
-    row = np.zeros(row_size(n))
-    Minv = np.linalg.inv(model.M)
-    Minv = 0.5 * (Minv + Minv.T)
-    Minv_c = Minv @ model.c
-    S0 = model.J0 - model.c @ Minv_c
-    if not S0 > 0:
-        raise ValueError(f"hub_inertia={model.params.hub_inertia!r} leaves no positive hub inertia (S0={S0:.3g})")
-    row[_J0], row[_S0], row[_G], row[_GRAV] = model.J0, S0, model.G, model.g
-    row[lay["c"]] = model.c
-    row[lay["Minv_c"]] = Minv_c
-    row[lay["gamma"]] = model.gamma
-    row[lay["tip"]] = model.tip
-    row[lay["tip_slope"]] = model.tip_slope
-    row[lay["static"]] = model.static_coordinates
-    row[lay["Minv"]] = Minv.ravel()
-    row[lay["M_c"]] = model.M_c.ravel()
-    row[lay["K"]] = model.K.ravel()
-    row[lay["C"]] = model.C.ravel()
-    row[lay["M"]] = model.M.ravel()
-    return row
+    rows = np.zeros((B, row_size(n)))
+    Minv = np.linalg.inv(M)
+    Minv = 0.5 * (Minv + np.swapaxes(Minv, -1, -2))
+    Minv_c = np.einsum("bij,bj->bi", Minv, c)
+    S0 = J0 - np.einsum("bi,bi->b", c, Minv_c)
+    if not np.all(S0 > 0):
+        raise ValueError(f"hub_inertia={hub_inertia!r} leaves no positive hub inertia (S0={S0.min():.3g})")
+    rows[:, _J0], rows[:, _S0], rows[:, _G], rows[:, _GRAV] = J0, S0, G, g
+    for name, value in (("c", c), ("Minv_c", Minv_c), ("gamma", gamma), ("tip", tip), ("tip_slope", tip_slope)):
+        rows[:, lay[name]] = value
+    rows[:, lay["static"]] = -g[:, None] * np.linalg.solve(K, gamma[..., None])[..., 0]
+    for name, value in (("Minv", Minv), ("M_c", M_c), ("K", K), ("C", C), ("M", M)):
+        rows[:, lay[name]] = value.reshape(B, n * n)
+    return rows
 
 
 @njit(cache=True, fastmath=False, inline="always")

@@ -10,7 +10,7 @@ import numpy as np
 from scipy.linalg import eig, eigh
 
 from . import core
-from .model import LinkModel, build_link_model
+from .model import LinkModel, build_link_model, modal_damping
 from .modes import AssumedModes, gauss_points
 from .params import LinkParams
 
@@ -215,3 +215,50 @@ class FlexibleLink(LinkSimulator):
         xq, wq = gauss_points(0.0, params.length)
         model = build_link_model(params, self.modes, xq, wq, params.damping_ratios())
         super().__init__(model)
+
+
+class LinkFamily:
+    """Coefficient rows for one link design with per-row hub inertia, payload mass and damping.
+
+    The clamped-free modal integrals are affine in the payload mass (rank-one tip terms), so the
+    rows of a whole batch are made without quadrature: this is what domain randomisation uses.
+    With clamped-mass shapes the basis itself depends on the payload and each row is rebuilt.
+    """
+
+    def __init__(self, params: LinkParams | dict | None = None):
+        self.params = LinkParams.coerce(params)
+        self._base = FlexibleLink(self.params.replace(payload_mass=0.0))
+        self._xq, self._wq = gauss_points(0.0, self.params.length)
+
+    def rows(self, hub_inertia, payload_mass, damping_ratio) -> np.ndarray:
+        """(B, P) rows; each argument broadcasts to (B,) ([kg·m²], [kg], [-]; damping also (B, n))."""
+        p, m = self.params, self._base.model
+        n = m.n
+        hub_inertia, payload_mass = np.broadcast_arrays(np.asarray(hub_inertia, float), np.asarray(payload_mass, float))
+        hub_inertia, payload_mass = hub_inertia.ravel(), payload_mass.ravel()
+        B = hub_inertia.size
+        xi = np.broadcast_to(np.asarray(damping_ratio, float).reshape(-1, 1) if np.ndim(damping_ratio) <= 1
+                             else np.asarray(damping_ratio, float), (B, n))
+        if p.mode_shapes == "clamped-mass":
+            return np.concatenate([
+                FlexibleLink(p.replace(hub_inertia=float(j), payload_mass=float(mp), damping_ratio=tuple(x))).coef
+                for j, mp, x in zip(hub_inertia, payload_mass, xi)
+            ])
+        L = p.length
+        tip, slope = m.tip, m.tip_slope
+        mp = payload_mass[:, None, None]
+        tip_outer = np.outer(tip, tip)[None]
+        M = m.M[None] + mp * tip_outer
+        M_c = m.M_c[None] + mp * tip_outer
+        if p.geometric_stiffening:
+            _, dpsi, _ = m.basis(self._xq)
+            M_c = M_c - mp * L * ((dpsi.T * self._wq) @ dpsi)[None]
+        K = np.broadcast_to(m.K, (B, n, n))
+        C, _, _ = modal_damping(K, M, xi)
+        rigid = hub_inertia + p.mass_per_length * L**3 / 3 + payload_mass * L**2 + p.payload_inertia
+        return core.pack_rows(
+            J0=rigid, M=M, M_c=M_c, K=K, C=C, c=m.c[None] + payload_mass[:, None] * L * tip[None],
+            gamma=m.gamma[None] + payload_mass[:, None] * tip[None],
+            G=p.gravity * (p.mass_per_length * L**2 / 2 + payload_mass * L), g=np.full(B, p.gravity),
+            tip=np.broadcast_to(tip, (B, n)), tip_slope=np.broadcast_to(slope, (B, n)), hub_inertia=hub_inertia,
+        )

@@ -33,7 +33,6 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from scipy.linalg import eigh
 
 from .params import LinkParams
 
@@ -87,11 +86,24 @@ def build_link_model(
     c = rhoA * (xq * wq) @ psi + mp * L * psiL + Jp * dpsiL
     gamma = rhoA * wq @ psi + mp * psiL
     M, M_c, K = (0.5 * (A + A.T) for A in (M, M_c, K))
-    omega2, Phi = eigh(K, M)
-    omega = np.sqrt(np.maximum(omega2, 0.0))
-    MPhi = M @ Phi
-    C = MPhi @ np.diag(2.0 * damping_ratios * omega) @ MPhi.T
+    C, omega, Phi = (v[0] for v in modal_damping(K[None], M[None], np.asarray(damping_ratios)[None]))
     return LinkModel(
-        params=p, basis=basis, J0=p.rigid_inertia, M=M, M_c=M_c, K=K, C=0.5 * (C + C.T), c=c, gamma=gamma,
+        params=p, basis=basis, J0=p.rigid_inertia, M=M, M_c=M_c, K=K, C=C, c=c, gamma=gamma,
         G=p.gravity_moment, g=g, tip=psiL, tip_slope=dpsiL, clamped_frequencies=omega, clamped_shapes=Phi,
     )
+
+
+def modal_damping(K: np.ndarray, M: np.ndarray, xi: np.ndarray):
+    """C = M Φ diag(2ξω) Φᵀ M for stacks K, M (B, n, n) and ratios xi (B, n).
+
+    Φ are the M-orthonormal eigenvectors of (K, M) and ω their frequencies [rad/s].
+    Returns C (B, n, n), ω (B, n) ascending and Φ (B, n, n).
+    """
+    chol = np.linalg.cholesky(M)
+    chol_inv = np.linalg.inv(chol)
+    omega2, V = np.linalg.eigh(chol_inv @ K @ np.swapaxes(chol_inv, -1, -2))
+    Phi = np.swapaxes(chol_inv, -1, -2) @ V
+    omega = np.sqrt(np.maximum(omega2, 0.0))
+    MPhi = M @ Phi
+    C = (MPhi * (2.0 * xi * omega)[:, None, :]) @ np.swapaxes(MPhi, -1, -2)
+    return 0.5 * (C + np.swapaxes(C, -1, -2)), omega, Phi
