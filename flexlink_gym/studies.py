@@ -1,0 +1,647 @@
+"""The paper's studies reproduced: figures, CSV data and a claims report.
+
+    python -m flexlink_gym.studies --out DIR [--quick] [--jobs N]
+
+All runs are the paper manoeuvre (`manoeuvres.PAPER_MANOEUVRE`: θ 0 → 0.5 rad in T = 0.2 s,
+1.0 s horizon) on the default `LinkParams` (hub inertia 0.1 kg·m² assumed, gravity on) unless a
+study varies a parameter, simulated by `FlexibleLink.simulate` at dt = 1 ms with the per-step
+averages of the profile as the torque array (switches on step boundaries). The open-loop
+profiles are re-sized for every payload; the studies do not apply the env's torque limit (the
+peak torque is in the CSV). The LQR runs closed loop at the env's 5 ms control step, clipped to
+the env's 50 N·m as it would be in FlexLink-v0.
+
+Outputs in DIR (one PNG and one CSV per study) and `report.md` with the paper's claims, the
+numbers this model gives and a verdict for each:
+
+    validation           θ flexible vs rigid; 2-mode model vs FE (10 elements)     (Figs. 3-4)
+    time_histories       a1, a2, v_t, φ_t, Δθ = θ_R − θ_F under bang-bang           (Figs. 5-9)
+    damping              maxima against the damping ratio ξ                         (Fig. 10)
+    payload              maxima against m_p/m, profile re-sized per payload          (Fig. 11)
+    profiles             θ flexible vs rigid, triangular and trapezoidal            (Figs. 12-15)
+    collective           max |v_t|, |φ_t| over payload × damping, three profiles     (Figs. 16-18)
+    shaped               the comparison with ZV, ZVD and the LQR; metrics of every controller
+    claim_conditions     where the profile-ranking claims hold: T and hub inertia sweeps
+"""
+
+from __future__ import annotations
+
+import argparse
+import csv
+import math
+import os
+import sys
+import time
+from concurrent.futures import ProcessPoolExecutor
+from dataclasses import dataclass
+from typing import Callable, Iterable, Sequence
+
+import numpy as np
+
+from . import core
+from .fem import FiniteElementLink
+from .link import FlexibleLink, LinkSimulator, Trajectory
+from .manoeuvres import PAPER_MANOEUVRE, Manoeuvre
+from .metrics import episode_metrics
+from .params import LinkParams
+from .profiles import DEFAULT_MAX_TORQUE, LQRController, TorqueProfile, make_profile
+
+SIM_DT = 1e-3  # [s] RK4 step of the studies
+CONTROL_DT = 0.005  # [s] the LQR's control step (the env's default)
+OPEN_LOOP = ("bang_bang", "triangular", "trapezoidal")
+SHAPED = ("zv", "zvd")
+CONTROLLERS = OPEN_LOOP + SHAPED + ("lqr",)
+
+
+@dataclass(frozen=True)
+class Grids:
+    """Parameter grids of the sweeps."""
+
+    damping: tuple[float, ...]
+    payload: tuple[float, ...]  # m_p / m
+    collective_damping: tuple[float, ...]
+    collective_payload: tuple[float, ...]
+    durations: tuple[float, ...]  # [s], claim conditions
+    hub_inertias: tuple[float, ...]  # [kg·m²], claim conditions
+
+
+FULL = Grids(
+    damping=(0.0, 0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2),
+    payload=(0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0),
+    collective_damping=(0.0, 0.01, 0.02, 0.05, 0.1, 0.15, 0.2),
+    collective_payload=(0.0, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0),
+    durations=(0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6),
+    hub_inertias=(0.02, 0.05, 0.1, 0.2, 0.5, 1.0),
+)
+QUICK = Grids(
+    damping=(0.0, 0.05, 0.2), payload=(0.0, 0.5, 1.0), collective_damping=(0.0, 0.1),
+    collective_payload=(0.0, 1.0), durations=(0.2, 0.4), hub_inertias=(0.02, 0.1),
+)
+
+
+# --------------------------------------------------------------------------------------------
+# simulation of one case
+# --------------------------------------------------------------------------------------------
+def simulate_profile(link: LinkSimulator, profile: TorqueProfile, manoeuvre: Manoeuvre = PAPER_MANOEUVRE,
+                     dt: float = SIM_DT) -> Trajectory:
+    """Open-loop run: per-step averages of `profile` as the torque array, from rest at θ0."""
+    return link.simulate(profile.step_torques(dt, manoeuvre.horizon), manoeuvre.horizon, dt, manoeuvre.theta0)
+
+
+def simulate_closed_loop(link: LinkSimulator, controller: Callable[[np.ndarray], float],
+                         manoeuvre: Manoeuvre = PAPER_MANOEUVRE, control_dt: float = CONTROL_DT,
+                         dt: float = SIM_DT) -> Trajectory:
+    """State feedback τ = controller(x) held over each control step (zero-order hold), RK4 at dt."""
+    ratio = int(round(control_dt / dt))
+    if ratio < 1 or abs(ratio * dt - control_dt) > 1e-12:
+        raise ValueError(f"control_dt={control_dt!r} is invalid: expected a whole multiple of dt={dt!r}")
+    steps = int(round(manoeuvre.horizon / dt))
+    substeps = link.substeps_for(dt)
+    xs = np.empty((steps + 1, 2 + 2 * link.n))
+    xs[0] = link.static_state(manoeuvre.theta0)
+    state = xs[0:1].copy()
+    tau = np.empty(steps)
+    u = np.empty(1)
+    for k in range(steps):
+        if k % ratio == 0:
+            u[0] = float(controller(state[0]))
+        tau[k] = u[0]
+        core.step_inplace(state, u, dt, substeps, link.coef)
+        xs[k + 1] = state[0]
+    t = np.arange(steps + 1) * dt
+    return Trajectory(t=t, x=xs, torque=tau, tip_deflection=link.tip_deflection(xs), tip_slope=link.tip_slope(xs),
+                      static_tip_deflection=link.static_tip_deflection(xs[:, 0]), energy=link.energy(xs))
+
+
+def paper_params(payload_ratio: float = 0.0, damping: float = 0.0, **changes) -> LinkParams:
+    """Default LinkParams with the payload given as m_p/m and one damping ratio for all modes."""
+    base = LinkParams(**changes)
+    return base.replace(payload_mass=payload_ratio * base.link_mass, damping_ratio=damping)
+
+
+def run_case(case: dict) -> dict:
+    """One run: case = {controller, payload_ratio, damping, [duration], [hub_inertia]} → summary row.
+
+    Maxima are over the manoeuvre (0 ≤ t ≤ T, suffix `_move`) and over the whole episode; the
+    metrics of `metrics.episode_metrics` are added. Module-level so that a process pool can run it.
+    """
+    params = paper_params(case.get("payload_ratio", 0.0), case.get("damping", 0.0),
+                          hub_inertia=case.get("hub_inertia", LinkParams().hub_inertia))
+    man = PAPER_MANOEUVRE
+    duration = case.get("duration", man.duration)
+    man = Manoeuvre(man.theta0, man.target, duration, man.horizon, man.residual_window)
+    traj, profile = simulate_controller(case["controller"], params, man)
+    row = dict(case)
+    row.update(summarise(traj, params, man, profile))
+    return row
+
+
+def simulate_controller(name: str, params: LinkParams, man: Manoeuvre = PAPER_MANOEUVRE):
+    """(Trajectory, profile or None) of controller `name` (CONTROLLERS) on the flexible link."""
+    link = FlexibleLink(params)
+    if name == "lqr":
+        return simulate_closed_loop(link, LQRController(params, man.target, max_torque=DEFAULT_MAX_TORQUE), man), None
+    profile = make_profile(name, man.theta0, man.target, man.duration, params, max_torque=None)
+    return simulate_profile(link, profile, man), profile
+
+
+def summarise(traj: Trajectory, params: LinkParams, man: Manoeuvre, profile: TorqueProfile | None) -> dict:
+    move = traj.t <= man.duration + 1e-12
+    vib = traj.tip_deflection - traj.static_tip_deflection
+    out = {
+        "max_tip_deflection_move": float(np.max(np.abs(traj.tip_deflection[move]))),
+        "max_tip_slope_move": float(np.max(np.abs(traj.tip_slope[move]))),
+        "max_tip_slope": float(np.max(np.abs(traj.tip_slope))),
+        "max_vibration_move": float(np.max(np.abs(vib[move]))),
+    }
+    if profile is not None:
+        dtheta = profile.reference(traj.t)[0] - traj.theta
+        out["max_dtheta_move"] = float(np.max(np.abs(dtheta[move])))
+        out["max_dtheta"] = float(np.max(np.abs(dtheta)))
+        out["profile_duration"] = profile.duration
+    m = episode_metrics(traj.t, traj.theta, traj.tip_deflection, traj.static_tip_deflection, traj.torque,
+                        man.target, man.theta0, residual_window=man.residual_window)
+    m.pop("return")
+    out.update(m)
+    out["max_tip_deflection_over_L"] = out["max_tip_deflection"] / params.length
+    return out
+
+
+def run_cases(cases: Sequence[dict], jobs: int, label: str) -> list[dict]:
+    """run_case over cases, in a process pool when jobs > 1, with console progress."""
+    t0 = time.perf_counter()
+    total = len(cases)
+    rows: list[dict] = []
+    every = max(1, total // 5)
+    if jobs > 1 and total > 1:
+        with ProcessPoolExecutor(max_workers=jobs) as pool:
+            for row in pool.map(run_case, cases, chunksize=max(1, total // (4 * jobs))):
+                rows.append(row)
+                _progress(label, len(rows), total, every, t0)
+    else:
+        for case in cases:
+            rows.append(run_case(case))
+            _progress(label, len(rows), total, every, t0)
+    return rows
+
+
+def _progress(label, done, total, every, t0):
+    if done % every == 0 or done == total:
+        print(f"  {label}: {done}/{total} runs ({time.perf_counter() - t0:.1f} s)", flush=True)
+
+
+# --------------------------------------------------------------------------------------------
+# output helpers
+# --------------------------------------------------------------------------------------------
+def write_csv(path: str, rows: Iterable[dict]) -> None:
+    rows = list(rows)
+    fields: list[str] = []
+    for r in rows:
+        fields += [k for k in r if k not in fields]
+    with open(path, "w", newline="") as f:
+        w = csv.DictWriter(f, fieldnames=fields)
+        w.writeheader()
+        for r in rows:
+            w.writerow({k: _fmt(r.get(k)) for k in fields})
+
+
+def write_columns(path: str, columns: dict[str, np.ndarray]) -> None:
+    names = list(columns)
+    data = np.column_stack([np.asarray(columns[k], float) for k in names])
+    np.savetxt(path, data, delimiter=",", header=",".join(names), comments="", fmt="%.9g")
+
+
+def _fmt(v):
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return f"{v:.9g}"
+    return v
+
+
+def _pyplot():
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    return plt
+
+
+def _save(fig, path):
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    _pyplot().close(fig)
+
+
+# --------------------------------------------------------------------------------------------
+# the studies
+# --------------------------------------------------------------------------------------------
+def study_validation(out: str, fe_elements: int = 10) -> dict:
+    """θ flexible vs rigid, and the 2-mode model vs the FE model, under bang-bang (Figs. 3-4)."""
+    params, man = LinkParams(), PAPER_MANOEUVRE
+    profile = make_profile("bang_bang", man.theta0, man.target, man.duration, params, max_torque=None)
+    am = simulate_profile(FlexibleLink(params), profile, man)
+    fe = simulate_profile(FiniteElementLink(params, fe_elements), profile, man)
+    rigid = profile.reference(am.t)[0]
+    move = am.t <= man.duration + 1e-12
+    res = {
+        "max_dtheta_flex_rigid_move": float(np.max(np.abs(am.theta - rigid)[move])),
+        "max_dtheta_am_fe_move": float(np.max(np.abs(am.theta - fe.theta)[move])),
+        "max_dtip_am_fe_move": float(np.max(np.abs(am.tip_deflection - fe.tip_deflection)[move])),
+        "max_tip_am_move": float(np.max(np.abs(am.tip_deflection[move]))),
+        "max_tip_fe_move": float(np.max(np.abs(fe.tip_deflection[move]))),
+        "max_dtip_am_fe": float(np.max(np.abs(am.tip_deflection - fe.tip_deflection))),
+        "fe_elements": fe_elements,
+    }
+    res["relative_dtip_am_fe_move"] = res["max_dtip_am_fe_move"] / res["max_tip_fe_move"]
+    print(f"  validation over 0..{man.duration} s: max |θ_F − θ_R| = {res['max_dtheta_flex_rigid_move']:.4f} rad; "
+          f"2-mode vs FE({fe_elements}): max |Δθ| = {res['max_dtheta_am_fe_move']:.2e} rad, "
+          f"max |Δv_t| = {res['max_dtip_am_fe_move']:.2e} m "
+          f"({100 * res['relative_dtip_am_fe_move']:.2f} % of max |v_t|)", flush=True)
+    write_columns(os.path.join(out, "validation.csv"), {
+        "t": am.t, "theta_rigid": rigid, "theta_flexible": am.theta, "theta_fe": fe.theta,
+        "tip_deflection_flexible": am.tip_deflection, "tip_deflection_fe": fe.tip_deflection,
+    })
+    plt = _pyplot()
+    fig, ax = plt.subplots(1, 2, figsize=(10, 3.8))
+    ax[0].plot(am.t, rigid, "k--", label="rigid")
+    ax[0].plot(am.t, am.theta, label="flexible (2 modes)")
+    ax[0].plot(fe.t, fe.theta, ":", label=f"FE ({fe_elements} elements)")
+    ax[0].set(xlabel="t [s]", ylabel="θ [rad]", title="Hub angle, bang-bang (Figs. 3-4)")
+    ax[1].plot(am.t, am.tip_deflection, label="2 modes")
+    ax[1].plot(fe.t, fe.tip_deflection, ":", label=f"FE ({fe_elements})")
+    ax[1].set(xlabel="t [s]", ylabel="v_t [m]", title="Tip deflection")
+    for a in ax:
+        a.axvline(man.duration, color="0.7", lw=0.8)
+        a.legend()
+    _save(fig, os.path.join(out, "validation.png"))
+    return res
+
+
+def study_time_histories(out: str) -> dict:
+    """a1, a2, v_t, φ_t and Δθ under bang-bang, undamped (Figs. 5-9)."""
+    params, man = LinkParams(), PAPER_MANOEUVRE
+    link = FlexibleLink(params)
+    profile = make_profile("bang_bang", man.theta0, man.target, man.duration, params, max_torque=None)
+    tr = simulate_profile(link, profile, man)
+    dtheta = profile.reference(tr.t)[0] - tr.theta
+    vib = tr.tip_deflection - tr.static_tip_deflection
+    cols = {"t": tr.t, "dtheta": dtheta, "tip_deflection": tr.tip_deflection, "tip_slope": tr.tip_slope,
+            "static_tip_deflection": tr.static_tip_deflection}
+    for i in range(link.n):
+        cols[f"a{i + 1}"] = tr.a[:, i]
+    write_columns(os.path.join(out, "time_histories.csv"), cols)
+    plt = _pyplot()
+    fig, ax = plt.subplots(2, 3, figsize=(12, 6))
+    panels = [("a1 [m]", tr.a[:, 0]), ("a2 [m]", tr.a[:, 1] if link.n > 1 else 0 * tr.t),
+              ("v_t [m]", tr.tip_deflection), ("φ_t [rad]", tr.tip_slope), ("Δθ = θ_R − θ_F [rad]", dtheta),
+              ("v_t − v_s [m]", vib)]
+    for a, (lab, y) in zip(ax.ravel(), panels):
+        a.plot(tr.t, y)
+        a.set(xlabel="t [s]", ylabel=lab)
+        for tt in (0.1, 0.2):
+            a.axvline(tt, color="0.7", lw=0.8)
+    fig.suptitle("Bang-bang, 0 → 0.5 rad in 0.2 s, ξ = 0 (Figs. 5-9)")
+    _save(fig, os.path.join(out, "time_histories.png"))
+    # mode contributions to the tip and the three periods of the manoeuvre
+    contrib = np.abs(tr.a * link.model.tip[None, :]).max(0)
+    res = {"tip_contribution_mode1": float(contrib[0]),
+           "tip_contribution_mode2": float(contrib[1]) if link.n > 1 else 0.0}
+    for name, (lo, hi) in {"p1": (0.0, 0.1), "p2": (0.1, 0.2), "p3": (0.2, man.horizon)}.items():
+        sel = (tr.t >= lo) & (tr.t <= hi)
+        res[f"{name}_mean_vibration"] = float(np.mean(vib[sel]))
+        res[f"{name}_max_vibration"] = float(np.max(np.abs(vib[sel])))
+        res[f"{name}_mean_dtheta"] = float(np.mean(dtheta[sel]))
+    res["max_tip_deflection"] = float(np.max(np.abs(tr.tip_deflection)))
+    res["max_tip_deflection_over_L"] = res["max_tip_deflection"] / params.length
+    return res
+
+
+def _sweep_plot(rows, xkey, xlabel, title, path):
+    plt = _pyplot()
+    x = [r[xkey] for r in rows]
+    fig, ax = plt.subplots(1, 4, figsize=(14, 3.6))
+    for a, (key, lab) in zip(ax, [("max_dtheta_move", "max |Δθ| [rad]"), ("max_tip_deflection_move", "max |v_t| [m]"),
+                                  ("max_tip_slope_move", "max |φ_t| [rad]"),
+                                  ("residual_tip_amplitude", "residual |v_t − v_s| [m]")]):
+        a.plot(x, [r[key] for r in rows], "o-")
+        a.set(xlabel=xlabel, ylabel=lab)
+    ax[0].set_title(title, loc="left")
+    _save(fig, path)
+
+
+def study_damping(out: str, grids: Grids, jobs: int) -> list[dict]:
+    """Maxima over the manoeuvre and residual vibration against ξ, bang-bang (Fig. 10)."""
+    rows = run_cases([{"controller": "bang_bang", "damping": xi} for xi in grids.damping], jobs, "damping")
+    write_csv(os.path.join(out, "damping.csv"), rows)
+    _sweep_plot(rows, "damping", "ξ [-]", "Damping sweep, bang-bang (Fig. 10)", os.path.join(out, "damping.png"))
+    return rows
+
+
+def study_payload(out: str, grids: Grids, jobs: int) -> list[dict]:
+    """Maxima against m_p/m, bang-bang re-sized per payload (Fig. 11)."""
+    rows = run_cases([{"controller": "bang_bang", "payload_ratio": r} for r in grids.payload], jobs, "payload")
+    write_csv(os.path.join(out, "payload.csv"), rows)
+    _sweep_plot(rows, "payload_ratio", "m_p / m [-]", "Payload sweep, bang-bang (Fig. 11)",
+                os.path.join(out, "payload.png"))
+    return rows
+
+
+def study_profiles(out: str) -> list[dict]:
+    """θ flexible vs rigid and v_t for the three open-loop profiles (Figs. 12-15)."""
+    params, man = LinkParams(), PAPER_MANOEUVRE
+    plt = _pyplot()
+    fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
+    cols, rows = {}, []
+    for name in OPEN_LOOP:
+        tr, profile = simulate_controller(name, params, man)
+        rigid = profile.reference(tr.t)[0]
+        cols.setdefault("t", tr.t)
+        cols[f"theta_rigid_{name}"], cols[f"theta_flexible_{name}"] = rigid, tr.theta
+        cols[f"tip_deflection_{name}"] = tr.tip_deflection
+        cols[f"torque_{name}"] = profile(tr.t)
+        line, = ax[0].plot(tr.t, tr.theta, label=f"{name} flexible")
+        ax[0].plot(tr.t, rigid, "--", color=line.get_color(), label=f"{name} rigid")
+        ax[1].plot(tr.t, tr.tip_deflection, label=name)
+        ax[2].plot(tr.t, profile(tr.t), label=name)
+        rows.append({"controller": name, "peak_torque": profile.peak_torque,
+                     **summarise(tr, params, man, profile)})
+    ax[0].set(xlabel="t [s]", ylabel="θ [rad]", title="Flexible vs rigid (Figs. 12-15)")
+    ax[1].set(xlabel="t [s]", ylabel="v_t [m]", title="Tip deflection")
+    ax[2].set(xlabel="t [s]", ylabel="τ [N·m]", title="Torque")
+    for a in ax:
+        a.legend(fontsize=7)
+    _save(fig, os.path.join(out, "profiles.png"))
+    write_columns(os.path.join(out, "profiles.csv"), cols)
+    write_csv(os.path.join(out, "profiles_summary.csv"), rows)
+    return rows
+
+
+def study_collective(out: str, grids: Grids, jobs: int) -> list[dict]:
+    """max |v_t| and |φ_t| over payload × damping for the three profiles (Figs. 16-18)."""
+    cases = [{"controller": c, "payload_ratio": r, "damping": xi}
+             for c in OPEN_LOOP for r in grids.collective_payload for xi in grids.collective_damping]
+    rows = run_cases(cases, jobs, "collective")
+    write_csv(os.path.join(out, "collective.csv"), rows)
+    plt = _pyplot()
+    fig, ax = plt.subplots(2, 3, figsize=(13, 7), squeeze=False)
+    P, D = grids.collective_payload, grids.collective_damping
+    for j, c in enumerate(OPEN_LOOP):
+        for i, key in enumerate(("max_tip_deflection_move", "max_tip_slope_move")):
+            Z = np.array([[next(r[key] for r in rows if r["controller"] == c and r["payload_ratio"] == p
+                                and r["damping"] == d) for d in D] for p in P])
+            im = ax[i, j].imshow(Z, origin="lower", aspect="auto", cmap="viridis",
+                                 extent=(-0.5, len(D) - 0.5, -0.5, len(P) - 0.5))
+            ax[i, j].set_xticks(range(len(D)), [f"{d:g}" for d in D], fontsize=7)
+            ax[i, j].set_yticks(range(len(P)), [f"{p:g}" for p in P], fontsize=7)
+            ax[i, j].set(xlabel="ξ", ylabel="m_p/m", title=f"{c}: {'max |v_t| [m]' if i == 0 else 'max |φ_t| [rad]'}")
+            fig.colorbar(im, ax=ax[i, j])
+    fig.suptitle("Collective study, maxima over the manoeuvre (Figs. 16-18)")
+    _save(fig, os.path.join(out, "collective.png"))
+    return rows
+
+
+def study_shaped(out: str, grids: Grids, jobs: int) -> list[dict]:
+    """All controllers on the paper manoeuvre, undamped and with ξ = 0.05: metrics and maxima."""
+    cases = [{"controller": c, "damping": xi} for xi in (0.0, 0.05) for c in CONTROLLERS]
+    rows = run_cases(cases, jobs, "shaped")
+    write_csv(os.path.join(out, "shaped.csv"), rows)
+    plt = _pyplot()
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    params, man = LinkParams(), PAPER_MANOEUVRE
+    for name in CONTROLLERS:
+        tr, _ = simulate_controller(name, params, man)
+        ax[0].plot(tr.t, tr.theta, label=name)
+        ax[1].plot(tr.t, tr.tip_deflection - tr.static_tip_deflection, label=name)
+    ax[0].set(xlabel="t [s]", ylabel="θ [rad]", title="All controllers, ξ = 0")
+    ax[1].set(xlabel="t [s]", ylabel="v_t − v_s [m]", title="Vibration about static sag")
+    for a in ax:
+        a.legend(fontsize=7)
+    _save(fig, os.path.join(out, "shaped.png"))
+    return rows
+
+
+def study_claim_conditions(out: str, grids: Grids, jobs: int) -> list[dict]:
+    """Residual vibration and manoeuvre maxima of the three profiles against T and hub inertia."""
+    cases = [{"controller": c, "duration": T} for T in grids.durations for c in OPEN_LOOP]
+    cases += [{"controller": c, "hub_inertia": J} for J in grids.hub_inertias for c in OPEN_LOOP]
+    rows = run_cases(cases, jobs, "claim conditions")
+    for r in rows:
+        p = paper_params(hub_inertia=r.get("hub_inertia", LinkParams().hub_inertia))
+        f1 = FlexibleLink(p).linearize(PAPER_MANOEUVRE.target).frequencies[0] / (2 * math.pi)
+        r["free_hub_frequency_hz"] = f1
+        r["periods_in_move"] = f1 * r.get("duration", PAPER_MANOEUVRE.duration)
+    write_csv(os.path.join(out, "claim_conditions.csv"), rows)
+    plt = _pyplot()
+    fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
+    for a, key, xl in ((ax[0], "duration", "T [s] (hub 0.1 kg·m²)"), (ax[1], "hub_inertia", "I_r [kg·m²] (T = 0.2 s)")):
+        for c in OPEN_LOOP:
+            sel = [r for r in rows if r["controller"] == c and key in r]
+            a.plot([r[key] for r in sel], [r["residual_tip_amplitude"] for r in sel], "o-", label=c)
+        a.set(xlabel=xl, ylabel="residual |v_t − v_s| [m]", yscale="log")
+        a.legend(fontsize=7)
+    ax[1].set_xscale("log")
+    fig.suptitle("Where the profile ranking holds")
+    _save(fig, os.path.join(out, "claim_conditions.png"))
+    return rows
+
+
+# --------------------------------------------------------------------------------------------
+# the claims report
+# --------------------------------------------------------------------------------------------
+SIMILAR_SPREAD = 0.25  # "similar maxima": max/min − 1 of the three profiles' max |v_t| within 25 %
+
+
+def _get(rows, **match):
+    for r in rows:
+        if all(r.get(k) == v for k, v in match.items()):
+            return r
+    raise KeyError(match)
+
+
+def claims(res: dict, grids: Grids) -> list[dict]:
+    """The paper's qualitative claims with this model's numbers and verdicts."""
+    out = []
+    th = res["time_histories"]
+    ratio = th["tip_contribution_mode2"] / th["tip_contribution_mode1"]
+    out.append({"claim": "The first mode dominates the response",
+                "numbers": f"max |φ1(L)a1| = {th['tip_contribution_mode1']:.4f} m, max |φ2(L)a2| = "
+                           f"{th['tip_contribution_mode2']:.4f} m (ratio {ratio:.3f})",
+                "verdict": "holds" if ratio < 0.1 else "does not hold", "where": "paper manoeuvre"})
+
+    p1, p2 = th["p1_mean_vibration"], th["p2_mean_vibration"]
+    holds = p1 < 0 < p2 and abs(th["p3_mean_vibration"]) < 0.1 * th["p3_max_vibration"]
+    out.append({"claim": "Three periods: 0-0.1 s (accelerating, the tip lags), 0.1-0.2 s (decelerating, "
+                         "the tip leads), > 0.2 s (free vibration about the target)",
+                "numbers": f"mean v_t − v_s: {p1 * 1e3:+.1f} mm, {p2 * 1e3:+.1f} mm, "
+                           f"{th['p3_mean_vibration'] * 1e3:+.1f} mm; max |v_t − v_s|: {th['p1_max_vibration'] * 1e3:.0f}, "
+                           f"{th['p2_max_vibration'] * 1e3:.0f}, {th['p3_max_vibration'] * 1e3:.0f} mm; "
+                           f"mean Δθ: {th['p1_mean_dtheta']:+.3f}, {th['p2_mean_dtheta']:+.3f}, {th['p3_mean_dtheta']:+.3f} rad",
+                "verdict": "holds" if holds else "holds only partly",
+                "where": "bang-bang, ξ = 0. The free-hub period (0.118 s) is shorter than each 0.1 s half, so "
+                         "the tip oscillates within each period; the signs are those of the means"})
+
+    dmp = res["damping"]
+    d0 = dmp[0]
+    dref = min(dmp, key=lambda r: abs(r["damping"] - 0.05))
+    dmax = dmp[-1]
+    red_move = 1 - dref["max_tip_deflection_move"] / d0["max_tip_deflection_move"]
+    red_res = 1 - dref["residual_tip_amplitude"] / d0["residual_tip_amplitude"]
+    out.append({"claim": "Damping slightly reduces the manoeuvre maxima and strongly reduces the residual vibration",
+                "numbers": f"ξ = {d0['damping']:g} → {dref['damping']:g}: max |v_t| over 0..T "
+                           f"{d0['max_tip_deflection_move']:.4f} → {dref['max_tip_deflection_move']:.4f} m "
+                           f"(−{100 * red_move:.0f} %), residual {d0['residual_tip_amplitude']:.4f} → "
+                           f"{dref['residual_tip_amplitude']:.4f} m (−{100 * red_res:.0f} %); ξ = {dmax['damping']:g}: "
+                           f"{dmax['max_tip_deflection_move']:.4f} m, residual {dmax['residual_tip_amplitude']:.4f} m",
+                "verdict": "holds" if red_res > 2 * red_move and red_res > 0.5 else "does not hold",
+                "where": "bang-bang; residual = max |v_t − v_s| over 0.5-1.0 s"})
+
+    pay = res["payload"]
+    vals = [r["max_tip_deflection_move"] for r in pay]
+    mono = all(b > a for a, b in zip(vals, vals[1:]))
+    out.append({"claim": "The deflection grows with the payload",
+                "numbers": "max |v_t| over 0..T: " + ", ".join(f"{r['payload_ratio']:g}: {r['max_tip_deflection_move']:.3f} m"
+                                                                for r in pay)
+                           + f" (m_p/m = {pay[-1]['payload_ratio']:g}: {pay[-1]['max_tip_deflection'] / LinkParams().length:.0%} of L"
+                             f", peak torque {pay[-1]['peak_torque']:.0f} N·m)",
+                "verdict": "holds" if mono else "does not hold (not monotonic)",
+                "where": "bang-bang re-sized per payload (J0, G grow with m_p); no torque limit"})
+
+    prof = {r["controller"]: r for r in res["profiles"]}
+    resid = {c: prof[c]["residual_tip_amplitude"] for c in OPEN_LOOP}
+    best = min(resid, key=resid.get)
+    cond = res["claim_conditions"]
+    where_T = [r["duration"] for r in cond if "duration" in r and r["controller"] == "triangular"
+               and r["residual_tip_amplitude"] <= min(x["residual_tip_amplitude"] for x in cond
+                                                      if x.get("duration") == r["duration"])]
+    where_J = [r["hub_inertia"] for r in cond if "hub_inertia" in r and r["controller"] == "triangular"
+               and r["residual_tip_amplitude"] <= min(x["residual_tip_amplitude"] for x in cond
+                                                      if x.get("hub_inertia") == r["hub_inertia"])]
+    out.append({"claim": "The triangular profile gives the least sustained vibration",
+                "numbers": "residual: " + ", ".join(f"{c} {resid[c]:.4f} m" for c in OPEN_LOOP),
+                "verdict": "holds" if best == "triangular" else f"does not hold ({best} is least)",
+                "where": ("triangular least at T = " + (", ".join(f"{T:g}" for T in where_T) or "none") + " s of "
+                          + ", ".join(f"{T:g}" for T in grids.durations) + " (I_r = 0.1); at I_r = "
+                          + (", ".join(f"{J:g}" for J in where_J) or "none") + " kg·m² of "
+                          + ", ".join(f"{J:g}" for J in grids.hub_inertias) + " (T = 0.2 s). It needs the move to span "
+                          "enough free-hub periods: in linear theory the triangle/bang-bang residual ratio is "
+                          "|2 tan(ωT/8)/(ωT/4)|, > 1 for ωT < 4π; here f1·T = 1.69 (8.44 Hz × 0.2 s)")})
+
+    mx = {c: prof[c]["max_tip_deflection_move"] for c in OPEN_LOOP}
+    spread = max(mx.values()) / min(mx.values()) - 1
+    out.append({"claim": "The three profiles give similar maxima during the manoeuvre",
+                "numbers": "max |v_t| over 0..T: " + ", ".join(f"{c} {mx[c]:.3f} m ({mx[c] / LinkParams().length:.0%} of L)"
+                                                                for c in OPEN_LOOP)
+                           + f"; spread {100 * spread:.0f} %; peak torque "
+                           + ", ".join(f"{c} {prof[c]['peak_torque']:.1f}" for c in OPEN_LOOP) + " N·m",
+                "verdict": "holds" if spread <= SIMILAR_SPREAD else f"does not hold (spread > {100 * SIMILAR_SPREAD:.0f} %)",
+                "where": "similar = max/min − 1 ≤ 25 %; spread at T = " + ", ".join(
+                    f"{k:g} s: {100 * v:.0f} %" for k, v in _spreads(cond, "duration").items())
+                    + "; at I_r = " + ", ".join(f"{k:g}: {100 * v:.0f} %" for k, v in _spreads(cond, "hub_inertia").items())
+                    + " kg·m². The triangle's peak acceleration is twice bang-bang's"})
+    return out
+
+
+def _spreads(rows, key) -> dict:
+    """max/min − 1 of the three profiles' max |v_t| over the manoeuvre, per value of `key`."""
+    out = {}
+    for v in sorted({r[key] for r in rows if key in r}):
+        mx = [r["max_tip_deflection_move"] for r in rows if r.get(key) == v]
+        out[v] = max(mx) / min(mx) - 1
+    return out
+
+
+def write_report(out: str, res: dict, grids: Grids, elapsed: float, quick: bool) -> None:
+    L = LinkParams().length
+    val = res["validation"]
+    lines = [
+        "# FlexLink: the paper's studies reproduced", "",
+        "Generated by `python -m flexlink_gym.studies --out DIR" + (" --quick" if quick else "") + "` "
+        f"in {elapsed:.1f} s.", "",
+        "Assumptions: the Table-1 link with 2 clamped-free assumed modes, hub inertia I_r = 0.1 kg·m² "
+        "(assumed; the paper gives none), the paper manoeuvre θ 0 → 0.5 rad in T = 0.2 s with a 1.0 s "
+        "horizon, gravity on (vertical plane), open-loop profiles with rigid gravity feedforward and the "
+        "rigid holding torque after T, no torque limit on them (the LQR is clipped to 50 N·m), RK4 at 1 ms. The first free-hub flexible frequency "
+        f"is {res['f1_hz']:.2f} Hz (clamped-free: {res['f1_clamped_hz']:.2f} Hz).", "",
+        "## Validation (Figs. 3-4)", "",
+        f"- max |θ_F − θ_R| over 0..0.2 s: {val['max_dtheta_flex_rigid_move']:.4f} rad",
+        f"- 2-mode model vs FE ({val['fe_elements']} elements) over 0..0.2 s: max |Δθ| = "
+        f"{val['max_dtheta_am_fe_move']:.2e} rad, max |Δv_t| = {val['max_dtip_am_fe_move']:.2e} m = "
+        f"{100 * val['relative_dtip_am_fe_move']:.2f} % of max |v_t| ({val['max_tip_fe_move']:.4f} m)", "",
+        "## Claims", "",
+        "| claim | this model | verdict | conditions |", "|---|---|---|---|",
+    ]
+    for c in res["claims"]:
+        cells = [c[k].replace("|", "\\|") for k in ("claim", "numbers", "verdict", "where")]
+        lines.append(f"| {cells[0]} | {cells[1]} | **{cells[2]}** | {cells[3]} |")
+    lines += ["", "## Every controller on the paper manoeuvre (ξ = 0 and 0.05)", "",
+              "| controller | ξ | max \\|v_t\\| [m] | max \\|v_t\\|/L | residual [m] | final angle error [rad] | "
+              "settling [s] | peak τ [N·m] | ∫τ² dt |", "|---|---|---|---|---|---|---|---|---|"]
+    for r in res["shaped"]:
+        st = "never" if r["settling_time"] is None else f"{r['settling_time']:.3f}"
+        lines.append(f"| {r['controller']} | {r['damping']:g} | {r['max_tip_deflection']:.4f} | "
+                     f"{r['max_tip_deflection'] / L:.1%} | {r['residual_tip_amplitude']:.4f} | "
+                     f"{r['final_angle_error']:.4f} | {st} | {r['peak_torque']:.1f} | {r['control_effort']:.1f} |")
+    worst = max(r["max_tip_deflection"] for r in res["collective"])
+    lines += ["", f"Largest tip deflection in the collective study: {worst:.3f} m = {worst / L:.0%} of L "
+              "(the model is linear-elastic: read deflections above ~10 % of L as qualitative).", "",
+              "Open-loop runs under gravity do not hold the target: the rigid holding torque G cos θf leaves "
+              "the flexible link's equilibrium at 0.5 rad unstable (V'' = −G sin θ < 0 for a constant torque), "
+              "so θ drifts after T; the final angle errors above include that drift.", "",
+              "Files: " + ", ".join(f"`{name}.png`/`.csv`" for name in
+                                   ("validation", "time_histories", "damping", "payload", "profiles", "collective",
+                                    "shaped", "claim_conditions")), ""]
+    with open(os.path.join(out, "report.md"), "w") as f:
+        f.write("\n".join(lines))
+
+
+# --------------------------------------------------------------------------------------------
+# CLI
+# --------------------------------------------------------------------------------------------
+def run_all(out: str, quick: bool = False, jobs: int = 1) -> dict:
+    os.makedirs(out, exist_ok=True)
+    grids = QUICK if quick else FULL
+    t0 = time.perf_counter()
+    res: dict = {}
+    p = LinkParams()
+    res["f1_hz"] = FlexibleLink(p).linearize(PAPER_MANOEUVRE.target).frequencies[0] / (2 * math.pi)
+    res["f1_clamped_hz"] = FlexibleLink(p).natural_frequencies[0] / (2 * math.pi)
+    steps = [("validation", lambda: study_validation(out)), ("time_histories", lambda: study_time_histories(out)),
+             ("damping", lambda: study_damping(out, grids, jobs)), ("payload", lambda: study_payload(out, grids, jobs)),
+             ("profiles", lambda: study_profiles(out)), ("collective", lambda: study_collective(out, grids, jobs)),
+             ("shaped", lambda: study_shaped(out, grids, jobs)),
+             ("claim_conditions", lambda: study_claim_conditions(out, grids, jobs))]
+    for name, fn in steps:
+        print(f"[{time.perf_counter() - t0:6.1f} s] {name}", flush=True)
+        res[name] = fn()
+    res["claims"] = claims(res, grids)
+    elapsed = time.perf_counter() - t0
+    write_report(out, res, grids, elapsed, quick)
+    print(f"[{elapsed:6.1f} s] wrote {os.path.join(out, 'report.md')}", flush=True)
+    return res
+
+
+def _jobs(value: str) -> int:
+    try:
+        n = int(value)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"--jobs={value!r} is invalid: expected an integer >= 1") from None
+    if n < 1:
+        raise argparse.ArgumentTypeError(f"--jobs={value!r} is invalid: expected an integer >= 1")
+    return n
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m flexlink_gym.studies", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--out", required=True, help="output directory (created if missing)")
+    parser.add_argument("--quick", action="store_true", help="reduced grids (a few seconds)")
+    parser.add_argument("--jobs", type=_jobs, default=1, help="worker processes for the sweeps (default 1)")
+    args = parser.parse_args(argv)
+    if os.path.exists(args.out) and not os.path.isdir(args.out):
+        parser.error(f"--out={args.out!r} is invalid: it exists and is not a directory")
+    run_all(args.out, quick=args.quick, jobs=args.jobs)
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
