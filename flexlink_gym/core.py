@@ -12,8 +12,10 @@ positive hub inertia.
 from __future__ import annotations
 
 import math
+import types
 
 import numpy as np
+import numba
 from numba import njit, prange
 
 from .model import LinkModel
@@ -21,7 +23,8 @@ from .model import LinkModel
 # Fixed scalar slots of a coefficient row; vectors and matrices follow (see `layout`).
 _J0, _S0, _G, _GRAV = 0, 1, 2, 3
 
-PARALLEL_MIN_BATCH = 256  # rows from which the two-thread kernel pays for its start-up
+PARALLEL_MIN_BATCH = 256  # rows from which the multi-threaded kernel pays for its start-up
+_THREADS = max(1, min(8, numba.config.NUMBA_NUM_THREADS))
 
 
 def layout(n: int) -> dict[str, slice]:
@@ -125,14 +128,47 @@ def _accel(x, tau, cf, n, out, Mca, fa):
         out[n + 2 + i] = s
 
 
-def _rk4_rows(x, tau, h, substeps, coef):
+@njit(cache=True, inline="always")
+def _accel2(x, tau, cf, out):
+    """`_accel` written out for two elastic coordinates (the paper's model); same layout and result."""
+    th, a1, a2, thd, b1, b2 = x[0], x[1], x[2], x[3], x[4], x[5]
+    cth = math.cos(th)
+    sth = math.sin(th)
+    g = cf[3]
+    # layout for n = 2: c 4:6, Minv_c 6:8, gamma 8:10, tip 10:12, slope 12:14, static 14:16,
+    # Minv 16:20, M_c 20:24, K 24:28, C 28:32, M 32:36
+    m1 = cf[20] * a1 + cf[21] * a2
+    m2 = cf[22] * a1 + cf[23] * a2
+    aMca = a1 * m1 + a2 * m2
+    aMcad = b1 * m1 + b2 * m2
+    gta = cf[8] * a1 + cf[9] * a2
+    f_th = tau - 2.0 * thd * aMcad - cf[2] * cth + g * sth * gta
+    thd2 = thd * thd
+    f1 = thd2 * m1 - g * cth * cf[8] - (cf[24] * a1 + cf[25] * a2) - (cf[28] * b1 + cf[29] * b2)
+    f2 = thd2 * m2 - g * cth * cf[9] - (cf[26] * a1 + cf[27] * a2) - (cf[30] * b1 + cf[31] * b2)
+    thdd = (f_th - cf[6] * f1 - cf[7] * f2) / (cf[1] + aMca)
+    out[0] = thd
+    out[1] = b1
+    out[2] = b2
+    out[3] = thdd
+    out[4] = cf[16] * f1 + cf[17] * f2 - cf[6] * thdd
+    out[5] = cf[18] * f1 + cf[19] * f2 - cf[7] * thdd
+
+
+@njit(cache=True, inline="always")
+def _eval(x, tau, cf, n, out, Mca, fa):
+    if n == 2:
+        _accel2(x, tau, cf, out)
+    else:
+        _accel(x, tau, cf, n, out, Mca, fa)
+
+
+def _rk4_rows(x, tau, h, substeps, coef, chunks):
     B, S = x.shape
     n = (S - 2) // 2
     shared = coef.shape[0] == 1
-    for b in prange(B):
-        cf = coef[0] if shared else coef[b]
-        xb = x[b]
-        t = tau[b]
+    per = (B + chunks - 1) // chunks
+    for ch in prange(chunks):  # scratch is allocated once per chunk, not per row
         k1 = np.empty(S)
         k2 = np.empty(S)
         k3 = np.empty(S)
@@ -140,23 +176,34 @@ def _rk4_rows(x, tau, h, substeps, coef):
         y = np.empty(S)
         Mca = np.empty(n)
         fa = np.empty(n)
-        for _ in range(substeps):
-            _accel(xb, t, cf, n, k1, Mca, fa)
-            for i in range(S):
-                y[i] = xb[i] + 0.5 * h * k1[i]
-            _accel(y, t, cf, n, k2, Mca, fa)
-            for i in range(S):
-                y[i] = xb[i] + 0.5 * h * k2[i]
-            _accel(y, t, cf, n, k3, Mca, fa)
-            for i in range(S):
-                y[i] = xb[i] + h * k3[i]
-            _accel(y, t, cf, n, k4, Mca, fa)
-            for i in range(S):
-                xb[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
+        for b in range(ch * per, min(B, (ch + 1) * per)):
+            cf = coef[0] if shared else coef[b]
+            xb = x[b]
+            t = tau[b]
+            for _ in range(substeps):
+                _eval(xb, t, cf, n, k1, Mca, fa)
+                for i in range(S):
+                    y[i] = xb[i] + 0.5 * h * k1[i]
+                _eval(y, t, cf, n, k2, Mca, fa)
+                for i in range(S):
+                    y[i] = xb[i] + 0.5 * h * k2[i]
+                _eval(y, t, cf, n, k3, Mca, fa)
+                for i in range(S):
+                    y[i] = xb[i] + h * k3[i]
+                _eval(y, t, cf, n, k4, Mca, fa)
+                for i in range(S):
+                    xb[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 
 
-_rk4_serial = njit(cache=True)(_rk4_rows)
-_rk4_parallel = njit(cache=True, parallel=True)(_rk4_rows)
+def _renamed(func, name):
+    """A copy of func under another name, so the serial and parallel builds get their own cache files."""
+    copy = types.FunctionType(func.__code__, func.__globals__, name, func.__defaults__, func.__closure__)
+    copy.__qualname__ = name
+    return copy
+
+
+_rk4_serial = njit(cache=True)(_renamed(_rk4_rows, "_rk4_rows_serial"))
+_rk4_parallel = njit(cache=True, parallel=True)(_renamed(_rk4_rows, "_rk4_rows_parallel"))
 
 
 @njit(cache=True)
@@ -216,8 +263,10 @@ def step_inplace(x: np.ndarray, torque: np.ndarray, dt: float, substeps: int, co
 
     torque (B,) [N·m] is held over the whole interval (zero-order hold). No checks: hot path.
     """
-    kernel = _rk4_parallel if x.shape[0] >= PARALLEL_MIN_BATCH else _rk4_serial
-    kernel(x, torque, dt / substeps, substeps, coef)
+    if x.shape[0] >= PARALLEL_MIN_BATCH:
+        _rk4_parallel(x, torque, dt / substeps, substeps, coef, _THREADS)
+    else:
+        _rk4_serial(x, torque, dt / substeps, substeps, coef, 1)
 
 
 def step(x: np.ndarray, torque, dt: float, substeps: int, coef: np.ndarray) -> np.ndarray:
