@@ -9,15 +9,7 @@ from hypothesis import strategies as st
 
 from flexlink_gym import FiniteElementLink, FlexibleLink, LinkFamily, LinkParams, core
 from flexlink_gym.modes import gauss_points
-
-
-def _step_torque(dt, t_final=0.4):
-    """Piecewise-constant test torque [N·m] whose switches (0.1 s, 0.2 s) lie on step boundaries."""
-    k = int(round(t_final / dt))
-    tau = np.full(k, 5.0)
-    tau[: int(round(0.1 / dt))] = 25.0
-    tau[int(round(0.1 / dt)) : int(round(0.2 / dt))] = -15.0
-    return tau
+from flexlink_gym.validation import cantilever_sag, switching_torque
 
 
 def _frequency(t, y):
@@ -32,8 +24,7 @@ def test_static_tip_sag_converges_to_cantilever_closed_form():
     """Horizontal link under gravity, hub held: v_s = −ρAgL⁴/8EI − m_p g L³/3EI (cantilever)."""
     for payload in (0.0, 0.2):
         p = LinkParams(payload_mass=payload)
-        exact = -(p.mass_per_length * p.gravity * p.length**4 / (8 * p.flexural_rigidity)
-                  + payload * p.gravity * p.length**3 / (3 * p.flexural_rigidity))
+        exact = cantilever_sag(p)
         errors = [abs(FlexibleLink(p.replace(n_modes=n)).static_tip_deflection(0.0) / exact - 1) for n in (2, 4, 6)]
         assert all(a > b for a, b in zip(errors, errors[1:])), errors
         assert errors[0] < 3e-3 and errors[-1] < 1e-4, errors  # measured 9e-4, 6e-6 (no payload); 1.9e-3, 5.5e-5
@@ -118,7 +109,7 @@ def test_energy_balance_with_torque_and_damping(stiffening):
     p = LinkParams(n_modes=3, damping_ratio=(0.05, 0.02, 0.02), payload_mass=0.1, geometric_stiffening=stiffening)
     link = FlexibleLink(p)
     dt = 1e-4
-    traj = link.simulate(_step_torque(dt), 0.4, dt)
+    traj = link.simulate(switching_torque(dt), 0.4, dt)
     qd = traj.a_dot
     # torque is held over each step, so ∫τθ̇ over step k is exactly τ_k (θ_{k+1} − θ_k)
     work = np.sum(traj.torque * np.diff(traj.theta))
@@ -165,8 +156,8 @@ def _link_cache(payload, damping, stiffening):
 def test_rk4_is_fourth_order_with_switches_on_step_boundaries():
     """Global error of RK4 ∝ h⁴: halving dt divides it by ~16 (measured 14.1, 15.1, 15.6 for 2 modes)."""
     link = FlexibleLink(LinkParams())
-    ref = link.simulate(_step_torque(1e-3 / 64), 0.4, 1e-3 / 64, substeps=1).x[-1]
-    errors = [np.max(np.abs(link.simulate(_step_torque(dt), 0.4, dt, substeps=1).x[-1] - ref))
+    ref = link.simulate(switching_torque(1e-3 / 64), 0.4, 1e-3 / 64, substeps=1).x[-1]
+    errors = [np.max(np.abs(link.simulate(switching_torque(dt), 0.4, dt, substeps=1).x[-1] - ref))
               for dt in (1e-3, 5e-4, 2.5e-4)]
     ratios = np.array(errors[:-1]) / np.array(errors[1:])
     assert np.all(ratios > 13.5) and np.all(ratios < 17.0), ratios
@@ -198,8 +189,8 @@ def test_convergence_in_number_of_modes_towards_fe():
     towards the 20-element FE model; 2 modes are within 0.1 % of the FE peak (measured 0.079 %)."""
     p = LinkParams(n_modes=2)
     dt = 1e-4
-    fe = FiniteElementLink(p, 20).simulate(_step_torque(dt), 0.4, dt).tip_deflection
-    errors = [np.max(np.abs(FlexibleLink(p.replace(n_modes=n)).simulate(_step_torque(dt), 0.4, dt).tip_deflection - fe))
+    fe = FiniteElementLink(p, 20).simulate(switching_torque(dt), 0.4, dt).tip_deflection
+    errors = [np.max(np.abs(FlexibleLink(p.replace(n_modes=n)).simulate(switching_torque(dt), 0.4, dt).tip_deflection - fe))
               / np.max(np.abs(fe)) for n in range(2, 7)]
     assert all(a > b for a, b in zip(errors, errors[1:])), errors
     assert errors[0] < 1e-3 and errors[-1] < 2e-5, errors

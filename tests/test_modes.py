@@ -5,6 +5,7 @@ import pytest
 
 from flexlink_gym import FiniteElementLink, FlexibleLink, LinkParams
 from flexlink_gym.modes import AssumedModes, characteristic, eigenvalue_roots, gauss_points
+from flexlink_gym.validation import free_hub_frequency
 
 # Tabulated clamped-free roots of 1 + cos λ cosh λ = 0 (Blevins, Formulas for Natural Frequency, Table 8-1)
 CLAMPED_FREE = [1.87510407, 4.69409113, 7.85475744, 10.99554073, 14.13716839]
@@ -91,25 +92,12 @@ def test_clamped_mass_shapes_are_eigenfunctions_with_payload(mu):
     np.testing.assert_allclose(fe.natural_frequencies[:3], exact, rtol=1e-5)
 
 
-def _hub_beam_determinant(lam, r):
-    """Free vibration of a beam on a free hub of inertia I_r (inertial frame, Y = A cosh + B sinh + C cos + D sin):
-    Y(0) = 0 gives C = -A; EI Y''(0) = -ω² I_r Y'(0) gives 2A + r(B + D) = 0 with r = I_r λ³/(ρAL³);
-    the free tip has zero moment and shear."""
-    ch, sh, c, s = np.cosh(lam), np.sinh(lam), np.cos(lam), np.sin(lam)
-    m = np.array([[2.0, r, r], [ch + c, sh, -s], [sh - s, ch, -c]])
-    return np.linalg.det(m) / ch
-
-
 def test_free_hub_frequency_is_above_clamped_and_matches_continuum():
     """Torque-driven (free) hub: the first flexible frequency of the whole system lies well above the
-    clamped-free 4.50 Hz. Reference: the continuum hub-beam frequency equation (above), to which the
-    6-mode model and the 20-element FE model converge."""
-    from scipy.optimize import brentq
-
+    clamped-free 4.50 Hz. Reference: the continuum hub-beam frequency equation
+    (`validation.free_hub_frequency`), to which the 6-mode model and the 20-element FE model converge."""
     p = LinkParams(gravity=0.0, n_modes=6)
-    r_of = lambda lam: p.hub_inertia * lam**3 / (p.mass_per_length * p.length**3)
-    lam1 = brentq(lambda lam: _hub_beam_determinant(lam, r_of(lam)), 1.9, 3.9)
-    exact = lam1**2 * np.sqrt(p.flexural_rigidity / (p.mass_per_length * p.length**4))
+    exact = free_hub_frequency(p)
     link = FlexibleLink(p)
     free = link.linearize(0.0).frequencies
     assert free[0] > 1.8 * link.natural_frequencies[0]
@@ -121,3 +109,7 @@ def test_free_hub_frequency_is_above_clamped_and_matches_continuum():
     two = FlexibleLink(p.replace(n_modes=2)).linearize(0.0).frequencies[0]
     assert two == pytest.approx(exact, rel=1e-4)
     assert exact / (2 * np.pi) == pytest.approx(8.407, abs=1e-3)
+    # limits of the frequency equation: a huge hub clamps the beam, a tiny one pins it (λ = 3.9266)
+    assert free_hub_frequency(p.replace(hub_inertia=1e6)) == pytest.approx(link.natural_frequencies[0], rel=1e-6)
+    assert free_hub_frequency(p.replace(hub_inertia=1e-9)) == pytest.approx(
+        3.92660231**2 * np.sqrt(p.flexural_rigidity / (p.mass_per_length * p.length**4)), rel=1e-6)
