@@ -166,8 +166,8 @@ def test_zv_zvd_cancel_the_design_mode_on_the_linearised_link(damping):
     r_zv = _linear_first_mode_residual(zv(0, 0.5, T, p), p) / base
     r_zvd = _linear_first_mode_residual(zvd(0, 0.5, T, p), p) / base
     print(f"ξ={damping}: ZV/unshaped = {r_zv:.2e}, ZVD/unshaped = {r_zvd:.2e}")
-    assert r_zv < 0.02
-    assert r_zvd < 0.02
+    assert r_zv < 1e-3  # measured 1.7e-4 (what is left is the 1 ms hold of the step averages)
+    assert r_zvd < 1e-3
     # tuned to the clamped 4.50 Hz instead, ZV leaves a large residual: the free-hub frequency matters
     wrong = zv(0, 0.5, T, p, omega=float(FlexibleLink(p).natural_frequencies[0]), zeta=0.0)
     assert _linear_first_mode_residual(wrong, p) / base > 0.3
@@ -182,8 +182,8 @@ def test_zv_zvd_on_the_flexible_link_at_small_amplitude():
         tr = simulate_profile(link, make_profile(name, 0.0, 0.02, T, p))
         res[name] = trajectory_metrics(tr, 0.02, 0.0)["residual_tip_amplitude"]
     print({k: f"{v:.3e}" for k, v in res.items()})
-    assert res["zv"] / res["bang_bang"] < 0.05
-    assert res["zvd"] / res["bang_bang"] < 0.05
+    assert res["zv"] / res["bang_bang"] < 0.01  # measured 1.7e-3
+    assert res["zvd"] / res["bang_bang"] < 0.01  # measured 1.2e-3
 
 
 def test_lqr_margin_and_paper_move():

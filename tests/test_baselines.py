@@ -1,0 +1,122 @@
+"""Baseline policies: SB3's predict() contract on FlexLink-v0 observations, and closed-loop runs.
+
+The env is stepped here by the physics core directly (control_dt = 5 ms, RK4 at 1 ms), with the
+observation built as FlexLink-v0 lays it out: [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time].
+References: the profile's own step average (open loop); the LQR's closed form u = τ_eq − K(x − x_eq).
+"""
+
+import numpy as np
+import pytest
+
+from agents.baselines import BASELINE_NAMES, LQRPolicy, OpenLoopPolicy, make_baselines
+from flexlink_gym import FlexibleLink, LinkParams, core
+from flexlink_gym.metrics import episode_metrics
+from flexlink_gym.profiles import LQRController, make_profile
+
+CONTROL_DT, SIM_DT = 0.005, 0.001
+
+
+def observation(x, target, theta0, t):
+    return np.concatenate([x, [target, theta0, t]]).astype(np.float32)
+
+
+def rollout(policy, params, theta0=0.0, target=0.5, horizon=1.0):
+    """Step the physics with the policy's actions; returns metrics and the actions."""
+    link = FlexibleLink(params)
+    x = link.static_state(theta0)[None].copy()
+    steps = int(round(horizon / CONTROL_DT))
+    xs, us = [x[0].copy()], []
+    sub = link.substeps_for(SIM_DT) * int(round(CONTROL_DT / SIM_DT))
+    for k in range(steps):
+        action, _ = policy.predict(observation(x[0], target, theta0, k * CONTROL_DT), deterministic=True)
+        assert action.shape == (1,) and action.dtype == np.float32
+        u = np.array([float(action[0])])
+        us.append(u[0])
+        core.step_inplace(x, u, CONTROL_DT, sub, link.coef)
+        xs.append(x[0].copy())
+    xs = np.array(xs)
+    t = np.arange(steps + 1) * CONTROL_DT
+    m = episode_metrics(t, xs[:, 0], link.tip_deflection(xs), link.static_tip_deflection(xs[:, 0]), np.array(us),
+                        target, theta0)
+    return m, np.array(us)
+
+
+@pytest.fixture(scope="module")
+def baselines():
+    return make_baselines(LinkParams())
+
+
+def test_make_baselines_names(baselines):
+    assert tuple(baselines) == BASELINE_NAMES == ("bang_bang", "triangular", "trapezoidal", "zv", "zvd", "lqr")
+
+
+@pytest.mark.parametrize("name", ["bang_bang", "triangular", "trapezoidal", "zv", "zvd"])
+def test_open_loop_outputs_the_step_average(baselines, name):
+    p = LinkParams()
+    profile = make_profile(name, 0.0, 0.5, 0.2, p)
+    x = FlexibleLink(p).static_state(0.0)
+    ks = np.array([0, 1, 19, 20, 39, 40, 51, 60, 150, 199])
+    obs = np.stack([observation(x, 0.5, 0.0, k * CONTROL_DT) for k in ks])
+    actions, state = baselines[name].predict(obs)
+    assert actions.shape == (len(ks), 1) and actions.dtype == np.float32 and state is None
+    expected = profile.average(ks * CONTROL_DT, (ks + 1) * CONTROL_DT)
+    np.testing.assert_allclose(actions[:, 0], expected, rtol=1e-6)
+
+
+def test_batched_rows_with_different_manoeuvres_match_single_calls(baselines):
+    p = LinkParams()
+    x0, x1 = FlexibleLink(p).static_state(0.0), FlexibleLink(p).static_state(0.5)
+    obs = np.stack([observation(x0, 0.5, 0.0, 0.05), observation(x1, 0.0, 0.5, 0.05),
+                    observation(x0, -0.25, 0.0, 0.1), observation(x1, 0.0, 0.5, 0.12)])
+    for name in ("zv", "lqr"):
+        batch, _ = baselines[name].predict(obs)
+        single = np.array([baselines[name].predict(o)[0][0] for o in obs])
+        np.testing.assert_allclose(batch[:, 0], single, rtol=1e-6)
+        if name == "zv":
+            assert len(set(np.round(batch[:, 0], 3))) == 4  # each row its own manoeuvre
+
+
+def test_lqr_policy_is_the_closed_form_and_clips():
+    p = LinkParams()
+    policy = LQRPolicy(p)
+    ctrl = LQRController(p, 0.5)
+    x = ctrl.x_eq + np.array([-0.01, 0.002, -1e-4, 0.3, 0.01, 0.0])
+    action, _ = policy.predict(observation(x, 0.5, 0.0, 0.3))
+    expected = ctrl.torque_eq - ctrl.K[0] @ (x.astype(np.float32).astype(float) - ctrl.x_eq)
+    assert action[0] == pytest.approx(expected, rel=1e-5)
+    big, _ = policy.predict(observation(ctrl.x_eq + np.array([-2.0, 0, 0, 0, 0, 0]), 0.5, 0.0, 0.0))
+    assert big[0] == 50.0
+
+
+def test_closed_loop_runs(baselines):
+    p = LinkParams()
+    res = {name: rollout(baselines[name], p) for name in ("bang_bang", "zv", "lqr")}
+    for name, (m, us) in res.items():
+        print(name, {k: v for k, v in m.items() if v is not None})
+        assert np.max(np.abs(us)) <= 50.0
+    # the LQR holds the target (open-loop profiles under gravity drift off it)
+    assert res["lqr"][0]["final_angle_error"] < 1e-3
+    assert res["lqr"][0]["residual_tip_amplitude"] < 1e-3
+    # ZV, applied at the 5 ms control rate, still removes most of bang-bang's residual vibration
+    assert res["zv"][0]["residual_tip_amplitude"] < 0.1 * res["bang_bang"][0]["residual_tip_amplitude"]
+    # bang-bang's peak is its analytic J0·4D/T² + G (at t = 0, θ = 0), averaged over the first 5 ms
+    assert res["bang_bang"][1][0] == pytest.approx(make_profile("bang_bang", 0, 0.5, 0.2).average(0, CONTROL_DT),
+                                                   rel=1e-6)
+
+
+def test_bad_observations_and_impossible_manoeuvres_raise(baselines):
+    with pytest.raises(ValueError, match="obs has 8 entries"):
+        baselines["bang_bang"].predict(np.zeros((2, 8)))
+    bad = np.zeros(9)
+    bad[0] = np.nan
+    with pytest.raises(ValueError, match="non-finite"):
+        baselines["lqr"].predict(bad)
+    with pytest.raises(ValueError, match="obs has shape"):
+        baselines["lqr"].predict(np.zeros((2, 3, 9)))
+    short = make_baselines(LinkParams(), duration=0.05)
+    with pytest.raises(ValueError, match=r"duration=0\.05.*max_torque=50"):
+        short["bang_bang"].predict(np.zeros(9, dtype=np.float32) + np.r_[np.zeros(6), 0.5, 0.0, 0.0])
+    with pytest.raises(ValueError, match="duration=-1"):
+        make_baselines(LinkParams(), duration=-1)
+    with pytest.raises(ValueError, match="control_dt=0"):
+        OpenLoopPolicy(lambda a, b: None, control_dt=0)
