@@ -120,3 +120,22 @@ def test_bad_observations_and_impossible_manoeuvres_raise(baselines):
         make_baselines(LinkParams(), duration=-1)
     with pytest.raises(ValueError, match="control_dt=0"):
         OpenLoopPolicy(lambda a, b: None, control_dt=0)
+
+
+def test_through_the_gym_env_matches_the_direct_physics(baselines):
+    """FlexLink-v0 (when registered) gives the same run as stepping the physics core above."""
+    gym = pytest.importorskip("gymnasium")
+    try:
+        env = gym.make("FlexLink-v0")
+    except Exception as exc:  # the env is not available in this checkout
+        pytest.skip(f"FlexLink-v0 unavailable: {exc}")
+    for name in ("bang_bang", "lqr"):
+        obs, _ = env.reset(seed=0, options={"theta0": 0.0, "target": 0.5})
+        done = False
+        while not done:
+            action, _ = baselines[name].predict(obs)
+            obs, _, terminated, truncated, _ = env.step(action)
+            done = terminated or truncated
+        expected, _ = rollout(baselines[name], LinkParams())
+        assert not terminated
+        assert abs(float(obs[0]) - 0.5) == pytest.approx(expected["final_angle_error"], abs=1e-4)
