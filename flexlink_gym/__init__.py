@@ -3,6 +3,13 @@
 from .fem import FiniteElementLink
 from .link import FlexibleLink, Linearization, LinkFamily, LinkSimulator, Trajectory
 from .params import LinkParams
+from .env import FlexLinkEnv
+from .vector_env import FlexLinkVectorEnv
 
-__all__ = ["FiniteElementLink", "FlexibleLink", "Linearization", "LinkFamily", "LinkParams", "LinkSimulator", "Trajectory"]
+import gymnasium
+
+gymnasium.register(id="FlexLink-v0", entry_point="flexlink_gym.env:FlexLinkEnv",
+                   vector_entry_point="flexlink_gym.vector_env:FlexLinkVectorEnv", max_episode_steps=200)
+
+__all__ = ["FiniteElementLink", "FlexLinkEnv", "FlexLinkVectorEnv", "FlexibleLink", "Linearization", "LinkFamily", "LinkParams", "LinkSimulator", "Trajectory"]
 __version__ = "0.1.0"

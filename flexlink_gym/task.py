@@ -1,0 +1,439 @@
+"""The FlexLink-v0 task: observation, reward and termination, written once and batched.
+
+`FlexLinkEnv` (one link) and `FlexLinkVectorEnv` (B links) both hold a `TaskBatch` and call
+`FlexLinkTask.reset_rows` and `FlexLinkTask.step`; a single env is a batch of one. The physics is
+`core.step_inplace`; this module only reads the coefficient rows (`core.layout`) and the states.
+
+Per step, for each row b (a sub-env) of the batch, with the torque already clipped:
+
+1. `core.step_inplace` advances the state over control_dt in control_dt/sim_dt RK4 steps;
+2. one numba kernel (`_evaluate_rows`) rolls a non-finite state back to the last finite one,
+   checks the failure conditions, computes the reward terms and writes the observation
+   (float32, noise added and clipped to the bounds) and the outputs (reward, flags, info fields).
+
+Conventions (units SI): the state row is x = [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n]; the observation is
+[x, target, θ0, time]; the tip deflection is v_t = ψ(L)·a; the static sag at hub angle θ is
+v_s(θ) = cos θ · ψ(L)·q_s (q_s the static coordinates at θ = 0).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping, Sequence
+
+import numpy as np
+from numba import njit
+
+from . import core
+from .link import FlexibleLink, LinkFamily
+from .params import LinkParams
+
+# --- fixed task constants -------------------------------------------------------------------
+ANGLE_LIMIT = 0.5 * math.pi  # allowed |θ0| and |target| [rad] (reset options and the ranges)
+SPIN_LIMIT = 2.0 * math.pi  # failure when |θ − θ0| exceeds it: the link is spinning [rad]
+HUB_RATE_LIMIT = 20.0  # failure when |θ̇| exceeds it [rad/s] (the paper manoeuvre peaks at ~5)
+DEFLECTION_LIMIT = 0.5  # failure when |v_t| > 0.5·L: the model's small-deflection validity limit
+MODAL_LIMIT = 1.0  # |a_i| ≤ MODAL_LIMIT·L/|ψ_i(L)|: one mode alone would bend the tip by a full L
+MODAL_RATE_FACTOR = 2.0  # |ȧ_i| ≤ MODAL_RATE_FACTOR·ω_max·a_max,i (ω_max the highest free-hub frequency)
+
+ANGLE_SCALE = 0.5  # [rad] angle error of cost ~1 (the paper's move)
+VIBRATION_SCALE = 0.01  # [m] tip vibration about static equilibrium of cost ~1
+RATE_SCALE = 5.0  # [rad/s] hub rate of cost ~1 (the paper manoeuvre's peak rate)
+COST_CAP = 4.0  # each normalised squared error u² is saturated as u² / (1 + u²/COST_CAP)
+
+#: failure codes of the kernel (index) and the names in info["failure"]
+FAILURES = (None, "non_finite_state", "deflection_limit", "spin_limit", "hub_rate_limit", "modal_limit")
+#: reward terms in info (each a non-positive float; the reward is their sum)
+REWARD_TERMS = ("reward_angle", "reward_vibration", "reward_rate", "reward_torque", "reward_failure")
+
+# cfg slots of the kernel
+_MAXT, _DT, _EP_STEPS, _TRUNC, _WA, _WV, _WR, _WT, _WF = range(9)
+_SA, _SV, _SR, _CAP, _DLIM, _SPIN, _RLIM, _NOISE = range(9, 17)
+_CFG_HEAD = 17
+# per-row episode slots (ep)
+EP_TARGET, EP_THETA0, EP_HOLD, EP_STEP = range(4)
+# output columns (out)
+OUT_REWARD, OUT_TERM, OUT_TRUNC, OUT_FAIL, OUT_TIP, OUT_SLOPE, OUT_STATIC, OUT_TIME = range(8)
+OUT_TERMS = 8  # the five reward terms follow
+OUT_SIZE = OUT_TERMS + len(REWARD_TERMS)
+
+DEFAULTS: dict[str, Any] = dict(
+    params=None, max_torque=50.0, control_dt=0.005, sim_dt=0.001, episode_duration=1.0,
+    theta0_range=(-0.5, 0.5), move_range=(-0.6, 0.6), payload_mass_range=None, damping_ratio_range=None,
+    hub_inertia_range=None, obs_noise_std=0.0, w_angle=1.0, w_vib=0.5, w_rate=0.05, w_torque=0.01, w_failure=1.0,
+)
+
+
+@njit(cache=True, inline="always")
+def _observe(x, ep, cfg, noise, obs, b, S, O, time):
+    lo = _CFG_HEAD
+    hi = _CFG_HEAD + O
+    std = cfg[_NOISE]
+    for i in range(S):
+        v = x[b, i]
+        if std > 0.0:
+            v += std * noise[b, i]
+        obs[b, i] = min(max(v, cfg[lo + i]), cfg[hi + i])
+    obs[b, S] = ep[b, EP_TARGET]
+    obs[b, S + 1] = ep[b, EP_THETA0]
+    obs[b, S + 2] = min(time, cfg[hi + S + 2])
+
+
+@njit(cache=True)
+def _observe_rows(x, ep, cfg, noise, obs, rows):
+    """Observation of the rows `rows` at time 0 (after a reset)."""
+    S = x.shape[1]
+    O = obs.shape[1]
+    for b in rows:
+        _observe(x, ep, cfg, noise, obs, b, S, O, 0.0)
+
+
+@njit(cache=True)
+def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
+    """Task after a physics step, for every row b: failure, reward, observation and outputs.
+
+    x, x_prev: (B, S) states after and before the step (x_prev is updated to x);
+    tau (B,) applied torque [N·m]; coef (1 or B, P); ep (B, 4) [target, θ0, τ_hold, step count];
+    cfg (17 + 2·O,) constants and observation bounds; noise (B, S) standard normals (read only
+    when cfg[_NOISE] > 0); obs (B, O) float32 and out (B, OUT_SIZE) are written.
+    """
+    B, S = x.shape
+    n = (S - 2) // 2
+    O = obs.shape[1]
+    shared = coef.shape[0] == 1
+    o_tip = 4 + 3 * n
+    o_slope = o_tip + n
+    o_static = o_slope + n
+    hi = _CFG_HEAD + O
+    worst = cfg[_CAP] * (cfg[_WA] + cfg[_WV] + cfg[_WR] + cfg[_WT])
+    for b in range(B):
+        cf = coef[0] if shared else coef[b]
+        fail = 0
+        finite = True
+        for i in range(S):
+            if not math.isfinite(x[b, i]):
+                finite = False
+        if finite:
+            for i in range(S):
+                x_prev[b, i] = x[b, i]
+        else:
+            fail = 1
+            for i in range(S):
+                x[b, i] = x_prev[b, i]
+        th = x[b, 0]
+        thd = x[b, n + 1]
+        tip = 0.0
+        slope = 0.0
+        sag0 = 0.0
+        modal_out = False
+        for i in range(n):
+            a = x[b, 1 + i]
+            tip += cf[o_tip + i] * a
+            slope += cf[o_slope + i] * a
+            sag0 += cf[o_tip + i] * cf[o_static + i]
+            if abs(a) > cfg[hi + 1 + i] or abs(x[b, n + 2 + i]) > cfg[hi + n + 2 + i]:
+                modal_out = True
+        sag = math.cos(th) * sag0
+        if fail == 0:
+            if abs(tip) > cfg[_DLIM]:
+                fail = 2
+            elif abs(th - ep[b, EP_THETA0]) > cfg[_SPIN]:
+                fail = 3
+            elif abs(thd) > cfg[_RLIM]:
+                fail = 4
+            elif modal_out:
+                fail = 5
+        k = ep[b, EP_STEP] + 1.0
+        ep[b, EP_STEP] = k
+        time = k * cfg[_DT]
+        # normalised errors, squared and saturated: u² / (1 + u²/cap)
+        u = (th - ep[b, EP_TARGET]) / cfg[_SA]
+        c_angle = u * u / (1.0 + u * u / cfg[_CAP])
+        u = (tip - sag) / cfg[_SV]
+        c_vib = u * u / (1.0 + u * u / cfg[_CAP])
+        u = thd / cfg[_SR]
+        c_rate = u * u / (1.0 + u * u / cfg[_CAP])
+        u = (tau[b] - ep[b, EP_HOLD]) / cfg[_MAXT]
+        c_torque = u * u / (1.0 + u * u / cfg[_CAP])
+        r_fail = 0.0
+        if fail > 0:
+            r_fail = -cfg[_WF] * worst * max(cfg[_EP_STEPS] - k, 0.0)
+        r_angle = -cfg[_WA] * c_angle
+        r_vib = -cfg[_WV] * c_vib
+        r_rate = -cfg[_WR] * c_rate
+        r_torque = -cfg[_WT] * c_torque
+        out[b, OUT_REWARD] = r_angle + r_vib + r_rate + r_torque + r_fail
+        out[b, OUT_TERM] = 1.0 if fail > 0 else 0.0
+        out[b, OUT_TRUNC] = 1.0 if k >= cfg[_TRUNC] else 0.0
+        out[b, OUT_FAIL] = fail
+        out[b, OUT_TIP] = tip
+        out[b, OUT_SLOPE] = slope
+        out[b, OUT_STATIC] = sag
+        out[b, OUT_TIME] = time
+        out[b, OUT_TERMS] = r_angle
+        out[b, OUT_TERMS + 1] = r_vib
+        out[b, OUT_TERMS + 2] = r_rate
+        out[b, OUT_TERMS + 3] = r_torque
+        out[b, OUT_TERMS + 4] = r_fail
+        _observe(x, ep, cfg, noise, obs, b, S, O, time)
+
+
+# --- validation -------------------------------------------------------------------------------
+def _real(name: str, value: Any, low: float | None = None, low_open: bool = False) -> float:
+    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
+    ok = ok and math.isfinite(float(value))
+    if ok and low is not None:
+        ok = float(value) > low if low_open else float(value) >= low
+    if not ok:
+        bound = "" if low is None else (f" > {low}" if low_open else f" >= {low}")
+        raise ValueError(f"{name}={value!r} is invalid: expected a finite number{bound}")
+    return float(value)
+
+
+def _range(name: str, value: Any, low: float | None = None, high: float | None = None,
+           low_open: bool = False, high_open: bool = False, optional: bool = False) -> tuple[float, float] | None:
+    if value is None and optional:
+        return None
+    lo_s = "-inf" if low is None else f"{low:g}"
+    hi_s = "inf" if high is None else f"{high:g}"
+    allowed = f"{'(' if low_open else '['}{lo_s}, {hi_s}{')' if high_open else ']'}"
+    expected = f"expected {'None or ' if optional else ''}(low, high) with low <= high in {allowed}"
+    try:
+        lo, hi = (float(v) for v in value)
+    except (TypeError, ValueError):
+        raise ValueError(f"{name}={value!r} is invalid: {expected}") from None
+    ok = math.isfinite(lo) and math.isfinite(hi) and lo <= hi
+    if ok and low is not None:
+        ok = lo > low if low_open else lo >= low
+    if ok and high is not None:
+        ok = hi < high if high_open else hi <= high
+    if not ok:
+        raise ValueError(f"{name}={value!r} is invalid: {expected}")
+    return lo, hi
+
+
+class TaskBatch:
+    """The mutable arrays of B episodes (one per sub-env); made by `FlexLinkTask.new_batch`."""
+
+    def __init__(self, task: "FlexLinkTask", size: int):
+        S, O = task.state_size, task.obs_size
+        self.size = size
+        self.x = np.zeros((size, S))  # true states (B, S)
+        self.x_prev = np.zeros((size, S))  # last finite states (B, S)
+        self.tau = np.zeros(size)  # applied torque (B,) [N·m]
+        self.coef = task.link.coef.copy() if not task.randomised else np.repeat(task.link.coef, size, axis=0)
+        self.ep = np.zeros((size, 4))  # target [rad], θ0 [rad], τ_hold at target [N·m], step count
+        self.noise = np.zeros((size if task.obs_noise_std > 0 else 1, S))
+        self.obs = np.zeros((size, O), dtype=np.float32)
+        self.out = np.zeros((size, OUT_SIZE))
+        self.payload_mass = np.full(size, task.params.payload_mass)  # [kg]
+        self.damping_ratio = np.full(size, task.params.damping_ratios()[0])  # [-]
+        self.hub_inertia = np.full(size, task.params.hub_inertia)  # [kg·m²]
+
+
+class FlexLinkTask:
+    """Validated task settings, spaces and the batched reset/step of FlexLink-v0.
+
+    Keyword arguments are those of `FlexLinkEnv` (see its docstring); all are checked here, so
+    both envs raise the same ValueErrors.
+    """
+
+    def __init__(self, params: LinkParams | Mapping[str, Any] | None = None, max_torque: float = 50.0,
+                 control_dt: float = 0.005, sim_dt: float = 0.001, episode_duration: float = 1.0,
+                 theta0_range: Sequence[float] = (-0.5, 0.5), move_range: Sequence[float] = (-0.6, 0.6),
+                 payload_mass_range: Sequence[float] | None = None, damping_ratio_range: Sequence[float] | None = None,
+                 hub_inertia_range: Sequence[float] | None = None, obs_noise_std: float = 0.0,
+                 w_angle: float = 1.0, w_vib: float = 0.5, w_rate: float = 0.05, w_torque: float = 0.01,
+                 w_failure: float = 1.0):
+        self.params = LinkParams.coerce(params)
+        self.max_torque = _real("max_torque", max_torque, 0.0, low_open=True)
+        if self.max_torque > float(np.finfo(np.float32).max):
+            raise ValueError(f"max_torque={max_torque!r} is invalid: the float32 action space needs <= "
+                             f"{float(np.finfo(np.float32).max):.4g} N·m")
+        self.control_dt = _real("control_dt", control_dt, 0.0, low_open=True)
+        self.sim_dt = _real("sim_dt", sim_dt, 0.0, low_open=True)
+        ratio = self.control_dt / self.sim_dt
+        self.substeps = int(round(ratio))
+        if self.substeps < 1 or abs(ratio - self.substeps) > 1e-9 * ratio:
+            raise ValueError(f"sim_dt={sim_dt!r} is invalid: it must divide control_dt={control_dt!r} a whole number of times")
+        self.sim_dt = self.control_dt / self.substeps
+        self.episode_duration = _real("episode_duration", episode_duration, 0.0, low_open=True)
+        steps = self.episode_duration / self.control_dt
+        self.episode_steps = int(round(steps))
+        if self.episode_steps < 1 or abs(steps - self.episode_steps) > 1e-9 * steps:
+            raise ValueError(f"episode_duration={episode_duration!r} is invalid: expected a whole number of "
+                             f"control_dt={control_dt!r} steps")
+        self.theta0_range = _range("theta0_range", theta0_range, -ANGLE_LIMIT, ANGLE_LIMIT)
+        self.move_range = _range("move_range", move_range)
+        lo, hi = self.theta0_range[0] + self.move_range[0], self.theta0_range[1] + self.move_range[1]
+        if lo < -ANGLE_LIMIT or hi > ANGLE_LIMIT:
+            raise ValueError(f"move_range={move_range!r} is invalid: with theta0_range={theta0_range!r} the target "
+                             f"would reach [{lo:g}, {hi:g}], outside [-{ANGLE_LIMIT:g}, {ANGLE_LIMIT:g}] rad")
+        self.payload_mass_range = _range("payload_mass_range", payload_mass_range, 0.0, optional=True)
+        self.damping_ratio_range = _range("damping_ratio_range", damping_ratio_range, 0.0, 1.0, high_open=True,
+                                          optional=True)
+        self.hub_inertia_range = _range("hub_inertia_range", hub_inertia_range, 0.0, low_open=True, optional=True)
+        self.obs_noise_std = _real("obs_noise_std", obs_noise_std, 0.0)
+        self.weights = {name: _real(name, value, 0.0) for name, value in
+                        (("w_angle", w_angle), ("w_vib", w_vib), ("w_rate", w_rate), ("w_torque", w_torque),
+                         ("w_failure", w_failure))}
+        self.randomised = any(r is not None for r in
+                              (self.payload_mass_range, self.damping_ratio_range, self.hub_inertia_range))
+
+        self.link = FlexibleLink(self.params)
+        self.family = LinkFamily(self.params) if self.randomised else None
+        self.n = self.link.n
+        self.state_size = 2 + 2 * self.n
+        self.obs_size = self.state_size + 3
+        # RK4 stability at the stiffest link the randomisation can draw (least hub inertia and payload)
+        omega = self.link.highest_frequency
+        if self.hub_inertia_range is not None or self.payload_mass_range is not None:
+            corner = self.params.replace(
+                hub_inertia=self.hub_inertia_range[0] if self.hub_inertia_range else self.params.hub_inertia,
+                payload_mass=self.payload_mass_range[0] if self.payload_mass_range else self.params.payload_mass)
+            omega = max(omega, FlexibleLink(corner).highest_frequency)
+        self.highest_frequency = omega
+        if omega * self.sim_dt > 2.0:
+            raise ValueError(
+                f"sim_dt={sim_dt!r} is too large for n_modes={self.n}: the highest frequency {omega:.4g} rad/s gives "
+                f"omega*sim_dt={omega * self.sim_dt:.3g} > 2.0 (RK4 stability); use sim_dt <= {2.0 / omega:.3g} s")
+        self.obs_low, self.obs_high = self._bounds()
+        self.cfg = self._cfg(self.episode_steps)
+
+    # --- spaces -----------------------------------------------------------------------------
+    def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
+        n, L = self.n, self.params.length
+        a_max = MODAL_LIMIT * L / np.abs(self.link.model.tip)
+        high = np.concatenate([
+            [ANGLE_LIMIT + SPIN_LIMIT], a_max, [HUB_RATE_LIMIT], MODAL_RATE_FACTOR * self.highest_frequency * a_max,
+            [ANGLE_LIMIT, ANGLE_LIMIT, self.episode_duration],
+        ])
+        low = -high
+        low[-1] = 0.0
+        # the kernel clips to these float32 values, so a clipped observation is exactly on the bound
+        return low.astype(np.float32), high.astype(np.float32)
+
+    def _cfg(self, trunc_steps: int) -> np.ndarray:
+        w = self.weights
+        head = np.zeros(_CFG_HEAD)
+        head[[_MAXT, _DT, _EP_STEPS, _TRUNC]] = self.max_torque, self.control_dt, self.episode_steps, trunc_steps
+        head[[_WA, _WV, _WR, _WT, _WF]] = w["w_angle"], w["w_vib"], w["w_rate"], w["w_torque"], w["w_failure"]
+        head[[_SA, _SV, _SR, _CAP]] = ANGLE_SCALE, VIBRATION_SCALE, RATE_SCALE, COST_CAP
+        head[[_DLIM, _SPIN, _RLIM, _NOISE]] = DEFLECTION_LIMIT * self.params.length, SPIN_LIMIT, HUB_RATE_LIMIT, \
+            self.obs_noise_std
+        return np.concatenate([head, self.obs_low.astype(np.float64), self.obs_high.astype(np.float64)])
+
+    def truncation_cfg(self, max_episode_steps: int | None) -> np.ndarray:
+        """cfg with time-limit truncation at min(max_episode_steps, episode steps)."""
+        steps = self.episode_steps if max_episode_steps is None else min(self.episode_steps, max_episode_steps)
+        return self._cfg(steps)
+
+    # --- episodes ---------------------------------------------------------------------------
+    def new_batch(self, size: int) -> TaskBatch:
+        return TaskBatch(self, size)
+
+    def check_options(self, options: Mapping[str, Any] | None, size: int, extra: Sequence[str] = ()) -> dict:
+        """reset options {"theta0": rad, "target": rad} as arrays (size,) (or None); ValueError otherwise."""
+        if options is None:
+            return {}
+        if not isinstance(options, Mapping):
+            raise ValueError(f"options={options!r} is invalid: expected a dict or None")
+        allowed = ("theta0", "target", *extra)
+        unknown = sorted(set(options) - set(allowed))
+        if unknown:
+            raise ValueError(f"reset options {unknown} are unknown: expected keys among {list(allowed)}")
+        out = dict(options)
+        for key in ("theta0", "target"):
+            if options.get(key) is None:
+                out[key] = None
+                continue
+            try:
+                value = np.broadcast_to(np.asarray(options[key], dtype=np.float64), (size,))
+            except (TypeError, ValueError):
+                raise ValueError(f"options[{key!r}]={options[key]!r} is invalid: expected a number [rad]"
+                                 + (f" or {size} numbers" if size > 1 else "")) from None
+            if not np.all(np.isfinite(value)) or np.any(np.abs(value) > ANGLE_LIMIT):
+                raise ValueError(f"options[{key!r}]={options[key]!r} is invalid: expected finite angles in "
+                                 f"[-{ANGLE_LIMIT:.6g}, {ANGLE_LIMIT:.6g}] rad")
+            out[key] = value
+        return out
+
+    def reset_rows(self, batch: TaskBatch, rows: np.ndarray, rng: np.random.Generator,
+                   theta0: np.ndarray | None = None, target: np.ndarray | None = None) -> None:
+        """Start new episodes in rows `rows` (int array): draws, static rest at θ0, observation.
+
+        Draw order (fixed, so a stream does not depend on the options): θ0, move, then the payload
+        mass, damping ratio and hub inertia of those ranges that are set. θ0 ~ U(theta0_range),
+        target = θ0 + U(move_range); options override the drawn values.
+        """
+        k = rows.size
+        th0 = rng.uniform(*self.theta0_range, size=k)
+        move = rng.uniform(*self.move_range, size=k)
+        if self.payload_mass_range is not None:
+            batch.payload_mass[rows] = rng.uniform(*self.payload_mass_range, size=k)
+        if self.damping_ratio_range is not None:
+            batch.damping_ratio[rows] = rng.uniform(*self.damping_ratio_range, size=k)
+        if self.hub_inertia_range is not None:
+            batch.hub_inertia[rows] = rng.uniform(*self.hub_inertia_range, size=k)
+        if theta0 is not None:
+            th0 = theta0[rows] if theta0.shape[0] == batch.size else theta0
+        tgt = th0 + move if target is None else (target[rows] if target.shape[0] == batch.size else target)
+        if self.randomised:
+            xi = batch.damping_ratio[rows, None] if self.damping_ratio_range is not None \
+                else np.broadcast_to(self.params.damping_ratios(), (k, self.n))
+            batch.coef[rows] = self.family.rows(batch.hub_inertia[rows], batch.payload_mass[rows], xi)
+            rows_coef = batch.coef[rows]
+        else:
+            rows_coef = batch.coef
+        static = rows_coef[:, core.layout(self.n)["static"]]
+        x = np.zeros((k, self.state_size))
+        x[:, 0] = th0
+        x[:, 1:self.n + 1] = np.cos(th0)[:, None] * static
+        # holding torque at the target: θ̈ is affine in τ, so τ_hold = −θ̈(0) / (θ̈(1) − θ̈(0)) at rest there
+        x_t = np.zeros_like(x)
+        x_t[:, 0] = tgt
+        x_t[:, 1:self.n + 1] = np.cos(tgt)[:, None] * static
+        acc0 = core.derivative(x_t, 0.0, rows_coef)[:, self.n + 1]
+        acc1 = core.derivative(x_t, 1.0, rows_coef)[:, self.n + 1]
+        batch.x[rows] = x
+        batch.x_prev[rows] = x
+        batch.tau[rows] = 0.0
+        batch.ep[rows, EP_TARGET] = tgt
+        batch.ep[rows, EP_THETA0] = th0
+        batch.ep[rows, EP_HOLD] = -acc0 / (acc1 - acc0)
+        batch.ep[rows, EP_STEP] = 0.0
+        if self.obs_noise_std > 0:
+            batch.noise[rows] = rng.standard_normal((k, self.state_size))
+        _observe_rows(batch.x, batch.ep, self.cfg, batch.noise, batch.obs, rows)
+
+    def reset_info(self, batch: TaskBatch, rows: np.ndarray | slice) -> dict[str, np.ndarray]:
+        """Fields of the reset info for `rows`, each an array (len(rows), ...)."""
+        x = batch.x[rows]
+        lay = core.layout(self.n)
+        coef = batch.coef[rows] if self.randomised else batch.coef
+        a = x[:, 1:self.n + 1]
+        tip = np.einsum("bi,bi->b", a, np.broadcast_to(coef[:, lay["tip"]], a.shape))
+        slope = np.einsum("bi,bi->b", a, np.broadcast_to(coef[:, lay["tip_slope"]], a.shape))
+        sag0 = np.einsum("bi,bi->b", coef[:, lay["tip"]], coef[:, lay["static"]])
+        return {
+            "state": x.copy(), "tip_deflection": tip, "tip_slope": slope,
+            "static_tip_deflection": np.cos(x[:, 0]) * sag0, "time": np.zeros(len(x)),
+            "theta0": batch.ep[rows, EP_THETA0].copy(), "target": batch.ep[rows, EP_TARGET].copy(),
+            "payload_mass": batch.payload_mass[rows].copy(), "damping_ratio": batch.damping_ratio[rows].copy(),
+            "hub_inertia": batch.hub_inertia[rows].copy(),
+        }
+
+    def step(self, batch: TaskBatch, rng: np.random.Generator, cfg: np.ndarray | None = None,
+             noise_rows: np.ndarray | None = None) -> None:
+        """Advance every row with batch.tau (already clipped) and evaluate the task into batch.obs/out.
+
+        noise_rows: rows that draw observation noise (default all), in row order.
+        """
+        if self.obs_noise_std > 0:
+            if noise_rows is None:
+                rng.standard_normal(out=batch.noise)
+            elif noise_rows.size:
+                batch.noise[noise_rows] = rng.standard_normal((noise_rows.size, self.state_size))
+        core.step_inplace(batch.x, batch.tau, self.control_dt, self.substeps, batch.coef)
+        _evaluate_rows(batch.x, batch.x_prev, batch.tau, batch.coef, batch.ep, self.cfg if cfg is None else cfg,
+                       batch.noise, batch.obs, batch.out)
