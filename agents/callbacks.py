@@ -1,0 +1,140 @@
+"""Training callbacks: evaluation on fixed manoeuvres, checkpoints with VecNormalize stats, metrics.
+
+SB3 counts callback calls, one per vector step, so every frequency here is given in env steps
+and divided by n_envs (as RL Zoo does for EvalCallback's eval_freq).
+"""
+
+from __future__ import annotations
+
+import json
+import math
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+from stable_baselines3.common.vec_env import VecNormalize
+
+from .vec_env import find_wrapper
+
+
+def calls_for(env_steps: int, n_envs: int) -> int:
+    """Callback calls (vector steps) for a frequency given in env steps."""
+    return max(int(env_steps) // int(n_envs), 1)
+
+
+class EpisodeMetricsCallback(BaseCallback):
+    """Logs the domain metrics of finished training episodes (from `VecEpisodeMetrics`) per rollout.
+
+    TensorBoard names: `rollout/residual_vibration` [m], `rollout/final_angle_error` [rad],
+    `rollout/peak_torque` [N·m] and `rollout/failure_rate`, beside SB3's `rollout/ep_rew_mean`.
+    """
+
+    def __init__(self, verbose: int = 0):
+        super().__init__(verbose)
+        self._buffer: dict[str, list[float]] = {}
+
+    def _on_step(self) -> bool:
+        for info in self.locals.get("infos", []):
+            metrics = info.get("flexlink")
+            if metrics:
+                for key, value in metrics.items():
+                    self._buffer.setdefault(key, []).append(float(value))
+        return True
+
+    def _on_rollout_end(self) -> None:
+        for key, values in self._buffer.items():
+            name = "failure_rate" if key == "failure" else key
+            self.logger.record(f"rollout/{name}", float(np.mean(values)))
+        self._buffer = {}
+
+
+class ManoeuvreEvalCallback(BaseCallback):
+    """Every `eval_freq` env steps, runs the current policy on fixed manoeuvres and logs the metrics.
+
+    The policy is the deterministic one, with the training VecNormalize's current observation
+    statistics (frozen for the evaluation). Logs `eval/<metric>` (the mean over manoeuvres) and
+    `eval/<manoeuvre>/<metric>`, appends to `evaluations.json`, and keeps `best_model.zip` (+ its
+    `best_vecnormalize.pkl`) by the mean return. With `stop_on_target` ({metric: threshold}),
+    training stops at the first evaluation where every mean metric is at or below its threshold.
+    """
+
+    def __init__(
+        self, env_kwargs: Mapping[str, Any], manoeuvres: Mapping[str, Any], eval_freq: int, n_envs: int,
+        log_dir: str | Path, stop_on_target: Mapping[str, float] | None = None, verbose: int = 1,
+    ):
+        super().__init__(verbose)
+        self.env_kwargs = dict(env_kwargs)
+        self.manoeuvres = dict(manoeuvres)
+        self.eval_freq_calls = calls_for(eval_freq, n_envs)
+        self.log_dir = Path(log_dir)
+        self.stop_on_target = dict(stop_on_target or {})
+        self.best_return = -math.inf
+        self.history: list[dict[str, Any]] = []
+        self.target_reached = False
+
+    def _init_callback(self) -> None:
+        self.log_dir.mkdir(parents=True, exist_ok=True)
+        path = self.log_dir / "evaluations.json"
+        if path.is_file():  # resumed run: keep the earlier evaluations
+            try:
+                self.history = json.loads(path.read_text())
+                self.best_return = max((h["mean"]["return"] for h in self.history), default=-math.inf)
+            except (ValueError, KeyError, TypeError):
+                self.history = []
+
+    def _on_step(self) -> bool:
+        if self.n_calls % self.eval_freq_calls != 0:
+            return True
+        return self.evaluate_now()
+
+    def evaluate_now(self) -> bool:
+        from .evaluate import rollout
+        from .policy import FlexLinkPolicy
+
+        vecnorm = find_wrapper(self.training_env, VecNormalize)
+        policy = FlexLinkPolicy(self.model, vecnorm, self.env_kwargs)
+        per: dict[str, dict[str, float]] = {}
+        for name, man in self.manoeuvres.items():
+            per[name] = rollout(policy, man, self.env_kwargs).metrics
+        keys = next(iter(per.values())).keys()
+        mean = {}
+        for k in keys:
+            values = [m[k] for m in per.values() if m[k] is not None]
+            mean[k] = float(np.mean(values)) if values else None
+        for k, v in mean.items():
+            if v is not None:
+                self.logger.record(f"eval/{k}", v)
+        for name, m in per.items():
+            for k in ("residual_tip_amplitude", "final_angle_error", "return"):
+                if m.get(k) is not None:
+                    self.logger.record(f"eval/{name}/{k}", m[k])
+        self.history.append({"timesteps": int(self.num_timesteps), "mean": mean, "manoeuvres": per})
+        (self.log_dir / "evaluations.json").write_text(json.dumps(self.history, indent=1))
+        if mean["return"] is not None and mean["return"] > self.best_return:
+            self.best_return = mean["return"]
+            self.model.save(self.log_dir / "best_model.zip")
+            if vecnorm is not None:
+                vecnorm.save(str(self.log_dir / "best_vecnormalize.pkl"))
+        if self.verbose:
+            print(
+                f"eval @ {self.num_timesteps}: return {mean['return']:.2f}  residual "
+                f"{mean['residual_tip_amplitude'] * 1e3:.2f} mm  angle error {mean['final_angle_error']:.2e} rad"
+            )
+        self.logger.dump(self.num_timesteps)
+        if self.stop_on_target and all(
+            mean.get(k) is not None and mean[k] <= float(v) for k, v in self.stop_on_target.items()
+        ):
+            self.target_reached = True
+            if self.verbose:
+                print(f"stop_on_target {self.stop_on_target} reached at {self.num_timesteps} steps")
+            return False
+        return True
+
+
+def checkpoint_callback(checkpoint_freq: int, n_envs: int, save_path: str | Path) -> CheckpointCallback:
+    """SB3's CheckpointCallback with VecNormalize stats: checkpoints/rl_model_{steps}_steps.zip (+ .pkl)."""
+    return CheckpointCallback(
+        save_freq=calls_for(checkpoint_freq, n_envs), save_path=str(save_path), name_prefix="rl_model",
+        save_vecnormalize=True, verbose=0,
+    )

@@ -1,0 +1,242 @@
+"""Zoo-style hyperparameters: one yml per algorithm, keyed by env id, resolved into PPO arguments.
+
+A hyperparameter file (`agents/hyperparams/ppo.yml`) maps an env id to a flat mapping as in RL Zoo:
+
+    FlexLink-v0:
+      n_envs: 32
+      n_timesteps: 1.2e6
+      normalize: {norm_obs: true, norm_reward: true}
+      learning_rate: lin_3e-4          # linear schedule from 3e-4 to 0 (RL Zoo's `lin_` prefix)
+      policy_kwargs: {net_arch: {pi: [64, 64], vf: [64, 64]}, activation_fn: tanh, log_std_init: -1.0}
+      env_kwargs: {payload_mass_range: [0.0, 0.5]}
+
+Keys that are not PPO constructor arguments are harness settings (see `HARNESS_KEYS`). Everything
+here is plain data so that the resolved config can be written to `config.yml` and read back.
+"""
+
+from __future__ import annotations
+
+import ast
+import copy
+import inspect
+import math
+from pathlib import Path
+from typing import Any, Callable, Mapping
+
+import yaml
+
+ENV_ID = "FlexLink-v0"
+DEFAULT_HYPERPARAMS = Path(__file__).with_name("hyperparams") / "ppo.yml"
+
+#: Settings of the harness rather than arguments of `PPO(...)`.
+HARNESS_KEYS = {
+    "n_envs": "number of parallel envs in the native vector env",
+    "n_timesteps": "total env steps of training",
+    "policy": "SB3 policy class name",
+    "normalize": "False, True or kwargs of VecNormalize (norm_obs, norm_reward, clip_obs, clip_reward, gamma)",
+    "env_kwargs": "kwargs of gymnasium.make / make_vec for FlexLink-v0",
+    "eval_freq": "env steps between evaluations on the fixed manoeuvres",
+    "checkpoint_freq": "env steps between checkpoints",
+    "stop_on_target": "mapping of eval metric -> threshold; training stops once all are met (or null)",
+    "torch_threads": "torch intra-op threads",
+}
+
+_ACTIVATIONS = {"tanh": "Tanh", "relu": "ReLU", "elu": "ELU", "leaky_relu": "LeakyReLU", "gelu": "GELU", "silu": "SiLU"}
+_SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")
+
+
+def ppo_argument_names() -> set[str]:
+    from stable_baselines3 import PPO
+
+    return {n for n in inspect.signature(PPO.__init__).parameters if n not in ("self", "policy", "env")}
+
+
+def load_hyperparams(path: str | Path | None = None, env_id: str = ENV_ID) -> dict[str, Any]:
+    """The mapping for `env_id` in a zoo-style yml file (default: agents/hyperparams/ppo.yml)."""
+    path = Path(path) if path is not None else DEFAULT_HYPERPARAMS
+    if not path.is_file():
+        raise ValueError(f"--config={str(path)!r} is invalid: no such file")
+    with open(path) as f:
+        data = yaml.safe_load(f)
+    if not isinstance(data, dict):
+        raise ValueError(f"--config={str(path)!r} is invalid: expected a mapping keyed by env id")
+    if env_id not in data:
+        raise ValueError(f"--config={str(path)!r} has no entry for env id {env_id!r} (found {sorted(data)})")
+    hp = copy.deepcopy(data[env_id])
+    validate_hyperparams(hp, source=str(path))
+    return hp
+
+
+def validate_hyperparams(hp: Mapping[str, Any], source: str = "config") -> None:
+    """Fail fast on unknown keys and bad values, naming the key and the value."""
+    allowed = set(HARNESS_KEYS) | ppo_argument_names()
+    unknown = sorted(set(hp) - allowed)
+    if unknown:
+        raise ValueError(f"{source}: unknown hyperparameter(s) {unknown}; expected PPO arguments or {sorted(HARNESS_KEYS)}")
+    for key in ("n_envs", "n_steps", "batch_size", "n_epochs"):
+        if key in hp:
+            value = hp[key]
+            if isinstance(value, bool) or not isinstance(value, int) or value < 1:
+                raise ValueError(f"{source}: {key}={value!r} is invalid: expected an integer >= 1")
+    if "n_timesteps" in hp:
+        value = hp["n_timesteps"]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 1:
+            raise ValueError(f"{source}: n_timesteps={value!r} is invalid: expected a number >= 1")
+    for key in _SCHEDULE_KEYS:
+        if key in hp and hp[key] is not None:
+            parse_schedule(hp[key], key)
+    if "env_kwargs" in hp and not isinstance(hp["env_kwargs"] or {}, dict):
+        raise ValueError(f"{source}: env_kwargs={hp['env_kwargs']!r} is invalid: expected a mapping")
+
+
+def parse_schedule(value: Any, name: str = "learning_rate") -> float | Callable[[float], float]:
+    """A float, or RL Zoo's `lin_X` (X·progress_remaining, from X down to 0)."""
+    if isinstance(value, str):
+        if value.startswith("lin_"):
+            try:
+                start = float(value[4:])
+            except ValueError:
+                raise ValueError(f"{name}={value!r} is invalid: expected lin_<float>, e.g. lin_3e-4") from None
+            return LinearSchedule(start)
+        try:
+            value = float(value)
+        except ValueError:
+            raise ValueError(f"{name}={value!r} is invalid: expected a float or lin_<float>") from None
+    if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 0:
+        raise ValueError(f"{name}={value!r} is invalid: expected a finite float >= 0 or lin_<float>")
+    return float(value)
+
+
+class LinearSchedule:
+    """progress_remaining (1 → 0) ↦ start · progress_remaining; picklable, unlike a closure."""
+
+    def __init__(self, start: float):
+        self.start = float(start)
+
+    def __call__(self, progress_remaining: float) -> float:
+        return progress_remaining * self.start
+
+    def __repr__(self) -> str:
+        return f"lin_{self.start:g}"
+
+
+def resolve_policy_kwargs(policy_kwargs: Mapping[str, Any] | str | None) -> dict[str, Any]:
+    """policy_kwargs with activation_fn given by name ('tanh', 'relu', ...) turned into the torch class.
+
+    A zoo-style string "dict(net_arch=[64, 64], log_std_init=-1)" is accepted too (parsed as a
+    literal, never evaluated).
+    """
+    if policy_kwargs is None:
+        return {}
+    if isinstance(policy_kwargs, str):
+        policy_kwargs = _parse_dict_string(policy_kwargs)
+    out = dict(policy_kwargs)
+    act = out.get("activation_fn")
+    if isinstance(act, str):
+        from torch import nn
+
+        name = _ACTIVATIONS.get(act.lower().replace("nn.", ""), act.replace("nn.", ""))
+        if not hasattr(nn, name):
+            raise ValueError(f"policy_kwargs.activation_fn={act!r} is invalid: expected one of {sorted(_ACTIVATIONS)}")
+        out["activation_fn"] = getattr(nn, name)
+    return out
+
+
+def _parse_dict_string(text: str) -> dict[str, Any]:
+    tree = ast.parse(text.strip(), mode="eval").body
+    if isinstance(tree, ast.Call) and getattr(tree.func, "id", None) == "dict" and not tree.args:
+        return {kw.arg: _literal(kw.value) for kw in tree.keywords}
+    value = _literal(tree)
+    if not isinstance(value, dict):
+        raise ValueError(f"policy_kwargs={text!r} is invalid: expected a mapping")
+    return value
+
+
+def _literal(node: ast.AST) -> Any:
+    if isinstance(node, ast.Call) and getattr(node.func, "id", None) == "dict" and not node.args:
+        return {kw.arg: _literal(kw.value) for kw in node.keywords}
+    if isinstance(node, ast.Attribute):  # nn.Tanh -> "Tanh"
+        return node.attr
+    return ast.literal_eval(node)
+
+
+def ppo_kwargs(hp: Mapping[str, Any]) -> dict[str, Any]:
+    """The subset of `hp` that goes to PPO(...), with schedules and policy_kwargs resolved."""
+    names = ppo_argument_names()
+    out = {k: copy.deepcopy(v) for k, v in hp.items() if k in names}
+    for key in _SCHEDULE_KEYS:
+        if key in out and out[key] is not None:
+            out[key] = parse_schedule(out[key], key)
+    if "policy_kwargs" in out:
+        out["policy_kwargs"] = resolve_policy_kwargs(out["policy_kwargs"])
+    return out
+
+
+def normalize_kwargs(hp: Mapping[str, Any]) -> dict[str, Any] | None:
+    """VecNormalize kwargs, or None when normalisation is off. The reward's gamma follows PPO's."""
+    norm = hp.get("normalize", False)
+    if norm is False or norm is None:
+        return None
+    if norm is True:
+        norm = {}
+    if isinstance(norm, str):
+        norm = _parse_dict_string(norm)
+    if not isinstance(norm, dict):
+        raise ValueError(f"normalize={norm!r} is invalid: expected a bool or a mapping of VecNormalize kwargs")
+    out = {"norm_obs": True, "norm_reward": True, "gamma": hp.get("gamma", 0.99)}
+    out.update(norm)
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# Command-line values: env kwargs and hyperparameter overrides given as KEY=VALUE
+
+
+def parse_value(text: str) -> Any:
+    """'0,0.5' -> [0.0, 0.5]; '1e-3' -> 0.001; 'true' -> True; 'none' -> None; YAML otherwise."""
+    text = text.strip()
+    if "," in text and not text.startswith(("[", "{", "(")):
+        return [parse_value(part) for part in text.split(",")]
+    if text.startswith("(") and text.endswith(")"):
+        text = "[" + text[1:-1] + "]"
+    if text.lower() in ("none", "null"):
+        return None
+    value = yaml.safe_load(text)
+    if isinstance(value, str):
+        try:
+            return float(value)  # YAML 1.1 reads '1e-3' as a string
+        except ValueError:
+            return value
+    return value
+
+
+def parse_assignments(items: list[str] | None, flag: str) -> dict[str, Any]:
+    """['a=1', 'b=0,0.5'] -> {'a': 1, 'b': [0.0, 0.5]}; a malformed item names the flag and the item."""
+    out: dict[str, Any] = {}
+    for item in items or []:
+        key, sep, value = item.partition("=")
+        key = key.strip()
+        if not sep or not key.isidentifier():
+            raise ValueError(f"{flag} {item!r} is invalid: expected KEY=VALUE, e.g. {flag} payload_mass_range=0,0.5")
+        try:
+            out[key] = parse_value(value)
+        except yaml.YAMLError as exc:
+            raise ValueError(f"{flag} {item!r} is invalid: cannot parse the value ({exc})") from None
+    return out
+
+
+def to_plain(value: Any) -> Any:
+    """Config values as plain YAML data (tuples -> lists, schedules -> lin_ strings, classes -> names)."""
+    if isinstance(value, Mapping):
+        return {str(k): to_plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [to_plain(v) for v in value]
+    if isinstance(value, LinearSchedule):
+        return repr(value)
+    if isinstance(value, type):
+        return value.__name__
+    if hasattr(value, "item") and callable(value.item):  # numpy scalars
+        return value.item()
+    if dataclass_fields := getattr(value, "__dataclass_fields__", None):
+        return {name: to_plain(getattr(value, name)) for name in dataclass_fields}
+    return value

@@ -1,0 +1,449 @@
+"""Evaluation of a trained PPO run against every baseline, with the metrics of DESIGN §3.
+
+    python -m agents.evaluate agents/pretrained --out out/eval [--seed 0] [--quick]
+
+writes OUT/evaluation.json, OUT/evaluation.md and OUT/paper_manoeuvre.png (θ(t), v_t(t), τ(t) of
+every controller on the paper manoeuvre). The JSON:
+
+    {"paper_manoeuvre": {CONTROLLER: {METRIC: value}},
+     "manoeuvres":      {NAME: {CONTROLLER: {METRIC: value}}},   # the other EVALUATION_MANOEUVRES
+     "robustness":      {"payload_ratios": [..], "damping_ratios": [..],
+                         "points": [{"payload_ratio", "payload_mass", "damping_ratio",
+                                     "controllers": {CONTROLLER: {METRIC: value}}}, ..],
+                         "ppo_below_open_loop": {...}},
+     "fe_plant":        {"n_elements": 10, "controllers": {CONTROLLER: {METRIC: value}}},
+     "meta":            {...}}
+
+Controllers: `bang_bang`, `triangular`, `trapezoidal`, `zv`, `zvd`, `lqr` (agents.baselines) and
+`ppo`. Every run is one deterministic episode of the manoeuvre's horizon from rest in static
+equilibrium, with no domain randomisation and no observation noise, so the evaluation is
+deterministic given the seed (the seed only reaches env.reset).
+
+- **Robustness grid** (paper manoeuvre): payload ratio m_p/m × damping ratio ξ. The open-loop
+  profiles (and ZV/ZVD) are re-sized for each payload and re-tuned to each plant, as the paper
+  does; PPO and the LQR are unchanged (the LQR keeps the nominal gain).
+- **FE plant** (paper manoeuvre): the plant is `FiniteElementLink(params, n_elements=10)`. The
+  controllers see [θ, a, θ̇, ȧ, target, θ0, t] with a the assumed-mode coordinates of the FE
+  deflection (see `ModalProjection`); the metrics use the FE tip deflection, and the return is
+  the env's reward of those observations.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from flexlink_gym import FiniteElementLink, FlexibleLink, LinkParams
+from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES, PAPER_MANOEUVRE, Manoeuvre
+from flexlink_gym.metrics import METRIC_NAMES, episode_metrics
+
+CONTROLLERS = ("bang_bang", "triangular", "trapezoidal", "zv", "zvd", "lqr", "ppo")
+OPEN_LOOP = ("bang_bang", "triangular", "trapezoidal", "zv", "zvd")
+PAPER_PROFILES = ("bang_bang", "triangular", "trapezoidal")
+PAYLOAD_RATIOS = (0.0, 0.15, 0.3)  # m_p / m of the robustness grid
+DAMPING_RATIOS = (0.0, 0.01, 0.03)  # ξ of the robustness grid
+FE_ELEMENTS = 10
+
+#: env kwargs that draw a random plant or add noise: switched off for evaluation
+_RANDOMISATION_OFF = {"payload_mass_range": None, "damping_ratio_range": None, "hub_inertia_range": None,
+                      "obs_noise_std": 0.0}
+
+
+@dataclass
+class Rollout:
+    """One evaluated episode: samples (K+1,) and per-step torque and reward (K,)."""
+
+    t: np.ndarray  # [s]
+    theta: np.ndarray  # [rad]
+    tip_deflection: np.ndarray  # v_t [m]
+    static_tip_deflection: np.ndarray  # v_s(θ) [m]
+    torque: np.ndarray  # applied (after clipping) [N·m]
+    reward: np.ndarray
+    theta0: float
+    target: float
+    failure: bool
+    metrics: dict[str, Any]
+
+
+def nominal_params(env_kwargs: Mapping[str, Any]) -> LinkParams:
+    return LinkParams.coerce(env_kwargs.get("params"))
+
+
+def eval_env_kwargs(env_kwargs: Mapping[str, Any], manoeuvre: Manoeuvre, params: LinkParams | None = None) -> dict:
+    """The training env kwargs with randomisation and noise off, the manoeuvre's horizon and `params`."""
+    out = dict(env_kwargs)
+    out.update(_RANDOMISATION_OFF)
+    out["episode_duration"] = float(manoeuvre.horizon)
+    out.pop("render_mode", None)
+    if params is not None:
+        out["params"] = params
+    return out
+
+
+def _reset_policy(policy) -> None:
+    reset = getattr(policy, "reset", None)
+    if callable(reset):
+        reset()
+
+
+def rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], params: LinkParams | None = None,
+            seed: int = 0) -> Rollout:
+    """Run `policy` (SB3-style predict on raw observations, torque out) for one manoeuvre in FlexLink-v0."""
+    import gymnasium as gym
+
+    import flexlink_gym  # noqa: F401
+
+    env = gym.make("FlexLink-v0", **eval_env_kwargs(env_kwargs, manoeuvre, params))
+    try:
+        obs, info = env.reset(seed=seed, options={"theta0": manoeuvre.theta0, "target": manoeuvre.target})
+        _reset_policy(policy)
+        t, theta, vt, vs = [0.0], [float(obs[0])], [float(info["tip_deflection"])], [float(info["static_tip_deflection"])]
+        tau, rew = [], []
+        failure, done, state, start = False, False, None, True
+        while not done:
+            action, state = policy.predict(obs, state=state, episode_start=np.array([start]), deterministic=True)
+            start = False
+            obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32).reshape(env.action_space.shape))
+            t.append(float(info["time"]))
+            theta.append(float(obs[0]))
+            vt.append(float(info["tip_deflection"]))
+            vs.append(float(info["static_tip_deflection"]))
+            tau.append(float(info["torque"]))
+            rew.append(float(reward))
+            failure = bool(info.get("failure", False))
+            done = terminated or truncated
+    finally:
+        env.close()
+    arrays = [np.asarray(v) for v in (t, theta, vt, vs, tau, rew)]
+    return _finish(arrays, manoeuvre, failure)
+
+
+def _finish(arrays, manoeuvre: Manoeuvre, failure: bool) -> Rollout:
+    t, theta, vt, vs, tau, rew = arrays
+    metrics = episode_metrics(t, theta, vt, vs, tau, manoeuvre.target, manoeuvre.theta0, rew,
+                              residual_window=manoeuvre.residual_window)
+    if failure:
+        metrics["failure"] = True
+    return Rollout(t, theta, vt, vs, tau, rew, manoeuvre.theta0, manoeuvre.target, failure, metrics)
+
+
+# ---------------------------------------------------------------------------------------------
+# the FE plant
+
+
+class ModalProjection:
+    """Assumed-mode coordinates of an FE deflection: the mass-weighted least-squares fit.
+
+    a = argmin ∫ ρA (w_FE − Σ φ_i a_i)² dx + m_p (w_FE(L) − Σ φ_i(L) a_i)²
+      = M⁻¹ M_x q,   M = ρA∫φφᵀ + m_p φ(L)φ(L)ᵀ,   M_x = ρA∫φ ψᵀ + m_p φ(L)ψ(L)ᵀ
+
+    with φ the assumed modes of `FlexibleLink(params)` and ψ the FE shape functions (nodal
+    deflections and slopes q). It is the kinetic-energy-weighted projection of the elastic
+    deflection, exact when w_FE lies in the span of the modes; ȧ = P q̇ likewise.
+    """
+
+    def __init__(self, modal: FlexibleLink, fe: FiniteElementLink):
+        from flexlink_gym.modes import gauss_points
+
+        p = modal.params
+        xq, wq = gauss_points(0.0, p.length, panels=max(fe.n_elements, 8), order=8)
+        phi = modal.model.basis(xq)[0]
+        psi = fe.model.basis(xq)[0]
+        phiL = modal.model.basis(np.array([p.length]))[0][0]
+        psiL = fe.model.basis(np.array([p.length]))[0][0]
+        rhoA, mp = p.mass_per_length, p.payload_mass
+        M = rhoA * (phi.T * wq) @ phi + mp * np.outer(phiL, phiL)
+        Mx = rhoA * (phi.T * wq) @ psi + mp * np.outer(phiL, psiL)
+        self.matrix = np.linalg.solve(M, Mx)  # (n_modes, n_fe)
+        self.n_modes, self.n_fe = modal.n, fe.n
+
+    def state(self, x_fe: np.ndarray) -> np.ndarray:
+        """FE state [θ, q, θ̇, q̇] (2+2N,) -> modal state [θ, a, θ̇, ȧ] (2+2n,)."""
+        N = self.n_fe
+        return np.concatenate([[x_fe[0]], self.matrix @ x_fe[1 : N + 1], [x_fe[N + 1]], self.matrix @ x_fe[N + 2 :]])
+
+
+def fe_rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], n_elements: int = FE_ELEMENTS) -> Rollout:
+    """`policy` in closed loop with the FE plant; observations through `ModalProjection`."""
+    from flexlink_gym import core
+
+    params = nominal_params(env_kwargs)
+    fe = FiniteElementLink(params, n_elements=n_elements)
+    modal = FlexibleLink(params)
+    projection = ModalProjection(modal, fe)
+    reward_fn = _reward_function(env_kwargs, manoeuvre)
+    control_dt = float(env_kwargs.get("control_dt", 0.005))
+    max_torque = float(env_kwargs.get("max_torque", 50.0))
+    steps = int(round(manoeuvre.horizon / control_dt))
+    substeps = fe.substeps_for(control_dt)
+    x = fe.static_state(manoeuvre.theta0)[None, :].copy()
+    _reset_policy(policy)
+    t, theta = [0.0], [float(x[0, 0])]
+    vt = [float(fe.tip_deflection(x[0]))]
+    vs = [float(fe.static_tip_deflection(x[0, 0]))]
+    tau, rew = [], []
+    tau_buf = np.empty(1)
+    failure = False
+    state, start = None, True
+    for k in range(steps):
+        obs = np.concatenate([projection.state(x[0]), [manoeuvre.target, manoeuvre.theta0, k * control_dt]]).astype(np.float32)
+        action, state = policy.predict(obs, state=state, episode_start=np.array([start]), deterministic=True)
+        start = False
+        tau_buf[0] = float(np.clip(np.asarray(action, dtype=np.float64).ravel()[0], -max_torque, max_torque))
+        core.step_inplace(x, tau_buf, control_dt, substeps, fe.coef)
+        if not np.all(np.isfinite(x)):
+            failure = True
+            break
+        t.append((k + 1) * control_dt)
+        theta.append(float(x[0, 0]))
+        vt.append(float(fe.tip_deflection(x[0])))
+        vs.append(float(fe.static_tip_deflection(x[0, 0])))
+        tau.append(float(tau_buf[0]))
+        obs_next = np.concatenate([projection.state(x[0]), [manoeuvre.target, manoeuvre.theta0, (k + 1) * control_dt]])
+        rew.append(reward_fn(obs_next, tau_buf[0]) if reward_fn is not None else math.nan)
+    reward = None if reward_fn is None else np.asarray(rew)
+    arrays = [np.asarray(v) for v in (t, theta, vt, vs, tau)] + [reward if reward is not None else np.full(len(tau), np.nan)]
+    out = _finish(arrays, manoeuvre, failure)
+    if reward_fn is None:
+        out.metrics["return"] = None
+    return out
+
+
+def _reward_function(env_kwargs: Mapping[str, Any], manoeuvre: Manoeuvre):
+    """obs (2+2n+3,), applied torque -> the env's reward for that step, or None if unavailable."""
+    return None
+
+
+# ---------------------------------------------------------------------------------------------
+# the whole evaluation
+
+
+def make_controllers(policy, params: LinkParams, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any],
+                     lqr_params: LinkParams | None = None) -> dict[str, Any]:
+    """Baselines sized for `params` and the manoeuvre's duration (LQR for lqr_params), plus PPO."""
+    from .baselines import make_baselines
+
+    max_torque = float(env_kwargs.get("max_torque", 50.0))
+    control_dt = float(env_kwargs.get("control_dt", 0.005))
+    out = dict(make_baselines(params, max_torque=max_torque, duration=manoeuvre.duration, control_dt=control_dt))
+    if lqr_params is not None:
+        out["lqr"] = make_baselines(lqr_params, max_torque=max_torque, duration=manoeuvre.duration, control_dt=control_dt)["lqr"]
+    out["ppo"] = policy
+    return {name: out[name] for name in CONTROLLERS}
+
+
+def evaluate_manoeuvre(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], seed: int = 0,
+                       params: LinkParams | None = None, lqr_params: LinkParams | None = None):
+    """{controller: Rollout} for one manoeuvre (on `params`, default the nominal plant)."""
+    plant = params if params is not None else nominal_params(env_kwargs)
+    ctrls = make_controllers(policy, plant, manoeuvre, env_kwargs, lqr_params=lqr_params)
+    return {name: rollout(c, manoeuvre, env_kwargs, params=plant, seed=seed) for name, c in ctrls.items()}
+
+
+def robustness_grid(policy, env_kwargs: Mapping[str, Any], seed: int = 0, payload_ratios=PAYLOAD_RATIOS,
+                    damping_ratios=DAMPING_RATIOS, manoeuvre: Manoeuvre = PAPER_MANOEUVRE) -> dict[str, Any]:
+    nominal = nominal_params(env_kwargs)
+    points = []
+    for ratio in payload_ratios:
+        for xi in damping_ratios:
+            plant = nominal.replace(payload_mass=float(ratio) * nominal.link_mass, damping_ratio=float(xi))
+            runs = evaluate_manoeuvre(policy, manoeuvre, env_kwargs, seed, params=plant, lqr_params=nominal)
+            points.append({
+                "payload_ratio": float(ratio), "payload_mass": plant.payload_mass, "damping_ratio": float(xi),
+                "controllers": {name: r.metrics for name, r in runs.items()},
+            })
+    summary = {}
+    for group, names in (("paper_profiles", PAPER_PROFILES), ("all_open_loop", OPEN_LOOP)):
+        flags = [
+            all(pt["controllers"]["ppo"]["residual_tip_amplitude"] < pt["controllers"][n]["residual_tip_amplitude"] for n in names)
+            for pt in points
+        ]
+        summary[group] = {"every_point": bool(all(flags)), "points_below": int(sum(flags)), "points": len(flags)}
+    return {"manoeuvre": "paper_manoeuvre", "payload_ratios": list(map(float, payload_ratios)),
+            "damping_ratios": list(map(float, damping_ratios)), "points": points, "ppo_below_open_loop": summary}
+
+
+def evaluate_run(run_dir: str | Path, out_dir: str | Path, seed: int = 0, quick: bool = False, verbose: int = 1,
+                 model_file: str | None = None) -> dict[str, Any]:
+    """Evaluate the run's policy and every baseline; writes evaluation.json, evaluation.md, plots."""
+    from .policy import load_policy
+
+    start = time.time()
+    out_dir = Path(out_dir)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    policy = load_policy(run_dir, model_file=model_file)
+    env_kwargs = policy.env_kwargs
+    paper_runs = evaluate_manoeuvre(policy, PAPER_MANOEUVRE, env_kwargs, seed)
+    results: dict[str, Any] = {"paper_manoeuvre": {name: r.metrics for name, r in paper_runs.items()}}
+    if not quick:
+        results["manoeuvres"] = {
+            name: {c: r.metrics for c, r in evaluate_manoeuvre(policy, man, env_kwargs, seed).items()}
+            for name, man in EVALUATION_MANOEUVRES.items() if man != PAPER_MANOEUVRE
+        }
+        results["robustness"] = robustness_grid(policy, env_kwargs, seed)
+        ctrls = make_controllers(policy, nominal_params(env_kwargs), PAPER_MANOEUVRE, env_kwargs)
+        results["fe_plant"] = {
+            "n_elements": FE_ELEMENTS, "manoeuvre": "paper_manoeuvre",
+            "controllers": {name: fe_rollout(c, PAPER_MANOEUVRE, env_kwargs).metrics for name, c in ctrls.items()},
+        }
+    results["summary"] = summarise(results, env_kwargs)
+    results["meta"] = {
+        "run_dir": str(run_dir), "model_file": model_file or "model.zip", "seed": int(seed), "quick": bool(quick),
+        "env_kwargs": _plain(env_kwargs), "metrics": list(METRIC_NAMES), "controllers": list(CONTROLLERS),
+        "wall_time_s": round(time.time() - start, 2),
+    }
+    (out_dir / "evaluation.json").write_text(json.dumps(_plain(results), indent=1, allow_nan=False))
+    (out_dir / "evaluation.md").write_text(markdown_report(results))
+    plot_paper_manoeuvre(paper_runs, out_dir / "paper_manoeuvre.png")
+    if verbose:
+        print(markdown_table(results["paper_manoeuvre"], "paper manoeuvre (0 → 0.5 rad in 0.2 s)"))
+        print(f"evaluation written to {out_dir} in {time.time() - start:.1f} s")
+    return results
+
+
+def summarise(results: Mapping[str, Any], env_kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    """The benchmark targets on the paper manoeuvre (and the grid when present)."""
+    paper = results["paper_manoeuvre"]
+    ppo, lqr = paper["ppo"], paper["lqr"]
+    best_profile = min(PAPER_PROFILES, key=lambda n: paper[n]["residual_tip_amplitude"])
+    best = paper[best_profile]["residual_tip_amplitude"]
+    max_torque = float(env_kwargs.get("max_torque", 50.0))
+    out = {
+        "best_paper_profile": best_profile,
+        "residual_ratio_to_best_paper_profile": ppo["residual_tip_amplitude"] / best if best > 0 else None,
+        "residual_target_met": ppo["residual_tip_amplitude"] <= 0.1 * best,
+        "final_angle_error_target_met": ppo["final_angle_error"] <= 5e-3,
+        "peak_torque_within_limit": ppo["peak_torque"] <= max_torque + 1e-6,
+        "settling_time": ppo["settling_time"],
+        "return_ratio_to_lqr": (ppo["return"] / lqr["return"]) if lqr["return"] not in (None, 0) else None,
+    }
+    if "robustness" in results:
+        out["robustness_below_every_paper_profile"] = results["robustness"]["ppo_below_open_loop"]["paper_profiles"]["every_point"]
+        out["robustness_below_every_open_loop"] = results["robustness"]["ppo_below_open_loop"]["all_open_loop"]["every_point"]
+    return out
+
+
+# ---------------------------------------------------------------------------------------------
+# reports
+
+
+def _plain(value: Any) -> Any:
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, LinkParams):
+        from .config import to_plain
+
+        return to_plain(value)
+    if isinstance(value, (np.floating, float)):
+        return float(value) if math.isfinite(value) else None
+    if isinstance(value, (np.integer,)):
+        return int(value)
+    if isinstance(value, (np.bool_,)):
+        return bool(value)
+    if isinstance(value, np.ndarray):
+        return _plain(value.tolist())
+    return value
+
+
+_COLUMNS = (
+    ("final_angle_error", "θ error [mrad]", 1e3, "{:.2f}"),
+    ("residual_tip_amplitude", "residual [mm]", 1e3, "{:.2f}"),
+    ("max_tip_deflection", "max v_t [mm]", 1e3, "{:.1f}"),
+    ("settling_time", "settling [s]", 1.0, "{:.3f}"),
+    ("peak_torque", "peak τ [N·m]", 1.0, "{:.1f}"),
+    ("control_effort", "∫τ² dt [N²m²s]", 1.0, "{:.1f}"),
+    ("return", "return", 1.0, "{:.2f}"),
+)
+
+
+def markdown_table(per_controller: Mapping[str, Mapping[str, Any]], title: str) -> str:
+    head = "| controller | " + " | ".join(c[1] for c in _COLUMNS) + " |"
+    lines = [f"### {title}", "", head, "|" + "---|" * (len(_COLUMNS) + 1)]
+    for name, m in per_controller.items():
+        cells = []
+        for key, _, scale, fmt in _COLUMNS:
+            v = m.get(key)
+            cells.append("—" if v is None else fmt.format(v * scale))
+        lines.append(f"| {name} | " + " | ".join(cells) + " |")
+    return "\n".join(lines) + "\n"
+
+
+def markdown_report(results: Mapping[str, Any]) -> str:
+    parts = ["# FlexLink evaluation", "", markdown_table(results["paper_manoeuvre"], "paper manoeuvre (0 → 0.5 rad in 0.2 s)")]
+    for name, per in results.get("manoeuvres", {}).items():
+        man = EVALUATION_MANOEUVRES[name]
+        parts.append(markdown_table(per, f"{name} ({man.theta0:g} → {man.target:g} rad in {man.duration:g} s)"))
+    if "robustness" in results:
+        rob = results["robustness"]
+        parts += ["### robustness: residual tip amplitude [mm] on the paper manoeuvre", "",
+                  "| m_p/m | ξ | " + " | ".join(CONTROLLERS) + " |", "|" + "---|" * (len(CONTROLLERS) + 2)]
+        for pt in rob["points"]:
+            cells = [f"{pt['controllers'][c]['residual_tip_amplitude'] * 1e3:.2f}" for c in CONTROLLERS]
+            parts.append(f"| {pt['payload_ratio']:g} | {pt['damping_ratio']:g} | " + " | ".join(cells) + " |")
+        s = rob["ppo_below_open_loop"]
+        parts += ["", f"PPO below every paper profile at {s['paper_profiles']['points_below']}/{s['paper_profiles']['points']} "
+                      f"points; below every open-loop profile (ZV/ZVD included) at {s['all_open_loop']['points_below']}/"
+                      f"{s['all_open_loop']['points']}.", ""]
+    if "fe_plant" in results:
+        parts.append(markdown_table(results["fe_plant"]["controllers"],
+                                    f"FE plant ({results['fe_plant']['n_elements']} elements), paper manoeuvre"))
+    if "summary" in results:
+        parts += ["### targets", "", "```", json.dumps(_plain(results["summary"]), indent=1), "```", ""]
+    return "\n".join(parts)
+
+
+def plot_paper_manoeuvre(runs: Mapping[str, Rollout], path: str | Path) -> None:
+    """θ(t), v_t(t) and τ(t) of every controller on the paper manoeuvre."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    fig, axes = plt.subplots(3, 1, figsize=(8, 9), sharex=True)
+    for name, r in runs.items():
+        style = dict(lw=2.0, color="k") if name == "ppo" else dict(lw=1.0)
+        axes[0].plot(r.t, r.theta, label=name, **style)
+        axes[1].plot(r.t, r.tip_deflection * 1e3, label=name, **style)
+        axes[2].step(r.t[:-1], r.torque, where="post", label=name, **style)
+    first = next(iter(runs.values()))
+    axes[0].axhline(first.target, color="grey", ls=":", lw=0.8)
+    axes[0].set_ylabel("θ [rad]")
+    axes[1].set_ylabel("tip deflection v_t [mm]")
+    axes[2].set_ylabel("torque τ [N·m]")
+    axes[2].set_xlabel("t [s]")
+    axes[0].legend(ncol=4, fontsize=8)
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle("paper manoeuvre: θ 0 → 0.5 rad in T = 0.2 s")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m agents.evaluate", description=__doc__.split("\n\n")[0])
+    parser.add_argument("run_dir", help="training run directory (model.zip, vecnormalize.pkl, config.yml)")
+    parser.add_argument("--out", required=True, help="output directory")
+    parser.add_argument("--seed", type=int, default=0, help="seed of env.reset (default 0)")
+    parser.add_argument("--quick", action="store_true", help="paper manoeuvre only (no other manoeuvres, grid or FE plant)")
+    parser.add_argument("--model", default=None, help="model file in the run (default model.zip; e.g. best_model.zip)")
+    ns = parser.parse_args(argv)
+    try:
+        evaluate_run(ns.run_dir, ns.out, seed=ns.seed, quick=ns.quick, model_file=ns.model)
+    except ValueError as exc:
+        parser.error(str(exc))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())

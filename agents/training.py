@@ -1,0 +1,262 @@
+"""PPO training on FlexLink-v0: run directory, resume, Ctrl-C safety, callbacks, final evaluation.
+
+A run directory holds everything needed to reproduce, resume and evaluate the run:
+
+    config.yml          resolved hyperparameters, env kwargs, seed (what `--resume` reads back)
+    args.yml            the parsed command-line arguments
+    command.txt         the command line
+    model.zip           the final (or interrupted) model
+    vecnormalize.pkl    its VecNormalize statistics
+    state.json          num_timesteps of model.zip and whether training finished
+    checkpoints/        rl_model_{steps}_steps.zip + rl_model_vecnormalize_{steps}_steps.pkl
+    eval/               evaluations.json over training, best_model.zip + best_vecnormalize.pkl
+    logs/<session>/     progress.csv (one folder per training session), tb/ TensorBoard events
+    evaluation/         evaluation.json, evaluation.md and plots of the final evaluation
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import re
+import shlex
+import signal
+import sys
+import time
+from dataclasses import asdict, dataclass, field
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+import yaml
+
+from . import config as cfg
+from .callbacks import EpisodeMetricsCallback, ManoeuvreEvalCallback, checkpoint_callback
+from .policy import CONFIG_FILE, MODEL_FILE, VECNORMALIZE_FILE
+from .vec_env import make_training_env
+
+STATE_FILE = "state.json"
+
+
+@dataclass
+class TrainArgs:
+    """What `train.py` takes (each field is a flag of the same name, `_` -> `-`)."""
+
+    timesteps: int | None = None  # total env steps (default: the config's n_timesteps)
+    seed: int = 0  # seeds PPO, torch and the env's task distribution
+    n_envs: int | None = None  # parallel envs of the native vector env (default: the config's)
+    out: str | None = None  # run directory (default: runs/FlexLink-v0_<k>)
+    resume: str | None = None  # run directory to continue, from its latest checkpoint or model
+    config: str | None = None  # zoo-style hyperparameter yml (default: agents/hyperparams/ppo.yml)
+    env_kwargs: dict[str, Any] = field(default_factory=dict)  # gymnasium.make kwargs, over the config's
+    hyperparams: dict[str, Any] = field(default_factory=dict)  # hyperparameter overrides, over the config's
+    eval_freq: int | None = None  # env steps between evaluations on fixed manoeuvres
+    checkpoint_freq: int | None = None  # env steps between checkpoints
+    progress_bar: bool = True
+    evaluate: bool = True  # run the full evaluation at the end
+    quick_eval: bool = False  # ... on the paper manoeuvre only (no robustness grid / FE plant)
+    overwrite: bool = False  # allow --out to name an existing run directory
+    verbose: int = 1
+
+
+# ---------------------------------------------------------------------------------------------
+# run directories
+
+
+def default_run_dir(root: str | Path = "runs", env_id: str = cfg.ENV_ID) -> Path:
+    root = Path(root)
+    taken = [int(m.group(1)) for p in root.glob(f"{env_id}_*") if (m := re.fullmatch(rf"{re.escape(env_id)}_(\d+)", p.name))]
+    return root / f"{env_id}_{max(taken, default=0) + 1}"
+
+
+def latest_model(run_dir: Path) -> tuple[Path, Path | None, int]:
+    """(model, vecnormalize stats or None, num_timesteps) of the most advanced save of a run."""
+    candidates: list[tuple[int, Path, Path | None]] = []
+    state_path = run_dir / STATE_FILE
+    if (run_dir / MODEL_FILE).is_file():
+        steps = json.loads(state_path.read_text()).get("num_timesteps", 0) if state_path.is_file() else 0
+        stats = run_dir / VECNORMALIZE_FILE
+        candidates.append((int(steps), run_dir / MODEL_FILE, stats if stats.is_file() else None))
+    for path in (run_dir / "checkpoints").glob("rl_model_*_steps.zip"):
+        m = re.fullmatch(r"rl_model_(\d+)_steps\.zip", path.name)
+        if m:
+            stats = path.with_name(f"rl_model_vecnormalize_{m.group(1)}_steps.pkl")
+            candidates.append((int(m.group(1)), path, stats if stats.is_file() else None))
+    if not candidates:
+        raise ValueError(f"--resume={str(run_dir)!r} is invalid: no model.zip or checkpoints/rl_model_*_steps.zip in it")
+    steps, model, stats = max(candidates, key=lambda c: c[0])
+    return model, stats, steps
+
+
+def check_env_kwargs(env_kwargs: Mapping[str, Any]) -> None:
+    """Build the env once so that a bad kwarg fails now, with the env's own ValueError."""
+    import gymnasium as gym
+
+    import flexlink_gym  # noqa: F401
+
+    try:
+        env = gym.make(cfg.ENV_ID, **dict(env_kwargs))
+    except TypeError as exc:
+        raise ValueError(f"--env-kwargs {dict(env_kwargs)!r} is invalid: {exc}") from None
+    env.close()
+
+
+def _write_yaml(path: Path, data: Any) -> None:
+    with open(path, "w") as f:
+        yaml.safe_dump(cfg.to_plain(data), f, sort_keys=False)
+
+
+# ---------------------------------------------------------------------------------------------
+# training
+
+
+def resolve(args: TrainArgs) -> tuple[Path, dict[str, Any]]:
+    """(run_dir, resolved config) for a new run or for --resume; fails fast on bad input."""
+    if args.resume is not None:
+        run_dir = Path(args.resume)
+        if not (run_dir / CONFIG_FILE).is_file():
+            raise ValueError(f"--resume={args.resume!r} is invalid: no {CONFIG_FILE} in it")
+        with open(run_dir / CONFIG_FILE) as f:
+            config = yaml.safe_load(f)
+        hp = config["hyperparams"]
+        if args.env_kwargs:
+            raise ValueError(f"--env-kwargs {args.env_kwargs!r} is invalid with --resume: the run's env is fixed")
+        if args.n_envs is not None and args.n_envs != hp["n_envs"]:
+            raise ValueError(f"--n-envs={args.n_envs!r} is invalid with --resume: the run uses {hp['n_envs']}")
+        hp.update(args.hyperparams)
+    else:
+        hp = cfg.load_hyperparams(args.config)
+        hp.update(args.hyperparams)
+        if args.n_envs is not None:
+            hp["n_envs"] = args.n_envs
+        env_kwargs = dict(hp.get("env_kwargs") or {})
+        env_kwargs.update(args.env_kwargs)
+        hp["env_kwargs"] = env_kwargs
+        config = {"env_id": cfg.ENV_ID, "algo": "ppo", "seed": args.seed, "hyperparams": hp, "env_kwargs": env_kwargs}
+        run_dir = Path(args.out) if args.out is not None else default_run_dir()
+        if (run_dir / CONFIG_FILE).exists() and not args.overwrite:
+            raise ValueError(
+                f"--out={str(run_dir)!r} is invalid: it already holds a run; use --resume {run_dir} or --overwrite"
+            )
+    if args.timesteps is not None:
+        hp["n_timesteps"] = args.timesteps
+    if args.eval_freq is not None:
+        hp["eval_freq"] = args.eval_freq
+    if args.checkpoint_freq is not None:
+        hp["checkpoint_freq"] = args.checkpoint_freq
+    cfg.validate_hyperparams(hp, source="hyperparams")
+    for key in ("eval_freq", "checkpoint_freq"):
+        value = hp.get(key)
+        if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or value < 1):
+            raise ValueError(f"--{key.replace('_', '-')}={value!r} is invalid: expected an integer >= 1")
+    batch = hp.get("n_steps", 2048) * hp["n_envs"]
+    if hp.get("batch_size", 64) > batch:
+        raise ValueError(f"batch_size={hp['batch_size']!r} is invalid: larger than n_steps·n_envs = {batch}")
+    check_env_kwargs(config["env_kwargs"])
+    return run_dir, config
+
+
+def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) -> Path:
+    """Train (or resume) a run; returns its directory. Ctrl-C saves the model and stats, then re-raises.
+
+    resolved: the result of `resolve(args)` when the caller has already checked the arguments.
+    """
+    import torch
+    from stable_baselines3 import PPO
+    from stable_baselines3.common.logger import configure
+
+    from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES
+
+    run_dir, config = resolved if resolved is not None else resolve(args)
+    hp = config["hyperparams"]
+    env_kwargs = config["env_kwargs"]
+    resuming = args.resume is not None
+    run_dir.mkdir(parents=True, exist_ok=True)
+    session = len(list((run_dir / "logs").glob("*"))) if (run_dir / "logs").is_dir() else 0
+    _write_yaml(run_dir / CONFIG_FILE, config)
+    _write_yaml(run_dir / ("args.yml" if session == 0 else f"args_{session}.yml"), asdict(args))
+    with open(run_dir / "command.txt", "a" if resuming else "w") as f:
+        f.write(" ".join(shlex.quote(a) for a in sys.argv) + "\n")
+
+    torch.set_num_threads(int(hp.get("torch_threads", 1)))
+    n_envs = int(hp["n_envs"])
+    total = int(hp["n_timesteps"])
+    seed = int(config["seed"]) + session  # a resumed session draws fresh episodes
+    if resuming:
+        model_path, stats_path, done_steps = latest_model(run_dir)
+        venv = make_training_env(n_envs, env_kwargs, seed=seed, vecnormalize_path=str(stats_path) if stats_path else None)
+        model = PPO.load(model_path, env=venv, device="cpu")
+        model.set_random_seed(seed)
+        if args.verbose:
+            print(f"resuming {run_dir} from {model_path.name} at {done_steps} steps")
+    else:
+        venv = make_training_env(n_envs, env_kwargs, seed=seed, normalize=cfg.normalize_kwargs(hp))
+        model = PPO(hp.get("policy", "MlpPolicy"), venv, seed=seed, device="cpu", verbose=0, **cfg.ppo_kwargs(hp))
+    model.set_logger(configure(str(run_dir / "logs" / str(session)), ["csv", "tensorboard"] + (["stdout"] if args.verbose > 1 else [])))
+    # tensorboard events go to logs/<session>/ beside progress.csv
+
+    callbacks = [EpisodeMetricsCallback()]
+    eval_cb = None
+    if hp.get("eval_freq"):
+        eval_cb = ManoeuvreEvalCallback(
+            env_kwargs, EVALUATION_MANOEUVRES, int(hp["eval_freq"]), n_envs, run_dir / "eval",
+            stop_on_target=hp.get("stop_on_target"), verbose=args.verbose,
+        )
+        callbacks.append(eval_cb)
+    if hp.get("checkpoint_freq"):
+        callbacks.append(checkpoint_callback(int(hp["checkpoint_freq"]), n_envs, run_dir / "checkpoints"))
+
+    remaining = total - int(model.num_timesteps)
+    if args.verbose:
+        print(f"training {run_dir}: {model.num_timesteps} -> {total} steps with {n_envs} envs", flush=True)
+    interrupted = False
+    start = time.time()
+    previous_term = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    try:
+        if remaining > 0:
+            model.learn(
+                remaining, callback=callbacks, reset_num_timesteps=not resuming, progress_bar=args.progress_bar,
+                tb_log_name="tb",
+            )
+    except KeyboardInterrupt:
+        interrupted = True
+        print(f"\ninterrupted at {model.num_timesteps} steps: saving model and VecNormalize stats to {run_dir}", file=sys.stderr)
+    finally:
+        signal.signal(signal.SIGTERM, previous_term)
+        save_run(model, run_dir, finished=not interrupted, wall_time=time.time() - start)
+        venv.close()
+    if interrupted:
+        raise KeyboardInterrupt
+    if args.verbose:
+        print(f"trained {model.num_timesteps} steps in {time.time() - start:.0f} s -> {run_dir}")
+    if args.evaluate:
+        from .evaluate import evaluate_run
+
+        evaluate_run(run_dir, run_dir / "evaluation", seed=int(config["seed"]), quick=args.quick_eval, verbose=args.verbose)
+    return run_dir
+
+
+def _raise_keyboard_interrupt(signum, frame):  # SIGTERM is handled like Ctrl-C
+    raise KeyboardInterrupt
+
+
+def save_run(model, run_dir: Path, finished: bool, wall_time: float) -> None:
+    """model.zip + vecnormalize.pkl + state.json; interrupted saves are as loadable as final ones."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from .vec_env import find_wrapper
+
+    # Ctrl-C is ignored while writing, so that a second one cannot leave a half-written zip.
+    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    try:
+        model.save(run_dir / MODEL_FILE)
+        vecnorm = find_wrapper(model.get_env(), VecNormalize)
+        if vecnorm is not None:
+            vecnorm.save(str(run_dir / VECNORMALIZE_FILE))
+        state_path = run_dir / STATE_FILE
+        state = json.loads(state_path.read_text()) if state_path.is_file() else {}
+        state.update(num_timesteps=int(model.num_timesteps), finished=bool(finished))
+        state["wall_time_s"] = float(state.get("wall_time_s", 0.0)) + float(wall_time)
+        state_path.write_text(json.dumps(state, indent=1))
+    finally:
+        signal.signal(signal.SIGINT, previous)

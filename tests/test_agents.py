@@ -1,0 +1,246 @@
+"""The SB3 side: the vector-env adapter, train.py end to end, resume, Ctrl-C, load_policy, evaluation.
+
+Kept small (tiny networks, a few thousand steps): the training quality is measured by the
+evaluation benchmark, not here.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import os
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
+from flexlink_gym import FiniteElementLink, FlexibleLink, LinkParams
+from flexlink_gym.manoeuvres import PAPER_MANOEUVRE
+from flexlink_gym.metrics import METRIC_NAMES
+
+pytest.importorskip("stable_baselines3")
+
+from stable_baselines3.common.utils import check_for_correct_spaces  # noqa: E402
+from stable_baselines3.common.vec_env import VecCheckNan, VecNormalize  # noqa: E402
+
+from agents import config as cfg  # noqa: E402
+from agents.evaluate import CONTROLLERS, ModalProjection  # noqa: E402
+from agents.vec_env import GymnasiumVecEnv, VecRescaleAction, make_native_vec_env, make_training_env, rescale_action  # noqa: E402
+
+ROOT = Path(__file__).resolve().parents[1]
+TINY = ["--n-envs", "4", "--hyperparams", "n_steps=64", "batch_size=128", "n_epochs=2", "policy_kwargs={net_arch: [16]}",
+        "--no-progress-bar"]
+
+
+def run_train(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
+    return subprocess.run([sys.executable, str(ROOT / "train.py"), *args], cwd=ROOT, capture_output=True, text=True,
+                          timeout=timeout, env={**os.environ, "PYTHONUNBUFFERED": "1"})
+
+
+# --- the adapter --------------------------------------------------------------------------------
+
+
+def test_adapter_matches_make_vec_transition_by_transition():
+    """Same seed, same actions: GymnasiumVecEnv returns make_vec's SAME_STEP transitions in SB3's layout."""
+    n, steps = 3, 230  # past the 200-step time limit, with failures from large random torques
+    raw = make_native_vec_env(n)
+    sb3 = GymnasiumVecEnv(make_native_vec_env(n))
+    sb3.seed(7)
+    obs_sb3 = sb3.reset()
+    obs_raw, _ = raw.reset(seed=7)
+    np.testing.assert_array_equal(obs_sb3, obs_raw)
+    rng = np.random.default_rng(0)
+    ended = truncated_seen = failed_seen = 0
+    for _ in range(steps):
+        action = rng.uniform(-50.0, 50.0, size=(n, 1)).astype(np.float32)
+        action[0] = 50.0  # sub-env 0 spins up until it fails (hub rate limit); the others time out
+        obs_raw, rew_raw, term, trunc, info = raw.step(action)
+        obs, rew, dones, infos = sb3.step(action)
+        np.testing.assert_array_equal(obs, obs_raw)
+        np.testing.assert_array_equal(rew, rew_raw.astype(np.float32))
+        np.testing.assert_array_equal(dones, term | trunc)
+        assert isinstance(infos, list) and len(infos) == n
+        for i in range(n):
+            if dones[i]:
+                ended += 1
+                np.testing.assert_array_equal(infos[i]["terminal_observation"], info["final_obs"][i])
+                assert infos[i]["TimeLimit.truncated"] == bool(trunc[i] and not term[i])
+                assert infos[i]["time"] == info["final_info"]["time"][i]  # the final step's info, not the reset's
+                truncated_seen += infos[i]["TimeLimit.truncated"]
+                failed_seen += bool(term[i])
+                if term[i]:
+                    assert infos[i]["failure"] == info["final_info"]["failure"][i]
+                assert sb3.reset_infos[i]["time"] == 0.0
+            else:
+                assert "terminal_observation" not in infos[i]
+                assert infos[i]["tip_deflection"] == info["tip_deflection"][i]
+    assert truncated_seen >= 2 and failed_seen >= 1
+
+
+def test_adapter_passes_sb3_checks_and_learns():
+    from stable_baselines3 import PPO
+
+    venv = VecCheckNan(make_training_env(4, seed=0, normalize={"norm_obs": True, "norm_reward": True}), raise_exception=True)
+    single = gym.make("FlexLink-v0")
+    check_for_correct_spaces(venv, single.observation_space, venv.action_space)
+    assert venv.action_space.low.tolist() == [-1.0] and venv.action_space.high.tolist() == [1.0]
+    assert venv.render_mode is None and venv.num_envs == 4
+    obs = venv.reset()
+    assert obs.shape == (4, *single.observation_space.shape) and obs.dtype == np.float32
+    raw = venv.get_original_obs()
+    assert all(single.observation_space.contains(o) for o in raw)
+    for _ in range(210):
+        obs, rew, dones, infos = venv.step(np.random.default_rng(1).uniform(-1, 1, (4, 1)))
+        assert rew.shape == (4,) and dones.dtype == bool and len(infos) == 4
+        for i in np.flatnonzero(dones):
+            assert "episode" in infos[i] and set(infos[i]["flexlink"]) >= {"residual_vibration", "final_angle_error"}
+            assert venv.observation_space.shape == infos[i]["terminal_observation"].shape
+    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=1, policy_kwargs={"net_arch": [16]}, seed=0)
+    model.learn(128)
+
+
+def test_rescale_action_maps_unit_box_to_torque():
+    low, high = np.array([-50.0]), np.array([50.0])
+    np.testing.assert_allclose(rescale_action(np.array([[-1.0], [0.0], [0.5], [3.0]]), low, high).ravel(),
+                               [-50.0, 0.0, 25.0, 50.0])
+    venv = VecRescaleAction(GymnasiumVecEnv(make_native_vec_env(2, {"max_torque": 20.0})))
+    venv.reset()
+    _, _, _, infos = venv.step(np.array([[1.0], [-0.25]]))
+    assert [i["torque"] for i in infos] == [20.0, -5.0]
+
+
+# --- configuration ------------------------------------------------------------------------------
+
+
+def test_zoo_config_values():
+    hp = cfg.load_hyperparams()
+    kwargs = cfg.ppo_kwargs(hp)
+    lr = kwargs["learning_rate"]
+    assert callable(lr) and math.isclose(lr(1.0), 2 * lr(0.5))
+    assert cfg.parse_value("0,0.5") == [0.0, 0.5] and cfg.parse_value("1e-3") == 1e-3 and cfg.parse_value("none") is None
+    assert cfg.parse_assignments(["payload_mass_range=0,0.5"], "--env-kwargs") == {"payload_mass_range": [0.0, 0.5]}
+    with pytest.raises(ValueError, match="learning_rate='lin_x'"):
+        cfg.parse_schedule("lin_x")
+    with pytest.raises(ValueError, match="n_stepz"):
+        cfg.validate_hyperparams({"n_stepz": 3})
+
+
+# --- the FE plant's modal observation -------------------------------------------------------------
+
+
+def test_modal_projection_recovers_modal_coordinates():
+    """An FE deflection interpolating w = φ·a (nodal values and slopes) projects back to ≈ a."""
+    p = LinkParams(payload_mass=0.3)
+    modal, fe = FlexibleLink(p), FiniteElementLink(p, n_elements=10)
+    proj = ModalProjection(modal, fe)
+    a = np.array([0.02, -0.003])
+    nodes = np.linspace(0.0, p.length, 11)[1:]
+    phi, dphi, _ = modal.model.basis(nodes)
+    q = np.empty(20)
+    q[0::2], q[1::2] = phi @ a, dphi @ a
+    x = np.concatenate([[0.1], q, [0.2], 3 * q])
+    y = proj.state(x)
+    np.testing.assert_allclose(y[1:3], a, rtol=2e-3, atol=1e-7)
+    np.testing.assert_allclose(y[4:6], 3 * a, rtol=2e-3, atol=1e-7)
+    assert y[0] == 0.1 and y[3] == 0.2
+
+
+# --- train.py end to end ----------------------------------------------------------------------------
+
+
+def test_train_resume_load_evaluate(tmp_path):
+    from agents.evaluate import main as evaluate_main
+    from agents.policy import load_policy
+
+    run = tmp_path / "run"
+    res = run_train("--timesteps", "1024", "--out", str(run), "--checkpoint-freq", "512", "--eval-freq", "512",
+                    "--no-eval", "--env-kwargs", "payload_mass_range=0,0.3", *TINY)
+    assert res.returncode == 0, res.stderr[-3000:]
+    for name in ("model.zip", "vecnormalize.pkl", "config.yml", "args.yml", "command.txt", "state.json",
+                 "checkpoints/rl_model_512_steps.zip", "checkpoints/rl_model_vecnormalize_512_steps.pkl",
+                 "eval/evaluations.json"):
+        assert (run / name).is_file(), name
+    assert json.loads((run / "state.json").read_text())["num_timesteps"] == 1024
+
+    res = run_train("--resume", str(run), "--timesteps", "1536", "--no-eval", "--no-progress-bar")
+    assert res.returncode == 0, res.stderr[-3000:]
+    assert "resuming" in res.stdout
+    assert json.loads((run / "state.json").read_text())["num_timesteps"] == 1536
+
+    policy = load_policy(run)
+    assert policy.env_kwargs["payload_mass_range"] == [0.0, 0.3]
+    env = gym.make("FlexLink-v0", **policy.env_kwargs)
+    obs, _ = env.reset(seed=0, options={"theta0": 0.0, "target": 0.5})
+    torque, state = policy.predict(obs)
+    assert state is None and torque.shape == env.action_space.shape and env.action_space.contains(torque)
+    batch, _ = policy.predict(np.stack([obs, obs]))
+    assert batch.shape == (2, 1)
+    assert abs(float(torque[0])) <= env.unwrapped.max_torque
+
+    out = tmp_path / "eval"
+    assert evaluate_main([str(run), "--out", str(out), "--quick", "--seed", "3"]) == 0
+    result = json.loads((out / "evaluation.json").read_text())
+    assert set(result["paper_manoeuvre"]) == set(CONTROLLERS)
+    for name, metrics in result["paper_manoeuvre"].items():
+        assert set(METRIC_NAMES) <= set(metrics), name
+        for key in METRIC_NAMES:
+            assert metrics[key] is None and key == "settling_time" or math.isfinite(metrics[key]), (name, key)
+    assert (out / "evaluation.md").is_file() and (out / "paper_manoeuvre.png").stat().st_size > 1000
+    again = tmp_path / "eval2"
+    evaluate_main([str(run), "--out", str(again), "--quick", "--seed", "3"])
+    assert json.loads((again / "evaluation.json").read_text())["paper_manoeuvre"] == result["paper_manoeuvre"]
+
+
+def test_ctrl_c_saves_a_loadable_model(tmp_path):
+    from agents.policy import load_policy
+
+    run = tmp_path / "run"
+    proc = subprocess.Popen(
+        [sys.executable, str(ROOT / "train.py"), "--timesteps", "10000000", "--out", str(run), "--no-eval", *TINY],
+        cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+    )
+    try:
+        line = proc.stdout.readline()  # "training ...": printed when learning starts
+        assert line.startswith("training"), line + proc.stderr.read()
+        time.sleep(1.5)
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=60)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-3000:]
+    assert "interrupted" in err
+    state = json.loads((run / "state.json").read_text())
+    assert state["finished"] is False and state["num_timesteps"] > 0
+    policy = load_policy(run)
+    obs, _ = gym.make("FlexLink-v0").reset(seed=0)
+    torque, _ = policy.predict(obs)
+    assert np.all(np.isfinite(torque))
+
+
+@pytest.mark.parametrize("args, names", [
+    (["--timesteps", "-5"], "--timesteps"),
+    (["--n-envs", "0"], "--n-envs"),
+    (["--env-kwargs", "payload_mass_range=oops"], "payload_mass_range"),
+    (["--env-kwargs", "max_torque"], "--env-kwargs"),
+    (["--env-kwargs", "no_such_kwarg=1"], "no_such_kwarg"),
+    (["--hyperparams", "n_stepz=64"], "n_stepz"),
+    (["--hyperparams", "learning_rate=lin_fast"], "lin_fast"),
+    (["--config", "no/such.yml"], "--config"),
+    (["--resume", "no/such/run"], "--resume"),
+])
+def test_bad_arguments_fail_fast(tmp_path, capsys, args, names):
+    import train
+
+    with pytest.raises(SystemExit) as exc:
+        train.main([*args, "--out", str(tmp_path / "run")])
+    assert exc.value.code == 2
+    err = capsys.readouterr().err
+    assert names in err, err
+    assert not (tmp_path / "run").exists()
