@@ -9,7 +9,8 @@ import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
 
-from .task import FAILURES, OUT_TERMS, REWARD_TERMS, FlexLinkTask
+from .rendering import BatchRendering, check_render_mode
+from .task import FAILURES, REWARD_TERMS, FlexLinkTask
 
 _ROW0 = np.zeros(1, dtype=np.int64)
 
@@ -27,7 +28,7 @@ def check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
     return a
 
 
-class FlexLinkEnv(gym.Env):
+class FlexLinkEnv(BatchRendering, gym.Env):
     r"""
     ## Description
 
@@ -177,9 +178,7 @@ class FlexLinkEnv(gym.Env):
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any):
         self.task = FlexLinkTask(**kwargs)
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode={render_mode!r} is invalid: expected None or one of "
-                             f"{self.metadata['render_modes']}")
+        check_render_mode(render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode
         self.metadata = {**type(self).metadata, "render_fps": round(1.0 / self.task.control_dt)}
         t = self.task
@@ -187,7 +186,6 @@ class FlexLinkEnv(gym.Env):
         self.action_space = spaces.Box(-t.max_torque, t.max_torque, (1,), np.float32)
         self.observation_space = spaces.Box(t.obs_low, t.obs_high, dtype=np.float32)
         self._batch = t.new_batch(1)
-        self._renderer = None
         self._started = False
 
     # --- Gymnasium API ------------------------------------------------------------------------
@@ -213,17 +211,15 @@ class FlexLinkEnv(gym.Env):
         tau = mt if tau > mt else (-mt if tau < -mt else tau)
         b.tau[0] = tau
         self.task.step(b, self.np_random)
-        out = b.out[0].tolist()
-        info = {
-            "tip_deflection": out[4], "tip_slope": out[5], "torque": tau, "time": out[7],
-            "static_tip_deflection": out[6], "state": b.x[0].copy(),
-        }
-        for i, name in enumerate(REWARD_TERMS):
-            info[name] = out[OUT_TERMS + i]
-        terminated = out[1] != 0.0
+        # one row of the task outputs, in the order of task.OUT_* (reward terms last)
+        reward, term, trunc, fail, tip, slope, sag, time, *terms = b.out[0].tolist()
+        info = {"tip_deflection": tip, "tip_slope": slope, "torque": tau, "time": time,
+                "static_tip_deflection": sag, "state": b.x[0].copy()}
+        info.update(zip(REWARD_TERMS, terms))
+        terminated = term != 0.0
         if terminated:
-            info["failure"] = FAILURES[int(out[3])]
-        return b.obs[0].copy(), out[0], terminated, out[2] != 0.0, info
+            info["failure"] = FAILURES[int(fail)]
+        return b.obs[0].copy(), reward, terminated, trunc != 0.0, info
 
     def render(self):
         if self.render_mode is None:
@@ -232,19 +228,4 @@ class FlexLinkEnv(gym.Env):
         return self._frame(0)
 
     def close(self):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    # --- helpers --------------------------------------------------------------------------------
-    def _frame(self, row: int) -> np.ndarray:
-        if self._renderer is None:
-            from .rendering import LinkRenderer
-
-            self._renderer = LinkRenderer(self.task.link)
-        return self._renderer.frame_row(self._batch, row, self.max_torque)
-
-    def __getstate__(self):
-        state = self.__dict__.copy()
-        state["_renderer"] = None  # pygame surfaces do not pickle; the renderer is rebuilt on demand
-        return state
+        self._close_renderer()

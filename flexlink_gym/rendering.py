@@ -34,6 +34,36 @@ def _pygame():
     return pygame
 
 
+def check_render_mode(render_mode, render_modes) -> None:
+    if render_mode is not None and render_mode not in render_modes:
+        raise ValueError(f"render_mode={render_mode!r} is invalid: expected None or one of {list(render_modes)}")
+
+
+class BatchRendering:
+    """Lazy rgb_array rendering of one row of an env's `TaskBatch` (`_batch`, `task`, `max_torque`).
+
+    The renderer is made on the first frame and dropped when pickling (pygame surfaces do not
+    pickle); it is rebuilt on demand.
+    """
+
+    _renderer: "LinkRenderer | None" = None
+
+    def _frame(self, row: int) -> np.ndarray:
+        if self._renderer is None:
+            self._renderer = LinkRenderer(self.task.link)
+        return self._renderer.frame_row(self._batch, row, self.max_torque)
+
+    def _close_renderer(self) -> None:
+        if self._renderer is not None:
+            self._renderer.close()
+            self._renderer = None
+
+    def __getstate__(self):
+        state = self.__dict__.copy()
+        state["_renderer"] = None
+        return state
+
+
 class LinkRenderer:
     """Draws frames (height, width, 3) uint8 of a link; `frame(x, target, ...)` for one state x."""
 

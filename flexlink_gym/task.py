@@ -54,7 +54,7 @@ _CFG_HEAD = 17
 EP_TARGET, EP_THETA0, EP_HOLD, EP_STEP = range(4)
 # output columns (out)
 OUT_REWARD, OUT_TERM, OUT_TRUNC, OUT_FAIL, OUT_TIP, OUT_SLOPE, OUT_STATIC, OUT_TIME = range(8)
-OUT_TERMS = 8  # the five reward terms follow
+OUT_TERMS = 8  # the five reward terms follow, in the order of REWARD_TERMS (FlexLinkEnv.step relies on it)
 OUT_SIZE = OUT_TERMS + len(REWARD_TERMS)
 
 DEFAULTS: dict[str, Any] = dict(

@@ -16,6 +16,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .env import check_action
+from .rendering import BatchRendering, check_render_mode
 from .task import FAILURES, OUT_FAIL, OUT_REWARD, OUT_SLOPE, OUT_STATIC, OUT_TERM, OUT_TERMS, OUT_TIME, OUT_TIP, \
     OUT_TRUNC, REWARD_TERMS, FlexLinkTask
 
@@ -23,7 +24,7 @@ _STEP_ONLY = ("torque", *REWARD_TERMS)  # step info keys that a reset sub-env do
 _RESET_ONLY = ("theta0", "target", "payload_mass", "damping_ratio", "hub_inertia")
 
 
-class FlexLinkVectorEnv(VectorEnv):
+class FlexLinkVectorEnv(BatchRendering, VectorEnv):
     """FlexLink-v0 with `num_envs` links stepped together; see `FlexLinkEnv` for the task.
 
     Arguments: `num_envs`, `max_episode_steps` (truncation at min(max_episode_steps,
@@ -69,9 +70,7 @@ class FlexLinkVectorEnv(VectorEnv):
         except ValueError:
             raise ValueError(f"autoreset_mode={autoreset_mode!r} is invalid: expected one of "
                              f"{[m.value for m in AutoresetMode]}") from None
-        if render_mode is not None and render_mode not in self.metadata["render_modes"]:
-            raise ValueError(f"render_mode={render_mode!r} is invalid: expected None or one of "
-                             f"{self.metadata['render_modes']}")
+        check_render_mode(render_mode, self.metadata["render_modes"])
         self.task = task = FlexLinkTask(**kwargs)
         self.num_envs = int(num_envs)
         self.max_episode_steps = max_episode_steps
@@ -88,7 +87,6 @@ class FlexLinkVectorEnv(VectorEnv):
         self._all = np.arange(self.num_envs)
         self._done = np.zeros(self.num_envs, dtype=bool)  # ended on the last step
         self._started = False
-        self._renderer = None
 
     # --- Gymnasium API ------------------------------------------------------------------------
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -158,21 +156,10 @@ class FlexLinkVectorEnv(VectorEnv):
         if self.render_mode is None:
             gym.logger.warn("render() called without a render_mode: make_vec(..., render_mode='rgb_array')")
             return None
-        if self._renderer is None:
-            from .rendering import LinkRenderer
-
-            self._renderer = LinkRenderer(self.task.link)
-        return self._renderer.frame_row(self._batch, 0, self.max_torque)
+        return self._frame(0)
 
     def close_extras(self, **kwargs: Any):
-        if self._renderer is not None:
-            self._renderer.close()
-            self._renderer = None
-
-    def __getstate__(self):
-        state = self.__dict__.copy()
-        state["_renderer"] = None
-        return state
+        self._close_renderer()
 
     # --- info -----------------------------------------------------------------------------------
     def _step_info(self, terminated: np.ndarray) -> dict[str, Any]:
