@@ -119,7 +119,9 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     - `deflection_limit`: |v_t| > 0.5·L, the small-deflection model's validity limit (the
       paper's open-loop profiles bend the tip up to ~30 % of L and run to the end);
     - `spin_limit`: |θ − θ0| > 2π;
-    - `hub_rate_limit`: |θ̇| > 20 rad/s (beyond ~ω_1 the model's centrifugal softening is unphysical);
+    - `hub_rate_limit`: |θ̇| > 20 rad/s, four times the paper manoeuvre's peak rate and below the
+      lowest clamped frequency (28 rad/s), beyond which the model's centrifugal softening
+      (K − θ̇²M) destabilises the first mode, an artefact of this model class (DESIGN §4);
     - `modal_limit`: some |a_i| or |ȧ_i| beyond its bound in the table above.
 
     ## Arguments

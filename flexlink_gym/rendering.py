@@ -81,7 +81,7 @@ class LinkRenderer:
         self.width, self.height = int(width), int(height)
         self.exaggeration = float(exaggeration)  # drawn deflection = exaggeration · w(x)
         self.x_points = np.linspace(0.0, link.params.length, points)  # [m] along the link
-        self.scale = 0.42 * min(self.width, self.height) / link.params.length  # [px/m]
+        self.scale = 0.38 * min(self.width, self.height) / link.params.length  # [px/m]
         self._surface = None
 
     def _to_px(self, px: np.ndarray, py: np.ndarray) -> list[tuple[float, float]]:
