@@ -129,14 +129,15 @@ def _accel(x, tau, cf, n, out, Mca, fa):
 
 
 @njit(cache=True, inline="always")
-def _accel2(x, tau, cf, out):
-    """`_accel` written out for two elastic coordinates (the paper's model); same layout and result."""
-    th, a1, a2, thd, b1, b2 = x[0], x[1], x[2], x[3], x[4], x[5]
+def _accel2(th, a1, a2, thd, b1, b2, tau, cf):
+    """(θ̈, ä1, ä2) for two elastic coordinates (the paper's model): `_accel` written out on scalars.
+
+    Coefficient row layout for n = 2: c 4:6, Minv_c 6:8, gamma 8:10, tip 10:12, tip_slope 12:14,
+    static 14:16, Minv 16:20, M_c 20:24, K 24:28, C 28:32, M 32:36.
+    """
     cth = math.cos(th)
     sth = math.sin(th)
     g = cf[3]
-    # layout for n = 2: c 4:6, Minv_c 6:8, gamma 8:10, tip 10:12, slope 12:14, static 14:16,
-    # Minv 16:20, M_c 20:24, K 24:28, C 28:32, M 32:36
     m1 = cf[20] * a1 + cf[21] * a2
     m2 = cf[22] * a1 + cf[23] * a2
     aMca = a1 * m1 + a2 * m2
@@ -147,20 +148,35 @@ def _accel2(x, tau, cf, out):
     f1 = thd2 * m1 - g * cth * cf[8] - (cf[24] * a1 + cf[25] * a2) - (cf[28] * b1 + cf[29] * b2)
     f2 = thd2 * m2 - g * cth * cf[9] - (cf[26] * a1 + cf[27] * a2) - (cf[30] * b1 + cf[31] * b2)
     thdd = (f_th - cf[6] * f1 - cf[7] * f2) / (cf[1] + aMca)
-    out[0] = thd
-    out[1] = b1
-    out[2] = b2
-    out[3] = thdd
-    out[4] = cf[16] * f1 + cf[17] * f2 - cf[6] * thdd
-    out[5] = cf[18] * f1 + cf[19] * f2 - cf[7] * thdd
+    return thdd, cf[16] * f1 + cf[17] * f2 - cf[6] * thdd, cf[18] * f1 + cf[19] * f2 - cf[7] * thdd
 
 
 @njit(cache=True, inline="always")
-def _eval(x, tau, cf, n, out, Mca, fa):
-    if n == 2:
-        _accel2(x, tau, cf, out)
-    else:
-        _accel(x, tau, cf, n, out, Mca, fa)
+def _rk4_row2(xb, tau, cf, h, substeps):
+    """RK4 substeps of one two-mode row on scalars (no scratch arrays)."""
+    th, a1, a2, w, b1, b2 = xb[0], xb[1], xb[2], xb[3], xb[4], xb[5]
+    hh = 0.5 * h
+    for _ in range(substeps):
+        p1, q1, r1 = _accel2(th, a1, a2, w, b1, b2, tau, cf)
+        w2, c1, c2 = w + hh * p1, b1 + hh * q1, b2 + hh * r1
+        p2, q2, r2 = _accel2(th + hh * w, a1 + hh * b1, a2 + hh * b2, w2, c1, c2, tau, cf)
+        w3, d1, d2 = w + hh * p2, b1 + hh * q2, b2 + hh * r2
+        p3, q3, r3 = _accel2(th + hh * w2, a1 + hh * c1, a2 + hh * c2, w3, d1, d2, tau, cf)
+        w4, e1, e2 = w + h * p3, b1 + h * q3, b2 + h * r3
+        p4, q4, r4 = _accel2(th + h * w3, a1 + h * d1, a2 + h * d2, w4, e1, e2, tau, cf)
+        s = h / 6.0
+        th += s * (w + 2.0 * w2 + 2.0 * w3 + w4)
+        a1 += s * (b1 + 2.0 * c1 + 2.0 * d1 + e1)
+        a2 += s * (b2 + 2.0 * c2 + 2.0 * d2 + e2)
+        w += s * (p1 + 2.0 * p2 + 2.0 * p3 + p4)
+        b1 += s * (q1 + 2.0 * q2 + 2.0 * q3 + q4)
+        b2 += s * (r1 + 2.0 * r2 + 2.0 * r3 + r4)
+    xb[0] = th
+    xb[1] = a1
+    xb[2] = a2
+    xb[3] = w
+    xb[4] = b1
+    xb[5] = b2
 
 
 def _rk4_rows(x, tau, h, substeps, coef, chunks):
@@ -180,17 +196,20 @@ def _rk4_rows(x, tau, h, substeps, coef, chunks):
             cf = coef[0] if shared else coef[b]
             xb = x[b]
             t = tau[b]
+            if n == 2:
+                _rk4_row2(xb, t, cf, h, substeps)
+                continue
             for _ in range(substeps):
-                _eval(xb, t, cf, n, k1, Mca, fa)
+                _accel(xb, t, cf, n, k1, Mca, fa)
                 for i in range(S):
                     y[i] = xb[i] + 0.5 * h * k1[i]
-                _eval(y, t, cf, n, k2, Mca, fa)
+                _accel(y, t, cf, n, k2, Mca, fa)
                 for i in range(S):
                     y[i] = xb[i] + 0.5 * h * k2[i]
-                _eval(y, t, cf, n, k3, Mca, fa)
+                _accel(y, t, cf, n, k3, Mca, fa)
                 for i in range(S):
                     y[i] = xb[i] + h * k3[i]
-                _eval(y, t, cf, n, k4, Mca, fa)
+                _accel(y, t, cf, n, k4, Mca, fa)
                 for i in range(S):
                     xb[i] += h / 6.0 * (k1[i] + 2.0 * k2[i] + 2.0 * k3[i] + k4[i])
 

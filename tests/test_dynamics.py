@@ -233,3 +233,24 @@ def test_spinning_link_frequency_with_and_without_geometric_stiffening(stiffenin
     alpha = 1.193 if stiffening else 0.0
     assert measured == pytest.approx(np.sqrt(w0**2 + (alpha - 1) * omega_spin**2), rel=5e-3)
     assert (measured > at_rest) == stiffening
+
+
+@pytest.mark.parametrize("n_modes", [2, 3])
+def test_step_is_classical_rk4_of_the_derivative(n_modes):
+    """core.step (the written-out two-mode kernel, or the general one) is the classical RK4 scheme
+    applied to core.derivative (the general right-hand side), stage by stage."""
+    fam = LinkFamily(LinkParams(n_modes=n_modes, damping_ratio=0.05, payload_mass=0.1))
+    rows = fam.rows([0.1, 0.3], [0.1, 0.4], [0.05, 0.01])
+    rng = np.random.default_rng(3)
+    S = 2 + 2 * n_modes
+    x = rng.normal(0, 0.05, (2, S)) + np.array([0.4] + [0.0] * (S - 1))
+    x[:, n_modes + 1] = [3.0, -2.0]
+    tau, h = np.array([12.0, -30.0]), 1e-3
+    ref = x.copy()
+    for _ in range(5):
+        k1 = core.derivative(ref, tau, rows)
+        k2 = core.derivative(ref + 0.5 * h * k1, tau, rows)
+        k3 = core.derivative(ref + 0.5 * h * k2, tau, rows)
+        k4 = core.derivative(ref + h * k3, tau, rows)
+        ref = ref + h / 6 * (k1 + 2 * k2 + 2 * k3 + k4)
+    np.testing.assert_allclose(core.step(x, tau, 5 * h, 5, rows), ref, rtol=1e-12, atol=1e-14)
