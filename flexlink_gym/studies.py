@@ -459,9 +459,14 @@ def _get(rows, **match):
     raise KeyError(match)
 
 
+def _listing(values, unit: str) -> str:
+    return ", ".join(f"{v:g}" for v in values) + f" {unit}" if len(values) else "none"
+
+
 def claims(res: dict, grids: Grids) -> list[dict]:
     """The paper's qualitative claims with this model's numbers and verdicts."""
     out = []
+    f1, T = res["f1_hz"], PAPER_MANOEUVRE.duration  # first free-hub frequency [Hz], move time [s]
     th = res["time_histories"]
     ratio = th["tip_contribution_mode2"] / th["tip_contribution_mode1"]
     out.append({"claim": "The first mode dominates the response",
@@ -478,8 +483,8 @@ def claims(res: dict, grids: Grids) -> list[dict]:
                            f"{th['p2_max_vibration'] * 1e3:.0f}, {th['p3_max_vibration'] * 1e3:.0f} mm; "
                            f"mean Δθ: {th['p1_mean_dtheta']:+.3f}, {th['p2_mean_dtheta']:+.3f}, {th['p3_mean_dtheta']:+.3f} rad",
                 "verdict": "holds" if holds else "holds only partly",
-                "where": "bang-bang, ξ = 0. The free-hub period (0.118 s) is shorter than each 0.1 s half, so "
-                         "the tip oscillates within each period; the signs are those of the means"})
+                "where": f"bang-bang, ξ = 0. The free-hub period ({1 / f1:.3f} s) is shorter than each {T / 2:g} s "
+                         "half, so the tip oscillates within each period; the signs are those of the means"})
 
     dmp = res["damping"]
     d0 = dmp[0]
@@ -520,12 +525,12 @@ def claims(res: dict, grids: Grids) -> list[dict]:
     out.append({"claim": "The triangular profile gives the least sustained vibration",
                 "numbers": "residual: " + ", ".join(f"{c} {resid[c]:.4f} m" for c in OPEN_LOOP),
                 "verdict": "holds" if best == "triangular" else f"does not hold ({best} is least)",
-                "where": ("triangular least at T = " + (", ".join(f"{T:g}" for T in where_T) or "none") + " s of "
-                          + ", ".join(f"{T:g}" for T in grids.durations) + " (I_r = 0.1); at I_r = "
-                          + (", ".join(f"{J:g}" for J in where_J) or "none") + " kg·m² of "
-                          + ", ".join(f"{J:g}" for J in grids.hub_inertias) + " (T = 0.2 s). It needs the move to span "
+                "where": ("triangular least at T = " + _listing(where_T, "s") + " (of " + _listing(grids.durations, "s")
+                          + ", I_r = 0.1 kg·m²) and at I_r = " + _listing(where_J, "kg·m²") + " (of "
+                          + _listing(grids.hub_inertias, "kg·m²") + ", T = 0.2 s). It needs the move to span "
                           "enough free-hub periods: in linear theory the triangle/bang-bang residual ratio is "
-                          "|2 tan(ωT/8)/(ωT/4)|, > 1 for ωT < 4π; here f1·T = 1.69 (8.44 Hz × 0.2 s)")})
+                          f"|2 tan(ωT/8)/(ωT/4)|, > 1 for ωT < 4π; here f1·T = {f1 * T:.2f} "
+                          f"({f1:.2f} Hz × {T:g} s)")})
 
     mx = {c: prof[c]["max_tip_deflection_move"] for c in OPEN_LOOP}
     spread = max(mx.values()) / min(mx.values()) - 1
