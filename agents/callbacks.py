@@ -62,8 +62,11 @@ class ManoeuvreEvalCallback(BaseCallback):
     def __init__(
         self, env_kwargs: Mapping[str, Any], manoeuvres: Mapping[str, Any], eval_freq: int, n_envs: int,
         log_dir: str | Path, stop_on_target: Mapping[str, float] | None = None, verbose: int = 1,
+        gravity_feedforward: bool = False, drop_obs=(),
     ):
         super().__init__(verbose)
+        self.gravity_feedforward = gravity_feedforward
+        self.drop_obs = tuple(drop_obs)
         self.env_kwargs = dict(env_kwargs)
         self.manoeuvres = dict(manoeuvres)
         self.eval_freq_calls = calls_for(eval_freq, n_envs)
@@ -93,15 +96,18 @@ class ManoeuvreEvalCallback(BaseCallback):
         from .policy import FlexLinkPolicy
 
         vecnorm = find_wrapper(self.training_env, VecNormalize)
-        policy = FlexLinkPolicy(self.model, vecnorm, self.env_kwargs)
+        policy = FlexLinkPolicy(self.model, vecnorm, self.env_kwargs, gravity_feedforward=self.gravity_feedforward,
+                                drop_obs=self.drop_obs)
         per: dict[str, dict[str, float]] = {}
         for name, man in self.manoeuvres.items():
             per[name] = rollout(policy, man, self.env_kwargs).metrics
-        keys = next(iter(per.values())).keys()
+        from flexlink_gym.metrics import METRIC_NAMES
+
         mean = {}
-        for k in keys:
-            values = [m[k] for m in per.values() if m[k] is not None]
+        for k in METRIC_NAMES:
+            values = [m[k] for m in per.values() if m.get(k) is not None]
             mean[k] = float(np.mean(values)) if values else None
+        mean["failures"] = sum(bool(m.get("failure")) for m in per.values())
         for k, v in mean.items():
             if v is not None:
                 self.logger.record(f"eval/{k}", v)

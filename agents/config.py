@@ -39,6 +39,9 @@ HARNESS_KEYS = {
     "checkpoint_freq": "env steps between checkpoints",
     "stop_on_target": "mapping of eval metric -> threshold; training stops once all are met (or null)",
     "torch_threads": "torch intra-op threads",
+    "gravity_feedforward": "add the nominal link's gravity holding torque at the current θ to the action",
+    "drop_obs": "task features hidden from the agent: any of target, theta0, time",
+    "reward_shaping": "training-only precision terms (agents.vec_env.VecPrecisionReward kwargs) or null",
 }
 
 _ACTIVATIONS = {"tanh": "Tanh", "relu": "ReLU", "elu": "ELU", "leaky_relu": "LeakyReLU", "gelu": "GELU", "silu": "SiLU"}
@@ -235,8 +238,8 @@ def to_plain(value: Any) -> Any:
         return repr(value)
     if isinstance(value, type):
         return value.__name__
-    if hasattr(value, "item") and callable(value.item):  # numpy scalars
-        return value.item()
+    if hasattr(value, "tolist") and callable(value.tolist):  # numpy arrays and scalars
+        return to_plain(value.tolist())
     if dataclass_fields := getattr(value, "__dataclass_fields__", None):
         return {name: to_plain(getattr(value, name)) for name in dataclass_fields}
     return value

@@ -218,8 +218,30 @@ def fe_rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], n_el
 
 
 def _reward_function(env_kwargs: Mapping[str, Any], manoeuvre: Manoeuvre):
-    """obs (2+2n+3,), applied torque -> the env's reward for that step, or None if unavailable."""
-    return None
+    """(modal obs after the step, applied torque) -> the env's reward for that step.
+
+    The reward is defined once, in `flexlink_gym.task`; its kernel is evaluated on the projected
+    modal state with the nominal link's coefficients and the episode's target, θ0 and holding
+    torque, as the env would for that state.
+    """
+    from flexlink_gym import task as task_mod
+
+    kwargs = {k: v for k, v in eval_env_kwargs(env_kwargs, manoeuvre).items() if k != "render_mode"}
+    task = task_mod.FlexLinkTask(**kwargs)
+    batch = task.new_batch(1)
+    task.reset_rows(batch, np.zeros(1, dtype=np.int64), np.random.default_rng(0),
+                    np.array([manoeuvre.theta0]), np.array([manoeuvre.target]))
+    S = task.state_size
+
+    def reward(obs: np.ndarray, torque: float) -> float:
+        batch.x[0] = obs[:S]
+        batch.x_prev[0] = obs[:S]
+        batch.tau[0] = torque
+        task_mod._evaluate_rows(batch.x, batch.x_prev, batch.tau, batch.coef, batch.ep, task.cfg, batch.noise,
+                                batch.obs, batch.out)
+        return float(batch.out[0, task_mod.OUT_REWARD])
+
+    return reward
 
 
 # ---------------------------------------------------------------------------------------------
@@ -245,7 +267,23 @@ def evaluate_manoeuvre(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, An
     """{controller: Rollout} for one manoeuvre (on `params`, default the nominal plant)."""
     plant = params if params is not None else nominal_params(env_kwargs)
     ctrls = make_controllers(policy, plant, manoeuvre, env_kwargs, lqr_params=lqr_params)
-    return {name: rollout(c, manoeuvre, env_kwargs, params=plant, seed=seed) for name, c in ctrls.items()}
+    out = {}
+    for name, c in ctrls.items():
+        try:
+            out[name] = rollout(c, manoeuvre, env_kwargs, params=plant, seed=seed)
+        except ValueError as exc:
+            if name == "ppo" or name == "lqr":
+                raise
+            out[name] = Infeasible(str(exc))  # e.g. the profile needs more than max_torque on this plant
+    return out
+
+
+class Infeasible:
+    """An open-loop profile that cannot be sized within max_torque for a plant: no run, metrics null."""
+
+    def __init__(self, reason: str):
+        self.reason = reason
+        self.metrics = {**{name: None for name in METRIC_NAMES}, "infeasible": reason}
 
 
 def robustness_grid(policy, env_kwargs: Mapping[str, Any], seed: int = 0, payload_ratios=PAYLOAD_RATIOS,
@@ -262,11 +300,13 @@ def robustness_grid(policy, env_kwargs: Mapping[str, Any], seed: int = 0, payloa
             })
     summary = {}
     for group, names in (("paper_profiles", PAPER_PROFILES), ("all_open_loop", OPEN_LOOP)):
-        flags = [
-            all(pt["controllers"]["ppo"]["residual_tip_amplitude"] < pt["controllers"][n]["residual_tip_amplitude"] for n in names)
-            for pt in points
-        ]
-        summary[group] = {"every_point": bool(all(flags)), "points_below": int(sum(flags)), "points": len(flags)}
+        flags = []
+        for pt in points:
+            c = pt["controllers"]
+            feasible = [n for n in names if c[n]["residual_tip_amplitude"] is not None]
+            flags.append(all(c["ppo"]["residual_tip_amplitude"] < c[n]["residual_tip_amplitude"] for n in feasible))
+        summary[group] = {"every_point": bool(all(flags)), "points_below": int(sum(flags)), "points": len(flags),
+                          "note": "compared with the profiles that fit within max_torque at each point"}
     return {"manoeuvre": "paper_manoeuvre", "payload_ratios": list(map(float, payload_ratios)),
             "damping_ratios": list(map(float, damping_ratios)), "points": points, "ppo_below_open_loop": summary}
 
@@ -336,22 +376,19 @@ def summarise(results: Mapping[str, Any], env_kwargs: Mapping[str, Any]) -> dict
 
 
 def _plain(value: Any) -> Any:
-    if isinstance(value, Mapping):
-        return {str(k): _plain(v) for k, v in value.items()}
-    if isinstance(value, (list, tuple)):
-        return [_plain(v) for v in value]
-    if isinstance(value, LinkParams):
-        from .config import to_plain
+    """Plain JSON data (config.to_plain), with non-finite floats as null."""
+    from .config import to_plain
 
-        return to_plain(value)
-    if isinstance(value, (np.floating, float)):
-        return float(value) if math.isfinite(value) else None
-    if isinstance(value, (np.integer,)):
-        return int(value)
-    if isinstance(value, (np.bool_,)):
-        return bool(value)
-    if isinstance(value, np.ndarray):
-        return _plain(value.tolist())
+    return _finite(to_plain(value))
+
+
+def _finite(value: Any) -> Any:
+    if isinstance(value, dict):
+        return {k: _finite(v) for k, v in value.items()}
+    if isinstance(value, list):
+        return [_finite(v) for v in value]
+    if isinstance(value, float) and not math.isfinite(value):
+        return None
     return value
 
 
@@ -388,10 +425,11 @@ def markdown_report(results: Mapping[str, Any]) -> str:
         parts += ["### robustness: residual tip amplitude [mm] on the paper manoeuvre", "",
                   "| m_p/m | ξ | " + " | ".join(CONTROLLERS) + " |", "|" + "---|" * (len(CONTROLLERS) + 2)]
         for pt in rob["points"]:
-            cells = [f"{pt['controllers'][c]['residual_tip_amplitude'] * 1e3:.2f}" for c in CONTROLLERS]
+            cells = [_mm(pt["controllers"][c]["residual_tip_amplitude"]) for c in CONTROLLERS]
             parts.append(f"| {pt['payload_ratio']:g} | {pt['damping_ratio']:g} | " + " | ".join(cells) + " |")
         s = rob["ppo_below_open_loop"]
-        parts += ["", f"PPO below every paper profile at {s['paper_profiles']['points_below']}/{s['paper_profiles']['points']} "
+        parts += ["", "infeasible: the profile needs more than max_torque at T = 0.2 s with that payload.", "",
+                  f"PPO below every paper profile at {s['paper_profiles']['points_below']}/{s['paper_profiles']['points']} "
                       f"points; below every open-loop profile (ZV/ZVD included) at {s['all_open_loop']['points_below']}/"
                       f"{s['all_open_loop']['points']}.", ""]
     if "fe_plant" in results:
@@ -400,6 +438,10 @@ def markdown_report(results: Mapping[str, Any]) -> str:
     if "summary" in results:
         parts += ["### targets", "", "```", json.dumps(_plain(results["summary"]), indent=1), "```", ""]
     return "\n".join(parts)
+
+
+def _mm(value) -> str:
+    return "infeasible" if value is None else f"{value * 1e3:.2f}"
 
 
 def plot_paper_manoeuvre(runs: Mapping[str, Rollout], path: str | Path) -> None:

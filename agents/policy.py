@@ -30,7 +30,8 @@ class FlexLinkPolicy:
     """SB3-style `predict` over a PPO model, its observation normaliser and the torque bounds."""
 
     def __init__(self, model, vecnormalize=None, env_kwargs: Mapping[str, Any] | None = None,
-                 action_low: np.ndarray | None = None, action_high: np.ndarray | None = None):
+                 action_low: np.ndarray | None = None, action_high: np.ndarray | None = None,
+                 gravity_feedforward: bool = False, drop_obs=()):
         self.model = model
         self.vecnormalize = vecnormalize
         self.env_kwargs = dict(env_kwargs or {})
@@ -40,9 +41,23 @@ class FlexLinkPolicy:
         self.action_low = np.asarray(action_low, dtype=np.float64)
         self.action_high = np.asarray(action_high, dtype=np.float64)
         self.observation_space = model.observation_space
+        self.drop_obs = tuple(drop_obs)
+        self.columns = None
+        if self.drop_obs:
+            from .vec_env import kept_columns
+
+            self.columns = kept_columns(model.observation_space.shape[0] + len(self.drop_obs), self.drop_obs)
+        self.feedforward = None
+        if gravity_feedforward:
+            from .vec_env import GravityFeedforward
+
+            self.feedforward = GravityFeedforward(self.env_kwargs.get("params"))
 
     def normalize(self, obs: np.ndarray) -> np.ndarray:
+        """Raw FlexLink-v0 observation(s) -> what the network sees (features dropped, normalised)."""
         obs = np.asarray(obs, dtype=np.float32)
+        if self.columns is not None:
+            obs = obs[..., self.columns]
         if self.vecnormalize is None or not getattr(self.vecnormalize, "norm_obs", False):
             return obs
         return self.vecnormalize.normalize_obs(obs).astype(np.float32)
@@ -50,7 +65,11 @@ class FlexLinkPolicy:
     def predict(self, observation: np.ndarray, state=None, episode_start=None, deterministic: bool = True):
         """Raw observation(s) (obs_dim,) or (B, obs_dim) -> (torque(s) [N·m], state)."""
         action, state = self.model.predict(self.normalize(observation), state, episode_start, deterministic)
-        return rescale_action(action, self.action_low, self.action_high), state
+        theta = None
+        if self.feedforward is not None:
+            obs = np.asarray(observation, dtype=np.float64)
+            theta = obs[..., 0].reshape(-1)
+        return rescale_action(action, self.action_low, self.action_high, self.feedforward, theta), state
 
     def reset(self) -> None:
         """Stateless policy: nothing to reset (kept for the baselines' interface)."""
@@ -105,4 +124,6 @@ def load_policy(run_dir: str | Path, model_file: str | None = None, device: str 
     elif config.get("hyperparams", {}).get("normalize"):
         raise ValueError(f"run_dir={str(run_dir)!r} is invalid: the run normalises observations but has no {stats_name}")
     env_kwargs = dict(config.get("env_kwargs", {}))
-    return FlexLinkPolicy(model, vecnormalize, env_kwargs)
+    hp = config.get("hyperparams", {})
+    return FlexLinkPolicy(model, vecnormalize, env_kwargs, gravity_feedforward=bool(hp.get("gravity_feedforward", False)),
+                          drop_obs=hp.get("drop_obs") or ())

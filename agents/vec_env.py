@@ -13,8 +13,10 @@ sub-envs in the same step (`AutoresetMode.SAME_STEP`):
 
 The training stack is `make_training_env`:
 
-    native make_vec (SAME_STEP) -> GymnasiumVecEnv -> VecRescaleAction ([-1, 1] -> N·m)
-        -> VecEpisodeMetrics (residual vibration, final angle error) -> VecMonitor -> VecNormalize
+    native make_vec (SAME_STEP) -> GymnasiumVecEnv -> VecRescaleAction ([-1, 1] -> N·m, optionally
+        plus the nominal link's gravity holding torque)
+        -> VecEpisodeMetrics (residual vibration, final angle error) -> VecMonitor
+        -> VecPrecisionReward (optional training-only shaping) -> VecDropObs (optional) -> VecNormalize
 """
 
 from __future__ import annotations
@@ -156,35 +158,70 @@ class GymnasiumVecEnv(VecEnv):
         return self.env.unwrapped
 
 
-class VecRescaleAction(VecEnvWrapper):
-    """The agent acts in [-1, 1]; the env gets low + (a + 1)/2 · (high − low), here ±max_torque [N·m]."""
+class GravityFeedforward:
+    """τ_ff(θ) = G cos θ − g γᵀq_s sin θ cos θ [N·m]: the torque that holds the nominal link at rest at θ.
 
-    def __init__(self, venv: VecEnv):
+    It is `FlexibleLink(params).holding_torque`, vectorised (q_s the static coordinates at θ = 0).
+    With it, the agent's action is the torque beyond gravity compensation of the nominal link.
+    """
+
+    def __init__(self, params=None):
+        from flexlink_gym import FlexibleLink, LinkParams
+
+        link = FlexibleLink(LinkParams.coerce(params))
+        m = link.model
+        self.G = float(m.G)
+        self.sag = float(m.g * (m.gamma @ m.static_coordinates))
+
+    def __call__(self, theta: np.ndarray) -> np.ndarray:
+        theta = np.asarray(theta, dtype=np.float64)
+        return self.G * np.cos(theta) - self.sag * np.sin(theta) * np.cos(theta)
+
+
+class VecRescaleAction(VecEnvWrapper):
+    """The agent acts in [-1, 1]; the env gets low + (a + 1)/2 · (high − low), here ±max_torque [N·m].
+
+    With `feedforward` (a `GravityFeedforward`), the env gets τ_ff(θ) + that torque, θ the hub
+    angle of the current observation (the env clips the sum to ±max_torque).
+    """
+
+    def __init__(self, venv: VecEnv, feedforward: "GravityFeedforward | None" = None):
         space = venv.action_space
         if not isinstance(space, spaces.Box):
             raise ValueError(f"action_space={space!r} is invalid: VecRescaleAction needs a Box")
         self.low = space.low.astype(np.float64)
         self.high = space.high.astype(np.float64)
+        self.feedforward = feedforward
+        self._theta = np.zeros(venv.num_envs)
         unit = spaces.Box(-1.0, 1.0, shape=space.shape, dtype=np.float32)
         super().__init__(venv, action_space=unit)
 
     def to_env(self, actions: np.ndarray) -> np.ndarray:
-        return rescale_action(actions, self.low, self.high)
+        return rescale_action(actions, self.low, self.high, self.feedforward, self._theta)
 
     def step_async(self, actions: np.ndarray) -> None:
         self.venv.step_async(self.to_env(actions))
 
     def reset(self) -> VecEnvObs:
-        return self.venv.reset()
+        obs = self.venv.reset()
+        self._theta = np.asarray(obs[:, 0], dtype=np.float64).copy()
+        return obs
 
     def step_wait(self) -> VecEnvStepReturn:
-        return self.venv.step_wait()
+        obs, rewards, dones, infos = self.venv.step_wait()
+        self._theta = np.asarray(obs[:, 0], dtype=np.float64).copy()
+        return obs, rewards, dones, infos
 
 
-def rescale_action(actions: np.ndarray, low: np.ndarray, high: np.ndarray) -> np.ndarray:
-    """[-1, 1] -> [low, high], clipped first (float32)."""
+def rescale_action(actions: np.ndarray, low: np.ndarray, high: np.ndarray, feedforward=None,
+                   theta: np.ndarray | None = None) -> np.ndarray:
+    """[-1, 1] -> [low, high], clipped first; plus feedforward(θ) and clipped again if given (float32)."""
     a = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
-    return (low + 0.5 * (a + 1.0) * (high - low)).astype(np.float32)
+    out = low + 0.5 * (a + 1.0) * (high - low)
+    if feedforward is not None:
+        ff = feedforward(theta)
+        out = np.clip(out + (ff[:, None] if out.ndim == 2 else ff.reshape(out.shape)), low, high)
+    return out.astype(np.float32)
 
 
 class VecEpisodeMetrics(VecEnvWrapper):
@@ -232,10 +269,87 @@ class VecEpisodeMetrics(VecEnvWrapper):
         return obs, rewards, dones, infos
 
 
+class VecPrecisionReward(VecEnvWrapper):
+    """Training-only reward shaping: adds −w_angle·min(|e|/angle_scale, 1) − w_vib·min(|δv|/vib_scale, 1).
+
+    e = θ − target [rad] and δv = v_t − v_s(θ) [m] after the step. The env's reward is quadratic
+    near the goal (its gradient vanishes there); these linear terms keep a constant pull towards
+    exact rest at the target, which is what the final angle error and the residual vibration
+    measure. The env's own reward is kept in `infos[i]["env_reward"]`; evaluation returns are
+    always the env's reward. Place it below VecNormalize (it reads raw observations).
+    """
+
+    def __init__(self, venv: VecEnv, n_modes: int, w_angle: float = 0.0, angle_scale: float = 0.05,
+                 w_vib: float = 0.0, vib_scale: float = 0.005):
+        super().__init__(venv)
+        for name, value in (("w_angle", w_angle), ("w_vib", w_vib)):
+            if not (np.isfinite(value) and value >= 0):
+                raise ValueError(f"reward_shaping.{name}={value!r} is invalid: expected a finite number >= 0")
+        for name, value in (("angle_scale", angle_scale), ("vib_scale", vib_scale)):
+            if not (np.isfinite(value) and value > 0):
+                raise ValueError(f"reward_shaping.{name}={value!r} is invalid: expected a finite number > 0")
+        self.target_index = 2 + 2 * int(n_modes)
+        self.w_angle, self.angle_scale, self.w_vib, self.vib_scale = w_angle, angle_scale, w_vib, vib_scale
+
+    def reset(self) -> VecEnvObs:
+        return self.venv.reset()
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        shaped = rewards.astype(np.float64).copy()
+        for i, info in enumerate(infos):
+            last = info.get("terminal_observation", obs[i]) if dones[i] else obs[i]
+            e = abs(float(last[0]) - float(last[self.target_index]))
+            dv = abs(float(info.get("tip_deflection", 0.0)) - float(info.get("static_tip_deflection", 0.0)))
+            shaped[i] -= self.w_angle * min(e / self.angle_scale, 1.0) + self.w_vib * min(dv / self.vib_scale, 1.0)
+            info["env_reward"] = float(rewards[i])
+        return obs, shaped.astype(np.float32), dones, infos
+
+
+#: names of the task features after the physical state [θ, a, θ̇, ȧ] in FlexLink-v0 observations
+TASK_FEATURES = ("target", "theta0", "time")
+
+
+def kept_columns(obs_size: int, drop: tuple[str, ...] | list[str] = ()) -> np.ndarray:
+    """Indices of the observation entries the agent sees when the task features `drop` are removed."""
+    unknown = sorted(set(drop) - set(TASK_FEATURES))
+    if unknown:
+        raise ValueError(f"drop_obs={list(drop)!r} is invalid: expected names among {list(TASK_FEATURES)}")
+    first = obs_size - len(TASK_FEATURES)
+    gone = {first + TASK_FEATURES.index(name) for name in drop}
+    return np.array([i for i in range(obs_size) if i not in gone], dtype=np.int64)
+
+
+class VecDropObs(VecEnvWrapper):
+    """Removes task features (e.g. the time since reset) from the observation the agent sees.
+
+    Without `time`, the policy is a time-invariant feedback law, and the 1 s time limit is what it
+    is for this regulation task, a truncation that PPO bootstraps through (TimeLimit.truncated),
+    not a terminal state. `terminal_observation` is cut the same way.
+    """
+
+    def __init__(self, venv: VecEnv, drop: tuple[str, ...] | list[str]):
+        space = venv.observation_space
+        self.columns = kept_columns(space.shape[0], drop)
+        cut = spaces.Box(space.low[self.columns], space.high[self.columns], dtype=space.dtype)
+        super().__init__(venv, observation_space=cut)
+
+    def reset(self) -> VecEnvObs:
+        return self.venv.reset()[:, self.columns]
+
+    def step_wait(self) -> VecEnvStepReturn:
+        obs, rewards, dones, infos = self.venv.step_wait()
+        for i in np.flatnonzero(dones):
+            if "terminal_observation" in infos[i]:
+                infos[i]["terminal_observation"] = infos[i]["terminal_observation"][self.columns]
+        return obs[:, self.columns], rewards, dones, infos
+
+
 def make_training_env(
     n_envs: int, env_kwargs: Mapping[str, Any] | None = None, seed: int | None = None,
     normalize: Mapping[str, Any] | None = None, vecnormalize_path: str | None = None,
-    training: bool = True, check_nan: bool = False,
+    training: bool = True, check_nan: bool = False, reward_shaping: Mapping[str, float] | None = None,
+    gravity_feedforward: bool = False, drop_obs: tuple[str, ...] | list[str] = (),
 ) -> VecEnv:
     """The SB3 training stack over the native vector env (see module doc).
 
@@ -247,9 +361,14 @@ def make_training_env(
     venv: VecEnv = GymnasiumVecEnv(native)
     n_modes = (venv.observation_space.shape[0] - 5) // 2
     duration = float(getattr(native.unwrapped, "episode_duration", 1.0))
-    venv = VecRescaleAction(venv)
+    feedforward = GravityFeedforward((env_kwargs or {}).get("params")) if gravity_feedforward else None
+    venv = VecRescaleAction(venv, feedforward)
     venv = VecEpisodeMetrics(venv, n_modes=n_modes, episode_duration=duration)
-    venv = VecMonitor(venv)
+    venv = VecMonitor(venv)  # episode returns of the env's own reward
+    if reward_shaping:
+        venv = VecPrecisionReward(venv, n_modes=n_modes, **dict(reward_shaping))
+    if drop_obs:
+        venv = VecDropObs(venv, drop_obs)
     if check_nan:
         venv = VecCheckNan(venv, raise_exception=True)
     if vecnormalize_path is not None:

@@ -31,7 +31,10 @@ from stable_baselines3.common.vec_env import VecCheckNan, VecNormalize  # noqa: 
 
 from agents import config as cfg  # noqa: E402
 from agents.evaluate import CONTROLLERS, ModalProjection  # noqa: E402
-from agents.vec_env import GymnasiumVecEnv, VecRescaleAction, make_native_vec_env, make_training_env, rescale_action  # noqa: E402
+from agents.vec_env import (  # noqa: E402
+    GravityFeedforward, GymnasiumVecEnv, VecPrecisionReward, VecRescaleAction, make_native_vec_env, make_training_env,
+    rescale_action,
+)
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--n-envs", "4", "--hyperparams", "n_steps=64", "batch_size=128", "n_epochs=2", "policy_kwargs={net_arch: [16]}",
@@ -113,6 +116,21 @@ def test_rescale_action_maps_unit_box_to_torque():
     venv.reset()
     _, _, _, infos = venv.step(np.array([[1.0], [-0.25]]))
     assert [i["torque"] for i in infos] == [20.0, -5.0]
+
+
+def test_gravity_feedforward_holds_the_link_and_shaping_keeps_the_env_reward():
+    """With feedforward, action 0 is the holding torque of FlexibleLink (rest stays rest)."""
+    ff = GravityFeedforward()
+    link = FlexibleLink(LinkParams())
+    assert math.isclose(float(ff(np.array([0.4]))[0]), link.holding_torque(0.4), rel_tol=1e-12)
+    venv = VecRescaleAction(GymnasiumVecEnv(make_native_vec_env(2)), ff)
+    venv = VecPrecisionReward(venv, n_modes=2, w_angle=1.0, angle_scale=0.05)
+    venv.set_options({"theta0": 0.3, "target": 0.3})
+    venv.reset()
+    for _ in range(20):
+        obs, rew, _, infos = venv.step(np.zeros((2, 1)))
+    assert np.all(np.abs(obs[:, 0] - 0.3) < 1e-6) and np.all(np.abs(obs[:, 3]) < 1e-4)
+    assert np.allclose(rew, [i["env_reward"] for i in infos], atol=1e-5)  # at the target: no shaping cost
 
 
 # --- configuration ------------------------------------------------------------------------------
