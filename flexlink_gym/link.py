@@ -89,10 +89,16 @@ class LinkSimulator:
         x[1 : self.n + 1] = math.cos(theta) * self.model.static_coordinates
         return x
 
-    def holding_torque(self, theta: float) -> float:
-        """Hub torque [N·m] that holds the static equilibrium at θ."""
-        q = math.cos(theta) * self.model.static_coordinates
-        return float(self.model.G * math.cos(theta) - self.model.g * math.sin(theta) * self.model.gamma @ q)
+    def holding_torque(self, theta):
+        """Hub torque [N·m] that holds the static equilibrium at θ [rad]: G cos θ − g sin θ γᵀq_s(θ).
+
+        θ may be a float (returns a float) or an array (returns an array of its shape).
+        """
+        m = self.model
+        sag = m.g * float(m.gamma @ m.static_coordinates)  # g γᵀq_s(0) [N·m]
+        c, s = np.cos(theta), np.sin(theta)
+        tau = m.G * c - sag * s * c
+        return float(tau) if np.ndim(tau) == 0 else tau
 
     def energy(self, x: np.ndarray) -> np.ndarray:
         return core.energy(x, self.coef)
