@@ -62,11 +62,12 @@ class ManoeuvreEvalCallback(BaseCallback):
     def __init__(
         self, env_kwargs: Mapping[str, Any], manoeuvres: Mapping[str, Any], eval_freq: int, n_envs: int,
         log_dir: str | Path, stop_on_target: Mapping[str, float] | None = None, verbose: int = 1,
-        gravity_feedforward: bool = False, drop_obs=(),
+        gravity_feedforward: bool = False, drop_obs=(), angle_error_obs: bool = False,
     ):
         super().__init__(verbose)
         self.gravity_feedforward = gravity_feedforward
         self.drop_obs = tuple(drop_obs)
+        self.angle_error_obs = angle_error_obs
         self.env_kwargs = dict(env_kwargs)
         self.manoeuvres = dict(manoeuvres)
         self.eval_freq_calls = calls_for(eval_freq, n_envs)
@@ -97,7 +98,7 @@ class ManoeuvreEvalCallback(BaseCallback):
 
         vecnorm = find_wrapper(self.training_env, VecNormalize)
         policy = FlexLinkPolicy(self.model, vecnorm, self.env_kwargs, gravity_feedforward=self.gravity_feedforward,
-                                drop_obs=self.drop_obs)
+                                drop_obs=self.drop_obs, angle_error_obs=self.angle_error_obs)
         per: dict[str, dict[str, float]] = {}
         for name, man in self.manoeuvres.items():
             per[name] = rollout(policy, man, self.env_kwargs).metrics

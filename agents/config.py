@@ -41,6 +41,7 @@ HARNESS_KEYS = {
     "torch_threads": "torch intra-op threads",
     "gravity_feedforward": "add the nominal link's gravity holding torque at the current θ to the action",
     "drop_obs": "task features hidden from the agent: any of target, theta0, time",
+    "angle_error_obs": "append θ − target to what the agent sees",
     "reward_shaping": "training-only precision terms (agents.vec_env.VecPrecisionReward kwargs) or null",
 }
 

@@ -31,7 +31,7 @@ class FlexLinkPolicy:
 
     def __init__(self, model, vecnormalize=None, env_kwargs: Mapping[str, Any] | None = None,
                  action_low: np.ndarray | None = None, action_high: np.ndarray | None = None,
-                 gravity_feedforward: bool = False, drop_obs=()):
+                 gravity_feedforward: bool = False, drop_obs=(), angle_error_obs: bool = False):
         self.model = model
         self.vecnormalize = vecnormalize
         self.env_kwargs = dict(env_kwargs or {})
@@ -41,12 +41,10 @@ class FlexLinkPolicy:
         self.action_low = np.asarray(action_low, dtype=np.float64)
         self.action_high = np.asarray(action_high, dtype=np.float64)
         self.observation_space = model.observation_space
-        self.drop_obs = tuple(drop_obs)
-        self.columns = None
-        if self.drop_obs:
-            from .vec_env import kept_columns
+        from .vec_env import AgentObservation
 
-            self.columns = kept_columns(model.observation_space.shape[0] + len(self.drop_obs), self.drop_obs)
+        obs_size = model.observation_space.shape[0] + len(tuple(drop_obs)) - int(bool(angle_error_obs))
+        self.agent_observation = AgentObservation(obs_size, tuple(drop_obs), angle_error_obs)
         self.feedforward = None
         if gravity_feedforward:
             from .vec_env import GravityFeedforward
@@ -55,9 +53,7 @@ class FlexLinkPolicy:
 
     def normalize(self, obs: np.ndarray) -> np.ndarray:
         """Raw FlexLink-v0 observation(s) -> what the network sees (features dropped, normalised)."""
-        obs = np.asarray(obs, dtype=np.float32)
-        if self.columns is not None:
-            obs = obs[..., self.columns]
+        obs = self.agent_observation(obs)
         if self.vecnormalize is None or not getattr(self.vecnormalize, "norm_obs", False):
             return obs
         return self.vecnormalize.normalize_obs(obs).astype(np.float32)
@@ -126,4 +122,4 @@ def load_policy(run_dir: str | Path, model_file: str | None = None, device: str 
     env_kwargs = dict(config.get("env_kwargs", {}))
     hp = config.get("hyperparams", {})
     return FlexLinkPolicy(model, vecnormalize, env_kwargs, gravity_feedforward=bool(hp.get("gravity_feedforward", False)),
-                          drop_obs=hp.get("drop_obs") or ())
+                          drop_obs=hp.get("drop_obs") or (), angle_error_obs=bool(hp.get("angle_error_obs", False)))

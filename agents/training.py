@@ -187,7 +187,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         venv = make_training_env(n_envs, env_kwargs, seed=seed, vecnormalize_path=str(stats_path) if stats_path else None,
                                  reward_shaping=hp.get("reward_shaping"),
                                  gravity_feedforward=bool(hp.get("gravity_feedforward", False)),
-                                 drop_obs=hp.get("drop_obs") or ())
+                                 drop_obs=hp.get("drop_obs") or (), angle_error_obs=bool(hp.get("angle_error_obs", False)))
         model = PPO.load(model_path, env=venv, device="cpu")
         model.set_random_seed(seed)
         if args.verbose:
@@ -196,7 +196,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         venv = make_training_env(n_envs, env_kwargs, seed=seed, normalize=cfg.normalize_kwargs(hp),
                                  reward_shaping=hp.get("reward_shaping"),
                                  gravity_feedforward=bool(hp.get("gravity_feedforward", False)),
-                                 drop_obs=hp.get("drop_obs") or ())
+                                 drop_obs=hp.get("drop_obs") or (), angle_error_obs=bool(hp.get("angle_error_obs", False)))
         model = PPO(hp.get("policy", "MlpPolicy"), venv, seed=seed, device="cpu", verbose=0, **cfg.ppo_kwargs(hp))
     model.set_logger(configure(str(run_dir / "logs" / str(session)), ["csv", "tensorboard"] + (["stdout"] if args.verbose > 1 else [])))
     # tensorboard events go to logs/<session>/ beside progress.csv
@@ -208,6 +208,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
             env_kwargs, EVALUATION_MANOEUVRES, int(hp["eval_freq"]), n_envs, run_dir / "eval",
             stop_on_target=hp.get("stop_on_target"), verbose=args.verbose,
             gravity_feedforward=bool(hp.get("gravity_feedforward", False)), drop_obs=hp.get("drop_obs") or (),
+            angle_error_obs=bool(hp.get("angle_error_obs", False)),
         )
         callbacks.append(eval_cb)
     if hp.get("checkpoint_freq"):

@@ -16,7 +16,7 @@ The training stack is `make_training_env`:
     native make_vec (SAME_STEP) -> GymnasiumVecEnv -> VecRescaleAction ([-1, 1] -> N·m, optionally
         plus the nominal link's gravity holding torque)
         -> VecEpisodeMetrics (residual vibration, final angle error) -> VecMonitor
-        -> VecPrecisionReward (optional training-only shaping) -> VecDropObs (optional) -> VecNormalize
+        -> VecPrecisionReward (optional training-only shaping) -> VecAgentObs (optional) -> VecNormalize
 """
 
 from __future__ import annotations
@@ -310,46 +310,70 @@ class VecPrecisionReward(VecEnvWrapper):
 TASK_FEATURES = ("target", "theta0", "time")
 
 
-def kept_columns(obs_size: int, drop: tuple[str, ...] | list[str] = ()) -> np.ndarray:
-    """Indices of the observation entries the agent sees when the task features `drop` are removed."""
-    unknown = sorted(set(drop) - set(TASK_FEATURES))
-    if unknown:
-        raise ValueError(f"drop_obs={list(drop)!r} is invalid: expected names among {list(TASK_FEATURES)}")
-    first = obs_size - len(TASK_FEATURES)
-    gone = {first + TASK_FEATURES.index(name) for name in drop}
-    return np.array([i for i in range(obs_size) if i not in gone], dtype=np.int64)
+class AgentObservation:
+    """What the agent sees of a raw FlexLink-v0 observation (D,) or (B, D): one definition for
+    training (`VecAgentObs`) and for `load_policy`.
 
-
-class VecDropObs(VecEnvWrapper):
-    """Removes task features (e.g. the time since reset) from the observation the agent sees.
-
-    Without `time`, the policy is a time-invariant feedback law, and the 1 s time limit is what it
-    is for this regulation task, a truncation that PPO bootstraps through (TimeLimit.truncated),
-    not a terminal state. `terminal_observation` is cut the same way.
+    drop: task features removed (any of TASK_FEATURES). Without `time` the policy is a
+    time-invariant feedback law, and the 1 s time limit is a truncation that PPO bootstraps
+    through (TimeLimit.truncated), as it is for this regulation task.
+    angle_error: append e = θ − target [rad], the regulation error, so that the network does not
+    have to form the difference of two separately normalised inputs to the precision the final
+    angle needs.
     """
 
-    def __init__(self, venv: VecEnv, drop: tuple[str, ...] | list[str]):
-        space = venv.observation_space
-        self.columns = kept_columns(space.shape[0], drop)
-        cut = spaces.Box(space.low[self.columns], space.high[self.columns], dtype=space.dtype)
-        super().__init__(venv, observation_space=cut)
+    def __init__(self, obs_size: int, drop=(), angle_error: bool = False):
+        unknown = sorted(set(drop) - set(TASK_FEATURES))
+        if unknown:
+            raise ValueError(f"drop_obs={list(drop)!r} is invalid: expected names among {list(TASK_FEATURES)}")
+        first = obs_size - len(TASK_FEATURES)
+        gone = {first + TASK_FEATURES.index(name) for name in drop}
+        self.columns = np.array([i for i in range(obs_size) if i not in gone], dtype=np.int64)
+        self.target_index = first
+        self.angle_error = bool(angle_error)
+        self.identity = not gone and not self.angle_error
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float32)
+        if self.identity:
+            return obs
+        out = obs[..., self.columns]
+        if self.angle_error:
+            err = obs[..., 0:1] - obs[..., self.target_index:self.target_index + 1]
+            out = np.concatenate([out, err], axis=-1)
+        return out
+
+    def space(self, space: spaces.Box) -> spaces.Box:
+        low, high = space.low[self.columns], space.high[self.columns]
+        if self.angle_error:
+            span = np.float32(space.high[0] + space.high[self.target_index])
+            low, high = np.append(low, -span), np.append(high, span)
+        return spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+
+
+class VecAgentObs(VecEnvWrapper):
+    """Applies an `AgentObservation` to observations and terminal observations."""
+
+    def __init__(self, venv: VecEnv, transform: AgentObservation):
+        self.transform = transform
+        super().__init__(venv, observation_space=transform.space(venv.observation_space))
 
     def reset(self) -> VecEnvObs:
-        return self.venv.reset()[:, self.columns]
+        return self.transform(self.venv.reset())
 
     def step_wait(self) -> VecEnvStepReturn:
         obs, rewards, dones, infos = self.venv.step_wait()
         for i in np.flatnonzero(dones):
             if "terminal_observation" in infos[i]:
-                infos[i]["terminal_observation"] = infos[i]["terminal_observation"][self.columns]
-        return obs[:, self.columns], rewards, dones, infos
+                infos[i]["terminal_observation"] = self.transform(infos[i]["terminal_observation"])
+        return self.transform(obs), rewards, dones, infos
 
 
 def make_training_env(
     n_envs: int, env_kwargs: Mapping[str, Any] | None = None, seed: int | None = None,
     normalize: Mapping[str, Any] | None = None, vecnormalize_path: str | None = None,
     training: bool = True, check_nan: bool = False, reward_shaping: Mapping[str, float] | None = None,
-    gravity_feedforward: bool = False, drop_obs: tuple[str, ...] | list[str] = (),
+    gravity_feedforward: bool = False, drop_obs: tuple[str, ...] | list[str] = (), angle_error_obs: bool = False,
 ) -> VecEnv:
     """The SB3 training stack over the native vector env (see module doc).
 
@@ -367,8 +391,9 @@ def make_training_env(
     venv = VecMonitor(venv)  # episode returns of the env's own reward
     if reward_shaping:
         venv = VecPrecisionReward(venv, n_modes=n_modes, **dict(reward_shaping))
-    if drop_obs:
-        venv = VecDropObs(venv, drop_obs)
+    transform = AgentObservation(venv.observation_space.shape[0], drop_obs, angle_error_obs)
+    if not transform.identity:
+        venv = VecAgentObs(venv, transform)
     if check_nan:
         venv = VecCheckNan(venv, raise_exception=True)
     if vecnormalize_path is not None:

@@ -173,8 +173,8 @@ def test_modal_projection_recovers_modal_coordinates():
 
 
 def test_train_resume_load_evaluate(tmp_path):
+    from agents import load_policy
     from agents.evaluate import main as evaluate_main
-    from agents.policy import load_policy
 
     run = tmp_path / "run"
     res = run_train("--timesteps", "1024", "--out", str(run), "--checkpoint-freq", "512", "--eval-freq", "512",

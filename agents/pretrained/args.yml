@@ -1,0 +1,15 @@
+timesteps: null
+seed: 0
+n_envs: null
+out: agents/pretrained
+resume: null
+config: null
+env_kwargs: {}
+hyperparams: {}
+eval_freq: null
+checkpoint_freq: null
+progress_bar: false
+evaluate: true
+quick_eval: false
+overwrite: false
+verbose: 1
