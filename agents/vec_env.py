@@ -159,23 +159,18 @@ class GymnasiumVecEnv(VecEnv):
 
 
 class GravityFeedforward:
-    """τ_ff(θ) = G cos θ − g γᵀq_s sin θ cos θ [N·m]: the torque that holds the nominal link at rest at θ.
+    """τ_ff(θ) [N·m]: the torque that holds the nominal link at rest at θ (`FlexibleLink.holding_torque`).
 
-    It is `FlexibleLink(params).holding_torque`, vectorised (q_s the static coordinates at θ = 0).
     With it, the agent's action is the torque beyond gravity compensation of the nominal link.
     """
 
     def __init__(self, params=None):
         from flexlink_gym import FlexibleLink, LinkParams
 
-        link = FlexibleLink(LinkParams.coerce(params))
-        m = link.model
-        self.G = float(m.G)
-        self.sag = float(m.g * (m.gamma @ m.static_coordinates))
+        self.link = FlexibleLink(LinkParams.coerce(params))
 
     def __call__(self, theta: np.ndarray) -> np.ndarray:
-        theta = np.asarray(theta, dtype=np.float64)
-        return self.G * np.cos(theta) - self.sag * np.sin(theta) * np.cos(theta)
+        return np.asarray(self.link.holding_torque(np.asarray(theta, dtype=np.float64)), dtype=np.float64)
 
 
 class VecRescaleAction(VecEnvWrapper):
