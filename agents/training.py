@@ -10,14 +10,13 @@ A run directory holds everything needed to reproduce, resume and evaluate the ru
     state.json          num_timesteps of model.zip and whether training finished
     checkpoints/        rl_model_{steps}_steps.zip + rl_model_vecnormalize_{steps}_steps.pkl
     eval/               evaluations.json over training, best_model.zip + best_vecnormalize.pkl
-    logs/<session>/     progress.csv (one folder per training session), tb/ TensorBoard events
+    logs/<session>/     progress.csv and TensorBoard events (one folder per training session)
     evaluation/         evaluation.json, evaluation.md and plots of the final evaluation
 """
 
 from __future__ import annotations
 
 import json
-import math
 import re
 import shlex
 import signal
@@ -27,7 +26,6 @@ from dataclasses import asdict, dataclass, field
 from pathlib import Path
 from typing import Any, Mapping
 
-import numpy as np
 import yaml
 
 from . import config as cfg

@@ -378,8 +378,8 @@ def make_training_env(
 
     native = make_native_vec_env(n_envs, env_kwargs)
     venv: VecEnv = GymnasiumVecEnv(native)
-    n_modes = (venv.observation_space.shape[0] - 5) // 2
-    duration = float(getattr(native.unwrapped, "episode_duration", 1.0))
+    task = native.unwrapped.task  # FlexLinkTask: the validated settings of the env
+    n_modes, duration = int(task.n), float(task.episode_duration)
     feedforward = GravityFeedforward((env_kwargs or {}).get("params")) if gravity_feedforward else None
     venv = VecRescaleAction(venv, feedforward)
     venv = VecEpisodeMetrics(venv, n_modes=n_modes, episode_duration=duration)

@@ -21,13 +21,12 @@ import pytest
 
 import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
 from flexlink_gym import FiniteElementLink, FlexibleLink, LinkParams
-from flexlink_gym.manoeuvres import PAPER_MANOEUVRE
 from flexlink_gym.metrics import METRIC_NAMES
 
 pytest.importorskip("stable_baselines3")
 
 from stable_baselines3.common.utils import check_for_correct_spaces  # noqa: E402
-from stable_baselines3.common.vec_env import VecCheckNan, VecNormalize  # noqa: E402
+from stable_baselines3.common.vec_env import VecCheckNan  # noqa: E402
 
 from agents import config as cfg  # noqa: E402
 from agents.evaluate import CONTROLLERS, ModalProjection  # noqa: E402
