@@ -11,6 +11,7 @@ positive hub inertia.
 
 from __future__ import annotations
 
+import functools
 import math
 import types
 
@@ -27,8 +28,9 @@ PARALLEL_MIN_BATCH = 256  # rows from which the multi-threaded kernel pays for i
 _THREADS = max(1, min(8, numba.config.NUMBA_NUM_THREADS))
 
 
+@functools.lru_cache(maxsize=None)
 def layout(n: int) -> dict[str, slice]:
-    """Slices of a coefficient row for n elastic coordinates."""
+    """Slices of a coefficient row for n elastic coordinates (shared: do not modify)."""
     names_vec = ("c", "Minv_c", "gamma", "tip", "tip_slope", "static")
     names_mat = ("Minv", "M_c", "K", "C", "M")
     out, k = {}, 4
@@ -302,6 +304,17 @@ def derivative(x: np.ndarray, torque, coef: np.ndarray) -> np.ndarray:
     out = np.empty_like(x2)
     _derivative_rows(x2, tau, coef, out)
     return out[0] if single else out
+
+
+def holding_torque(theta, coef: np.ndarray):
+    """Torque [N·m] that holds rest in static equilibrium at θ [rad]: G cos θ − g sin θ γᵀq_s(θ),
+    q_s(θ) = cos θ · q_s(0). θ (B,) or a scalar; coef (1 or B, P)."""
+    coef = np.atleast_2d(coef)
+    n = n_from_row_size(coef.shape[1])
+    lay = layout(n)
+    sag = coef[:, _GRAV] * np.einsum("bi,bi->b", coef[:, lay["gamma"]], coef[:, lay["static"]])  # [N·m]
+    c, s = np.cos(theta), np.sin(theta)
+    return coef[:, _G] * c - sag * s * c
 
 
 def energy(x: np.ndarray, coef: np.ndarray) -> np.ndarray:

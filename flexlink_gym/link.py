@@ -94,11 +94,8 @@ class LinkSimulator:
 
         θ may be a float (returns a float) or an array (returns an array of its shape).
         """
-        m = self.model
-        sag = m.g * float(m.gamma @ m.static_coordinates)  # g γᵀq_s(0) [N·m]
-        c, s = np.cos(theta), np.sin(theta)
-        tau = m.G * c - sag * s * c
-        return float(tau) if np.ndim(tau) == 0 else tau
+        tau = core.holding_torque(theta, self.coef)
+        return float(tau[0]) if np.ndim(theta) == 0 else tau.reshape(np.shape(theta))
 
     def energy(self, x: np.ndarray) -> np.ndarray:
         return core.energy(x, self.coef)

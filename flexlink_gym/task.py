@@ -389,18 +389,12 @@ class FlexLinkTask:
         x = np.zeros((k, self.state_size))
         x[:, 0] = th0
         x[:, 1:self.n + 1] = np.cos(th0)[:, None] * static
-        # holding torque at the target: θ̈ is affine in τ, so τ_hold = −θ̈(0) / (θ̈(1) − θ̈(0)) at rest there
-        x_t = np.zeros_like(x)
-        x_t[:, 0] = tgt
-        x_t[:, 1:self.n + 1] = np.cos(tgt)[:, None] * static
-        acc0 = core.derivative(x_t, 0.0, rows_coef)[:, self.n + 1]
-        acc1 = core.derivative(x_t, 1.0, rows_coef)[:, self.n + 1]
         batch.x[rows] = x
         batch.x_prev[rows] = x
         batch.tau[rows] = 0.0
         batch.ep[rows, EP_TARGET] = tgt
         batch.ep[rows, EP_THETA0] = th0
-        batch.ep[rows, EP_HOLD] = -acc0 / (acc1 - acc0)
+        batch.ep[rows, EP_HOLD] = core.holding_torque(tgt, rows_coef)
         batch.ep[rows, EP_STEP] = 0.0
         if self.obs_noise_std > 0:
             batch.noise[rows] = rng.standard_normal((k, self.state_size))
