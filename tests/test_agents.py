@@ -23,8 +23,6 @@ import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
 from flexlink_gym import FiniteElementLink, FlexibleLink, LinkParams
 from flexlink_gym.metrics import METRIC_NAMES
 
-pytest.importorskip("stable_baselines3")
-
 from stable_baselines3.common.utils import check_for_correct_spaces  # noqa: E402
 from stable_baselines3.common.vec_env import VecCheckNan  # noqa: E402
 

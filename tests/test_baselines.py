@@ -123,12 +123,12 @@ def test_bad_observations_and_impossible_manoeuvres_raise(baselines):
 
 
 def test_through_the_gym_env_matches_the_direct_physics(baselines):
-    """FlexLink-v0 (when registered) gives the same run as stepping the physics core above."""
-    gym = pytest.importorskip("gymnasium")
-    try:
-        env = gym.make("FlexLink-v0")
-    except Exception as exc:  # the env is not available in this checkout
-        pytest.skip(f"FlexLink-v0 unavailable: {exc}")
+    """FlexLink-v0 gives the same run as stepping the physics core above."""
+    import gymnasium as gym
+
+    import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
+
+    env = gym.make("FlexLink-v0")
     for name in ("bang_bang", "lqr"):
         obs, _ = env.reset(seed=0, options={"theta0": 0.0, "target": 0.5})
         done = False
