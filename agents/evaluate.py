@@ -220,7 +220,7 @@ def fe_rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], n_el
 def _reward_function(env_kwargs: Mapping[str, Any], manoeuvre: Manoeuvre):
     """(modal obs after the step, applied torque) -> the env's reward for that step.
 
-    The reward is defined once, in `flexlink_gym.task`; its kernel is evaluated on the projected
+    The reward is defined once, in `flexlink_gym.task`; `FlexLinkTask.evaluate` is run on the projected
     modal state with the nominal link's coefficients and the episode's target, θ0 and holding
     torque, as the env would for that state.
     """
@@ -237,8 +237,7 @@ def _reward_function(env_kwargs: Mapping[str, Any], manoeuvre: Manoeuvre):
         batch.x[0] = obs[:S]
         batch.x_prev[0] = obs[:S]
         batch.tau[0] = torque
-        task_mod._evaluate_rows(batch.x, batch.x_prev, batch.tau, batch.coef, batch.ep, task.cfg, batch.noise,
-                                batch.obs, batch.out)
+        task.evaluate(batch)
         return float(batch.out[0, task_mod.OUT_REWARD])
 
     return reward

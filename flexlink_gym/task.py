@@ -429,5 +429,10 @@ class FlexLinkTask:
             elif noise_rows.size:
                 batch.noise[noise_rows] = rng.standard_normal((noise_rows.size, self.state_size))
         core.step_inplace(batch.x, batch.tau, self.control_dt, self.substeps, batch.coef)
+        self.evaluate(batch, cfg)
+
+    def evaluate(self, batch: TaskBatch, cfg: np.ndarray | None = None) -> None:
+        """Termination, reward and observation of the states batch.x reached with torques batch.tau
+        (from batch.x_prev), into batch.obs and batch.out; also counts the step."""
         _evaluate_rows(batch.x, batch.x_prev, batch.tau, batch.coef, batch.ep, self.cfg if cfg is None else cfg,
                        batch.noise, batch.obs, batch.out)
