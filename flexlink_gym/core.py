@@ -154,31 +154,45 @@ def _accel2(th, a1, a2, thd, b1, b2, tau, cf):
 
 
 @njit(cache=True, inline="always")
-def _rk4_row2(xb, tau, cf, h, substeps):
-    """RK4 substeps of one two-mode row on scalars (no scratch arrays)."""
-    th, a1, a2, w, b1, b2 = xb[0], xb[1], xb[2], xb[3], xb[4], xb[5]
+def _rk4_pair2(X, Y, tx, ty, cx, cy, h, substeps):
+    """RK4 substeps of two two-mode rows X, Y (torques tx, ty; coefficient rows cx, cy) on scalars.
+
+    The two rows are independent; stepping them in one loop lets the processor overlap their
+    dependency chains (about 1.5x the throughput of one row at a time). X and Y may be the same row.
+    """
     hh = 0.5 * h
+    s = h / 6.0
+    th, a1, a2, w, b1, b2 = X[0], X[1], X[2], X[3], X[4], X[5]
+    TH, A1, A2, W, B1, B2 = Y[0], Y[1], Y[2], Y[3], Y[4], Y[5]
     for _ in range(substeps):
-        p1, q1, r1 = _accel2(th, a1, a2, w, b1, b2, tau, cf)
+        p1, q1, r1 = _accel2(th, a1, a2, w, b1, b2, tx, cx)
+        P1, Q1, R1 = _accel2(TH, A1, A2, W, B1, B2, ty, cy)
         w2, c1, c2 = w + hh * p1, b1 + hh * q1, b2 + hh * r1
-        p2, q2, r2 = _accel2(th + hh * w, a1 + hh * b1, a2 + hh * b2, w2, c1, c2, tau, cf)
+        W2, C1, C2 = W + hh * P1, B1 + hh * Q1, B2 + hh * R1
+        p2, q2, r2 = _accel2(th + hh * w, a1 + hh * b1, a2 + hh * b2, w2, c1, c2, tx, cx)
+        P2, Q2, R2 = _accel2(TH + hh * W, A1 + hh * B1, A2 + hh * B2, W2, C1, C2, ty, cy)
         w3, d1, d2 = w + hh * p2, b1 + hh * q2, b2 + hh * r2
-        p3, q3, r3 = _accel2(th + hh * w2, a1 + hh * c1, a2 + hh * c2, w3, d1, d2, tau, cf)
+        W3, D1, D2 = W + hh * P2, B1 + hh * Q2, B2 + hh * R2
+        p3, q3, r3 = _accel2(th + hh * w2, a1 + hh * c1, a2 + hh * c2, w3, d1, d2, tx, cx)
+        P3, Q3, R3 = _accel2(TH + hh * W2, A1 + hh * C1, A2 + hh * C2, W3, D1, D2, ty, cy)
         w4, e1, e2 = w + h * p3, b1 + h * q3, b2 + h * r3
-        p4, q4, r4 = _accel2(th + h * w3, a1 + h * d1, a2 + h * d2, w4, e1, e2, tau, cf)
-        s = h / 6.0
+        W4, E1, E2 = W + h * P3, B1 + h * Q3, B2 + h * R3
+        p4, q4, r4 = _accel2(th + h * w3, a1 + h * d1, a2 + h * d2, w4, e1, e2, tx, cx)
+        P4, Q4, R4 = _accel2(TH + h * W3, A1 + h * D1, A2 + h * D2, W4, E1, E2, ty, cy)
         th += s * (w + 2.0 * w2 + 2.0 * w3 + w4)
         a1 += s * (b1 + 2.0 * c1 + 2.0 * d1 + e1)
         a2 += s * (b2 + 2.0 * c2 + 2.0 * d2 + e2)
         w += s * (p1 + 2.0 * p2 + 2.0 * p3 + p4)
         b1 += s * (q1 + 2.0 * q2 + 2.0 * q3 + q4)
         b2 += s * (r1 + 2.0 * r2 + 2.0 * r3 + r4)
-    xb[0] = th
-    xb[1] = a1
-    xb[2] = a2
-    xb[3] = w
-    xb[4] = b1
-    xb[5] = b2
+        TH += s * (W + 2.0 * W2 + 2.0 * W3 + W4)
+        A1 += s * (B1 + 2.0 * C1 + 2.0 * D1 + E1)
+        A2 += s * (B2 + 2.0 * C2 + 2.0 * D2 + E2)
+        W += s * (P1 + 2.0 * P2 + 2.0 * P3 + P4)
+        B1 += s * (Q1 + 2.0 * Q2 + 2.0 * Q3 + Q4)
+        B2 += s * (R1 + 2.0 * R2 + 2.0 * R3 + R4)
+    X[0], X[1], X[2], X[3], X[4], X[5] = th, a1, a2, w, b1, b2
+    Y[0], Y[1], Y[2], Y[3], Y[4], Y[5] = TH, A1, A2, W, B1, B2
 
 
 def _rk4_rows(x, tau, h, substeps, coef, chunks):
@@ -194,13 +208,17 @@ def _rk4_rows(x, tau, h, substeps, coef, chunks):
         y = np.empty(S)
         Mca = np.empty(n)
         fa = np.empty(n)
-        for b in range(ch * per, min(B, (ch + 1) * per)):
+        lo, hi = ch * per, min(B, (ch + 1) * per)
+        if n == 2:
+            for b in range(lo, hi, 2):
+                c = b + 1 if b + 1 < hi else b  # an odd last row is paired with itself
+                _rk4_pair2(x[b], x[c], tau[b], tau[c], coef[0] if shared else coef[b],
+                           coef[0] if shared else coef[c], h, substeps)
+            continue
+        for b in range(lo, hi):
             cf = coef[0] if shared else coef[b]
             xb = x[b]
             t = tau[b]
-            if n == 2:
-                _rk4_row2(xb, t, cf, h, substeps)
-                continue
             for _ in range(substeps):
                 _accel(xb, t, cf, n, k1, Mca, fa)
                 for i in range(S):
