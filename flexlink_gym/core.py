@@ -131,14 +131,25 @@ def _accel(x, tau, cf, n, out, Mca, fa):
 
 
 @njit(cache=True, inline="always")
-def _accel2(th, a1, a2, thd, b1, b2, tau, cf):
+def _sincos_shifted(s0, c0, d, angle):
+    """sin, cos of angle = θ + d from s0 = sin θ, c0 = cos θ. For |d| < 0.1 rad (an RK4 stage moves θ
+    by h/2·θ̇ or h·θ̇, a few mrad) by angle addition with the Taylor series of sin d to d¹¹ and of
+    cos d to d¹⁰ (truncation below 1e-19); else by the library."""
+    if abs(d) < 0.1:
+        d2 = d * d
+        sd = d * (1.0 - d2 / 6.0 * (1.0 - d2 / 20.0 * (1.0 - d2 / 42.0 * (1.0 - d2 / 72.0 * (1.0 - d2 / 110.0)))))
+        cd = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0 * (1.0 - d2 / 90.0))))
+        return s0 * cd + c0 * sd, c0 * cd - s0 * sd
+    return math.sin(angle), math.cos(angle)
+
+
+@njit(cache=True, inline="always")
+def _accel2(sth, cth, a1, a2, thd, b1, b2, tau, cf):
     """(θ̈, ä1, ä2) for two elastic coordinates (the paper's model): `_accel` written out on scalars.
 
     Coefficient row layout for n = 2: c 4:6, Minv_c 6:8, gamma 8:10, tip 10:12, tip_slope 12:14,
     static 14:16, Minv 16:20, M_c 20:24, K 24:28, C 28:32, M 32:36.
     """
-    cth = math.cos(th)
-    sth = math.sin(th)
     g = cf[3]
     m1 = cf[20] * a1 + cf[21] * a2
     m2 = cf[22] * a1 + cf[23] * a2
@@ -165,20 +176,28 @@ def _rk4_pair2(X, Y, tx, ty, cx, cy, h, substeps):
     th, a1, a2, w, b1, b2 = X[0], X[1], X[2], X[3], X[4], X[5]
     TH, A1, A2, W, B1, B2 = Y[0], Y[1], Y[2], Y[3], Y[4], Y[5]
     for _ in range(substeps):
-        p1, q1, r1 = _accel2(th, a1, a2, w, b1, b2, tx, cx)
-        P1, Q1, R1 = _accel2(TH, A1, A2, W, B1, B2, ty, cy)
+        s0, c0 = math.sin(th), math.cos(th)
+        S0, C0 = math.sin(TH), math.cos(TH)
+        p1, q1, r1 = _accel2(s0, c0, a1, a2, w, b1, b2, tx, cx)
+        P1, Q1, R1 = _accel2(S0, C0, A1, A2, W, B1, B2, ty, cy)
         w2, c1, c2 = w + hh * p1, b1 + hh * q1, b2 + hh * r1
         W2, C1, C2 = W + hh * P1, B1 + hh * Q1, B2 + hh * R1
-        p2, q2, r2 = _accel2(th + hh * w, a1 + hh * b1, a2 + hh * b2, w2, c1, c2, tx, cx)
-        P2, Q2, R2 = _accel2(TH + hh * W, A1 + hh * B1, A2 + hh * B2, W2, C1, C2, ty, cy)
+        sa, ca = _sincos_shifted(s0, c0, hh * w, th + hh * w)
+        SA, CA = _sincos_shifted(S0, C0, hh * W, TH + hh * W)
+        p2, q2, r2 = _accel2(sa, ca, a1 + hh * b1, a2 + hh * b2, w2, c1, c2, tx, cx)
+        P2, Q2, R2 = _accel2(SA, CA, A1 + hh * B1, A2 + hh * B2, W2, C1, C2, ty, cy)
         w3, d1, d2 = w + hh * p2, b1 + hh * q2, b2 + hh * r2
         W3, D1, D2 = W + hh * P2, B1 + hh * Q2, B2 + hh * R2
-        p3, q3, r3 = _accel2(th + hh * w2, a1 + hh * c1, a2 + hh * c2, w3, d1, d2, tx, cx)
-        P3, Q3, R3 = _accel2(TH + hh * W2, A1 + hh * C1, A2 + hh * C2, W3, D1, D2, ty, cy)
+        sa, ca = _sincos_shifted(s0, c0, hh * w2, th + hh * w2)
+        SA, CA = _sincos_shifted(S0, C0, hh * W2, TH + hh * W2)
+        p3, q3, r3 = _accel2(sa, ca, a1 + hh * c1, a2 + hh * c2, w3, d1, d2, tx, cx)
+        P3, Q3, R3 = _accel2(SA, CA, A1 + hh * C1, A2 + hh * C2, W3, D1, D2, ty, cy)
         w4, e1, e2 = w + h * p3, b1 + h * q3, b2 + h * r3
         W4, E1, E2 = W + h * P3, B1 + h * Q3, B2 + h * R3
-        p4, q4, r4 = _accel2(th + h * w3, a1 + h * d1, a2 + h * d2, w4, e1, e2, tx, cx)
-        P4, Q4, R4 = _accel2(TH + h * W3, A1 + h * D1, A2 + h * D2, W4, E1, E2, ty, cy)
+        sa, ca = _sincos_shifted(s0, c0, h * w3, th + h * w3)
+        SA, CA = _sincos_shifted(S0, C0, h * W3, TH + h * W3)
+        p4, q4, r4 = _accel2(sa, ca, a1 + h * d1, a2 + h * d2, w4, e1, e2, tx, cx)
+        P4, Q4, R4 = _accel2(SA, CA, A1 + h * D1, A2 + h * D2, W4, E1, E2, ty, cy)
         th += s * (w + 2.0 * w2 + 2.0 * w3 + w4)
         a1 += s * (b1 + 2.0 * c1 + 2.0 * d1 + e1)
         a2 += s * (b2 + 2.0 * c2 + 2.0 * d2 + e2)
