@@ -48,6 +48,7 @@ def row_size(n: int) -> int:
     return 4 + 6 * n + 5 * n * n
 
 
+@functools.lru_cache(maxsize=None)
 def n_from_row_size(size: int) -> int:
     n = int(round((-6 + math.sqrt(36 - 20 * (4 - size))) / 10))
     if row_size(n) != size:
@@ -347,11 +348,10 @@ def holding_torque(theta, coef: np.ndarray):
     """Torque [N·m] that holds rest in static equilibrium at θ [rad]: G cos θ − g sin θ γᵀq_s(θ),
     q_s(θ) = cos θ · q_s(0). θ (B,) or a scalar; coef (1 or B, P)."""
     coef = np.atleast_2d(coef)
-    n = n_from_row_size(coef.shape[1])
-    lay = layout(n)
-    sag = coef[:, _GRAV] * np.einsum("bi,bi->b", coef[:, lay["gamma"]], coef[:, lay["static"]])  # [N·m]
-    c, s = np.cos(theta), np.sin(theta)
-    return coef[:, _G] * c - sag * s * c
+    lay = layout(n_from_row_size(coef.shape[1]))
+    sag = coef[:, _GRAV] * (coef[:, lay["gamma"]] * coef[:, lay["static"]]).sum(axis=1)  # g γᵀq_s(0) [N·m]
+    c = np.cos(theta)
+    return c * (coef[:, _G] - sag * np.sin(theta))
 
 
 def energy(x: np.ndarray, coef: np.ndarray) -> np.ndarray:

@@ -406,9 +406,9 @@ class FlexLinkTask:
         lay = core.layout(self.n)
         coef = batch.coef[rows] if self.randomised else batch.coef
         a = x[:, 1:self.n + 1]
-        tip = np.einsum("bi,bi->b", a, np.broadcast_to(coef[:, lay["tip"]], a.shape))
-        slope = np.einsum("bi,bi->b", a, np.broadcast_to(coef[:, lay["tip_slope"]], a.shape))
-        sag0 = np.einsum("bi,bi->b", coef[:, lay["tip"]], coef[:, lay["static"]])
+        tip = (a * coef[:, lay["tip"]]).sum(axis=1)
+        slope = (a * coef[:, lay["tip_slope"]]).sum(axis=1)
+        sag0 = (coef[:, lay["tip"]] * coef[:, lay["static"]]).sum(axis=1)
         return {
             "state": x.copy(), "tip_deflection": tip, "tip_slope": slope,
             "static_tip_deflection": np.cos(x[:, 0]) * sag0, "time": np.zeros(len(x)),
