@@ -21,7 +21,6 @@ import argparse
 import time
 
 import gymnasium as gym
-import numpy as np
 
 import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
 

@@ -302,7 +302,7 @@ class FlexLinkTask:
 
     # --- spaces -----------------------------------------------------------------------------
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
-        n, L = self.n, self.params.length
+        L = self.params.length
         a_max = MODAL_LIMIT * L / np.abs(self.link.model.tip)
         high = np.concatenate([
             [ANGLE_LIMIT + SPIN_LIMIT], a_max, [HUB_RATE_LIMIT], MODAL_RATE_FACTOR * self.highest_frequency * a_max,
