@@ -20,6 +20,7 @@ treat them exactly like a PPO model.
 
 from __future__ import annotations
 
+from abc import ABC, abstractmethod
 from typing import Callable
 
 import numpy as np
@@ -47,7 +48,7 @@ def _batch(obs, n_modes: int | None) -> tuple[np.ndarray, bool, int]:
     return obs2, single, n
 
 
-class _Policy:
+class _Policy(ABC):
     """Shared `predict` plumbing: subclasses give `_torques(obs2, n) -> (N,)`."""
 
     n_modes: int | None = None
@@ -58,8 +59,9 @@ class _Policy:
         u = np.clip(self._torques(obs2, n), -self.max_torque, self.max_torque).astype(np.float32)[:, None]
         return (u[0] if single else u), state
 
+    @abstractmethod
     def _torques(self, obs2: np.ndarray, n: int) -> np.ndarray:
-        raise NotImplementedError
+        """Torques [N·m] (N,) for observations obs2 (N, 2+2n+3) of an n-mode link."""
 
 
 class OpenLoopPolicy(_Policy):
