@@ -25,7 +25,7 @@ from typing import Callable
 
 import numpy as np
 
-from flexlink_gym.params import LinkParams
+from flexlink_gym.physics.params import LinkParams
 from flexlink_gym.profiles import DEFAULT_MAX_TORQUE, LQRController, LQRWeights, TorqueProfile, make_profile
 
 OBS_EXTRA = 3  # target, theta0, time follow the 2 + 2n physical states

@@ -151,7 +151,7 @@ class ModalProjection:
     """
 
     def __init__(self, modal: FlexibleLink, fe: FiniteElementLink):
-        from flexlink_gym.modes import gauss_points
+        from flexlink_gym.physics.modes import gauss_points
 
         p = modal.params
         xq, wq = gauss_points(0.0, p.length, panels=max(fe.n_elements, 8), order=8)
@@ -173,7 +173,7 @@ class ModalProjection:
 
 def fe_rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], n_elements: int = FE_ELEMENTS) -> Rollout:
     """`policy` in closed loop with the FE plant; observations through `ModalProjection`."""
-    from flexlink_gym import core
+    from flexlink_gym.physics import core
 
     params = nominal_params(env_kwargs)
     fe = FiniteElementLink(params, n_elements=n_elements)

@@ -1,8 +1,6 @@
 """FlexLink: a single-link flexible manipulator as a Gymnasium environment and control benchmark."""
 
-from .fem import FiniteElementLink
-from .link import FlexibleLink, Linearization, LinkFamily, LinkSimulator, Trajectory
-from .params import LinkParams
+from .physics import FiniteElementLink, FlexibleLink, Linearization, LinkFamily, LinkParams, LinkSimulator, Trajectory
 from .env import FlexLinkEnv
 from .vector_env import FlexLinkVectorEnv
 

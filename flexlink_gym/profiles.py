@@ -42,8 +42,8 @@ from typing import Callable
 import numpy as np
 from scipy.linalg import expm, solve_continuous_are
 
-from .link import FlexibleLink
-from .params import LinkParams
+from .physics.link import FlexibleLink
+from .physics.params import LinkParams
 
 DEFAULT_MAX_TORQUE = 50.0  # [N·m], the env's default torque limit
 DEFAULT_RAMP_FRACTION = 0.5  # trapezoid: ramps take half of each half-pulse

@@ -17,7 +17,7 @@ import os
 
 import numpy as np
 
-from .link import FlexibleLink
+from .physics.link import FlexibleLink
 
 
 def _pygame():

@@ -37,12 +37,12 @@ from typing import Callable, Iterable, Sequence
 
 import numpy as np
 
-from . import core
-from .fem import FiniteElementLink
-from .link import FlexibleLink, LinkSimulator, Trajectory
+from .physics import core
+from .physics.fem import FiniteElementLink
+from .physics.link import FlexibleLink, LinkSimulator, Trajectory
 from .manoeuvres import PAPER_MANOEUVRE, Manoeuvre
 from .metrics import episode_metrics
-from .params import LinkParams
+from .physics.params import LinkParams
 from .profiles import DEFAULT_MAX_TORQUE, LQRController, TorqueProfile, make_profile
 
 SIM_DT = 1e-3  # [s] RK4 step of the studies

@@ -24,9 +24,9 @@ from typing import Any, Mapping, Sequence
 import numpy as np
 from numba import njit
 
-from . import core
-from .link import FlexibleLink, LinkFamily
-from .params import LinkParams
+from .physics import core
+from .physics.link import FlexibleLink, LinkFamily
+from .physics.params import LinkParams
 
 # --- fixed task constants -------------------------------------------------------------------
 ANGLE_LIMIT = 0.5 * math.pi  # allowed |θ0| and |target| [rad] (reset options and the ranges)

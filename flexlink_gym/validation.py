@@ -13,9 +13,9 @@ import time
 import numpy as np
 from scipy.optimize import brentq
 
-from .fem import FiniteElementLink
-from .link import FlexibleLink
-from .params import LinkParams
+from .physics.fem import FiniteElementLink
+from .physics.link import FlexibleLink
+from .physics.params import LinkParams
 
 
 def frequency_scale(p: LinkParams) -> float:

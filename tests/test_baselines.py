@@ -9,7 +9,8 @@ import numpy as np
 import pytest
 
 from agents.baselines import BASELINE_NAMES, LQRPolicy, OpenLoopPolicy, make_baselines
-from flexlink_gym import FlexibleLink, LinkParams, core
+from flexlink_gym import FlexibleLink, LinkParams
+from flexlink_gym.physics import core
 from flexlink_gym.metrics import episode_metrics
 from flexlink_gym.profiles import LQRController, make_profile
 

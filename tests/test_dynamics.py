@@ -7,8 +7,9 @@ from scipy.integrate import simpson
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from flexlink_gym import FiniteElementLink, FlexibleLink, LinkFamily, LinkParams, core
-from flexlink_gym.modes import gauss_points
+from flexlink_gym import FiniteElementLink, FlexibleLink, LinkFamily, LinkParams
+from flexlink_gym.physics import core
+from flexlink_gym.physics.modes import gauss_points
 from flexlink_gym.validation import cantilever_sag, switching_torque
 
 

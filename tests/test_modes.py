@@ -4,7 +4,7 @@ import numpy as np
 import pytest
 
 from flexlink_gym import FiniteElementLink, FlexibleLink, LinkParams
-from flexlink_gym.modes import AssumedModes, characteristic, eigenvalue_roots, gauss_points
+from flexlink_gym.physics.modes import AssumedModes, characteristic, eigenvalue_roots, gauss_points
 from flexlink_gym.validation import free_hub_frequency
 
 # Tabulated clamped-free roots of 1 + cos λ cosh λ = 0 (Blevins, Formulas for Natural Frequency, Table 8-1)

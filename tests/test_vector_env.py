@@ -9,7 +9,7 @@ from gymnasium.vector import AutoresetMode
 
 import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
 from flexlink_gym import FlexibleLink, FlexLinkVectorEnv, LinkParams
-from flexlink_gym.core import PARALLEL_MIN_BATCH
+from flexlink_gym.physics.core import PARALLEL_MIN_BATCH
 
 S = 6  # state size with two modes; obs[S] target, obs[S + 1] θ0, obs[S + 2] time
 KW = dict(payload_mass_range=(0.0, 0.5), damping_ratio_range=(0.0, 0.02), obs_noise_std=1e-4)
