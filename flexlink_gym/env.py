@@ -10,7 +10,7 @@ import numpy as np
 from gymnasium import spaces
 
 from .rendering import BatchRendering, check_render_mode
-from .task import FAILURES, REWARD_TERMS, FlexLinkTask
+from .task import FlexLinkTask
 
 _ROW0 = np.zeros(1, dtype=np.int64)
 
@@ -213,15 +213,10 @@ class FlexLinkEnv(BatchRendering, gym.Env):
         tau = mt if tau > mt else (-mt if tau < -mt else tau)
         b.tau[0] = tau
         self.task.step(b, self.np_random)
-        # one row of the task outputs, in the order of task.OUT_* (reward terms last)
-        reward, term, trunc, fail, tip, slope, sag, time, *terms = b.out[0].tolist()
-        info = {"tip_deflection": tip, "tip_slope": slope, "torque": tau, "time": time,
-                "static_tip_deflection": sag, "state": b.x[0].copy()}
-        info.update(zip(REWARD_TERMS, terms))
-        terminated = term != 0.0
-        if terminated:
-            info["failure"] = FAILURES[int(fail)]
-        return b.obs[0].copy(), reward, terminated, trunc != 0.0, info
+        info = self.task.step_info(b, 0)
+        reward, terminated, truncated = info.pop("reward"), info.pop("terminated"), info.pop("truncated")
+        info["torque"] = tau
+        return b.obs[0].copy(), reward, terminated, truncated, info
 
     def render(self):
         if self.render_mode is None:

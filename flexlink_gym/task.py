@@ -19,7 +19,8 @@ v_s(θ) = cos θ · ψ(L)·q_s (q_s the static coordinates at θ = 0).
 from __future__ import annotations
 
 import math
-from typing import Any, Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any, Mapping, NamedTuple, Sequence
 
 import numpy as np
 from numba import njit
@@ -57,11 +58,68 @@ OUT_REWARD, OUT_TERM, OUT_TRUNC, OUT_FAIL, OUT_TIP, OUT_SLOPE, OUT_STATIC, OUT_T
 OUT_TERMS = 8  # the five reward terms follow, in the order of REWARD_TERMS (FlexLinkEnv.step relies on it)
 OUT_SIZE = OUT_TERMS + len(REWARD_TERMS)
 
-DEFAULTS: dict[str, Any] = dict(
-    params=None, max_torque=50.0, control_dt=0.005, sim_dt=0.001, episode_duration=1.0,
-    theta0_range=(-0.5, 0.5), move_range=(-0.6, 0.6), payload_mass_range=None, damping_ratio_range=None,
-    hub_inertia_range=None, obs_noise_std=0.0, w_angle=1.0, w_vib=0.5, w_rate=0.05, w_torque=0.01, w_failure=1.0,
-)
+#: observation features after the 2+2n state entries, in order (see `ObservationLayout`)
+OBS_FEATURES = ("target", "theta0", "time")
+
+
+@dataclass(frozen=True)
+class ObservationLayout:
+    """Indices of the FlexLink-v0 observation [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, θ0, time] for n modes."""
+
+    n: int
+
+    @property
+    def state(self) -> slice:
+        return slice(0, 2 + 2 * self.n)
+
+    theta = 0
+
+    @property
+    def a(self) -> slice:
+        return slice(1, self.n + 1)
+
+    @property
+    def theta_dot(self) -> int:
+        return self.n + 1
+
+    @property
+    def a_dot(self) -> slice:
+        return slice(self.n + 2, 2 + 2 * self.n)
+
+    @property
+    def target(self) -> int:
+        return 2 + 2 * self.n + OBS_FEATURES.index("target")
+
+    @property
+    def theta0(self) -> int:
+        return 2 + 2 * self.n + OBS_FEATURES.index("theta0")
+
+    @property
+    def time(self) -> int:
+        return 2 + 2 * self.n + OBS_FEATURES.index("time")
+
+    @property
+    def size(self) -> int:
+        return 2 + 2 * self.n + len(OBS_FEATURES)
+
+    @classmethod
+    def from_size(cls, size: int) -> "ObservationLayout":
+        """The layout of observations with `size` entries; ValueError if no n >= 1 fits."""
+        n = (size - 2 - len(OBS_FEATURES)) // 2
+        if n < 1 or cls(n).size != size:
+            raise ValueError(f"observation size {size} is invalid: expected 2+2n+{len(OBS_FEATURES)} entries "
+                             "([θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time]) with n >= 1")
+        return cls(n)
+
+
+class StepScore(NamedTuple):
+    """What the task makes of a reached state: FlexLinkEnv.step's results for it."""
+
+    observation: np.ndarray  # (obs_size,) float32
+    reward: float
+    terminated: bool
+    truncated: bool
+    info: dict[str, Any]  # step info of FlexLinkEnv (incl. "failure" when terminated)
 
 
 @njit(cache=True, inline="always")
@@ -101,9 +159,9 @@ def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
     n = (S - 2) // 2
     O = obs.shape[1]
     shared = coef.shape[0] == 1
-    o_tip = 4 + 3 * n
-    o_slope = o_tip + n
-    o_static = o_slope + n
+    o_tip = core._vec(core._V_TIP, n)
+    o_slope = core._vec(core._V_SLOPE, n)
+    o_static = core._vec(core._V_STATIC, n)
     hi = _CFG_HEAD + O
     worst = cfg[_CAP] * (cfg[_WA] + cfg[_WV] + cfg[_WR] + cfg[_WT])
     for b in range(B):
@@ -284,7 +342,8 @@ class FlexLinkTask:
         self.family = LinkFamily(self.params) if self.randomised else None
         self.n = self.link.n
         self.state_size = 2 + 2 * self.n
-        self.obs_size = self.state_size + 3
+        self.obs_index = ObservationLayout(self.n)
+        self.obs_size = self.obs_index.size
         # RK4 stability at the stiffest link the randomisation can draw (least hub inertia and payload)
         omega = self.link.highest_frequency
         if self.hub_inertia_range is not None or self.payload_mass_range is not None:
@@ -436,3 +495,41 @@ class FlexLinkTask:
         (from batch.x_prev), into batch.obs and batch.out; also counts the step."""
         _evaluate_rows(batch.x, batch.x_prev, batch.tau, batch.coef, batch.ep, self.cfg if cfg is None else cfg,
                        batch.noise, batch.obs, batch.out)
+
+    # --- scoring a state reached elsewhere ------------------------------------------------------
+    def episode(self, theta0: float, target: float, seed: int = 0) -> TaskBatch:
+        """A batch of one episode at rest in static equilibrium at θ0 [rad] with `target` [rad]."""
+        batch = self.new_batch(1)
+        opts = self.check_options({"theta0": theta0, "target": target}, 1)
+        self.reset_rows(batch, np.zeros(1, dtype=np.int64), np.random.default_rng(seed), opts["theta0"],
+                        opts["target"])
+        return batch
+
+    def score(self, batch: TaskBatch, x: np.ndarray, torque: float, row: int = 0) -> StepScore:
+        """Reward, termination and observation of state x (2+2n,) reached from the row's last state
+        with the applied `torque` [N·m], as FlexLinkEnv.step would give them; the row steps on.
+
+        For a plant other than the core (e.g. the FE model, through a modal projection): the row's
+        coefficients (the nominal link) give the tip deflection, static sag and holding torque.
+        """
+        x = np.asarray(x, dtype=np.float64)
+        if x.shape != (self.state_size,):
+            raise ValueError(f"x has shape {x.shape}: expected ({self.state_size},) [θ, a, θ̇, ȧ]")
+        one = slice(row, row + 1)
+        batch.x[row] = x
+        batch.tau[row] = torque
+        _evaluate_rows(batch.x[one], batch.x_prev[one], batch.tau[one], batch.coef if not self.randomised
+                       else batch.coef[one], batch.ep[one], self.cfg, batch.noise[:1], batch.obs[one], batch.out[one])
+        info = self.step_info(batch, row)
+        return StepScore(batch.obs[row].copy(), info.pop("reward"), info.pop("terminated"), info.pop("truncated"), info)
+
+    def step_info(self, batch: TaskBatch, row: int) -> dict[str, Any]:
+        """Row `row` of the last step's outputs by name: reward, flags, info fields and reward terms."""
+        out = batch.out[row].tolist()
+        info = {"reward": out[OUT_REWARD], "terminated": out[OUT_TERM] != 0.0, "truncated": out[OUT_TRUNC] != 0.0,
+                "tip_deflection": out[OUT_TIP], "tip_slope": out[OUT_SLOPE], "torque": float(batch.tau[row]),
+                "time": out[OUT_TIME], "static_tip_deflection": out[OUT_STATIC], "state": batch.x[row].copy()}
+        info.update(zip(REWARD_TERMS, out[OUT_TERMS:]))
+        if info["terminated"]:
+            info["failure"] = FAILURES[int(out[OUT_FAIL])]
+        return info

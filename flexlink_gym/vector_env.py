@@ -21,7 +21,6 @@ from .task import FAILURES, OUT_FAIL, OUT_REWARD, OUT_SLOPE, OUT_STATIC, OUT_TER
     OUT_TRUNC, REWARD_TERMS, FlexLinkTask
 
 _STEP_ONLY = ("torque", *REWARD_TERMS)  # step info keys that a reset sub-env does not have
-_RESET_ONLY = ("theta0", "target", "payload_mass", "damping_ratio", "hub_inertia")
 
 
 class FlexLinkVectorEnv(BatchRendering, VectorEnv):

@@ -28,16 +28,36 @@ PARALLEL_MIN_BATCH = 256  # rows from which the multi-threaded kernel pays for i
 _THREADS = max(1, min(8, numba.config.NUMBA_NUM_THREADS))
 
 
+#: vectors (n,) then matrices (n, n, row-major) of a coefficient row, after the scalar slots
+VECTORS = ("c", "Minv_c", "gamma", "tip", "tip_slope", "static")
+MATRICES = ("Minv", "M_c", "K", "C", "M")
+_SCALARS = 4
+_NVEC = len(VECTORS)
+# index of each vector / matrix in its group; a kernel finds its offset with _vec / _mat
+_V_C, _V_MINV_C, _V_GAMMA, _V_TIP, _V_SLOPE, _V_STATIC = range(len(VECTORS))
+_M_MINV, _M_MC, _M_K, _M_C, _M_M = range(len(MATRICES))
+
+
+@njit(cache=True, inline="always")
+def _vec(k, n):
+    """Offset of vector k (a _V_ index) in a row for n coordinates."""
+    return _SCALARS + k * n
+
+
+@njit(cache=True, inline="always")
+def _mat(k, n):
+    """Offset of matrix k (an _M_ index) in a row for n coordinates."""
+    return _SCALARS + _NVEC * n + k * n * n
+
+
 @functools.lru_cache(maxsize=None)
 def layout(n: int) -> dict[str, slice]:
     """Slices of a coefficient row for n elastic coordinates (shared: do not modify)."""
-    names_vec = ("c", "Minv_c", "gamma", "tip", "tip_slope", "static")
-    names_mat = ("Minv", "M_c", "K", "C", "M")
-    out, k = {}, 4
-    for name in names_vec:
+    out, k = {}, _SCALARS
+    for name in VECTORS:
         out[name] = slice(k, k + n)
         k += n
-    for name in names_mat:
+    for name in MATRICES:
         out[name] = slice(k, k + n * n)
         k += n * n
     out["size"] = slice(0, k)
@@ -45,7 +65,13 @@ def layout(n: int) -> dict[str, slice]:
 
 
 def row_size(n: int) -> int:
-    return 4 + 6 * n + 5 * n * n
+    return layout(n)["size"].stop
+
+
+# offsets of the two-mode row (the paper's model), for the scalar kernel `_accel2`
+_L2 = layout(2)
+_MIC2, _GAM2, _MINV2, _MC2, _K2, _C2 = (_L2[k].start for k in ("Minv_c", "gamma", "Minv", "M_c", "K", "C"))
+del _L2
 
 
 @functools.lru_cache(maxsize=None)
@@ -88,13 +114,12 @@ def pack_rows(J0, M, M_c, K, C, c, gamma, G, g, tip, tip_slope, hub_inertia=None
 @njit(cache=True, fastmath=False, inline="always")
 def _accel(x, tau, cf, n, out, Mca, fa):
     """Writes ẋ of one row into out. x (2+2n,), cf (P,), Mca, fa scratch (n,)."""
-    o_c = 4
-    o_mic = o_c + n
-    o_gam = o_mic + n
-    o_minv = 4 + 6 * n
-    o_mc = o_minv + n * n
-    o_k = o_mc + n * n
-    o_cd = o_k + n * n
+    o_mic = _vec(_V_MINV_C, n)
+    o_gam = _vec(_V_GAMMA, n)
+    o_minv = _mat(_M_MINV, n)
+    o_mc = _mat(_M_MC, n)
+    o_k = _mat(_M_K, n)
+    o_cd = _mat(_M_C, n)
     th = x[0]
     thd = x[n + 1]
     cth = math.cos(th)
@@ -148,21 +173,21 @@ def _sincos_shifted(s0, c0, d, angle):
 def _accel2(sth, cth, a1, a2, thd, b1, b2, tau, cf):
     """(θ̈, ä1, ä2) for two elastic coordinates (the paper's model): `_accel` written out on scalars.
 
-    Coefficient row layout for n = 2: c 4:6, Minv_c 6:8, gamma 8:10, tip 10:12, tip_slope 12:14,
-    static 14:16, Minv 16:20, M_c 20:24, K 24:28, C 28:32, M 32:36.
+    Offsets are those of layout(2) (_MIC2, _GAM2, _MINV2, _MC2, _K2, _C2); matrices are row-major.
     """
-    g = cf[3]
-    m1 = cf[20] * a1 + cf[21] * a2
-    m2 = cf[22] * a1 + cf[23] * a2
+    g = cf[_GRAV]
+    m1 = cf[_MC2] * a1 + cf[_MC2 + 1] * a2
+    m2 = cf[_MC2 + 2] * a1 + cf[_MC2 + 3] * a2
     aMca = a1 * m1 + a2 * m2
     aMcad = b1 * m1 + b2 * m2
-    gta = cf[8] * a1 + cf[9] * a2
-    f_th = tau - 2.0 * thd * aMcad - cf[2] * cth + g * sth * gta
+    gta = cf[_GAM2] * a1 + cf[_GAM2 + 1] * a2
+    f_th = tau - 2.0 * thd * aMcad - cf[_G] * cth + g * sth * gta
     thd2 = thd * thd
-    f1 = thd2 * m1 - g * cth * cf[8] - (cf[24] * a1 + cf[25] * a2) - (cf[28] * b1 + cf[29] * b2)
-    f2 = thd2 * m2 - g * cth * cf[9] - (cf[26] * a1 + cf[27] * a2) - (cf[30] * b1 + cf[31] * b2)
-    thdd = (f_th - cf[6] * f1 - cf[7] * f2) / (cf[1] + aMca)
-    return thdd, cf[16] * f1 + cf[17] * f2 - cf[6] * thdd, cf[18] * f1 + cf[19] * f2 - cf[7] * thdd
+    f1 = thd2 * m1 - g * cth * cf[_GAM2] - (cf[_K2] * a1 + cf[_K2 + 1] * a2) - (cf[_C2] * b1 + cf[_C2 + 1] * b2)
+    f2 = thd2 * m2 - g * cth * cf[_GAM2 + 1] - (cf[_K2 + 2] * a1 + cf[_K2 + 3] * a2) - (cf[_C2 + 2] * b1 + cf[_C2 + 3] * b2)
+    thdd = (f_th - cf[_MIC2] * f1 - cf[_MIC2 + 1] * f2) / (cf[_S0] + aMca)
+    return (thdd, cf[_MINV2] * f1 + cf[_MINV2 + 1] * f2 - cf[_MIC2] * thdd,
+            cf[_MINV2 + 2] * f1 + cf[_MINV2 + 3] * f2 - cf[_MIC2 + 1] * thdd)
 
 
 @njit(cache=True, inline="always")
@@ -283,10 +308,11 @@ def _energy_rows(x, coef, out):
     shared = coef.shape[0] == 1
     for b in range(B):
         cf = coef[0] if shared else coef[b]
-        o_gam = 4 + 2 * n
-        o_mc = 4 + 6 * n + n * n
-        o_k = o_mc + n * n
-        o_m = o_k + 2 * n * n
+        o_c = _vec(_V_C, n)
+        o_gam = _vec(_V_GAMMA, n)
+        o_mc = _mat(_M_MC, n)
+        o_k = _mat(_M_K, n)
+        o_m = _mat(_M_M, n)
         th, thd = x[b, 0], x[b, n + 1]
         aMca = 0.0
         cad = 0.0
@@ -295,7 +321,7 @@ def _energy_rows(x, coef, out):
         gta = 0.0
         for i in range(n):
             ai, adi = x[b, 1 + i], x[b, n + 2 + i]
-            cad += cf[4 + i] * adi
+            cad += cf[o_c + i] * adi
             gta += cf[o_gam + i] * ai
             for j in range(n):
                 aMca += ai * cf[o_mc + i * n + j] * x[b, 1 + j]

@@ -15,6 +15,20 @@ from .modes import AssumedModes, gauss_points
 from .params import LinkParams
 
 Torque = Union[Callable[[float], float], np.ndarray]
+#: controller(k, x) -> τ [N·m] at the start of control step k, state x (2+2n,)
+Controller = Callable[[int, np.ndarray], float]
+
+
+def _whole_steps(t_final: float, dt: float) -> int:
+    """t_final / dt as a whole number of steps; ValueError naming the field otherwise."""
+    if not (math.isfinite(dt) and dt > 0):
+        raise ValueError(f"dt={dt!r} is invalid: expected a finite number > 0")
+    if not (math.isfinite(t_final) and t_final >= dt):
+        raise ValueError(f"t_final={t_final!r} is invalid: expected a finite number >= dt={dt}")
+    steps = int(round(t_final / dt))
+    if abs(steps * dt - t_final) > 1e-9 * max(1.0, t_final):
+        raise ValueError(f"t_final={t_final!r} is not a whole number of steps dt={dt!r}")
+    return steps
 
 
 @dataclass(frozen=True)
@@ -128,36 +142,63 @@ class LinkSimulator:
         it is held over the step (zero-order hold). substeps: RK4 steps per dt (default: enough for
         ω_max·h ≤ max_omega_h).
         """
-        if not (math.isfinite(dt) and dt > 0):
-            raise ValueError(f"dt={dt!r} is invalid: expected a finite number > 0")
-        if not (math.isfinite(t_final) and t_final >= dt):
-            raise ValueError(f"t_final={t_final!r} is invalid: expected a finite number >= dt={dt}")
-        steps = int(round(t_final / dt))
-        if abs(steps * dt - t_final) > 1e-9 * max(1.0, t_final):
-            raise ValueError(f"t_final={t_final!r} is not a whole number of steps dt={dt!r}")
-        t = np.arange(steps + 1) * dt
+        steps = _whole_steps(t_final, dt)
         if callable(torque):
-            tau = np.array([float(torque(tk)) for tk in t[:-1]])
+            tau = np.array([float(torque(tk)) for tk in np.arange(steps) * dt])
         else:
             tau = np.asarray(torque, dtype=float).ravel()
             if tau.shape != (steps,):
                 raise ValueError(f"torque has {tau.size} values: expected one per step ({steps})")
         if not np.all(np.isfinite(tau)):
             raise ValueError("torque has non-finite values: expected finite torques [N·m]")
-        substeps = self.substeps_for(dt) if substeps is None else int(substeps)
-        if substeps < 1:
+        return self.rollout(lambda k, x: tau[k], t_final, dt, theta0=theta0, substeps=substeps, x0=x0)
+
+    def rollout(
+        self, controller: Controller, t_final: float = 1.0, control_dt: float = 1e-3, dt: float | None = None,
+        theta0: float = 0.0, substeps: int | None = None, x0: np.ndarray | None = None,
+        stop: Callable[[int, np.ndarray, float], bool] | None = None,
+    ) -> Trajectory:
+        """The one loop that steps the link under a controller (zero-order hold).
+
+        controller(k, x) -> τ [N·m] is called at the start of control step k with the state x (2+2n,)
+        and its torque is held over control_dt [s]. States are sampled every dt [s] (default
+        control_dt; dt must divide control_dt), each sample interval taking `substeps` RK4 steps
+        (default: enough for ω_max·h ≤ max_omega_h). stop(k, x, τ) is called after control step k
+        with the state reached; True ends the run there. A non-finite state ends the run before it
+        is recorded. Starts from rest in static equilibrium at θ0, or from x0.
+        """
+        dt = control_dt if dt is None else dt
+        steps = _whole_steps(t_final, dt)
+        ratio = int(round(control_dt / dt)) if math.isfinite(control_dt) else 0
+        if ratio < 1 or abs(ratio * dt - control_dt) > 1e-12:
+            raise ValueError(f"control_dt={control_dt!r} is invalid: expected a whole multiple of dt={dt!r}")
+        substeps = self.substeps_for(dt) if substeps is None else substeps
+        if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
             raise ValueError(f"substeps={substeps!r} is invalid: expected an integer >= 1")
         xs = np.empty((steps + 1, 2 + 2 * self.n))
         xs[0] = self.static_state(theta0) if x0 is None else x0
         state = xs[0:1].copy()
-        tau_buf = np.empty(1)
-        for k in range(steps):
-            tau_buf[0] = tau[k]
-            core.step_inplace(state, tau_buf, dt, substeps, self.coef)
-            xs[k + 1] = state[0]
+        tau = np.empty(steps)
+        u = np.empty(1)
+        done = steps
+        for i in range(steps):
+            k, first = divmod(i, ratio)
+            if first == 0:
+                u[0] = float(controller(k, state[0]))
+            tau[i] = u[0]
+            core.step_inplace(state, u, dt, int(substeps), self.coef)
+            if not np.all(np.isfinite(state)):
+                done = i
+                break
+            xs[i + 1] = state[0]
+            if stop is not None and first == ratio - 1 and stop(k, state[0], u[0]):
+                done = i + 1
+                break
+        xs, tau = xs[: done + 1], tau[:done]
         return Trajectory(
-            t=t, x=xs, torque=tau, tip_deflection=self.tip_deflection(xs), tip_slope=self.tip_slope(xs),
-            static_tip_deflection=self.static_tip_deflection(xs[:, 0]), energy=self.energy(xs),
+            t=np.arange(done + 1) * dt, x=xs, torque=tau, tip_deflection=self.tip_deflection(xs),
+            tip_slope=self.tip_slope(xs), static_tip_deflection=self.static_tip_deflection(xs[:, 0]),
+            energy=self.energy(xs),
         )
 
     # --- linearisation -------------------------------------------------------------------
