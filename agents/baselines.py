@@ -13,7 +13,7 @@ treat them exactly like a PPO model.
   `profile.average(t, t + control_dt)`, the exact zero-order-hold equivalent of the profile's
   J0·θ̈_R part. The time in the observation (float32) is snapped to the control grid first.
   Profiles are cached per (θ0, target).
-- `LQRPolicy` applies `flexlink_gym.profiles.LQRController` about the target (cached per target).
+- `LQRPolicy` applies `flexlink_gym.lqr.LQRController` about the target (cached per target).
 
 `make_baselines(params)` builds the six baselines of the evaluation by name.
 """
@@ -25,43 +25,45 @@ from typing import Callable
 
 import numpy as np
 
+from flexlink_gym.defaults import CONTROL_DT, MAX_TORQUE
+from flexlink_gym.lqr import LQRController, LQRWeights
+from flexlink_gym.physics.checks import check_real
 from flexlink_gym.physics.params import LinkParams
-from flexlink_gym.profiles import DEFAULT_MAX_TORQUE, LQRController, LQRWeights, TorqueProfile, make_profile
+from flexlink_gym.profiles import OPEN_LOOP, TorqueProfile, make_profile
+from flexlink_gym.task import ObservationLayout
 
-OBS_EXTRA = 3  # target, theta0, time follow the 2 + 2n physical states
-BASELINE_NAMES = ("bang_bang", "triangular", "trapezoidal", "zv", "zvd", "lqr")
+BASELINE_NAMES = OPEN_LOOP + ("lqr",)
 
 
-def _batch(obs, n_modes: int | None) -> tuple[np.ndarray, bool, int]:
+def _batch(obs, n_modes: int | None) -> tuple[np.ndarray, bool, ObservationLayout]:
     obs = np.asarray(obs, dtype=np.float64)
     single = obs.ndim == 1
     obs2 = obs[None, :] if single else obs
     if obs2.ndim != 2:
         raise ValueError(f"obs has shape {obs.shape}: expected (D,) or (N, D)")
-    n = (obs2.shape[1] - 2 - OBS_EXTRA) // 2
-    if n < 1 or 2 + 2 * n + OBS_EXTRA != obs2.shape[1] or (n_modes is not None and n != n_modes):
-        expected = "2+2n+3" if n_modes is None else str(2 + 2 * n_modes + OBS_EXTRA)
-        raise ValueError(f"obs has {obs2.shape[1]} entries per row: expected {expected} "
+    lay = ObservationLayout.from_size(obs2.shape[1])
+    if n_modes is not None and lay.n != n_modes:
+        raise ValueError(f"obs has {obs2.shape[1]} entries per row: expected {ObservationLayout(n_modes).size} "
                          "([θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time])")
     if not np.all(np.isfinite(obs2)):
         raise ValueError("obs has non-finite entries: expected finite observations")
-    return obs2, single, n
+    return obs2, single, lay
 
 
 class _Policy(ABC):
     """Shared `predict` plumbing: subclasses give `_torques(obs2, n) -> (N,)`."""
 
     n_modes: int | None = None
-    max_torque: float = DEFAULT_MAX_TORQUE
+    max_torque: float = MAX_TORQUE
 
     def predict(self, obs, state=None, episode_start=None, deterministic: bool = True):
-        obs2, single, n = _batch(obs, self.n_modes)
-        u = np.clip(self._torques(obs2, n), -self.max_torque, self.max_torque).astype(np.float32)[:, None]
+        obs2, single, lay = _batch(obs, self.n_modes)
+        u = np.clip(self._torques(obs2, lay), -self.max_torque, self.max_torque).astype(np.float32)[:, None]
         return (u[0] if single else u), state
 
     @abstractmethod
-    def _torques(self, obs2: np.ndarray, n: int) -> np.ndarray:
-        """Torques [N·m] (N,) for observations obs2 (N, 2+2n+3) of an n-mode link."""
+    def _torques(self, obs2: np.ndarray, lay: ObservationLayout) -> np.ndarray:
+        """Torques [N·m] (N,) for observations obs2 (N, lay.size) of an n-mode link."""
 
 
 class OpenLoopPolicy(_Policy):
@@ -70,12 +72,10 @@ class OpenLoopPolicy(_Policy):
     profile_factory: (θ0 [rad], target [rad]) -> TorqueProfile (anything with `average(t0, t1)`).
     """
 
-    def __init__(self, profile_factory: Callable[[float, float], TorqueProfile], control_dt: float = 0.005,
-                 max_torque: float = DEFAULT_MAX_TORQUE, n_modes: int | None = None):
-        if not (np.isfinite(control_dt) and control_dt > 0):
-            raise ValueError(f"control_dt={control_dt!r} is invalid: expected a finite number > 0 [s]")
-        if not (np.isfinite(max_torque) and max_torque > 0):
-            raise ValueError(f"max_torque={max_torque!r} is invalid: expected a finite number > 0 [N·m]")
+    def __init__(self, profile_factory: Callable[[float, float], TorqueProfile], control_dt: float = CONTROL_DT,
+                 max_torque: float = MAX_TORQUE, n_modes: int | None = None):
+        check_real("control_dt", control_dt, 0.0, low_open=True, unit="s")
+        check_real("max_torque", max_torque, 0.0, low_open=True, unit="N·m")
         self.profile_factory, self.control_dt, self.max_torque, self.n_modes = (
             profile_factory, float(control_dt), float(max_torque), n_modes)
         self._cache: dict[tuple[float, float], TorqueProfile] = {}
@@ -86,9 +86,9 @@ class OpenLoopPolicy(_Policy):
             self._cache[key] = self.profile_factory(*key)
         return self._cache[key]
 
-    def _torques(self, obs2: np.ndarray, n: int) -> np.ndarray:
-        target, theta0 = obs2[:, 2 + 2 * n], obs2[:, 3 + 2 * n]
-        t = np.round(obs2[:, 4 + 2 * n] / self.control_dt) * self.control_dt  # float32 time snapped to the grid
+    def _torques(self, obs2: np.ndarray, lay: ObservationLayout) -> np.ndarray:
+        target, theta0 = obs2[:, lay.target], obs2[:, lay.theta0]
+        t = np.round(obs2[:, lay.time] / self.control_dt) * self.control_dt  # float32 time snapped to the grid
         out = np.empty(obs2.shape[0])
         pairs, inverse = np.unique(np.stack([theta0, target], 1), axis=0, return_inverse=True)
         for k, (th0, tf) in enumerate(pairs):
@@ -100,11 +100,10 @@ class OpenLoopPolicy(_Policy):
 class LQRPolicy(_Policy):
     """u = τ_eq − K(x − x_eq) about the target in the observation, clipped; one gain per target."""
 
-    def __init__(self, params: LinkParams | dict | None = None, max_torque: float = DEFAULT_MAX_TORQUE,
+    def __init__(self, params: LinkParams | dict | None = None, max_torque: float = MAX_TORQUE,
                  weights: LQRWeights = LQRWeights()):
         self.params = LinkParams.coerce(params)
-        if not (np.isfinite(max_torque) and max_torque > 0):
-            raise ValueError(f"max_torque={max_torque!r} is invalid: expected a finite number > 0 [N·m]")
+        check_real("max_torque", max_torque, 0.0, low_open=True, unit="N·m")
         self.max_torque, self.weights, self.n_modes = float(max_torque), weights, self.params.n_modes
         self._cache: dict[float, LQRController] = {}
 
@@ -114,8 +113,8 @@ class LQRPolicy(_Policy):
             self._cache[key] = LQRController(self.params, key, self.weights, self.max_torque)
         return self._cache[key]
 
-    def _torques(self, obs2: np.ndarray, n: int) -> np.ndarray:
-        x, target = obs2[:, : 2 + 2 * n], obs2[:, 2 + 2 * n]
+    def _torques(self, obs2: np.ndarray, lay: ObservationLayout) -> np.ndarray:
+        x, target = obs2[:, lay.state], obs2[:, lay.target]
         out = np.empty(obs2.shape[0])
         targets, inverse = np.unique(target, return_inverse=True)
         for k, tf in enumerate(targets):
@@ -124,8 +123,8 @@ class LQRPolicy(_Policy):
         return out
 
 
-def make_baselines(params: LinkParams | dict | None = None, max_torque: float = DEFAULT_MAX_TORQUE,
-                   duration: float = 0.2, control_dt: float = 0.005) -> dict[str, _Policy]:
+def make_baselines(params: LinkParams | dict | None = None, max_torque: float = MAX_TORQUE,
+                   duration: float = 0.2, control_dt: float = CONTROL_DT) -> dict[str, _Policy]:
     """The evaluation's baselines by name (BASELINE_NAMES), all sized for `params`.
 
     Open-loop profiles move in `duration` [s] (ZV/ZVD then last longer by half / one damped
@@ -133,14 +132,13 @@ def make_baselines(params: LinkParams | dict | None = None, max_torque: float = 
     when first met.
     """
     params = LinkParams.coerce(params)
-    if not (np.isfinite(duration) and duration > 0):
-        raise ValueError(f"duration={duration!r} is invalid: expected a finite number > 0 [s]")
+    check_real("duration", duration, 0.0, low_open=True, unit="s")
 
     def factory(name: str):
         return lambda theta0, target: make_profile(name, theta0, target, duration, params, max_torque)
 
     out: dict[str, _Policy] = {
-        name: OpenLoopPolicy(factory(name), control_dt, max_torque, params.n_modes) for name in BASELINE_NAMES[:5]
+        name: OpenLoopPolicy(factory(name), control_dt, max_torque, params.n_modes) for name in OPEN_LOOP
     }
     out["lqr"] = LQRPolicy(params, max_torque)
     return out

@@ -24,8 +24,8 @@ deterministic given the seed (the seed only reaches env.reset).
   does; PPO and the LQR are unchanged (the LQR keeps the nominal gain).
 - **FE plant** (paper manoeuvre): the plant is `FiniteElementLink(params, n_elements=10)`. The
   controllers see [θ, a, θ̇, ȧ, target, θ0, t] with a the assumed-mode coordinates of the FE
-  deflection (see `ModalProjection`); the metrics use the FE tip deflection, and the return is
-  the env's reward of those observations.
+  deflection (see `ModalProjection`); the metrics use the FE tip deflection, and FlexLink-v0's
+  task scores each reached state (`FlexLinkTask.score`): the return and the failure rules are the env's.
 """
 
 from __future__ import annotations
@@ -43,11 +43,12 @@ import numpy as np
 
 from flexlink_gym import FiniteElementLink, FlexibleLink, LinkParams
 from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES, PAPER_MANOEUVRE, Manoeuvre
+from flexlink_gym.defaults import CONTROL_DT, MAX_TORQUE
 from flexlink_gym.metrics import METRIC_NAMES, episode_metrics
+from flexlink_gym.profiles import OPEN_LOOP, PAPER_PROFILES
+from flexlink_gym.task import FlexLinkTask
 
 CONTROLLERS = ("bang_bang", "triangular", "trapezoidal", "zv", "zvd", "lqr", "ppo")
-OPEN_LOOP = ("bang_bang", "triangular", "trapezoidal", "zv", "zvd")
-PAPER_PROFILES = ("bang_bang", "triangular", "trapezoidal")
 PAYLOAD_RATIOS = (0.0, 0.15, 0.3)  # m_p / m of the robustness grid
 DAMPING_RATIOS = (0.0, 0.01, 0.03)  # ξ of the robustness grid
 FE_ELEMENTS = 10
@@ -172,75 +173,39 @@ class ModalProjection:
 
 
 def fe_rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], n_elements: int = FE_ELEMENTS) -> Rollout:
-    """`policy` in closed loop with the FE plant; observations through `ModalProjection`."""
-    from flexlink_gym.physics import core
+    """`policy` in closed loop with the FE plant; observations through `ModalProjection`.
 
+    The physics is `LinkSimulator.rollout` on the FE link; FlexLink-v0's task scores each reached
+    (projected) state, so the observation, reward and termination are the env's own.
+    """
     params = nominal_params(env_kwargs)
     fe = FiniteElementLink(params, n_elements=n_elements)
-    modal = FlexibleLink(params)
-    projection = ModalProjection(modal, fe)
-    reward_fn = _reward_function(env_kwargs, manoeuvre)
-    control_dt = float(env_kwargs.get("control_dt", 0.005))
-    max_torque = float(env_kwargs.get("max_torque", 50.0))
-    steps = int(round(manoeuvre.horizon / control_dt))
-    substeps = fe.substeps_for(control_dt)
-    x = fe.static_state(manoeuvre.theta0)[None, :].copy()
+    projection = ModalProjection(FlexibleLink(params), fe)
+    task = FlexLinkTask(**eval_env_kwargs(env_kwargs, manoeuvre))
+    batch = task.episode(manoeuvre.theta0, manoeuvre.target)
+    obs = [batch.obs[0].copy()]
+    rew: list[float] = []
+    failure = [False]  # the task terminated the episode
     _reset_policy(policy)
-    t, theta = [0.0], [float(x[0, 0])]
-    vt = [float(fe.tip_deflection(x[0]))]
-    vs = [float(fe.static_tip_deflection(x[0, 0]))]
-    tau, rew = [], []
-    tau_buf = np.empty(1)
-    failure = False
-    state, start = None, True
-    for k in range(steps):
-        obs = np.concatenate([projection.state(x[0]), [manoeuvre.target, manoeuvre.theta0, k * control_dt]]).astype(np.float32)
-        action, state = policy.predict(obs, state=state, episode_start=np.array([start]), deterministic=True)
-        start = False
-        tau_buf[0] = float(np.clip(np.asarray(action, dtype=np.float64).ravel()[0], -max_torque, max_torque))
-        core.step_inplace(x, tau_buf, control_dt, substeps, fe.coef)
-        if not np.all(np.isfinite(x)):
-            failure = True
-            break
-        t.append((k + 1) * control_dt)
-        theta.append(float(x[0, 0]))
-        vt.append(float(fe.tip_deflection(x[0])))
-        vs.append(float(fe.static_tip_deflection(x[0, 0])))
-        tau.append(float(tau_buf[0]))
-        obs_next = np.concatenate([projection.state(x[0]), [manoeuvre.target, manoeuvre.theta0, (k + 1) * control_dt]])
-        rew.append(reward_fn(obs_next, tau_buf[0]) if reward_fn is not None else math.nan)
-    reward = None if reward_fn is None else np.asarray(rew)
-    arrays = [np.asarray(v) for v in (t, theta, vt, vs, tau)] + [reward if reward is not None else np.full(len(tau), np.nan)]
-    out = _finish(arrays, manoeuvre, failure)
-    if reward_fn is None:
-        out.metrics["return"] = None
-    return out
+    state = [None]
 
+    def controller(k: int, x: np.ndarray) -> float:
+        action, state[0] = policy.predict(obs[-1], state=state[0], episode_start=np.array([k == 0]),
+                                          deterministic=True)
+        return float(np.clip(np.asarray(action, dtype=np.float64).ravel()[0], -task.max_torque, task.max_torque))
 
-def _reward_function(env_kwargs: Mapping[str, Any], manoeuvre: Manoeuvre):
-    """(modal obs after the step, applied torque) -> the env's reward for that step.
+    def stop(k: int, x: np.ndarray, torque: float) -> bool:
+        score = task.score(batch, projection.state(x), torque)
+        obs.append(score.observation)
+        rew.append(score.reward)
+        failure[0] = score.terminated
+        return score.terminated
 
-    The reward is defined once, in `flexlink_gym.task`; `FlexLinkTask.evaluate` is run on the projected
-    modal state with the nominal link's coefficients and the episode's target, θ0 and holding
-    torque, as the env would for that state.
-    """
-    from flexlink_gym import task as task_mod
-
-    kwargs = {k: v for k, v in eval_env_kwargs(env_kwargs, manoeuvre).items() if k != "render_mode"}
-    task = task_mod.FlexLinkTask(**kwargs)
-    batch = task.new_batch(1)
-    task.reset_rows(batch, np.zeros(1, dtype=np.int64), np.random.default_rng(0),
-                    np.array([manoeuvre.theta0]), np.array([manoeuvre.target]))
-    S = task.state_size
-
-    def reward(obs: np.ndarray, torque: float) -> float:
-        batch.x[0] = obs[:S]
-        batch.x_prev[0] = obs[:S]
-        batch.tau[0] = torque
-        task.evaluate(batch)
-        return float(batch.out[0, task_mod.OUT_REWARD])
-
-    return reward
+    traj = fe.rollout(controller, manoeuvre.horizon, task.control_dt, theta0=manoeuvre.theta0,
+                      substeps=fe.substeps_for(task.control_dt), stop=stop)
+    arrays = [traj.t, traj.theta, traj.tip_deflection, traj.static_tip_deflection, traj.torque, np.asarray(rew)]
+    # a run cut short without a task failure met a non-finite FE state
+    return _finish(arrays, manoeuvre, failure[0] or traj.torque.size < task.episode_steps)
 
 
 # ---------------------------------------------------------------------------------------------
@@ -252,8 +217,8 @@ def make_controllers(policy, params: LinkParams, manoeuvre: Manoeuvre, env_kwarg
     """Baselines sized for `params` and the manoeuvre's duration (LQR for lqr_params), plus PPO."""
     from .baselines import make_baselines
 
-    max_torque = float(env_kwargs.get("max_torque", 50.0))
-    control_dt = float(env_kwargs.get("control_dt", 0.005))
+    max_torque = float(env_kwargs.get("max_torque", MAX_TORQUE))
+    control_dt = float(env_kwargs.get("control_dt", CONTROL_DT))
     out = dict(make_baselines(params, max_torque=max_torque, duration=manoeuvre.duration, control_dt=control_dt))
     if lqr_params is not None:
         out["lqr"] = make_baselines(lqr_params, max_torque=max_torque, duration=manoeuvre.duration, control_dt=control_dt)["lqr"]
@@ -354,7 +319,7 @@ def summarise(results: Mapping[str, Any], env_kwargs: Mapping[str, Any]) -> dict
     ppo, lqr = paper["ppo"], paper["lqr"]
     best_profile = min(PAPER_PROFILES, key=lambda n: paper[n]["residual_tip_amplitude"])
     best = paper[best_profile]["residual_tip_amplitude"]
-    max_torque = float(env_kwargs.get("max_torque", 50.0))
+    max_torque = float(env_kwargs.get("max_torque", MAX_TORQUE))
     out = {
         "best_paper_profile": best_profile,
         "residual_ratio_to_best_paper_profile": ppo["residual_tip_amplitude"] / best if best > 0 else None,

@@ -1,4 +1,4 @@
-"""Open-loop torque profiles of the paper, input-shaped profiles and an LQR about the target.
+"""Open-loop torque profiles of the paper and input-shaped profiles.
 
 Every open-loop profile is a rigid rest-to-rest reference θ_R(t) with a piecewise-linear rigid
 acceleration θ̈_R, so θ̇_R and θ_R are exact closed forms (piecewise quadratic and cubic). Its torque
@@ -29,8 +29,7 @@ The shapes (move D = θf − θ0 in T, bang-bang level A = 4D/T²):
 A profile given to a zero-order-hold simulation or controller should apply `average(t0, t1)`
 over each step: exact for the J0 θ̈_R part (it is J0 Δθ̇_R / Δt), 6-point Gauss for G cos θ_R.
 
-The LQR (`LQRController`) is a state feedback about the held equilibrium at the target,
-u = τ_eq − K (x − x_eq), clipped to ±max_torque; see its docstring for the weights.
+The closed-loop baseline, the LQR about the target, is `flexlink_gym.lqr`.
 """
 
 from __future__ import annotations
@@ -40,12 +39,12 @@ from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
-from scipy.linalg import expm, solve_continuous_are
 
+from .defaults import MAX_TORQUE
+from .physics.checks import check_real
 from .physics.link import FlexibleLink
 from .physics.params import LinkParams
 
-DEFAULT_MAX_TORQUE = 50.0  # [N·m], the env's default torque limit
 DEFAULT_RAMP_FRACTION = 0.5  # trapezoid: ramps take half of each half-pulse
 _GAUSS_X, _GAUSS_W = np.polynomial.legendre.leggauss(6)
 
@@ -134,7 +133,7 @@ class TorqueProfile:
     """
 
     def __init__(self, name: str, accel: PiecewiseLinear, theta0: float, target: float,
-                 params: LinkParams, max_torque: float | None = DEFAULT_MAX_TORQUE, **info):
+                 params: LinkParams, max_torque: float | None = MAX_TORQUE, **info):
         self.name = name
         self.accel = accel
         self.theta0, self.target = float(theta0), float(target)
@@ -201,18 +200,14 @@ class TorqueProfile:
 
 
 def _check_move(theta0, target, duration, max_torque) -> None:
-    for name, v in (("theta0", theta0), ("target", target)):
-        if not (isinstance(v, (int, float, np.integer, np.floating)) and math.isfinite(float(v))):
-            raise ValueError(f"{name}={v!r} is invalid: expected a finite angle [rad]")
-    if not (isinstance(duration, (int, float, np.integer, np.floating)) and math.isfinite(float(duration))
-            and duration > 0):
-        raise ValueError(f"duration={duration!r} is invalid: expected a finite number > 0 [s]")
-    if max_torque is not None and not (math.isfinite(float(max_torque)) and max_torque > 0):
-        raise ValueError(f"max_torque={max_torque!r} is invalid: expected a finite number > 0 [N·m] or None")
+    check_real("theta0", theta0, unit="rad")
+    check_real("target", target, unit="rad")
+    check_real("duration", duration, 0.0, low_open=True, unit="s")
+    check_real("max_torque", max_torque, 0.0, low_open=True, unit="N·m", optional=True)
 
 
 def bang_bang(theta0: float, target: float, duration: float, params: LinkParams | None = None,
-              max_torque: float | None = DEFAULT_MAX_TORQUE) -> TorqueProfile:
+              max_torque: float | None = MAX_TORQUE) -> TorqueProfile:
     """Bang-bang rigid acceleration ±4D/T², switching at T/2."""
     params = LinkParams.coerce(params)
     _check_move(theta0, target, duration, max_torque)
@@ -223,21 +218,20 @@ def bang_bang(theta0: float, target: float, duration: float, params: LinkParams 
 def _trapezoid_profile(name, theta0, target, duration, params, max_torque, ramp_fraction) -> TorqueProfile:
     params = LinkParams.coerce(params)
     _check_move(theta0, target, duration, max_torque)
-    if not (isinstance(ramp_fraction, (int, float, np.integer, np.floating)) and 0.0 <= ramp_fraction <= 1.0):
-        raise ValueError(f"ramp_fraction={ramp_fraction!r} is invalid: expected a number in [0, 1]")
+    check_real("ramp_fraction", ramp_fraction, 0.0, 1.0)
     accel = _sized(_trapezoid_shape(float(duration), float(ramp_fraction)), target - theta0)
     return TorqueProfile(name, accel, theta0, target, params, max_torque, ramp_fraction=float(ramp_fraction))
 
 
 def trapezoidal(theta0: float, target: float, duration: float, params: LinkParams | None = None,
-                max_torque: float | None = DEFAULT_MAX_TORQUE,
+                max_torque: float | None = MAX_TORQUE,
                 ramp_fraction: float = DEFAULT_RAMP_FRACTION) -> TorqueProfile:
     """Trapezoidal rigid acceleration; ramps of ramp_fraction·T/4, level 4D/T²/(1 − r/2)."""
     return _trapezoid_profile("trapezoidal", theta0, target, duration, params, max_torque, ramp_fraction)
 
 
 def triangular(theta0: float, target: float, duration: float, params: LinkParams | None = None,
-               max_torque: float | None = DEFAULT_MAX_TORQUE) -> TorqueProfile:
+               max_torque: float | None = MAX_TORQUE) -> TorqueProfile:
     """Triangular rigid acceleration peaking (±8D/T², twice bang-bang) at T/4 and 3T/4."""
     return _trapezoid_profile("triangular", theta0, target, duration, params, max_torque, 1.0)
 
@@ -281,7 +275,7 @@ def _shaped(kind: str, theta0, target, duration, params, max_torque, omega, zeta
 
 
 def zv(theta0: float, target: float, duration: float, params: LinkParams | None = None,
-       max_torque: float | None = DEFAULT_MAX_TORQUE, omega: float | None = None,
+       max_torque: float | None = MAX_TORQUE, omega: float | None = None,
        zeta: float | None = None) -> TorqueProfile:
     """Bang-bang (sized for `duration`) shaped by ZV at the free-hub mode at the target (or ω, ζ given).
 
@@ -291,11 +285,16 @@ def zv(theta0: float, target: float, duration: float, params: LinkParams | None 
 
 
 def zvd(theta0: float, target: float, duration: float, params: LinkParams | None = None,
-        max_torque: float | None = DEFAULT_MAX_TORQUE, omega: float | None = None,
+        max_torque: float | None = MAX_TORQUE, omega: float | None = None,
         zeta: float | None = None) -> TorqueProfile:
     """Bang-bang (sized for `duration`) shaped by ZVD; lasts duration + T_d."""
     return _shaped("zvd", theta0, target, duration, params, max_torque, omega, zeta)
 
+
+#: the paper's three profiles, the two input-shaped ones, and all five open-loop profiles
+PAPER_PROFILES = ("bang_bang", "triangular", "trapezoidal")
+SHAPED_PROFILES = ("zv", "zvd")
+OPEN_LOOP = PAPER_PROFILES + SHAPED_PROFILES
 
 PROFILES: dict[str, Callable[..., TorqueProfile]] = {
     "bang_bang": bang_bang, "triangular": triangular, "trapezoidal": trapezoidal, "zv": zv, "zvd": zvd,
@@ -303,85 +302,8 @@ PROFILES: dict[str, Callable[..., TorqueProfile]] = {
 
 
 def make_profile(name: str, theta0: float, target: float, duration: float, params: LinkParams | None = None,
-                 max_torque: float | None = DEFAULT_MAX_TORQUE, **kwargs) -> TorqueProfile:
+                 max_torque: float | None = MAX_TORQUE, **kwargs) -> TorqueProfile:
     """The profile called `name` (one of PROFILES) for the move θ0 → target in `duration`."""
     if name not in PROFILES:
         raise ValueError(f"profile={name!r} is invalid: expected one of {sorted(PROFILES)}")
     return PROFILES[name](theta0, target, duration, params, max_torque, **kwargs)
-
-
-# --------------------------------------------------------------------------------------------
-# LQR about the target
-# --------------------------------------------------------------------------------------------
-@dataclass(frozen=True)
-class LQRWeights:
-    """Quadratic cost ∫ (zᵀ W z + r (τ − τ_eq)²) dt over physical outputs z (Bryson-style scales).
-
-    z = [θ − θf, v_t − v_s, θ̇, v̇_t] (hub angle error [rad], tip vibration [m], hub rate [rad/s],
-    tip elastic velocity [m/s]), each divided by its scale below; r = 1/torque_scale². A small
-    `regularisation` on every state keeps Q positive definite.
-
-    The defaults (Bryson's rule on what is acceptable on the paper move) give, for the default
-    link at 0.5 rad, K_θ ≈ 178 N·m/rad: the 0.5 rad step asks for ≈ 89 N·m at first and saturates
-    at 50 N·m for the first two 5 ms control steps only; closed-loop max Re(eig) ≈ −5.9 1/s, and
-    the gain stays stable when applied through the env's 5 ms zero-order hold (spectral radius
-    ≈ 0.962). Much heavier weights are not usable at 5 ms: rate_scale = tip_rate_scale = 1 gives a
-    continuous-time gain whose closed loop through the 5 ms hold is unstable (spectral radius ≈ 2.4):
-    a continuous design must keep its bandwidth well below the 200 Hz control rate.
-    """
-
-    angle_scale: float = 0.3  # [rad]
-    tip_scale: float = 0.05  # [m]
-    rate_scale: float = 3.0  # [rad/s]
-    tip_rate_scale: float = 3.0  # [m/s]
-    torque_scale: float = 50.0  # [N·m]
-    regularisation: float = 1e-6
-
-
-class LQRController:
-    """u = τ_eq − K (x − x_eq), clipped to ±max_torque, about rest at `target` (held, static sag).
-
-    K solves the continuous algebraic Riccati equation of `FlexibleLink(params).linearize(target)`
-    with `LQRWeights`. `margin` = −max Re(eig(A − BK)) [1/s] is its stability margin;
-    `discrete_spectral_radius(dt)` checks it under a zero-order hold of dt.
-    """
-
-    def __init__(self, params: LinkParams | None, target: float, weights: LQRWeights = LQRWeights(),
-                 max_torque: float | None = DEFAULT_MAX_TORQUE):
-        params = LinkParams.coerce(params)
-        _check_move(target, target, 1.0, max_torque)
-        self.params, self.target, self.weights, self.max_torque = params, float(target), weights, max_torque
-        link = FlexibleLink(params)
-        lin = link.linearize(self.target)
-        n = link.n
-        S = 2 + 2 * n
-        tip = link.model.tip
-        rows = np.zeros((4, S))
-        rows[0, 0] = 1.0 / weights.angle_scale
-        rows[1, 1:n + 1] = tip / weights.tip_scale
-        rows[2, n + 1] = 1.0 / weights.rate_scale
-        rows[3, n + 2:] = tip / weights.tip_rate_scale
-        Q = rows.T @ rows + weights.regularisation * np.eye(S)
-        R = np.array([[1.0 / weights.torque_scale**2]])
-        P = solve_continuous_are(lin.A, lin.B, Q, R)
-        self.K = np.linalg.solve(R, lin.B.T @ P)  # (1, S)
-        self.linearization = lin
-        self.x_eq, self.torque_eq = lin.x_eq, lin.torque_eq
-        self.closed_loop_eigenvalues = np.linalg.eigvals(lin.A - lin.B @ self.K)
-        self.margin = float(-np.max(self.closed_loop_eigenvalues.real))
-
-    def discrete_spectral_radius(self, dt: float) -> float:
-        """max |eig| of the closed loop with the gain applied through a zero-order hold of dt [s]."""
-        A, B = self.linearization.A, self.linearization.B
-        S = A.shape[0]
-        E = expm(np.block([[A, B], [np.zeros((1, S + 1))]]) * dt)
-        Ad, Bd = E[:S, :S], E[:S, S:]
-        return float(np.max(np.abs(np.linalg.eigvals(Ad - Bd @ self.K))))
-
-    def __call__(self, x: np.ndarray) -> np.ndarray:
-        """Torque [N·m] for states x (S,) or (B, S): a float array of shape () or (B,)."""
-        x = np.asarray(x, dtype=float)
-        u = self.torque_eq - (x - self.x_eq) @ self.K[0]
-        if self.max_torque is not None:
-            u = np.clip(u, -self.max_torque, self.max_torque)
-        return u

@@ -1,6 +1,9 @@
-"""The paper's studies reproduced: figures, CSV data and a claims report.
+"""The paper's studies reproduced: the CLI that writes figures, CSV data and a claims report.
 
     python -m flexlink_gym.studies --out DIR [--quick] [--jobs N]
+
+The cases, grids and claims are the library `flexlink_gym.reproduction`; this module runs them,
+plots them and renders the claims.
 
 All runs are the paper manoeuvre (`manoeuvres.PAPER_MANOEUVRE`: θ 0 → 0.5 rad in T = 0.2 s,
 1.0 s horizon) on the default `LinkParams` (hub inertia 0.1 kg·m² assumed, gravity on) unless a
@@ -31,163 +34,17 @@ import math
 import os
 import sys
 import time
-from concurrent.futures import ProcessPoolExecutor
-from dataclasses import dataclass
-from typing import Callable, Iterable, Sequence
+from typing import Iterable, Sequence
 
 import numpy as np
 
-from .physics import core
+from .manoeuvres import PAPER_MANOEUVRE
 from .physics.fem import FiniteElementLink
-from .physics.link import FlexibleLink, LinkSimulator, Trajectory
-from .manoeuvres import PAPER_MANOEUVRE, Manoeuvre
-from .metrics import episode_metrics
+from .physics.link import FlexibleLink
 from .physics.params import LinkParams
-from .profiles import DEFAULT_MAX_TORQUE, LQRController, TorqueProfile, make_profile
-
-SIM_DT = 1e-3  # [s] RK4 step of the studies
-CONTROL_DT = 0.005  # [s] the LQR's control step (the env's default)
-OPEN_LOOP = ("bang_bang", "triangular", "trapezoidal")
-SHAPED = ("zv", "zvd")
-CONTROLLERS = OPEN_LOOP + SHAPED + ("lqr",)
-
-
-@dataclass(frozen=True)
-class Grids:
-    """Parameter grids of the sweeps."""
-
-    damping: tuple[float, ...]
-    payload: tuple[float, ...]  # m_p / m
-    collective_damping: tuple[float, ...]
-    collective_payload: tuple[float, ...]
-    durations: tuple[float, ...]  # [s], claim conditions
-    hub_inertias: tuple[float, ...]  # [kg·m²], claim conditions
-
-
-FULL = Grids(
-    damping=(0.0, 0.005, 0.01, 0.02, 0.03, 0.05, 0.075, 0.1, 0.15, 0.2),
-    payload=(0.0, 0.05, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0),
-    collective_damping=(0.0, 0.01, 0.02, 0.05, 0.1, 0.15, 0.2),
-    collective_payload=(0.0, 0.1, 0.2, 0.3, 0.5, 0.75, 1.0),
-    durations=(0.15, 0.2, 0.25, 0.3, 0.35, 0.4, 0.5, 0.6),
-    hub_inertias=(0.02, 0.05, 0.1, 0.2, 0.5, 1.0),
-)
-QUICK = Grids(
-    damping=(0.0, 0.05, 0.2), payload=(0.0, 0.5, 1.0), collective_damping=(0.0, 0.1),
-    collective_payload=(0.0, 1.0), durations=(0.2, 0.4), hub_inertias=(0.02, 0.1),
-)
-
-
-# --------------------------------------------------------------------------------------------
-# simulation of one case
-# --------------------------------------------------------------------------------------------
-def simulate_profile(link: LinkSimulator, profile: TorqueProfile, manoeuvre: Manoeuvre = PAPER_MANOEUVRE,
-                     dt: float = SIM_DT) -> Trajectory:
-    """Open-loop run: per-step averages of `profile` as the torque array, from rest at θ0."""
-    return link.simulate(profile.step_torques(dt, manoeuvre.horizon), manoeuvre.horizon, dt, manoeuvre.theta0)
-
-
-def simulate_closed_loop(link: LinkSimulator, controller: Callable[[np.ndarray], float],
-                         manoeuvre: Manoeuvre = PAPER_MANOEUVRE, control_dt: float = CONTROL_DT,
-                         dt: float = SIM_DT) -> Trajectory:
-    """State feedback τ = controller(x) held over each control step (zero-order hold), RK4 at dt."""
-    ratio = int(round(control_dt / dt))
-    if ratio < 1 or abs(ratio * dt - control_dt) > 1e-12:
-        raise ValueError(f"control_dt={control_dt!r} is invalid: expected a whole multiple of dt={dt!r}")
-    steps = int(round(manoeuvre.horizon / dt))
-    substeps = link.substeps_for(dt)
-    xs = np.empty((steps + 1, 2 + 2 * link.n))
-    xs[0] = link.static_state(manoeuvre.theta0)
-    state = xs[0:1].copy()
-    tau = np.empty(steps)
-    u = np.empty(1)
-    for k in range(steps):
-        if k % ratio == 0:
-            u[0] = float(controller(state[0]))
-        tau[k] = u[0]
-        core.step_inplace(state, u, dt, substeps, link.coef)
-        xs[k + 1] = state[0]
-    t = np.arange(steps + 1) * dt
-    return Trajectory(t=t, x=xs, torque=tau, tip_deflection=link.tip_deflection(xs), tip_slope=link.tip_slope(xs),
-                      static_tip_deflection=link.static_tip_deflection(xs[:, 0]), energy=link.energy(xs))
-
-
-def paper_params(payload_ratio: float = 0.0, damping: float = 0.0, **changes) -> LinkParams:
-    """Default LinkParams with the payload given as m_p/m and one damping ratio for all modes."""
-    base = LinkParams(**changes)
-    return base.replace(payload_mass=payload_ratio * base.link_mass, damping_ratio=damping)
-
-
-def run_case(case: dict) -> dict:
-    """One run: case = {controller, payload_ratio, damping, [duration], [hub_inertia]} → summary row.
-
-    Maxima are over the manoeuvre (0 ≤ t ≤ T, suffix `_move`) and over the whole episode; the
-    metrics of `metrics.episode_metrics` are added. Module-level so that a process pool can run it.
-    """
-    params = paper_params(case.get("payload_ratio", 0.0), case.get("damping", 0.0),
-                          hub_inertia=case.get("hub_inertia", LinkParams().hub_inertia))
-    man = PAPER_MANOEUVRE
-    duration = case.get("duration", man.duration)
-    man = Manoeuvre(man.theta0, man.target, duration, man.horizon, man.residual_window)
-    traj, profile = simulate_controller(case["controller"], params, man)
-    row = dict(case)
-    row.update(summarise(traj, params, man, profile))
-    return row
-
-
-def simulate_controller(name: str, params: LinkParams, man: Manoeuvre = PAPER_MANOEUVRE):
-    """(Trajectory, profile or None) of controller `name` (CONTROLLERS) on the flexible link."""
-    link = FlexibleLink(params)
-    if name == "lqr":
-        return simulate_closed_loop(link, LQRController(params, man.target, max_torque=DEFAULT_MAX_TORQUE), man), None
-    profile = make_profile(name, man.theta0, man.target, man.duration, params, max_torque=None)
-    return simulate_profile(link, profile, man), profile
-
-
-def summarise(traj: Trajectory, params: LinkParams, man: Manoeuvre, profile: TorqueProfile | None) -> dict:
-    move = traj.t <= man.duration + 1e-12
-    vib = traj.tip_deflection - traj.static_tip_deflection
-    out = {
-        "max_tip_deflection_move": float(np.max(np.abs(traj.tip_deflection[move]))),
-        "max_tip_slope_move": float(np.max(np.abs(traj.tip_slope[move]))),
-        "max_tip_slope": float(np.max(np.abs(traj.tip_slope))),
-        "max_vibration_move": float(np.max(np.abs(vib[move]))),
-    }
-    if profile is not None:
-        dtheta = profile.reference(traj.t)[0] - traj.theta
-        out["max_dtheta_move"] = float(np.max(np.abs(dtheta[move])))
-        out["max_dtheta"] = float(np.max(np.abs(dtheta)))
-        out["profile_duration"] = profile.duration
-    m = episode_metrics(traj.t, traj.theta, traj.tip_deflection, traj.static_tip_deflection, traj.torque,
-                        man.target, man.theta0, residual_window=man.residual_window)
-    m.pop("return")
-    out.update(m)
-    out["max_tip_deflection_over_L"] = out["max_tip_deflection"] / params.length
-    return out
-
-
-def run_cases(cases: Sequence[dict], jobs: int, label: str) -> list[dict]:
-    """run_case over cases, in a process pool when jobs > 1, with console progress."""
-    t0 = time.perf_counter()
-    total = len(cases)
-    rows: list[dict] = []
-    every = max(1, total // 5)
-    if jobs > 1 and total > 1:
-        with ProcessPoolExecutor(max_workers=jobs) as pool:
-            for row in pool.map(run_case, cases, chunksize=max(1, total // (4 * jobs))):
-                rows.append(row)
-                _progress(label, len(rows), total, every, t0)
-    else:
-        for case in cases:
-            rows.append(run_case(case))
-            _progress(label, len(rows), total, every, t0)
-    return rows
-
-
-def _progress(label, done, total, every, t0):
-    if done % every == 0 or done == total:
-        print(f"  {label}: {done}/{total} runs ({time.perf_counter() - t0:.1f} s)", flush=True)
-
+from .profiles import PAPER_PROFILES, make_profile
+from .reproduction import (CONTROLLERS, FULL, PERIODS, QUICK, SIMILAR_SPREAD, Claim, Grids, claims, paper_params,
+                           run_cases, simulate_controller, simulate_profile, summarise)
 
 # --------------------------------------------------------------------------------------------
 # output helpers
@@ -307,7 +164,8 @@ def study_time_histories(out: str) -> dict:
     contrib = np.abs(tr.a * link.model.tip[None, :]).max(0)
     res = {"tip_contribution_mode1": float(contrib[0]),
            "tip_contribution_mode2": float(contrib[1]) if link.n > 1 else 0.0}
-    for name, (lo, hi) in {"p1": (0.0, 0.1), "p2": (0.1, 0.2), "p3": (0.2, man.horizon)}.items():
+    for name, (lo, hi) in PERIODS.items():
+        hi = man.horizon if hi is None else hi
         sel = (tr.t >= lo) & (tr.t <= hi)
         res[f"{name}_mean_vibration"] = float(np.mean(vib[sel]))
         res[f"{name}_max_vibration"] = float(np.max(np.abs(vib[sel])))
@@ -353,7 +211,7 @@ def study_profiles(out: str) -> list[dict]:
     plt = _pyplot()
     fig, ax = plt.subplots(1, 3, figsize=(14, 3.8))
     cols, rows = {}, []
-    for name in OPEN_LOOP:
+    for name in PAPER_PROFILES:
         tr, profile = simulate_controller(name, params, man)
         rigid = profile.reference(tr.t)[0]
         cols.setdefault("t", tr.t)
@@ -380,13 +238,13 @@ def study_profiles(out: str) -> list[dict]:
 def study_collective(out: str, grids: Grids, jobs: int) -> list[dict]:
     """max |v_t| and |φ_t| over payload × damping for the three profiles (Figs. 16-18)."""
     cases = [{"controller": c, "payload_ratio": r, "damping": xi}
-             for c in OPEN_LOOP for r in grids.collective_payload for xi in grids.collective_damping]
+             for c in PAPER_PROFILES for r in grids.collective_payload for xi in grids.collective_damping]
     rows = run_cases(cases, jobs, "collective")
     write_csv(os.path.join(out, "collective.csv"), rows)
     plt = _pyplot()
     fig, ax = plt.subplots(2, 3, figsize=(13, 7), squeeze=False)
     P, D = grids.collective_payload, grids.collective_damping
-    for j, c in enumerate(OPEN_LOOP):
+    for j, c in enumerate(PAPER_PROFILES):
         for i, key in enumerate(("max_tip_deflection_move", "max_tip_slope_move")):
             Z = np.array([[next(r[key] for r in rows if r["controller"] == c and r["payload_ratio"] == p
                                 and r["damping"] == d) for d in D] for p in P])
@@ -423,8 +281,8 @@ def study_shaped(out: str, grids: Grids, jobs: int) -> list[dict]:
 
 def study_claim_conditions(out: str, grids: Grids, jobs: int) -> list[dict]:
     """Residual vibration and manoeuvre maxima of the three profiles against T and hub inertia."""
-    cases = [{"controller": c, "duration": T} for T in grids.durations for c in OPEN_LOOP]
-    cases += [{"controller": c, "hub_inertia": J} for J in grids.hub_inertias for c in OPEN_LOOP]
+    cases = [{"controller": c, "duration": T} for T in grids.durations for c in PAPER_PROFILES]
+    cases += [{"controller": c, "hub_inertia": J} for J in grids.hub_inertias for c in PAPER_PROFILES]
     rows = run_cases(cases, jobs, "claim conditions")
     for r in rows:
         p = paper_params(hub_inertia=r.get("hub_inertia", LinkParams().hub_inertia))
@@ -435,7 +293,7 @@ def study_claim_conditions(out: str, grids: Grids, jobs: int) -> list[dict]:
     plt = _pyplot()
     fig, ax = plt.subplots(1, 2, figsize=(11, 3.8))
     for a, key, xl in ((ax[0], "duration", "T [s] (hub 0.1 kg·m²)"), (ax[1], "hub_inertia", "I_r [kg·m²] (T = 0.2 s)")):
-        for c in OPEN_LOOP:
+        for c in PAPER_PROFILES:
             sel = [r for r in rows if r["controller"] == c and key in r]
             a.plot([r[key] for r in sel], [r["residual_tip_amplitude"] for r in sel], "o-", label=c)
         a.set(xlabel=xl, ylabel="residual |v_t − v_s| [m]", yscale="log")
@@ -449,111 +307,60 @@ def study_claim_conditions(out: str, grids: Grids, jobs: int) -> list[dict]:
 # --------------------------------------------------------------------------------------------
 # the claims report
 # --------------------------------------------------------------------------------------------
-SIMILAR_SPREAD = 0.25  # "similar maxima": max/min − 1 of the three profiles' max |v_t| within 25 %
-
-
-def _get(rows, **match):
-    for r in rows:
-        if all(r.get(k) == v for k, v in match.items()):
-            return r
-    raise KeyError(match)
-
-
 def _listing(values, unit: str) -> str:
     return ", ".join(f"{v:g}" for v in values) + f" {unit}" if len(values) else "none"
 
 
-def claims(res: dict, grids: Grids) -> list[dict]:
-    """The paper's qualitative claims with this model's numbers and verdicts."""
-    out = []
-    f1, T = res["f1_hz"], PAPER_MANOEUVRE.duration  # first free-hub frequency [Hz], move time [s]
-    th = res["time_histories"]
-    ratio = th["tip_contribution_mode2"] / th["tip_contribution_mode1"]
-    out.append({"claim": "The first mode dominates the response",
-                "numbers": f"max |φ1(L)a1| = {th['tip_contribution_mode1']:.4f} m, max |φ2(L)a2| = "
-                           f"{th['tip_contribution_mode2']:.4f} m (ratio {ratio:.3f})",
-                "verdict": "holds" if ratio < 0.1 else "does not hold", "where": "paper manoeuvre"})
-
-    p1, p2 = th["p1_mean_vibration"], th["p2_mean_vibration"]
-    holds = p1 < 0 < p2 and abs(th["p3_mean_vibration"]) < 0.1 * th["p3_max_vibration"]
-    out.append({"claim": "Three periods: 0-0.1 s (accelerating, the tip lags), 0.1-0.2 s (decelerating, "
-                         "the tip leads), > 0.2 s (free vibration about the target)",
-                "numbers": f"mean v_t − v_s: {p1 * 1e3:+.1f} mm, {p2 * 1e3:+.1f} mm, "
-                           f"{th['p3_mean_vibration'] * 1e3:+.1f} mm; max |v_t − v_s|: {th['p1_max_vibration'] * 1e3:.0f}, "
-                           f"{th['p2_max_vibration'] * 1e3:.0f}, {th['p3_max_vibration'] * 1e3:.0f} mm; "
-                           f"mean Δθ: {th['p1_mean_dtheta']:+.3f}, {th['p2_mean_dtheta']:+.3f}, {th['p3_mean_dtheta']:+.3f} rad",
-                "verdict": "holds" if holds else "holds only partly",
-                "where": f"bang-bang, ξ = 0. The free-hub period ({1 / f1:.3f} s) is shorter than each {T / 2:g} s "
-                         "half, so the tip oscillates within each period; the signs are those of the means"})
-
-    dmp = res["damping"]
-    d0 = dmp[0]
-    dref = min(dmp, key=lambda r: abs(r["damping"] - 0.05))
-    dmax = dmp[-1]
-    red_move = 1 - dref["max_tip_deflection_move"] / d0["max_tip_deflection_move"]
-    red_res = 1 - dref["residual_tip_amplitude"] / d0["residual_tip_amplitude"]
-    out.append({"claim": "Damping slightly reduces the manoeuvre maxima and strongly reduces the residual vibration",
-                "numbers": f"ξ = {d0['damping']:g} → {dref['damping']:g}: max |v_t| over 0..T "
-                           f"{d0['max_tip_deflection_move']:.4f} → {dref['max_tip_deflection_move']:.4f} m "
-                           f"(−{100 * red_move:.0f} %), residual {d0['residual_tip_amplitude']:.4f} → "
-                           f"{dref['residual_tip_amplitude']:.4f} m (−{100 * red_res:.0f} %); ξ = {dmax['damping']:g}: "
-                           f"{dmax['max_tip_deflection_move']:.4f} m, residual {dmax['residual_tip_amplitude']:.4f} m",
-                "verdict": "holds" if red_res > 2 * red_move and red_res > 0.5 else "does not hold",
-                "where": "bang-bang; residual = max |v_t − v_s| over 0.5-1.0 s"})
-
-    pay = res["payload"]
-    vals = [r["max_tip_deflection_move"] for r in pay]
-    mono = all(b > a for a, b in zip(vals, vals[1:]))
-    out.append({"claim": "The deflection grows with the payload",
-                "numbers": "max |v_t| over 0..T: " + ", ".join(f"{r['payload_ratio']:g}: {r['max_tip_deflection_move']:.3f} m"
-                                                                for r in pay)
-                           + f" (m_p/m = {pay[-1]['payload_ratio']:g}: {pay[-1]['max_tip_deflection'] / LinkParams().length:.0%} of L"
-                             f", peak torque {pay[-1]['peak_torque']:.0f} N·m)",
-                "verdict": "holds" if mono else "does not hold (not monotonic)",
-                "where": "bang-bang re-sized per payload (J0, G grow with m_p); no torque limit"})
-
-    prof = {r["controller"]: r for r in res["profiles"]}
-    resid = {c: prof[c]["residual_tip_amplitude"] for c in OPEN_LOOP}
-    best = min(resid, key=resid.get)
-    cond = res["claim_conditions"]
-    where_T = [r["duration"] for r in cond if "duration" in r and r["controller"] == "triangular"
-               and r["residual_tip_amplitude"] <= min(x["residual_tip_amplitude"] for x in cond
-                                                      if x.get("duration") == r["duration"])]
-    where_J = [r["hub_inertia"] for r in cond if "hub_inertia" in r and r["controller"] == "triangular"
-               and r["residual_tip_amplitude"] <= min(x["residual_tip_amplitude"] for x in cond
-                                                      if x.get("hub_inertia") == r["hub_inertia"])]
-    out.append({"claim": "The triangular profile gives the least sustained vibration",
-                "numbers": "residual: " + ", ".join(f"{c} {resid[c]:.4f} m" for c in OPEN_LOOP),
-                "verdict": "holds" if best == "triangular" else f"does not hold ({best} is least)",
-                "where": ("triangular least at T = " + _listing(where_T, "s") + " (of " + _listing(grids.durations, "s")
-                          + ", I_r = 0.1 kg·m²) and at I_r = " + _listing(where_J, "kg·m²") + " (of "
-                          + _listing(grids.hub_inertias, "kg·m²") + ", T = 0.2 s). It needs the move to span "
-                          "enough free-hub periods: in linear theory the triangle/bang-bang residual ratio is "
-                          f"|2 tan(ωT/8)/(ωT/4)|, > 1 for ωT < 4π; here f1·T = {f1 * T:.2f} "
-                          f"({f1:.2f} Hz × {T:g} s)")})
-
-    mx = {c: prof[c]["max_tip_deflection_move"] for c in OPEN_LOOP}
-    spread = max(mx.values()) / min(mx.values()) - 1
-    out.append({"claim": "The three profiles give similar maxima during the manoeuvre",
-                "numbers": "max |v_t| over 0..T: " + ", ".join(f"{c} {mx[c]:.3f} m ({mx[c] / LinkParams().length:.0%} of L)"
-                                                                for c in OPEN_LOOP)
-                           + f"; spread {100 * spread:.0f} %; peak torque "
-                           + ", ".join(f"{c} {prof[c]['peak_torque']:.1f}" for c in OPEN_LOOP) + " N·m",
-                "verdict": "holds" if spread <= SIMILAR_SPREAD else f"does not hold (spread > {100 * SIMILAR_SPREAD:.0f} %)",
-                "where": "similar = max/min − 1 ≤ 25 %; spread at T = " + ", ".join(
-                    f"{k:g} s: {100 * v:.0f} %" for k, v in _spreads(cond, "duration").items())
-                    + "; at I_r = " + ", ".join(f"{k:g}: {100 * v:.0f} %" for k, v in _spreads(cond, "hub_inertia").items())
-                    + " kg·m². The triangle's peak acceleration is twice bang-bang's"})
-    return out
-
-
-def _spreads(rows, key) -> dict:
-    """max/min − 1 of the three profiles' max |v_t| over the manoeuvre, per value of `key`."""
-    out = {}
-    for v in sorted({r[key] for r in rows if key in r}):
-        mx = [r["max_tip_deflection_move"] for r in rows if r.get(key) == v]
-        out[v] = max(mx) / min(mx) - 1
-    return out
+def render_claim(c: Claim) -> dict[str, str]:
+    """The report row of a claim: {claim, numbers, verdict, where} as text."""
+    n = c.numbers
+    verdict = f"{c.verdict} ({c.reason})" if c.reason else c.verdict
+    if c.key == "mode_dominance":
+        numbers = (f"max |φ1(L)a1| = {n['tip_mode1']:.4f} m, max |φ2(L)a2| = {n['tip_mode2']:.4f} m "
+                   f"(ratio {n['ratio']:.3f})")
+        where = "paper manoeuvre"
+    elif c.key == "three_periods":
+        mv, xv, md = n["mean_vibration"], n["max_vibration"], n["mean_dtheta"]
+        numbers = (f"mean v_t − v_s: {mv[0] * 1e3:+.1f} mm, {mv[1] * 1e3:+.1f} mm, {mv[2] * 1e3:+.1f} mm; "
+                   f"max |v_t − v_s|: {xv[0] * 1e3:.0f}, {xv[1] * 1e3:.0f}, {xv[2] * 1e3:.0f} mm; "
+                   f"mean Δθ: {md[0]:+.3f}, {md[1]:+.3f}, {md[2]:+.3f} rad")
+        where = (f"bang-bang, ξ = 0. The free-hub period ({n['free_hub_period']:.3f} s) is shorter than each "
+                 f"{n['half_duration']:g} s half, so the tip oscillates within each period; the signs are those of "
+                 "the means")
+    elif c.key == "damping":
+        xi, mx, res = n["damping"], n["max_tip_move"], n["residual"]
+        numbers = (f"ξ = {xi[0]:g} → {xi[1]:g}: max |v_t| over 0..T {mx[0]:.4f} → {mx[1]:.4f} m "
+                   f"(−{100 * n['reduction_move']:.0f} %), residual {res[0]:.4f} → {res[1]:.4f} m "
+                   f"(−{100 * n['reduction_residual']:.0f} %); ξ = {xi[2]:g}: {mx[2]:.4f} m, residual {res[2]:.4f} m")
+        where = "bang-bang; residual = max |v_t − v_s| over 0.5-1.0 s"
+    elif c.key == "payload":
+        numbers = ("max |v_t| over 0..T: " + ", ".join(f"{r:g}: {v:.3f} m" for r, v in
+                                                       zip(n["payload_ratio"], n["max_tip_move"]))
+                   + f" (m_p/m = {n['payload_ratio'][-1]:g}: {n['last_max_tip_over_L']:.0%} of L"
+                     f", peak torque {n['last_peak_torque']:.0f} N·m)")
+        where = "bang-bang re-sized per payload (J0, G grow with m_p); no torque limit"
+    elif c.key == "triangular_least":
+        f1, T = n["f1_hz"], n["duration"]
+        numbers = "residual: " + ", ".join(f"{k} {v:.4f} m" for k, v in n["residual"].items())
+        where = ("triangular least at T = " + _listing(n["triangular_least_at_duration"], "s") + " (of "
+                 + _listing(n["durations"], "s") + ", I_r = 0.1 kg·m²) and at I_r = "
+                 + _listing(n["triangular_least_at_hub_inertia"], "kg·m²") + " (of "
+                 + _listing(n["hub_inertias"], "kg·m²") + ", T = 0.2 s). It needs the move to span "
+                 "enough free-hub periods: in linear theory the triangle/bang-bang residual ratio is "
+                 f"|2 tan(ωT/8)/(ωT/4)|, > 1 for ωT < 4π; here f1·T = {f1 * T:.2f} ({f1:.2f} Hz × {T:g} s)")
+    elif c.key == "similar_maxima":
+        mx = n["max_tip_move"]
+        numbers = ("max |v_t| over 0..T: " + ", ".join(f"{k} {v:.3f} m ({n['max_tip_move_over_L'][k]:.0%} of L)"
+                                                       for k, v in mx.items())
+                   + f"; spread {100 * n['spread']:.0f} %; peak torque "
+                   + ", ".join(f"{k} {v:.1f}" for k, v in n["peak_torque"].items()) + " N·m")
+        where = (f"similar = max/min − 1 ≤ {100 * SIMILAR_SPREAD:.0f} %; spread at T = "
+                 + ", ".join(f"{k:g} s: {100 * v:.0f} %" for k, v in n["spread_at_duration"].items())
+                 + "; at I_r = " + ", ".join(f"{k:g}: {100 * v:.0f} %" for k, v in n["spread_at_hub_inertia"].items())
+                 + " kg·m². The triangle's peak acceleration is twice bang-bang's")
+    else:
+        raise ValueError(f"claim key={c.key!r} is invalid: expected one the renderer knows")
+    return {"claim": c.statement, "numbers": numbers, "verdict": verdict, "where": where}
 
 
 def write_report(out: str, res: dict, grids: Grids, elapsed: float, quick: bool) -> None:
@@ -577,7 +384,8 @@ def write_report(out: str, res: dict, grids: Grids, elapsed: float, quick: bool)
         "| claim | this model | verdict | conditions |", "|---|---|---|---|",
     ]
     for c in res["claims"]:
-        cells = [c[k].replace("|", "\\|") for k in ("claim", "numbers", "verdict", "where")]
+        row = render_claim(c)
+        cells = [row[k].replace("|", "\\|") for k in ("claim", "numbers", "verdict", "where")]
         lines.append(f"| {cells[0]} | {cells[1]} | **{cells[2]}** | {cells[3]} |")
     lines += ["", "## Every controller on the paper manoeuvre (ξ = 0 and 0.05)", "",
               "| controller | ξ | max \\|v_t\\| [m] | max \\|v_t\\|/L | residual [m] | final angle error [rad] | "

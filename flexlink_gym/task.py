@@ -27,6 +27,8 @@ from numba import njit
 
 from .physics import core
 from .physics.link import FlexibleLink, LinkFamily
+from .defaults import CONTROL_DT, MAX_TORQUE, SIM_DT
+from .physics.checks import check_range, check_real
 from .physics.params import LinkParams
 
 # --- fixed task constants -------------------------------------------------------------------
@@ -103,12 +105,12 @@ class ObservationLayout:
         return 2 + 2 * self.n + len(OBS_FEATURES)
 
     @classmethod
-    def from_size(cls, size: int) -> "ObservationLayout":
-        """The layout of observations with `size` entries; ValueError if no n >= 1 fits."""
+    def from_size(cls, size: int, name: str = "obs") -> "ObservationLayout":
+        """The layout of observations with `size` entries; ValueError naming `name` if no n >= 1 fits."""
         n = (size - 2 - len(OBS_FEATURES)) // 2
         if n < 1 or cls(n).size != size:
-            raise ValueError(f"observation size {size} is invalid: expected 2+2n+{len(OBS_FEATURES)} entries "
-                             "([θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time]) with n >= 1")
+            raise ValueError(f"{name} has {size} entries per row: expected 2+2n+{len(OBS_FEATURES)} with n >= 1 "
+                             "([θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time])")
         return cls(n)
 
 
@@ -236,40 +238,6 @@ def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
         _observe(x, ep, cfg, noise, obs, b, S, O, time)
 
 
-# --- validation -------------------------------------------------------------------------------
-def _real(name: str, value: Any, low: float | None = None, low_open: bool = False) -> float:
-    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, (bool, np.bool_))
-    ok = ok and math.isfinite(float(value))
-    if ok and low is not None:
-        ok = float(value) > low if low_open else float(value) >= low
-    if not ok:
-        bound = "" if low is None else (f" > {low}" if low_open else f" >= {low}")
-        raise ValueError(f"{name}={value!r} is invalid: expected a finite number{bound}")
-    return float(value)
-
-
-def _range(name: str, value: Any, low: float | None = None, high: float | None = None,
-           low_open: bool = False, high_open: bool = False, optional: bool = False) -> tuple[float, float] | None:
-    if value is None and optional:
-        return None
-    lo_s = "-inf" if low is None else f"{low:g}"
-    hi_s = "inf" if high is None else f"{high:g}"
-    allowed = f"{'(' if low_open else '['}{lo_s}, {hi_s}{')' if high_open else ']'}"
-    expected = f"expected {'None or ' if optional else ''}(low, high) with low <= high in {allowed}"
-    try:
-        lo, hi = (float(v) for v in value)
-    except (TypeError, ValueError):
-        raise ValueError(f"{name}={value!r} is invalid: {expected}") from None
-    ok = math.isfinite(lo) and math.isfinite(hi) and lo <= hi
-    if ok and low is not None:
-        ok = lo > low if low_open else lo >= low
-    if ok and high is not None:
-        ok = hi < high if high_open else hi <= high
-    if not ok:
-        raise ValueError(f"{name}={value!r} is invalid: {expected}")
-    return lo, hi
-
-
 class TaskBatch:
     """The mutable arrays of B episodes (one per sub-env); made by `FlexLinkTask.new_batch`."""
 
@@ -296,43 +264,43 @@ class FlexLinkTask:
     both envs raise the same ValueErrors.
     """
 
-    def __init__(self, params: LinkParams | Mapping[str, Any] | None = None, max_torque: float = 50.0,
-                 control_dt: float = 0.005, sim_dt: float = 0.001, episode_duration: float = 1.0,
+    def __init__(self, params: LinkParams | Mapping[str, Any] | None = None, max_torque: float = MAX_TORQUE,
+                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, episode_duration: float = 1.0,
                  theta0_range: Sequence[float] = (-0.5, 0.5), move_range: Sequence[float] = (-0.6, 0.6),
                  payload_mass_range: Sequence[float] | None = None, damping_ratio_range: Sequence[float] | None = None,
                  hub_inertia_range: Sequence[float] | None = None, obs_noise_std: float = 0.0,
                  w_angle: float = 1.0, w_vib: float = 0.5, w_rate: float = 0.05, w_torque: float = 0.01,
                  w_failure: float = 1.0):
         self.params = LinkParams.coerce(params)
-        self.max_torque = _real("max_torque", max_torque, 0.0, low_open=True)
+        self.max_torque = check_real("max_torque", max_torque, 0.0, low_open=True)
         if self.max_torque > float(np.finfo(np.float32).max):
             raise ValueError(f"max_torque={max_torque!r} is invalid: the float32 action space needs <= "
                              f"{float(np.finfo(np.float32).max):.4g} N·m")
-        self.control_dt = _real("control_dt", control_dt, 0.0, low_open=True)
-        self.sim_dt = _real("sim_dt", sim_dt, 0.0, low_open=True)
+        self.control_dt = check_real("control_dt", control_dt, 0.0, low_open=True)
+        self.sim_dt = check_real("sim_dt", sim_dt, 0.0, low_open=True)
         ratio = self.control_dt / self.sim_dt
         self.substeps = int(round(ratio))
         if self.substeps < 1 or abs(ratio - self.substeps) > 1e-9 * ratio:
             raise ValueError(f"sim_dt={sim_dt!r} is invalid: it must divide control_dt={control_dt!r} a whole number of times")
         self.sim_dt = self.control_dt / self.substeps
-        self.episode_duration = _real("episode_duration", episode_duration, 0.0, low_open=True)
+        self.episode_duration = check_real("episode_duration", episode_duration, 0.0, low_open=True)
         steps = self.episode_duration / self.control_dt
         self.episode_steps = int(round(steps))
         if self.episode_steps < 1 or abs(steps - self.episode_steps) > 1e-9 * steps:
             raise ValueError(f"episode_duration={episode_duration!r} is invalid: expected a whole number of "
                              f"control_dt={control_dt!r} steps")
-        self.theta0_range = _range("theta0_range", theta0_range, -ANGLE_LIMIT, ANGLE_LIMIT)
-        self.move_range = _range("move_range", move_range)
+        self.theta0_range = check_range("theta0_range", theta0_range, -ANGLE_LIMIT, ANGLE_LIMIT)
+        self.move_range = check_range("move_range", move_range)
         lo, hi = self.theta0_range[0] + self.move_range[0], self.theta0_range[1] + self.move_range[1]
         if lo < -ANGLE_LIMIT or hi > ANGLE_LIMIT:
             raise ValueError(f"move_range={move_range!r} is invalid: with theta0_range={theta0_range!r} the target "
                              f"would reach [{lo:g}, {hi:g}], outside [-{ANGLE_LIMIT:g}, {ANGLE_LIMIT:g}] rad")
-        self.payload_mass_range = _range("payload_mass_range", payload_mass_range, 0.0, optional=True)
-        self.damping_ratio_range = _range("damping_ratio_range", damping_ratio_range, 0.0, 1.0, high_open=True,
+        self.payload_mass_range = check_range("payload_mass_range", payload_mass_range, 0.0, optional=True)
+        self.damping_ratio_range = check_range("damping_ratio_range", damping_ratio_range, 0.0, 1.0, high_open=True,
                                           optional=True)
-        self.hub_inertia_range = _range("hub_inertia_range", hub_inertia_range, 0.0, low_open=True, optional=True)
-        self.obs_noise_std = _real("obs_noise_std", obs_noise_std, 0.0)
-        self.weights = {name: _real(name, value, 0.0) for name, value in
+        self.hub_inertia_range = check_range("hub_inertia_range", hub_inertia_range, 0.0, low_open=True, optional=True)
+        self.obs_noise_std = check_real("obs_noise_std", obs_noise_std, 0.0)
+        self.weights = {name: check_real(name, value, 0.0) for name, value in
                         (("w_angle", w_angle), ("w_vib", w_vib), ("w_rate", w_rate), ("w_torque", w_torque),
                          ("w_failure", w_failure))}
         self.randomised = any(r is not None for r in

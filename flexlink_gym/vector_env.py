@@ -16,6 +16,7 @@ from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
 from .env import check_action
+from .physics.checks import check_integer
 from .rendering import BatchRendering, check_render_mode
 from .task import FAILURES, OUT_FAIL, OUT_REWARD, OUT_SLOPE, OUT_STATIC, OUT_TERM, OUT_TERMS, OUT_TIME, OUT_TIP, \
     OUT_TRUNC, REWARD_TERMS, FlexLinkTask
@@ -59,11 +60,8 @@ class FlexLinkVectorEnv(BatchRendering, VectorEnv):
     def __init__(self, num_envs: int = 1, max_episode_steps: int | None = None,
                  autoreset_mode: AutoresetMode | str = AutoresetMode.NEXT_STEP, render_mode: str | None = None,
                  **kwargs: Any):
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs={num_envs!r} is invalid: expected an integer >= 1")
-        if max_episode_steps is not None and (isinstance(max_episode_steps, bool) or not isinstance(
-                max_episode_steps, (int, np.integer)) or max_episode_steps < 1):
-            raise ValueError(f"max_episode_steps={max_episode_steps!r} is invalid: expected None or an integer >= 1")
+        num_envs = check_integer("num_envs", num_envs)
+        max_episode_steps = check_integer("max_episode_steps", max_episode_steps, optional=True)
         try:
             self.autoreset_mode = AutoresetMode(autoreset_mode)
         except ValueError:

@@ -1,7 +1,7 @@
 """Baseline policies: SB3's predict() contract on FlexLink-v0 observations, and closed-loop runs.
 
-The env is stepped here by the physics core directly (control_dt = 5 ms, RK4 at 1 ms), with the
-observation built as FlexLink-v0 lays it out: [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time].
+The link is stepped by the physics package's one loop, `LinkSimulator.rollout` (control_dt = 5 ms,
+RK4 at 1 ms), with the observation built as FlexLink-v0 lays it out: [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time].
 References: the profile's own step average (open loop); the LQR's closed form u = τ_eq − K(x − x_eq).
 """
 
@@ -10,9 +10,9 @@ import pytest
 
 from agents.baselines import BASELINE_NAMES, LQRPolicy, OpenLoopPolicy, make_baselines
 from flexlink_gym import FlexibleLink, LinkParams
-from flexlink_gym.physics import core
 from flexlink_gym.metrics import episode_metrics
-from flexlink_gym.profiles import LQRController, make_profile
+from flexlink_gym.lqr import LQRController
+from flexlink_gym.profiles import make_profile
 
 CONTROL_DT, SIM_DT = 0.005, 0.001
 
@@ -22,24 +22,18 @@ def observation(x, target, theta0, t):
 
 
 def rollout(policy, params, theta0=0.0, target=0.5, horizon=1.0):
-    """Step the physics with the policy's actions; returns metrics and the actions."""
+    """The policy in closed loop with the link (`LinkSimulator.rollout`); returns metrics and the actions."""
     link = FlexibleLink(params)
-    x = link.static_state(theta0)[None].copy()
-    steps = int(round(horizon / CONTROL_DT))
-    xs, us = [x[0].copy()], []
-    sub = link.substeps_for(SIM_DT) * int(round(CONTROL_DT / SIM_DT))
-    for k in range(steps):
-        action, _ = policy.predict(observation(x[0], target, theta0, k * CONTROL_DT), deterministic=True)
+
+    def controller(k, x):
+        action, _ = policy.predict(observation(x, target, theta0, k * CONTROL_DT), deterministic=True)
         assert action.shape == (1,) and action.dtype == np.float32
-        u = np.array([float(action[0])])
-        us.append(u[0])
-        core.step_inplace(x, u, CONTROL_DT, sub, link.coef)
-        xs.append(x[0].copy())
-    xs = np.array(xs)
-    t = np.arange(steps + 1) * CONTROL_DT
-    m = episode_metrics(t, xs[:, 0], link.tip_deflection(xs), link.static_tip_deflection(xs[:, 0]), np.array(us),
-                        target, theta0)
-    return m, np.array(us)
+        return float(action[0])
+
+    sub = link.substeps_for(SIM_DT) * int(round(CONTROL_DT / SIM_DT))
+    tr = link.rollout(controller, horizon, CONTROL_DT, theta0=theta0, substeps=sub)
+    m = episode_metrics(tr.t, tr.theta, tr.tip_deflection, tr.static_tip_deflection, tr.torque, target, theta0)
+    return m, tr.torque
 
 
 @pytest.fixture(scope="module")

@@ -14,7 +14,7 @@ import pytest
 from flexlink_gym import FiniteElementLink, FlexibleLink, LinkParams
 from flexlink_gym.manoeuvres import PAPER_MANOEUVRE
 from flexlink_gym.profiles import bang_bang
-from flexlink_gym.studies import simulate_profile
+from flexlink_gym.reproduction import simulate_profile
 
 AM_FE_TOLERANCE = 3e-3  # relative max tip-deflection difference over the manoeuvre
 

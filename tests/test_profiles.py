@@ -13,12 +13,13 @@ import pytest
 from scipy.linalg import expm
 
 from flexlink_gym import FlexibleLink, LinkParams
+from flexlink_gym.lqr import LQRController
 from flexlink_gym.manoeuvres import PAPER_MANOEUVRE
 from flexlink_gym.metrics import trajectory_metrics
 from flexlink_gym.profiles import (
-    PROFILES, LQRController, bang_bang, free_hub_mode, make_profile, trapezoidal, triangular, zv, zvd,
+    PROFILES, bang_bang, free_hub_mode, make_profile, trapezoidal, triangular, zv, zvd,
 )
-from flexlink_gym.studies import simulate_closed_loop, simulate_profile
+from flexlink_gym.reproduction import simulate_closed_loop, simulate_profile
 
 T, D = PAPER_MANOEUVRE.duration, PAPER_MANOEUVRE.move
 PAYLOAD = LinkParams(payload_mass=0.3)

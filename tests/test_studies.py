@@ -1,4 +1,5 @@
-"""The studies CLI on reduced grids, its argument errors, and the metrics on hand-computed arrays."""
+"""The studies on reduced grids (the claims and their verdicts, the files), the CLI's argument errors,
+and the metrics on hand-computed arrays."""
 
 import csv
 import os
@@ -6,7 +7,9 @@ import os
 import numpy as np
 import pytest
 
-from flexlink_gym import studies
+from flexlink_gym import reproduction, studies
+from flexlink_gym.profiles import PAPER_PROFILES
+from flexlink_gym.reproduction import FAILS, HOLDS, Claim
 from flexlink_gym.metrics import METRIC_NAMES, episode_metrics
 
 
@@ -56,10 +59,57 @@ def test_metrics_edge_cases():
 
 # --- the CLI ----------------------------------------------------------------------------------
 @pytest.fixture(scope="module")
-def quick_run(tmp_path_factory):
+def quick_results(tmp_path_factory):
     out = tmp_path_factory.mktemp("studies")
-    assert studies.main(["--out", str(out), "--quick"]) == 0
-    return out
+    return out, studies.run_all(str(out), quick=True)
+
+
+@pytest.fixture(scope="module")
+def quick_run(quick_results):
+    return quick_results[0]
+
+
+#: this model's verdict on each of the paper's claims (the same on the full grids)
+VERDICTS = {"mode_dominance": HOLDS, "three_periods": HOLDS, "damping": HOLDS, "payload": HOLDS,
+            "triangular_least": FAILS, "similar_maxima": FAILS}
+
+
+def test_every_claim_has_its_verdict(quick_results):
+    _, res = quick_results
+    by = {c.key: c for c in res["claims"]}
+    assert {k: c.verdict for k, c in by.items()} == VERDICTS
+    # the two that do not hold, and why
+    tri = by["triangular_least"]
+    assert tri.numbers["least"] == "bang_bang" and tri.reason == "bang_bang is least"
+    assert tri.numbers["residual"]["bang_bang"] < tri.numbers["residual"]["triangular"]
+    sim = by["similar_maxima"]
+    assert sim.numbers["spread"] > reproduction.SIMILAR_SPREAD and sim.reason == "spread > 25 %"
+    # the ones that hold, by their named thresholds
+    assert by["mode_dominance"].numbers["ratio"] < reproduction.MODE_DOMINANCE_RATIO
+    d = by["damping"].numbers
+    assert d["reduction_residual"] > max(reproduction.RESIDUAL_REDUCTION,
+                                         reproduction.RESIDUAL_OVER_MOVE * d["reduction_move"])
+    assert np.all(np.diff(by["payload"].numbers["max_tip_move"]) > 0)
+
+
+def test_report_renders_each_verdict(quick_results):
+    out, res = quick_results
+    text = (out / "report.md").read_text()
+    for c in res["claims"]:
+        row = studies.render_claim(c)
+        assert f"| **{row['verdict']}** |" in text
+    assert "**does not hold (bang_bang is least)**" in text and "**does not hold (spread > 25 %)**" in text
+
+
+def test_renderer_follows_the_data_not_the_run():
+    c = Claim("payload", "The deflection grows with the payload", FAILS,
+              {"payload_ratio": [0.0, 1.0], "max_tip_move": [0.2, 0.1], "last_max_tip_over_L": 0.13,
+               "last_peak_torque": 40.0}, "not monotonic")
+    row = studies.render_claim(c)
+    assert row["verdict"] == "does not hold (not monotonic)"
+    assert "0: 0.200 m, 1: 0.100 m" in row["numbers"] and "13% of L" in row["numbers"]
+    with pytest.raises(ValueError, match="key='unknown'"):
+        studies.render_claim(Claim("unknown", "?", HOLDS))
 
 
 FILES = ("validation", "time_histories", "damping", "payload", "profiles", "collective", "shaped", "claim_conditions")
@@ -71,11 +121,11 @@ def test_quick_run_writes_every_figure_and_table(quick_run):
         assert os.path.getsize(quick_run / f"{name}.csv") > 100
     with open(quick_run / "collective.csv") as f:
         rows = list(csv.DictReader(f))
-    g = studies.QUICK
+    g = reproduction.QUICK
     assert len(rows) == 3 * len(g.collective_payload) * len(g.collective_damping)
     assert {"max_tip_deflection_move", "max_tip_slope_move", "max_tip_deflection_over_L", "residual_tip_amplitude"} <= set(rows[0])
     # the heaviest payload deflects more than none (Fig. 11), for every profile
-    for c in studies.OPEN_LOOP:
+    for c in PAPER_PROFILES:
         by = {(float(r["payload_ratio"]), float(r["damping"])): float(r["max_tip_deflection_move"])
               for r in rows if r["controller"] == c}
         assert by[(1.0, 0.0)] > 2 * by[(0.0, 0.0)]
@@ -86,9 +136,8 @@ def test_report_has_every_claim_with_numbers(quick_run):
     for claim in ("first mode dominates", "Three periods", "Damping slightly reduces", "grows with the payload",
                   "triangular profile gives the least", "similar maxima"):
         assert claim in text
-    assert text.count("**holds**") + text.count("**does not hold") + text.count("**holds only partly") >= 6
     assert "8.44 Hz" in text  # the free-hub frequency is the one reported
-    for name in studies.CONTROLLERS:
+    for name in reproduction.CONTROLLERS:
         assert f"| {name} |" in text
 
 
@@ -124,4 +173,4 @@ def test_out_must_be_a_directory(tmp_path, capsys):
 def test_closed_loop_rejects_a_bad_control_step():
     from flexlink_gym import FlexibleLink
     with pytest.raises(ValueError, match="control_dt=0.0015"):
-        studies.simulate_closed_loop(FlexibleLink(), lambda x: 0.0, control_dt=0.0015)
+        reproduction.simulate_closed_loop(FlexibleLink(), lambda x: 0.0, control_dt=0.0015)

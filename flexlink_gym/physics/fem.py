@@ -14,6 +14,7 @@ from __future__ import annotations
 
 import numpy as np
 
+from .checks import check_integer
 from .link import LinkSimulator
 from .model import build_link_model
 from .modes import gauss_points
@@ -50,9 +51,7 @@ class FiniteElementLink(LinkSimulator):
 
     def __init__(self, params: LinkParams | dict | None = None, n_elements: int = 10):
         params = LinkParams.coerce(params)
-        if isinstance(n_elements, bool) or not isinstance(n_elements, (int, np.integer)) or not 1 <= n_elements <= 200:
-            raise ValueError(f"n_elements={n_elements!r} is invalid: expected an integer in 1..200")
-        self.n_elements = int(n_elements)
+        self.n_elements = check_integer("n_elements", n_elements, 1, 200)
         basis = HermiteBasis(self.n_elements, params.length)
         xq, wq = gauss_points(0.0, params.length, panels=self.n_elements, order=6)
         model = build_link_model(params, basis, xq, wq, params.damping_ratios(2 * self.n_elements))

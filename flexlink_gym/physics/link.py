@@ -10,6 +10,7 @@ import numpy as np
 from scipy.linalg import eig, eigh
 
 from . import core
+from .checks import check_integer, check_real
 from .model import LinkModel, build_link_model, modal_damping
 from .modes import AssumedModes, gauss_points
 from .params import LinkParams
@@ -21,8 +22,7 @@ Controller = Callable[[int, np.ndarray], float]
 
 def _whole_steps(t_final: float, dt: float) -> int:
     """t_final / dt as a whole number of steps; ValueError naming the field otherwise."""
-    if not (math.isfinite(dt) and dt > 0):
-        raise ValueError(f"dt={dt!r} is invalid: expected a finite number > 0")
+    check_real("dt", dt, 0.0, low_open=True, unit="s")
     if not (math.isfinite(t_final) and t_final >= dt):
         raise ValueError(f"t_final={t_final!r} is invalid: expected a finite number >= dt={dt}")
     steps = int(round(t_final / dt))
@@ -172,9 +172,7 @@ class LinkSimulator:
         ratio = int(round(control_dt / dt)) if math.isfinite(control_dt) else 0
         if ratio < 1 or abs(ratio * dt - control_dt) > 1e-12:
             raise ValueError(f"control_dt={control_dt!r} is invalid: expected a whole multiple of dt={dt!r}")
-        substeps = self.substeps_for(dt) if substeps is None else substeps
-        if isinstance(substeps, bool) or not isinstance(substeps, (int, np.integer)) or substeps < 1:
-            raise ValueError(f"substeps={substeps!r} is invalid: expected an integer >= 1")
+        substeps = self.substeps_for(dt) if substeps is None else check_integer("substeps", substeps)
         xs = np.empty((steps + 1, 2 + 2 * self.n))
         xs[0] = self.static_state(theta0) if x0 is None else x0
         state = xs[0:1].copy()

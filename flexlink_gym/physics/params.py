@@ -3,11 +3,12 @@
 from __future__ import annotations
 
 import dataclasses
-import math
 from dataclasses import dataclass
 from typing import Any, Mapping, Sequence, Union
 
 import numpy as np
+
+from .checks import check_integer, check_real
 
 MODE_SHAPES = ("clamped-free", "clamped-mass")
 MAX_MODES = 8
@@ -37,13 +38,10 @@ class LinkParams:
 
     def __post_init__(self) -> None:
         for name in ("length", "area", "youngs_modulus", "density", "area_moment", "hub_inertia"):
-            _check_real(name, getattr(self, name), low=0.0, low_open=True)
+            check_real(name, getattr(self, name), low=0.0, low_open=True)
         for name in ("payload_mass", "payload_inertia", "gravity"):
-            _check_real(name, getattr(self, name), low=0.0)
-        n = self.n_modes
-        if isinstance(n, bool) or not isinstance(n, (int, np.integer)) or not 1 <= n <= MAX_MODES:
-            raise ValueError(f"n_modes={n!r} is invalid: expected an integer in 1..{MAX_MODES}")
-        object.__setattr__(self, "n_modes", int(n))
+            check_real(name, getattr(self, name), low=0.0)
+        object.__setattr__(self, "n_modes", check_integer("n_modes", self.n_modes, 1, MAX_MODES))
         if self.mode_shapes not in MODE_SHAPES:
             raise ValueError(f"mode_shapes={self.mode_shapes!r} is invalid: expected one of {MODE_SHAPES}")
         if not isinstance(self.geometric_stiffening, (bool, np.bool_)):
@@ -51,7 +49,7 @@ class LinkParams:
         object.__setattr__(self, "geometric_stiffening", bool(self.geometric_stiffening))
         xi = self.damping_ratio
         if np.ndim(xi) == 0:
-            _check_real("damping_ratio", xi, low=0.0, high=1.0)
+            check_real("damping_ratio", xi, low=0.0, high=1.0, high_open=True)
             object.__setattr__(self, "damping_ratio", float(xi))
         else:
             values = tuple(xi)
@@ -60,7 +58,7 @@ class LinkParams:
                     f"damping_ratio={xi!r} is invalid: expected one value or {self.n_modes} values (one per mode)"
                 )
             for v in values:
-                _check_real("damping_ratio", v, low=0.0, high=1.0)
+                check_real("damping_ratio", v, low=0.0, high=1.0, high_open=True)
             object.__setattr__(self, "damping_ratio", tuple(float(v) for v in values))
 
     # Derived quantities
@@ -123,14 +121,3 @@ class LinkParams:
             return cls(**value)
         raise ValueError(f"params={value!r} is invalid: expected a LinkParams, a dict or None")
 
-
-def _check_real(name: str, value: Any, low: float, low_open: bool = False, high: float | None = None) -> None:
-    ok = isinstance(value, (int, float, np.integer, np.floating)) and not isinstance(value, bool)
-    ok = ok and math.isfinite(float(value))
-    if ok:
-        v = float(value)
-        ok = (v > low if low_open else v >= low) and (high is None or v < high)
-    if not ok:
-        lo = "(" if low_open else "["
-        hi = f"{high})" if high is not None else "inf)"
-        raise ValueError(f"{name}={value!r} is invalid: expected a finite number in {lo}{low}, {hi}")
