@@ -9,13 +9,16 @@ from __future__ import annotations
 import json
 import math
 from pathlib import Path
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.vec_env import VecNormalize
 
 from .vec_env import find_wrapper
+
+if TYPE_CHECKING:
+    from .config import AgentSettings
 
 
 def calls_for(env_steps: int, n_envs: int) -> int:
@@ -24,10 +27,12 @@ def calls_for(env_steps: int, n_envs: int) -> int:
 
 
 class EpisodeMetricsCallback(BaseCallback):
-    """Logs the domain metrics of finished training episodes (from `VecEpisodeMetrics`) per rollout.
+    """Logs the domain metrics of finished training episodes (`flexlink_gym.wrappers.EpisodeMetrics`'
+    `infos[i]["flexlink"]`) per rollout.
 
     TensorBoard names: `rollout/residual_vibration` [m], `rollout/final_angle_error` [rad],
-    `rollout/peak_torque` [N·m] and `rollout/failure_rate`, beside SB3's `rollout/ep_rew_mean`.
+    `rollout/peak_torque` [N·m], `rollout/env_return` (the env's own return, also when the reward
+    is shaped) and `rollout/failure_rate`, beside SB3's `rollout/ep_rew_mean`.
     """
 
     def __init__(self, verbose: int = 0):
@@ -62,12 +67,10 @@ class ManoeuvreEvalCallback(BaseCallback):
     def __init__(
         self, env_kwargs: Mapping[str, Any], manoeuvres: Mapping[str, Any], eval_freq: int, n_envs: int,
         log_dir: str | Path, stop_on_target: Mapping[str, float] | None = None, verbose: int = 1,
-        gravity_feedforward: bool = False, drop_obs=(), angle_error_obs: bool = False,
+        agent: "AgentSettings | None" = None,
     ):
         super().__init__(verbose)
-        self.gravity_feedforward = gravity_feedforward
-        self.drop_obs = tuple(drop_obs)
-        self.angle_error_obs = angle_error_obs
+        self.agent = agent
         self.env_kwargs = dict(env_kwargs)
         self.manoeuvres = dict(manoeuvres)
         self.eval_freq_calls = calls_for(eval_freq, n_envs)
@@ -97,8 +100,7 @@ class ManoeuvreEvalCallback(BaseCallback):
         from .policy import FlexLinkPolicy
 
         vecnorm = find_wrapper(self.training_env, VecNormalize)
-        policy = FlexLinkPolicy(self.model, vecnorm, self.env_kwargs, gravity_feedforward=self.gravity_feedforward,
-                                drop_obs=self.drop_obs, angle_error_obs=self.angle_error_obs)
+        policy = FlexLinkPolicy(self.model, vecnorm, self.env_kwargs, self.agent)
         per: dict[str, dict[str, float]] = {}
         for name, man in self.manoeuvres.items():
             per[name] = rollout(policy, man, self.env_kwargs).metrics

@@ -1,17 +1,28 @@
-"""Zoo-style hyperparameters: one yml per algorithm, keyed by env id, resolved into PPO arguments.
+"""RL Zoo hyperparameters: one yml per algorithm, keyed by env id, resolved into PPO arguments.
 
-A hyperparameter file (`agents/hyperparams/ppo.yml`) maps an env id to a flat mapping as in RL Zoo:
+`agents/hyperparams/ppo.yml` is a valid RL Zoo file: the env id's entry is what
+`python -m rl_zoo3.train --algo ppo --env FlexLink-v0 --gym-packages flexlink_gym --conf-file
+agents/hyperparams/ppo.yml` reads, and the settings of this harness alone sit under the top-level
+key `harness` (the zoo reads only the env id's entry):
 
     FlexLink-v0:
       n_envs: 32
-      n_timesteps: 1.2e6
+      n_timesteps: !!float 1.2e6
       normalize: {norm_obs: true, norm_reward: true}
       learning_rate: lin_3e-4          # linear schedule from 3e-4 to 0 (RL Zoo's `lin_` prefix)
-      policy_kwargs: {net_arch: {pi: [64, 64], vf: [64, 64]}, activation_fn: tanh, log_std_init: -1.0}
+      policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-1.0)"
       env_kwargs: {payload_mass_range: [0.0, 0.5]}
+      env_wrapper:                     # the agent-side transforms (flexlink_gym.wrappers)
+        - flexlink_gym.wrappers.GravityFeedforwardAction: {}
+        - flexlink_gym.wrappers.AgentObservation: {drop: [time], angle_error: true}
+    harness:
+      FlexLink-v0: {eval_freq: 250000, checkpoint_freq: 500000, torch_threads: 1}
 
-Keys that are not PPO constructor arguments are harness settings (see `HARNESS_KEYS`). Everything
-here is plain data so that the resolved config can be written to `config.yml` and read back.
+`load_hyperparams` merges the two into one flat mapping. The agent-side settings (gravity
+feedforward, dropped features, angle error) are carried by one frozen `AgentSettings`, built from
+that mapping by `AgentSettings.from_hyperparams`: from `env_wrapper`, or from the flat keys
+`gravity_feedforward`, `drop_obs`, `angle_error_obs` of older run configs. Everything here is
+plain data so that the resolved config can be written to `config.yml` and read back.
 """
 
 from __future__ import annotations
@@ -20,6 +31,7 @@ import ast
 import copy
 import inspect
 import math
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
 
@@ -27,6 +39,7 @@ import yaml
 
 ENV_ID = "FlexLink-v0"
 DEFAULT_HYPERPARAMS = Path(__file__).with_name("hyperparams") / "ppo.yml"
+HARNESS_SECTION = "harness"  # top-level key of the yml that RL Zoo ignores
 
 #: Settings of the harness rather than arguments of `PPO(...)`.
 HARNESS_KEYS = {
@@ -39,11 +52,15 @@ HARNESS_KEYS = {
     "checkpoint_freq": "env steps between checkpoints",
     "stop_on_target": "mapping of eval metric -> threshold; training stops once all are met (or null)",
     "torch_threads": "torch intra-op threads",
-    "gravity_feedforward": "add the nominal link's gravity holding torque at the current θ to the action",
-    "drop_obs": "task features hidden from the agent: any of target, theta0, time",
-    "angle_error_obs": "append θ − target to what the agent sees",
-    "reward_shaping": "training-only precision terms (agents.vec_env.VecPrecisionReward kwargs) or null",
+    "reward_shaping": "training-only precision terms (flexlink_gym.wrappers.PrecisionReward kwargs) or null",
+    "env_wrapper": "RL Zoo's list of flexlink_gym.wrappers with their kwargs (the agent-side transforms)",
+    # older run configs (agents/pretrained/config.yml) carry the agent-side settings as flat keys
+    "gravity_feedforward": "(older configs) add the nominal link's gravity holding torque at θ to the action",
+    "drop_obs": "(older configs) task features hidden from the agent: any of target, theta0, time",
+    "angle_error_obs": "(older configs) append θ − target to what the agent sees",
 }
+#: the keys of HARNESS_KEYS that RL Zoo reads too (they stay in the env id's entry)
+ZOO_KEYS = ("n_envs", "n_timesteps", "policy", "normalize", "env_kwargs", "env_wrapper")
 
 _ACTIVATIONS = {"tanh": "Tanh", "relu": "ReLU", "elu": "ELU", "leaky_relu": "LeakyReLU", "gelu": "GELU", "silu": "SiLU"}
 _SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")
@@ -56,7 +73,8 @@ def ppo_argument_names() -> set[str]:
 
 
 def load_hyperparams(path: str | Path | None = None, env_id: str = ENV_ID) -> dict[str, Any]:
-    """The mapping for `env_id` in a zoo-style yml file (default: agents/hyperparams/ppo.yml)."""
+    """The flat mapping for `env_id` in an RL Zoo yml (default: agents/hyperparams/ppo.yml):
+    its entry, updated with `harness: {env_id: {...}}` when present."""
     path = Path(path) if path is not None else DEFAULT_HYPERPARAMS
     if not path.is_file():
         raise ValueError(f"--config={str(path)!r} is invalid: no such file")
@@ -67,6 +85,10 @@ def load_hyperparams(path: str | Path | None = None, env_id: str = ENV_ID) -> di
     if env_id not in data:
         raise ValueError(f"--config={str(path)!r} has no entry for env id {env_id!r} (found {sorted(data)})")
     hp = copy.deepcopy(data[env_id])
+    harness = (data.get(HARNESS_SECTION) or {}).get(env_id) or {}
+    if not isinstance(hp, dict) or not isinstance(harness, dict):
+        raise ValueError(f"--config={str(path)!r} is invalid: {env_id!r} and {HARNESS_SECTION}.{env_id} must be mappings")
+    hp.update(copy.deepcopy(harness))
     validate_hyperparams(hp, source=str(path))
     return hp
 
@@ -91,6 +113,7 @@ def validate_hyperparams(hp: Mapping[str, Any], source: str = "config") -> None:
             parse_schedule(hp[key], key)
     if "env_kwargs" in hp and not isinstance(hp["env_kwargs"] or {}, dict):
         raise ValueError(f"{source}: env_kwargs={hp['env_kwargs']!r} is invalid: expected a mapping")
+    AgentSettings.from_hyperparams(hp)
 
 
 def parse_schedule(value: Any, name: str = "learning_rate") -> float | Callable[[float], float]:
@@ -244,3 +267,138 @@ def to_plain(value: Any) -> Any:
     if dataclass_fields := getattr(value, "__dataclass_fields__", None):
         return {name: to_plain(getattr(value, name)) for name in dataclass_fields}
     return value
+
+
+# ---------------------------------------------------------------------------------------------
+# the agent-side settings
+
+_WRAPPERS = "flexlink_gym.wrappers."
+_FEEDFORWARD = _WRAPPERS + "GravityFeedforwardAction"
+_OBSERVATION = _WRAPPERS + "AgentObservation"
+_SHAPING = _WRAPPERS + "PrecisionReward"
+
+
+@dataclass(frozen=True)
+class AgentSettings:
+    """How the agent sees and acts on FlexLink-v0: one object for training, callbacks and the policy.
+
+    The agent acts in [-1, 1] (`GravityFeedforwardAction`, always applied by the harness) and
+    sees `AgentObservation(drop=drop_obs, angle_error=angle_error_obs, scale=obs_scale)`.
+    """
+
+    gravity_feedforward: bool = False  # add the nominal link's holding torque τ_hold(θ) to the action
+    feedforward_params: Mapping[str, Any] | None = None  # the nominal link of the feedforward (None: the env's)
+    drop_obs: tuple[str, ...] = ()  # task features hidden from the agent: any of target, theta0, time
+    angle_error_obs: bool = False  # append θ − target [rad] to what the agent sees
+    obs_scale: str | None = None  # AgentObservation's scale: None, "bounds" or "typical"
+    reward_shaping: Mapping[str, float] | None = field(default=None, compare=False)  # training only
+
+    @classmethod
+    def from_hyperparams(cls, hp: Mapping[str, Any]) -> "AgentSettings":
+        """From `env_wrapper` (RL Zoo syntax), then the flat keys of older configs, then `reward_shaping`."""
+        kw: dict[str, Any] = {}
+        for name, kwargs in _wrapper_entries(hp.get("env_wrapper")):
+            kwargs = dict(kwargs or {})
+            if name == _FEEDFORWARD:
+                _only(name, kwargs, ("feedforward", "params"))
+                kw["gravity_feedforward"] = kwargs.get("feedforward", True)
+                kw["feedforward_params"] = kwargs.get("params")
+            elif name == _OBSERVATION:
+                _only(name, kwargs, ("drop", "angle_error", "scale"))
+                kw["drop_obs"] = kwargs.get("drop", ())
+                kw["angle_error_obs"] = kwargs.get("angle_error", False)
+                kw["obs_scale"] = kwargs.get("scale")
+            elif name == _SHAPING:
+                kw["reward_shaping"] = kwargs
+            elif name == _WRAPPERS + "EpisodeMetrics":
+                pass  # the harness always records the episode metrics
+            else:
+                raise ValueError(f"env_wrapper entry {name!r} is invalid: the harness applies the vector forms of "
+                                 f"{[_FEEDFORWARD, _OBSERVATION, _SHAPING]} only")
+        for key in ("gravity_feedforward", "drop_obs", "angle_error_obs"):
+            if key in hp:
+                kw[key] = hp[key]
+        if hp.get("reward_shaping"):
+            kw["reward_shaping"] = dict(hp["reward_shaping"])
+        drop = kw.get("drop_obs") or ()
+        if isinstance(drop, str) or not isinstance(drop, (list, tuple)):
+            raise ValueError(f"drop_obs={drop!r} is invalid: expected a list among ['target', 'theta0', 'time']")
+        kw["drop_obs"] = tuple(drop)
+        for key in ("gravity_feedforward", "angle_error_obs"):
+            if key in kw and not isinstance(kw[key], bool):
+                raise ValueError(f"{key}={kw[key]!r} is invalid: expected true or false")
+        return cls(**kw)
+
+    # --- as RL Zoo names them -------------------------------------------------------------
+    def env_wrapper(self) -> list[dict[str, dict[str, Any]]]:
+        """The `env_wrapper` list of an RL Zoo yml for these settings (agent-side transforms)."""
+        ff: dict[str, Any] = {} if self.gravity_feedforward else {"feedforward": False}
+        if self.feedforward_params is not None:
+            ff["params"] = to_plain(self.feedforward_params)
+        out = [{_FEEDFORWARD: ff}]
+        if self.reward_shaping:
+            out.append({_SHAPING: dict(self.reward_shaping)})
+        obs = self.observation_kwargs()
+        if obs:
+            out.append({_OBSERVATION: {k: (list(v) if isinstance(v, tuple) else v) for k, v in obs.items()}})
+        return out
+
+    def feedforward_kwargs(self) -> dict[str, Any]:
+        return {"feedforward": self.gravity_feedforward, "params": self.feedforward_params}
+
+    def observation_kwargs(self) -> dict[str, Any]:
+        out: dict[str, Any] = {}
+        if self.drop_obs:
+            out["drop"] = tuple(self.drop_obs)
+        if self.angle_error_obs:
+            out["angle_error"] = True
+        if self.obs_scale is not None:
+            out["scale"] = self.obs_scale
+        return out
+
+    # --- applied to envs ------------------------------------------------------------------
+    def wrap_env(self, env):
+        """A single FlexLink-v0 env as the agent sees it (action in [-1, 1], the agent's observation)."""
+        from flexlink_gym.wrappers import AgentObservation, GravityFeedforwardAction
+
+        env = GravityFeedforwardAction(env, **self.feedforward_kwargs())
+        obs = self.observation_kwargs()
+        return AgentObservation(env, **obs) if obs else env
+
+    def wrap_vector_env(self, venv, training: bool = True, residual_window: float = 0.5):
+        """The native vector env as the agent sees it, with the episode metrics and (training) the shaping."""
+        from flexlink_gym.wrappers import (
+            VectorAgentObservation, VectorEpisodeMetrics, VectorGravityFeedforwardAction, VectorPrecisionReward,
+        )
+
+        venv = VectorGravityFeedforwardAction(venv, **self.feedforward_kwargs())
+        venv = VectorEpisodeMetrics(venv, residual_window=residual_window)
+        if training and self.reward_shaping:
+            venv = VectorPrecisionReward(venv, **dict(self.reward_shaping))
+        obs = self.observation_kwargs()
+        return VectorAgentObservation(venv, **obs) if obs else venv
+
+
+def _wrapper_entries(spec: Any) -> list[tuple[str, Mapping[str, Any] | None]]:
+    """RL Zoo's env_wrapper value (a name, {name: kwargs}, or a list of them) -> [(name, kwargs)]."""
+    if spec is None:
+        return []
+    items = spec if isinstance(spec, list) else [spec]
+    out = []
+    for item in items:
+        if isinstance(item, str):
+            out.append((item, None))
+        elif isinstance(item, dict) and len(item) == 1 and isinstance(next(iter(item)), str):
+            name, kwargs = next(iter(item.items()))
+            if kwargs is not None and not isinstance(kwargs, dict):
+                raise ValueError(f"env_wrapper entry {item!r} is invalid: expected {{name: {{kwarg: value}}}}")
+            out.append((name, kwargs))
+        else:
+            raise ValueError(f"env_wrapper entry {item!r} is invalid: expected a wrapper name or {{name: kwargs}}")
+    return out
+
+
+def _only(name: str, kwargs: Mapping[str, Any], allowed: tuple[str, ...]) -> None:
+    unknown = sorted(set(kwargs) - set(allowed))
+    if unknown:
+        raise ValueError(f"env_wrapper {name}: unknown kwarg(s) {unknown}; expected some of {list(allowed)}")

@@ -7,7 +7,8 @@
     >>> torque, _ = policy.predict(obs)            # deterministic by default, like evaluate_policy
 
 The VecNormalize observation normalisation of training is applied inside, with the saved
-statistics and no updates; the [-1, 1] action of the network is rescaled to the env's torque Box.
+statistics and no updates; the [-1, 1] action of the network becomes a torque through the run's
+`flexlink_gym.wrappers.GravityFeedforwardAction` (the run's `AgentSettings`, from config.yml).
 """
 
 from __future__ import annotations
@@ -19,7 +20,9 @@ from typing import Any, Mapping
 import numpy as np
 import yaml
 
-from .vec_env import rescale_action
+from flexlink_gym.wrappers import AgentObservation
+
+from .config import AgentSettings
 
 MODEL_FILE = "model.zip"
 VECNORMALIZE_FILE = "vecnormalize.pkl"
@@ -27,33 +30,34 @@ CONFIG_FILE = "config.yml"
 
 
 class FlexLinkPolicy:
-    """SB3-style `predict` over a PPO model, its observation normaliser and the torque bounds."""
+    """SB3-style `predict` over a PPO model, its observation normaliser and the agent-side wrappers.
+
+    The raw observation goes through the run's `AgentObservation` (then VecNormalize); the
+    network's [-1, 1] action goes through its `GravityFeedforwardAction` to a torque [N·m]: the
+    very wrappers of training (`flexlink_gym.wrappers`), built on the env of `env_kwargs`.
+    """
 
     def __init__(self, model, vecnormalize=None, env_kwargs: Mapping[str, Any] | None = None,
-                 action_low: np.ndarray | None = None, action_high: np.ndarray | None = None,
-                 gravity_feedforward: bool = False, drop_obs=(), angle_error_obs: bool = False):
+                 agent: AgentSettings | None = None):
         self.model = model
         self.vecnormalize = vecnormalize
         self.env_kwargs = dict(env_kwargs or {})
-        if action_low is None or action_high is None:
-            space = _env_action_space(self.env_kwargs)
-            action_low, action_high = space.low, space.high
-        self.action_low = np.asarray(action_low, dtype=np.float64)
-        self.action_high = np.asarray(action_high, dtype=np.float64)
+        self.agent = agent if agent is not None else AgentSettings()
         self.observation_space = model.observation_space
-        from .vec_env import AgentObservation
-
-        obs_size = model.observation_space.shape[0] + len(tuple(drop_obs)) - int(bool(angle_error_obs))
-        self.agent_observation = AgentObservation(obs_size, tuple(drop_obs), angle_error_obs)
-        self.feedforward = None
-        if gravity_feedforward:
-            from .vec_env import GravityFeedforward
-
-            self.feedforward = GravityFeedforward(self.env_kwargs.get("params"))
+        env = self.agent.wrap_env(_make_env(self.env_kwargs))
+        self._obs_wrapper = env if isinstance(env, AgentObservation) else None
+        self._action_wrapper = env if self._obs_wrapper is None else env.env
+        self.action_space = self._action_wrapper.env.action_space  # the env's torque Box [N·m]
+        if self._obs_wrapper is not None and self._obs_wrapper.observation_space.shape != model.observation_space.shape:
+            raise ValueError(f"agent settings {self.agent} give observations of shape "
+                             f"{self._obs_wrapper.observation_space.shape}, the model expects {model.observation_space.shape}")
+        env.close()
 
     def normalize(self, obs: np.ndarray) -> np.ndarray:
-        """Raw FlexLink-v0 observation(s) -> what the network sees (features dropped, normalised)."""
-        obs = self.agent_observation(obs)
+        """Raw FlexLink-v0 observation(s) -> what the network sees (the agent's observation, normalised)."""
+        obs = np.asarray(obs, dtype=np.float32)
+        if self._obs_wrapper is not None:
+            obs = self._obs_wrapper.observation(obs)
         if self.vecnormalize is None or not getattr(self.vecnormalize, "norm_obs", False):
             return obs
         return self.vecnormalize.normalize_obs(obs).astype(np.float32)
@@ -61,26 +65,19 @@ class FlexLinkPolicy:
     def predict(self, observation: np.ndarray, state=None, episode_start=None, deterministic: bool = True):
         """Raw observation(s) (obs_dim,) or (B, obs_dim) -> (torque(s) [N·m], state)."""
         action, state = self.model.predict(self.normalize(observation), state, episode_start, deterministic)
-        theta = None
-        if self.feedforward is not None:
-            obs = np.asarray(observation, dtype=np.float64)
-            theta = obs[..., 0].reshape(-1)
-        return rescale_action(action, self.action_low, self.action_high, self.feedforward, theta), state
+        theta = np.asarray(observation, dtype=np.float64)[..., 0].reshape(-1)
+        return self._action_wrapper.torque(action, theta), state
 
     def reset(self) -> None:
         """Stateless policy: nothing to reset (kept for the baselines' interface)."""
 
 
-def _env_action_space(env_kwargs: Mapping[str, Any]):
+def _make_env(env_kwargs: Mapping[str, Any]):
     import gymnasium as gym
 
     import flexlink_gym  # noqa: F401
 
-    env = gym.make("FlexLink-v0", **dict(env_kwargs))
-    try:
-        return env.action_space
-    finally:
-        env.close()
+    return gym.make("FlexLink-v0", **dict(env_kwargs))
 
 
 def read_config(run_dir: str | Path) -> dict[str, Any]:
@@ -120,6 +117,4 @@ def load_policy(run_dir: str | Path, model_file: str | None = None, device: str 
     elif config.get("hyperparams", {}).get("normalize"):
         raise ValueError(f"run_dir={str(run_dir)!r} is invalid: the run normalises observations but has no {stats_name}")
     env_kwargs = dict(config.get("env_kwargs", {}))
-    hp = config.get("hyperparams", {})
-    return FlexLinkPolicy(model, vecnormalize, env_kwargs, gravity_feedforward=bool(hp.get("gravity_feedforward", False)),
-                          drop_obs=hp.get("drop_obs") or (), angle_error_obs=bool(hp.get("angle_error_obs", False)))
+    return FlexLinkPolicy(model, vecnormalize, env_kwargs, AgentSettings.from_hyperparams(config.get("hyperparams", {})))

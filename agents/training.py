@@ -143,6 +143,7 @@ def resolve(args: TrainArgs) -> tuple[Path, dict[str, Any]]:
     if args.checkpoint_freq is not None:
         hp["checkpoint_freq"] = args.checkpoint_freq
     cfg.validate_hyperparams(hp, source="hyperparams")
+    canonical_agent_settings(hp)
     for key in ("eval_freq", "checkpoint_freq"):
         value = hp.get(key)
         if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float)) or value < 1):
@@ -152,6 +153,14 @@ def resolve(args: TrainArgs) -> tuple[Path, dict[str, Any]]:
         raise ValueError(f"batch_size={hp['batch_size']!r} is invalid: larger than n_steps·n_envs = {batch}")
     check_env_kwargs(config["env_kwargs"])
     return run_dir, config
+
+
+def canonical_agent_settings(hp: dict[str, Any]) -> None:
+    """hp's agent-side settings written once, as RL Zoo's `env_wrapper` list (older flat keys folded in)."""
+    agent = cfg.AgentSettings.from_hyperparams(hp)
+    for key in ("gravity_feedforward", "drop_obs", "angle_error_obs"):
+        hp.pop(key, None)
+    hp["env_wrapper"] = agent.env_wrapper()
 
 
 def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) -> Path:
@@ -180,21 +189,17 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
     n_envs = int(hp["n_envs"])
     total = int(hp["n_timesteps"])
     seed = int(config["seed"]) + session  # a resumed session draws fresh episodes
+    agent = cfg.AgentSettings.from_hyperparams(hp)  # the agent-side settings, one object for env, callbacks, policy
     if resuming:
         model_path, stats_path, done_steps = latest_model(run_dir)
         venv = make_training_env(n_envs, env_kwargs, seed=seed, vecnormalize_path=str(stats_path) if stats_path else None,
-                                 reward_shaping=hp.get("reward_shaping"),
-                                 gravity_feedforward=bool(hp.get("gravity_feedforward", False)),
-                                 drop_obs=hp.get("drop_obs") or (), angle_error_obs=bool(hp.get("angle_error_obs", False)))
+                                 agent=agent)
         model = PPO.load(model_path, env=venv, device="cpu")
         model.set_random_seed(seed)
         if args.verbose:
             print(f"resuming {run_dir} from {model_path.name} at {done_steps} steps")
     else:
-        venv = make_training_env(n_envs, env_kwargs, seed=seed, normalize=cfg.normalize_kwargs(hp),
-                                 reward_shaping=hp.get("reward_shaping"),
-                                 gravity_feedforward=bool(hp.get("gravity_feedforward", False)),
-                                 drop_obs=hp.get("drop_obs") or (), angle_error_obs=bool(hp.get("angle_error_obs", False)))
+        venv = make_training_env(n_envs, env_kwargs, seed=seed, normalize=cfg.normalize_kwargs(hp), agent=agent)
         model = PPO(hp.get("policy", "MlpPolicy"), venv, seed=seed, device="cpu", verbose=0, **cfg.ppo_kwargs(hp))
     model.set_logger(configure(str(run_dir / "logs" / str(session)), ["csv", "tensorboard"] + (["stdout"] if args.verbose > 1 else [])))
     # tensorboard events go to logs/<session>/ beside progress.csv
@@ -204,9 +209,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
     if hp.get("eval_freq"):
         eval_cb = ManoeuvreEvalCallback(
             env_kwargs, EVALUATION_MANOEUVRES, int(hp["eval_freq"]), n_envs, run_dir / "eval",
-            stop_on_target=hp.get("stop_on_target"), verbose=args.verbose,
-            gravity_feedforward=bool(hp.get("gravity_feedforward", False)), drop_obs=hp.get("drop_obs") or (),
-            angle_error_obs=bool(hp.get("angle_error_obs", False)),
+            stop_on_target=hp.get("stop_on_target"), verbose=args.verbose, agent=agent,
         )
         callbacks.append(eval_cb)
     if hp.get("checkpoint_freq"):

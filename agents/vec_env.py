@@ -1,4 +1,4 @@
-"""From FlexLink's native Gymnasium vector env to SB3's `VecEnv`, and the wrappers training uses.
+"""From FlexLink's native Gymnasium vector env to SB3's `VecEnv`, and the training stack.
 
 SB3 cannot take a Gymnasium `VectorEnv`. `GymnasiumVecEnv` adapts one that resets finished
 sub-envs in the same step (`AutoresetMode.SAME_STEP`):
@@ -11,23 +11,28 @@ sub-envs in the same step (`AutoresetMode.SAME_STEP`):
   finished sub-env's info is its final step's info (`final_info`), its reset info goes to
   `reset_infos[i]`.
 
-The training stack is `make_training_env`:
+The training stack is `make_training_env`: the agent-side transforms are the Gymnasium vector
+wrappers of `flexlink_gym.wrappers` (the same ones an RL Zoo yml or a CleanRL script names),
+applied to the native vector env before it is adapted (`AgentSettings.wrap_vector_env`):
 
-    native make_vec (SAME_STEP) -> GymnasiumVecEnv -> VecRescaleAction ([-1, 1] -> N·m, optionally
-        plus the nominal link's gravity holding torque)
-        -> VecEpisodeMetrics (residual vibration, final angle error) -> VecMonitor
-        -> VecPrecisionReward (optional training-only shaping) -> VecAgentObs (optional) -> VecNormalize
+    native make_vec (SAME_STEP) -> VectorGravityFeedforwardAction ([-1, 1] -> N·m, optionally
+        around the nominal link's gravity holding torque) -> VectorEpisodeMetrics (residual
+        vibration, final angle error: infos[i]["flexlink"]) -> VectorPrecisionReward (optional
+        training-only shaping) -> VectorAgentObservation (optional)
+        -> GymnasiumVecEnv -> VecMonitor -> VecNormalize
 """
 
 from __future__ import annotations
 
-from typing import Any, Mapping
+from typing import TYPE_CHECKING, Any, Mapping
 
 import gymnasium as gym
 import numpy as np
-from gymnasium import spaces
 from gymnasium.vector import AutoresetMode
 from stable_baselines3.common.vec_env import VecEnv, VecEnvWrapper, VecMonitor, VecNormalize
+
+if TYPE_CHECKING:
+    from .config import AgentSettings
 from stable_baselines3.common.vec_env.base_vec_env import VecEnvIndices, VecEnvObs, VecEnvStepReturn
 
 ENV_ID = "FlexLink-v0"
@@ -158,237 +163,25 @@ class GymnasiumVecEnv(VecEnv):
         return self.env.unwrapped
 
 
-class GravityFeedforward:
-    """τ_ff(θ) [N·m]: the torque that holds the nominal link at rest at θ (`FlexibleLink.holding_torque`).
-
-    With it, the agent's action is the torque beyond gravity compensation of the nominal link.
-    """
-
-    def __init__(self, params=None):
-        from flexlink_gym import FlexibleLink, LinkParams
-
-        self.link = FlexibleLink(LinkParams.coerce(params))
-
-    def __call__(self, theta: np.ndarray) -> np.ndarray:
-        return np.asarray(self.link.holding_torque(np.asarray(theta, dtype=np.float64)), dtype=np.float64)
-
-
-class VecRescaleAction(VecEnvWrapper):
-    """The agent acts in [-1, 1]; the env gets low + (a + 1)/2 · (high − low), here ±max_torque [N·m].
-
-    With `feedforward` (a `GravityFeedforward`), the env gets τ_ff(θ) + that torque, θ the hub
-    angle of the current observation (the env clips the sum to ±max_torque).
-    """
-
-    def __init__(self, venv: VecEnv, feedforward: "GravityFeedforward | None" = None):
-        space = venv.action_space
-        if not isinstance(space, spaces.Box):
-            raise ValueError(f"action_space={space!r} is invalid: VecRescaleAction needs a Box")
-        self.low = space.low.astype(np.float64)
-        self.high = space.high.astype(np.float64)
-        self.feedforward = feedforward
-        self._theta = np.zeros(venv.num_envs)
-        unit = spaces.Box(-1.0, 1.0, shape=space.shape, dtype=np.float32)
-        super().__init__(venv, action_space=unit)
-
-    def to_env(self, actions: np.ndarray) -> np.ndarray:
-        return rescale_action(actions, self.low, self.high, self.feedforward, self._theta)
-
-    def step_async(self, actions: np.ndarray) -> None:
-        self.venv.step_async(self.to_env(actions))
-
-    def reset(self) -> VecEnvObs:
-        obs = self.venv.reset()
-        self._theta = np.asarray(obs[:, 0], dtype=np.float64).copy()
-        return obs
-
-    def step_wait(self) -> VecEnvStepReturn:
-        obs, rewards, dones, infos = self.venv.step_wait()
-        self._theta = np.asarray(obs[:, 0], dtype=np.float64).copy()
-        return obs, rewards, dones, infos
-
-
-def rescale_action(actions: np.ndarray, low: np.ndarray, high: np.ndarray, feedforward=None,
-                   theta: np.ndarray | None = None) -> np.ndarray:
-    """[-1, 1] -> [low, high], clipped first; plus feedforward(θ) and clipped again if given (float32)."""
-    a = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
-    out = low + 0.5 * (a + 1.0) * (high - low)
-    if feedforward is not None:
-        ff = feedforward(theta)
-        out = np.clip(out + (ff[:, None] if out.ndim == 2 else ff.reshape(out.shape)), low, high)
-    return out.astype(np.float32)
-
-
-class VecEpisodeMetrics(VecEnvWrapper):
-    """Puts FlexLink's domain metrics of each finished episode into `infos[i]["flexlink"]`.
-
-    - `residual_vibration`: max |v_t − v_s(θ)| [m] over the last `residual_window` [s] of the episode
-      (the tip deflection about static equilibrium, as the evaluation measures it);
-    - `final_angle_error`: |θ − target| [rad] at the episode's end;
-    - `peak_torque`: max |τ| applied [N·m].
-
-    Reads the raw observation (θ at index 0, the target at index 2 + 2n) and the step infos
-    `tip_deflection`, `static_tip_deflection`, `torque` and `time`; place it below VecNormalize.
-    """
-
-    def __init__(self, venv: VecEnv, n_modes: int, episode_duration: float = 1.0, residual_window: float = 0.5):
-        super().__init__(venv)
-        self.target_index = 2 + 2 * int(n_modes)
-        self.window_start = float(episode_duration) - float(residual_window)
-        self._resid = np.zeros(self.num_envs)
-        self._peak = np.zeros(self.num_envs)
-
-    def reset(self) -> VecEnvObs:
-        self._resid[:] = 0.0
-        self._peak[:] = 0.0
-        return self.venv.reset()
-
-    def step_wait(self) -> VecEnvStepReturn:
-        obs, rewards, dones, infos = self.venv.step_wait()
-        for i, info in enumerate(infos):
-            if "tip_deflection" in info and float(info.get("time", 0.0)) >= self.window_start - 1e-9:
-                dev = abs(float(info["tip_deflection"]) - float(info.get("static_tip_deflection", 0.0)))
-                self._resid[i] = max(self._resid[i], dev)
-            if "torque" in info:
-                self._peak[i] = max(self._peak[i], abs(float(info["torque"])))
-            if dones[i]:
-                last = info.get("terminal_observation", obs[i])
-                info["flexlink"] = {
-                    "residual_vibration": float(self._resid[i]),
-                    "final_angle_error": float(abs(last[0] - last[self.target_index])),
-                    "peak_torque": float(self._peak[i]),
-                    "failure": bool(info.get("failure", False)),
-                }
-                self._resid[i] = 0.0
-                self._peak[i] = 0.0
-        return obs, rewards, dones, infos
-
-
-class VecPrecisionReward(VecEnvWrapper):
-    """Training-only reward shaping: adds −w_angle·min(|e|/angle_scale, 1) − w_vib·min(|δv|/vib_scale, 1).
-
-    e = θ − target [rad] and δv = v_t − v_s(θ) [m] after the step. The env's reward is quadratic
-    near the goal (its gradient vanishes there); these linear terms keep a constant pull towards
-    exact rest at the target, which is what the final angle error and the residual vibration
-    measure. The env's own reward is kept in `infos[i]["env_reward"]`; evaluation returns are
-    always the env's reward. Place it below VecNormalize (it reads raw observations).
-    """
-
-    def __init__(self, venv: VecEnv, n_modes: int, w_angle: float = 0.0, angle_scale: float = 0.05,
-                 w_vib: float = 0.0, vib_scale: float = 0.005):
-        super().__init__(venv)
-        for name, value in (("w_angle", w_angle), ("w_vib", w_vib)):
-            if not (np.isfinite(value) and value >= 0):
-                raise ValueError(f"reward_shaping.{name}={value!r} is invalid: expected a finite number >= 0")
-        for name, value in (("angle_scale", angle_scale), ("vib_scale", vib_scale)):
-            if not (np.isfinite(value) and value > 0):
-                raise ValueError(f"reward_shaping.{name}={value!r} is invalid: expected a finite number > 0")
-        self.target_index = 2 + 2 * int(n_modes)
-        self.w_angle, self.angle_scale, self.w_vib, self.vib_scale = w_angle, angle_scale, w_vib, vib_scale
-
-    def reset(self) -> VecEnvObs:
-        return self.venv.reset()
-
-    def step_wait(self) -> VecEnvStepReturn:
-        obs, rewards, dones, infos = self.venv.step_wait()
-        shaped = rewards.astype(np.float64).copy()
-        for i, info in enumerate(infos):
-            last = info.get("terminal_observation", obs[i]) if dones[i] else obs[i]
-            e = abs(float(last[0]) - float(last[self.target_index]))
-            dv = abs(float(info.get("tip_deflection", 0.0)) - float(info.get("static_tip_deflection", 0.0)))
-            shaped[i] -= self.w_angle * min(e / self.angle_scale, 1.0) + self.w_vib * min(dv / self.vib_scale, 1.0)
-            info["env_reward"] = float(rewards[i])
-        return obs, shaped.astype(np.float32), dones, infos
-
-
-#: names of the task features after the physical state [θ, a, θ̇, ȧ] in FlexLink-v0 observations
-TASK_FEATURES = ("target", "theta0", "time")
-
-
-class AgentObservation:
-    """What the agent sees of a raw FlexLink-v0 observation (D,) or (B, D): one definition for
-    training (`VecAgentObs`) and for `load_policy`.
-
-    drop: task features removed (any of TASK_FEATURES). Without `time` the policy is a
-    time-invariant feedback law, and the 1 s time limit is a truncation that PPO bootstraps
-    through (TimeLimit.truncated), as it is for this regulation task.
-    angle_error: append e = θ − target [rad], the regulation error, so that the network does not
-    have to form the difference of two separately normalised inputs to the precision the final
-    angle needs.
-    """
-
-    def __init__(self, obs_size: int, drop=(), angle_error: bool = False):
-        unknown = sorted(set(drop) - set(TASK_FEATURES))
-        if unknown:
-            raise ValueError(f"drop_obs={list(drop)!r} is invalid: expected names among {list(TASK_FEATURES)}")
-        first = obs_size - len(TASK_FEATURES)
-        gone = {first + TASK_FEATURES.index(name) for name in drop}
-        self.columns = np.array([i for i in range(obs_size) if i not in gone], dtype=np.int64)
-        self.target_index = first
-        self.angle_error = bool(angle_error)
-        self.identity = not gone and not self.angle_error
-
-    def __call__(self, obs: np.ndarray) -> np.ndarray:
-        obs = np.asarray(obs, dtype=np.float32)
-        if self.identity:
-            return obs
-        out = obs[..., self.columns]
-        if self.angle_error:
-            err = obs[..., 0:1] - obs[..., self.target_index:self.target_index + 1]
-            out = np.concatenate([out, err], axis=-1)
-        return out
-
-    def space(self, space: spaces.Box) -> spaces.Box:
-        low, high = space.low[self.columns], space.high[self.columns]
-        if self.angle_error:
-            span = np.float32(space.high[0] + space.high[self.target_index])
-            low, high = np.append(low, -span), np.append(high, span)
-        return spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
-
-
-class VecAgentObs(VecEnvWrapper):
-    """Applies an `AgentObservation` to observations and terminal observations."""
-
-    def __init__(self, venv: VecEnv, transform: AgentObservation):
-        self.transform = transform
-        super().__init__(venv, observation_space=transform.space(venv.observation_space))
-
-    def reset(self) -> VecEnvObs:
-        return self.transform(self.venv.reset())
-
-    def step_wait(self) -> VecEnvStepReturn:
-        obs, rewards, dones, infos = self.venv.step_wait()
-        for i in np.flatnonzero(dones):
-            if "terminal_observation" in infos[i]:
-                infos[i]["terminal_observation"] = self.transform(infos[i]["terminal_observation"])
-        return self.transform(obs), rewards, dones, infos
-
-
 def make_training_env(
     n_envs: int, env_kwargs: Mapping[str, Any] | None = None, seed: int | None = None,
     normalize: Mapping[str, Any] | None = None, vecnormalize_path: str | None = None,
-    training: bool = True, check_nan: bool = False, reward_shaping: Mapping[str, float] | None = None,
-    gravity_feedforward: bool = False, drop_obs: tuple[str, ...] | list[str] = (), angle_error_obs: bool = False,
+    training: bool = True, check_nan: bool = False, agent: "AgentSettings | None" = None,
 ) -> VecEnv:
     """The SB3 training stack over the native vector env (see module doc).
 
+    agent: the agent-side settings (default: plain [-1, 1] torque, the raw observation);
     normalize: VecNormalize kwargs or None; vecnormalize_path: load saved statistics instead.
     """
     from stable_baselines3.common.vec_env import VecCheckNan
 
+    from .config import AgentSettings
+
+    agent = agent if agent is not None else AgentSettings()
     native = make_native_vec_env(n_envs, env_kwargs)
-    venv: VecEnv = GymnasiumVecEnv(native)
-    task = native.unwrapped.task  # FlexLinkTask: the validated settings of the env
-    n_modes, duration = int(task.n), float(task.episode_duration)
-    feedforward = GravityFeedforward((env_kwargs or {}).get("params")) if gravity_feedforward else None
-    venv = VecRescaleAction(venv, feedforward)
-    venv = VecEpisodeMetrics(venv, n_modes=n_modes, episode_duration=duration)
-    venv = VecMonitor(venv)  # episode returns of the env's own reward
-    if reward_shaping:
-        venv = VecPrecisionReward(venv, n_modes=n_modes, **dict(reward_shaping))
-    transform = AgentObservation(venv.observation_space.shape[0], drop_obs, angle_error_obs)
-    if not transform.identity:
-        venv = VecAgentObs(venv, transform)
+    wrapped = agent.wrap_vector_env(native, training=training)
+    venv: VecEnv = GymnasiumVecEnv(wrapped)
+    venv = VecMonitor(venv)  # episode returns of the reward PPO sees (the env's, unless shaped)
     if check_nan:
         venv = VecCheckNan(venv, raise_exception=True)
     if vecnormalize_path is not None:

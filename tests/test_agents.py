@@ -28,10 +28,8 @@ from stable_baselines3.common.vec_env import VecCheckNan  # noqa: E402
 
 from agents import config as cfg  # noqa: E402
 from agents.evaluate import CONTROLLERS, ModalProjection  # noqa: E402
-from agents.vec_env import (  # noqa: E402
-    GravityFeedforward, GymnasiumVecEnv, VecPrecisionReward, VecRescaleAction, make_native_vec_env, make_training_env,
-    rescale_action,
-)
+from agents.vec_env import GymnasiumVecEnv, make_native_vec_env, make_training_env  # noqa: E402
+from flexlink_gym.wrappers import VectorGravityFeedforwardAction, VectorPrecisionReward  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--n-envs", "4", "--hyperparams", "n_steps=64", "batch_size=128", "n_epochs=2", "policy_kwargs={net_arch: [16]}",
@@ -106,22 +104,21 @@ def test_adapter_passes_sb3_checks_and_learns():
 
 
 def test_rescale_action_maps_unit_box_to_torque():
-    low, high = np.array([-50.0]), np.array([50.0])
-    np.testing.assert_allclose(rescale_action(np.array([[-1.0], [0.0], [0.5], [3.0]]), low, high).ravel(),
-                               [-50.0, 0.0, 25.0, 50.0])
-    venv = VecRescaleAction(GymnasiumVecEnv(make_native_vec_env(2, {"max_torque": 20.0})))
+    venv = GymnasiumVecEnv(VectorGravityFeedforwardAction(
+        make_native_vec_env(4, {"max_torque": 20.0}), feedforward=False))
+    assert venv.action_space.low.tolist() == [-1.0] and venv.action_space.high.tolist() == [1.0]
     venv.reset()
-    _, _, _, infos = venv.step(np.array([[1.0], [-0.25]]))
-    assert [i["torque"] for i in infos] == [20.0, -5.0]
+    _, _, _, infos = venv.step(np.array([[1.0], [-0.25], [0.5], [3.0]]))
+    assert [i["torque"] for i in infos] == [20.0, -5.0, 10.0, 20.0]
 
 
 def test_gravity_feedforward_holds_the_link_and_shaping_keeps_the_env_reward():
     """With feedforward, action 0 is the holding torque of FlexibleLink (rest stays rest)."""
-    ff = GravityFeedforward()
     link = FlexibleLink(LinkParams())
-    assert math.isclose(float(ff(np.array([0.4]))[0]), link.holding_torque(0.4), rel_tol=1e-12)
-    venv = VecRescaleAction(GymnasiumVecEnv(make_native_vec_env(2)), ff)
-    venv = VecPrecisionReward(venv, n_modes=2, w_angle=1.0, angle_scale=0.05)
+    native = VectorGravityFeedforwardAction(make_native_vec_env(2))
+    assert math.isclose(float(native.torque(np.zeros((1, 1)), np.array([0.4]))[0, 0]), link.holding_torque(0.4),
+                        rel_tol=1e-6)  # float32 torque
+    venv = GymnasiumVecEnv(VectorPrecisionReward(native, w_angle=1.0, angle_scale=0.05))
     venv.set_options({"theta0": 0.3, "target": 0.3})
     venv.reset()
     for _ in range(20):
@@ -137,7 +134,7 @@ def test_zoo_config_values():
     hp = cfg.load_hyperparams()
     kwargs = cfg.ppo_kwargs(hp)
     lr = kwargs["learning_rate"]
-    assert callable(lr) and math.isclose(lr(1.0), 2 * lr(0.5))
+    assert callable(lr) and lr(1.0) == 1e-3 and math.isclose(lr(0.25), 2.5e-4, rel_tol=1e-12) and lr(0.0) == 0.0
     assert cfg.parse_value("0,0.5") == [0.0, 0.5] and cfg.parse_value("1e-3") == 1e-3 and cfg.parse_value("none") is None
     assert cfg.parse_assignments(["payload_mass_range=0,0.5"], "--env-kwargs") == {"payload_mass_range": [0.0, 0.5]}
     with pytest.raises(ValueError, match="learning_rate='lin_x'"):

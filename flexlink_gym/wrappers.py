@@ -1,0 +1,594 @@
+"""Agent-side transforms of FlexLink-v0 as Gymnasium wrappers, built from plain keyword arguments.
+
+Every wrapper has a single-env form (a `gymnasium.Wrapper`) and a vector-env form (a
+`gymnasium.vector.VectorWrapper`, prefixed `Vector`) that does the same thing to a batch; both
+share one implementation of the transform. Their kwargs are plain data, so an RL Zoo yml, a
+CleanRL `make_env` or an RLlib config can name them:
+
+    env_wrapper:                                          # RL Zoo (agents/hyperparams/ppo.yml)
+      - flexlink_gym.wrappers.GravityFeedforwardAction: {}
+      - flexlink_gym.wrappers.AgentObservation: {drop: [time], angle_error: true}
+
+    env = AgentObservation(GravityFeedforwardAction(gym.make("FlexLink-v0")), drop=["time"], angle_error=True)
+    envs = VectorAgentObservation(VectorGravityFeedforwardAction(gym.make_vec("FlexLink-v0", 8)), drop=["time"])
+
+Order: each wrapper reads the raw FlexLink-v0 observation [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target,
+θ0, time] of the env it wraps, so `AgentObservation` goes last (outermost). θ stays at index 0
+through every wrapper.
+
+| wrapper                    | what it does                                                        |
+|----------------------------|---------------------------------------------------------------------|
+| `GravityFeedforwardAction` | action in [-1, 1] → torque [N·m], plus the gravity holding torque   |
+| `EpisodeMetrics`           | `info["flexlink"]` at each episode's end: residual vibration, ...   |
+| `PrecisionReward`          | training-only linear pull towards rest at the target (reward shaping)|
+| `AgentObservation`         | the agent's observation: task features dropped, θ − target, scaling |
+
+The vector forms work with every autoreset mode of the native vector env (`NEXT_STEP`, the
+default, and `SAME_STEP`, where a finished sub-env's last observation is `info["final_obs"]` and
+its last step info `info["final_info"]`); `VectorAgentObservation` transforms `final_obs` too.
+
+This module needs gymnasium and numpy only (no torch).
+"""
+
+from __future__ import annotations
+
+import math
+from typing import Any, Mapping, Sequence
+
+import gymnasium as gym
+import numpy as np
+from gymnasium import spaces
+from gymnasium.vector import AutoresetMode, VectorWrapper
+from gymnasium.vector.utils import batch_space
+
+from .physics.link import FlexibleLink
+from .physics.params import LinkParams
+
+#: names of the task features after the physical state [θ, a, θ̇, ȧ] in FlexLink-v0 observations
+TASK_FEATURES = ("target", "theta0", "time")
+#: the observation scales `AgentObservation(scale="typical")` divides by: θ, a_i [m], θ̇ [rad/s],
+#: ȧ_i [m/s], target, θ0 [rad], time [s] (see `typical_scales`)
+OBS_SCALES = ("bounds", "typical")
+
+
+# ---------------------------------------------------------------------------------------------
+# validation and layout
+
+
+def _check_bool(name: str, value: Any) -> bool:
+    if not isinstance(value, (bool, np.bool_)):
+        raise ValueError(f"{name}={value!r} is invalid: expected true or false")
+    return bool(value)
+
+
+def _check_weight(name: str, value: Any, positive: bool = False) -> float:
+    ok = not isinstance(value, bool) and isinstance(value, (int, float, np.floating, np.integer))
+    if not ok or not math.isfinite(float(value)) or (float(value) <= 0 if positive else float(value) < 0):
+        bound = "> 0" if positive else ">= 0"
+        raise ValueError(f"{name}={value!r} is invalid: expected a finite number {bound}")
+    return float(value)
+
+
+def _unwrapped_task(env):
+    return getattr(getattr(env, "unwrapped", None), "task", None)
+
+
+def _state_size(space: spaces.Space, task, wrapper: str) -> int:
+    """2 + 2n of a raw FlexLink-v0 observation space; ValueError if the space is not one."""
+    if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+        raise ValueError(f"{wrapper}: observation_space={space!r} is invalid: expected the raw FlexLink-v0 Box (2n+5,)")
+    dim = int(space.shape[0])
+    n = (dim - 2 - len(TASK_FEATURES)) // 2
+    if n < 1 or 2 + 2 * n + len(TASK_FEATURES) != dim or (task is not None and int(task.n) != n):
+        raise ValueError(f"{wrapper}: observation_space has {dim} entries: expected the raw FlexLink-v0 observation "
+                         "[θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time] (apply it below AgentObservation)")
+    return 2 + 2 * n
+
+
+def _nominal_params(params, task) -> LinkParams:
+    if params is not None:
+        try:
+            return LinkParams.coerce(params)
+        except TypeError as exc:
+            raise ValueError(f"params={params!r} is invalid: {exc}") from None
+    if task is not None and getattr(task, "params", None) is not None:
+        return task.params
+    return LinkParams()
+
+
+def _mode(env) -> AutoresetMode:
+    mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
+    return AutoresetMode(mode) if isinstance(mode, str) else mode
+
+
+def _last_step(obs: np.ndarray, info: Mapping[str, Any], done: np.ndarray, mode: AutoresetMode):
+    """(last observations (N, D), last step infos) of every row, the final ones for finished SAME_STEP rows."""
+    if mode != AutoresetMode.SAME_STEP or not done.any() or "final_obs" not in info:
+        return obs, info
+    last = np.array(obs, copy=True)
+    rows = np.flatnonzero(done)
+    last[rows] = np.stack([np.asarray(info["final_obs"][i]) for i in rows])
+    final = info.get("final_info", {})
+    merged = dict(info)
+    n = len(done)
+    for key, value in final.items():
+        if key.startswith("_") or not isinstance(value, np.ndarray) or len(value) != n:
+            continue
+        base = info.get(key)
+        arr = np.array(base, copy=True) if isinstance(base, np.ndarray) and base.shape == value.shape else np.zeros_like(value)
+        arr[rows] = value[rows]
+        merged[key] = arr
+        mask = np.array(info.get("_" + key, np.zeros(n, dtype=bool)), dtype=bool, copy=True)
+        mask[rows] = np.asarray(final.get("_" + key, np.ones(n, dtype=bool)), dtype=bool)[rows]
+        merged["_" + key] = mask
+    return last, merged
+
+
+# ---------------------------------------------------------------------------------------------
+# torque: [-1, 1] around the gravity holding torque
+
+
+class _Feedforward:
+    """τ = clip(τ_hold(θ) + low + (a + 1)/2·(high − low), low, high) with a clipped to [-1, 1] (float32 out)."""
+
+    def __init__(self, action_space: spaces.Box, params, feedforward: bool, task, wrapper: str):
+        if not isinstance(action_space, spaces.Box) or action_space.shape != (1,):
+            raise ValueError(f"{wrapper}: action_space={action_space!r} is invalid: expected the FlexLink-v0 torque Box (1,)")
+        self.low = action_space.low.astype(np.float64)
+        self.high = action_space.high.astype(np.float64)
+        self.feedforward = _check_bool("feedforward", feedforward)
+        self.link = FlexibleLink(_nominal_params(params, task)) if self.feedforward else None
+
+    def holding_torque(self, theta: np.ndarray) -> np.ndarray:
+        """τ_hold(θ) [N·m] of the nominal link, θ (B,) [rad]."""
+        return np.asarray(self.link.holding_torque(np.asarray(theta, dtype=np.float64)), dtype=np.float64)
+
+    def torque(self, actions: np.ndarray, theta: np.ndarray | None) -> np.ndarray:
+        """actions (1,) or (B, 1) in [-1, 1], θ (B,) -> torques of the same shape [N·m] (float32)."""
+        a = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
+        out = self.low + 0.5 * (a + 1.0) * (self.high - self.low)
+        if self.link is not None:
+            ff = self.holding_torque(np.asarray(theta, dtype=np.float64).reshape(-1))
+            out = np.clip(out + (ff[:, None] if out.ndim == 2 else ff.reshape(out.shape)), self.low, self.high)
+        return out.astype(np.float32)
+
+
+_FEEDFORWARD_DOC = """
+    The agent acts in [-1, 1]; the env gets the hub torque
+
+        τ = clip(τ_hold(θ) + max_torque·a, −max_torque, max_torque)      [N·m]
+
+    with a clipped to [-1, 1] first and τ_hold(θ) the torque that holds the nominal link at rest
+    in static equilibrium at the current hub angle θ (`FlexibleLink.holding_torque`; about
+    5.4 N·m horizontal on the Table-1 link). So a = 0 holds the link still, and the action is
+    the torque beyond gravity compensation. θ is that of the raw observation of the current
+    step: the wrapper keeps the last θ it saw (from reset, then from each step).
+
+    | Num | Action                             | Min | Max | Unit         |
+    |-----|------------------------------------|-----|-----|--------------|
+    | 0   | hub torque beyond τ_hold(θ)        | -1  | 1   | max_torque   |
+
+    The observation space is the wrapped env's.
+
+    Args:
+        params: the nominal link whose holding torque is added (`LinkParams` or a dict of its
+            fields); None: the wrapped env's nominal `params` (its randomised episodes are not
+            known to the agent, so the nominal link is what a controller would compensate).
+        feedforward: False gives the plain rescale τ = max_torque·a (no holding torque).
+"""
+
+
+class GravityFeedforwardAction(gym.ActionWrapper):
+    __doc__ = "Torque rescaled to [-1, 1] around the gravity holding torque (single env).\n" + _FEEDFORWARD_DOC
+
+    def __init__(self, env: gym.Env, params: LinkParams | Mapping[str, Any] | None = None, feedforward: bool = True):
+        super().__init__(env)
+        self._ff = _Feedforward(env.action_space, params, feedforward, _unwrapped_task(env), type(self).__name__)
+        self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self._theta = np.zeros(1)
+
+    def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._theta = np.array([float(obs[0])])
+        return obs, info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(self.action(action))
+        self._theta = np.array([float(obs[0])])
+        return obs, reward, terminated, truncated, info
+
+    def action(self, action):
+        return self._ff.torque(np.asarray(action).reshape(1), self._theta)
+
+    def torque(self, actions: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        """actions (1,) or (B, 1) in [-1, 1] at hub angles θ (B,) [rad] -> torques [N·m] (float32)."""
+        return self._ff.torque(actions, theta)
+
+
+class VectorGravityFeedforwardAction(VectorWrapper):
+    __doc__ = ("Torque rescaled to [-1, 1] around the gravity holding torque (vector env; actions (N, 1)).\n"
+               + _FEEDFORWARD_DOC)
+
+    def __init__(self, env: gym.vector.VectorEnv, params: LinkParams | Mapping[str, Any] | None = None,
+                 feedforward: bool = True):
+        super().__init__(env)
+        self._ff = _Feedforward(env.single_action_space, params, feedforward, _unwrapped_task(env), type(self).__name__)
+        self.single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
+        self.action_space = batch_space(self.single_action_space, self.num_envs)
+        self._theta = np.zeros(self.num_envs)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._theta = np.asarray(obs[:, 0], dtype=np.float64).copy()
+        return obs, info
+
+    def step(self, actions):
+        a = np.asarray(actions).reshape(self.num_envs, 1)
+        obs, rewards, terminated, truncated, info = self.env.step(self._ff.torque(a, self._theta))
+        self._theta = np.asarray(obs[:, 0], dtype=np.float64).copy()
+        return obs, rewards, terminated, truncated, info
+
+    def torque(self, actions: np.ndarray, theta: np.ndarray) -> np.ndarray:
+        return self._ff.torque(actions, theta)
+
+
+# ---------------------------------------------------------------------------------------------
+# the agent's observation
+
+
+class _Observation:
+    """Columns kept, θ − target appended, optional per-entry scaling; works on (D,) and (B, D)."""
+
+    def __init__(self, space: spaces.Box, drop: Sequence[str], angle_error: bool, scale: str | None, task,
+                 wrapper: str):
+        if isinstance(drop, str) or not isinstance(drop, (list, tuple)):
+            raise ValueError(f"drop={drop!r} is invalid: expected a list of names among {list(TASK_FEATURES)}")
+        unknown = [d for d in drop if d not in TASK_FEATURES]
+        if unknown:
+            raise ValueError(f"drop={list(drop)!r} is invalid: expected names among {list(TASK_FEATURES)}")
+        self.angle_error = _check_bool("angle_error", angle_error)
+        if scale is not None and scale not in OBS_SCALES:
+            raise ValueError(f"scale={scale!r} is invalid: expected null or one of {list(OBS_SCALES)}")
+        state = _state_size(space, task, wrapper)
+        dim = int(space.shape[0])
+        gone = {state + TASK_FEATURES.index(name) for name in drop}
+        self.columns = np.array([i for i in range(dim) if i not in gone], dtype=np.int64)
+        self.target_index = state
+        self.identity = not gone and not self.angle_error and scale is None
+        low, high = space.low[self.columns], space.high[self.columns]
+        if self.angle_error:
+            span = np.float32(space.high[0] + space.high[self.target_index])
+            low, high = np.append(low, -span), np.append(high, span)
+        self.divisor = None
+        if scale is not None:
+            full = typical_scales(space, task) if scale == "typical" else np.maximum(np.abs(space.low), np.abs(space.high))
+            div = full[self.columns]
+            if self.angle_error:
+                div = np.append(div, full[0] if scale == "typical" else float(span))
+            self.divisor = div.astype(np.float32)
+            low, high = low / self.divisor, high / self.divisor
+        self.space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
+
+    def __call__(self, obs: np.ndarray) -> np.ndarray:
+        obs = np.asarray(obs, dtype=np.float32)
+        if self.identity:
+            return obs
+        out = obs[..., self.columns]
+        if self.angle_error:
+            err = obs[..., 0:1] - obs[..., self.target_index:self.target_index + 1]
+            out = np.concatenate([out, err], axis=-1)
+        if self.divisor is not None:
+            out = out / self.divisor
+        return out
+
+
+def typical_scales(space: spaces.Box, task=None) -> np.ndarray:
+    """Typical magnitudes of the raw observation entries (2n+5,), the divisors of `scale="typical"`.
+
+    θ, target, θ0: 0.5 rad (the paper's move); θ̇: 5 rad/s (its peak rate); a_i: 1 % of each
+    mode's bound (about the static sag and the paper manoeuvre's transient); ȧ_i: 1 % of its
+    bound; time: the episode duration (the time bound).
+    """
+    high = np.asarray(space.high, dtype=np.float64)
+    state = _state_size(space, task, "typical_scales")
+    n = (state - 2) // 2
+    out = np.empty_like(high)
+    out[0] = 0.5
+    out[1:n + 1] = 0.01 * high[1:n + 1]
+    out[n + 1] = 5.0
+    out[n + 2:state] = 0.01 * high[n + 2:state]
+    out[state:state + 2] = 0.5
+    out[state + 2] = high[state + 2]
+    return out
+
+
+_OBSERVATION_DOC = """
+    Of the raw observation [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, θ0, time] (2n+5 entries), keeps the
+    physical state and the task features not in `drop`, in their order, then appends the angle
+    error e = θ − target when `angle_error`:
+
+    | Num     | Observation                                  | Min             | Max            | Unit  |
+    |---------|----------------------------------------------|-----------------|----------------|-------|
+    | 0..2n+1 | [θ, a, θ̇, ȧ] as in FlexLink-v0               | as FlexLink-v0  | as FlexLink-v0 | SI    |
+    | next    | target, θ0, time: those not dropped, in order | as FlexLink-v0  | as FlexLink-v0 | rad, s|
+    | last    | e = θ − target (only with angle_error)        | -(θ_max+π/2)    | θ_max + π/2    | rad   |
+
+    With `scale`, every entry (and its bounds) is divided by a fixed scale: "bounds" by the
+    larger magnitude of its bounds (so the space is within [-1, 1]), "typical" by
+    `typical_scales` (θ, e by 0.5 rad, θ̇ by 5 rad/s, ...). The raw entries span about 0.38 to
+    140 in their bounds (a_i to ȧ_i), so a learner without running normalisation (SB3's
+    VecNormalize, Gymnasium's NormalizeObservation) needs one of them.
+
+    Args:
+        drop: task features hidden from the agent, any of "target", "theta0", "time". Without
+            "time" the policy is a time-invariant feedback law and the time limit is a truncation
+            that the learner bootstraps through.
+        angle_error: append e = θ − target [rad], the regulation error, so that a network need
+            not form the difference of two separately normalised inputs to the precision the
+            final angle needs.
+        scale: None (SI units), "bounds" or "typical".
+"""
+
+
+class AgentObservation(gym.ObservationWrapper):
+    __doc__ = "The agent's observation of FlexLink-v0 (single env; also transforms (B, D) batches).\n" + _OBSERVATION_DOC
+
+    def __init__(self, env: gym.Env, drop: Sequence[str] = (), angle_error: bool = False, scale: str | None = None):
+        super().__init__(env)
+        self._transform = _Observation(env.observation_space, drop, angle_error, scale, _unwrapped_task(env),
+                                       type(self).__name__)
+        self.observation_space = self._transform.space
+
+    def observation(self, observation):
+        return self._transform(observation)
+
+
+class VectorAgentObservation(VectorWrapper):
+    __doc__ = ("The agent's observation of FlexLink-v0 (vector env; observations (N, D), and `final_obs`).\n"
+               + _OBSERVATION_DOC)
+
+    def __init__(self, env: gym.vector.VectorEnv, drop: Sequence[str] = (), angle_error: bool = False,
+                 scale: str | None = None):
+        super().__init__(env)
+        self._transform = _Observation(env.single_observation_space, drop, angle_error, scale, _unwrapped_task(env),
+                                       type(self).__name__)
+        self.single_observation_space = self._transform.space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+
+    def observation(self, observation):
+        return self._transform(observation)
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._transform(obs), info
+
+    def step(self, actions):
+        obs, rewards, terminated, truncated, info = self.env.step(actions)
+        if "final_obs" in info:
+            final = np.array(info["final_obs"], copy=True)
+            for i in np.flatnonzero(info.get("_final_obs", np.ones(self.num_envs, dtype=bool))):
+                if final[i] is not None:
+                    final[i] = self._transform(final[i])
+            info = {**info, "final_obs": final}
+        return self._transform(obs), rewards, terminated, truncated, info
+
+
+# ---------------------------------------------------------------------------------------------
+# episode metrics
+
+
+class _Metrics:
+    """Per-row accumulators of the residual vibration and the peak torque."""
+
+    def __init__(self, space: spaces.Box, task, size: int, residual_window: float, wrapper: str):
+        self.target_index = _state_size(space, task, wrapper)
+        duration = float(task.episode_duration) if task is not None else 1.0
+        window = _check_weight("residual_window", residual_window, positive=True)
+        self.window_start = duration - window
+        self.resid = np.zeros(size)
+        self.peak = np.zeros(size)
+        self.ret = np.zeros(size)
+
+    def clear(self, rows=slice(None)) -> None:
+        self.resid[rows] = 0.0
+        self.peak[rows] = 0.0
+        self.ret[rows] = 0.0
+
+    def add(self, rows: np.ndarray, reward, tip, sag, torque, time) -> None:
+        dev = np.abs(np.asarray(tip, dtype=np.float64) - np.asarray(sag, dtype=np.float64))
+        inside = np.asarray(time, dtype=np.float64) >= self.window_start - 1e-9
+        self.resid[rows] = np.where(inside, np.maximum(self.resid[rows], dev), self.resid[rows])
+        self.peak[rows] = np.maximum(self.peak[rows], np.abs(np.asarray(torque, dtype=np.float64)))
+        self.ret[rows] += np.asarray(reward, dtype=np.float64)
+
+    def finish(self, rows: np.ndarray, last_obs: np.ndarray, failure: np.ndarray) -> dict[str, np.ndarray]:
+        last = np.asarray(last_obs, dtype=np.float32)
+        return {
+            "residual_vibration": self.resid[rows].copy(),
+            "final_angle_error": np.abs(last[..., 0] - last[..., self.target_index]).astype(np.float64),
+            "peak_torque": self.peak[rows].copy(),
+            "env_return": self.ret[rows].copy(),
+            "failure": np.asarray(failure, dtype=bool),
+        }
+
+
+_METRICS_DOC = """
+    At the end of each episode (terminated or truncated) puts FlexLink's domain metrics into
+    `info["flexlink"]`:
+
+    | key                  | meaning                                                               | unit |
+    |----------------------|-----------------------------------------------------------------------|------|
+    | `residual_vibration` | max \\|v_t − v_s(θ)\\| over the last `residual_window` of the episode   | m    |
+    | `final_angle_error`  | \\|θ − target\\| of the last observation                                | rad  |
+    | `peak_torque`        | max \\|τ\\| applied                                                     | N·m  |
+    | `env_return`         | the episode's summed reward of the env it wraps                       | -    |
+    | `failure`            | whether the episode ended on a failure                                | -    |
+
+    Spaces are unchanged. It reads the raw observation and the step infos `tip_deflection`,
+    `static_tip_deflection`, `torque` and `time`, so place it below `AgentObservation`.
+
+    Args:
+        residual_window: the window [s] at the end of the episode (the evaluation's 0.5 s).
+"""
+
+
+class EpisodeMetrics(gym.Wrapper):
+    __doc__ = "FlexLink's episode metrics in the final step's info (single env).\n" + _METRICS_DOC
+
+    def __init__(self, env: gym.Env, residual_window: float = 0.5):
+        super().__init__(env)
+        self._m = _Metrics(env.observation_space, _unwrapped_task(env), 1, residual_window, type(self).__name__)
+
+    def reset(self, *, seed=None, options=None):
+        self._m.clear()
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        self._m.add(np.array([0]), [reward], [info.get("tip_deflection", 0.0)],
+                    [info.get("static_tip_deflection", 0.0)], [info.get("torque", 0.0)], [info.get("time", 0.0)])
+        if terminated or truncated:
+            metrics = self._m.finish(np.array([0]), obs[None, :], np.array([bool(info.get("failure"))]))
+            info = {**info, "flexlink": {k: (bool(v[0]) if k == "failure" else float(v[0])) for k, v in metrics.items()}}
+            self._m.clear()
+        return obs, reward, terminated, truncated, info
+
+
+class VectorEpisodeMetrics(VectorWrapper):
+    __doc__ = ("FlexLink's episode metrics in the final step's info (vector env): `info['flexlink']` (NEXT_STEP) or "
+               "`info['final_info']['flexlink']` (SAME_STEP), arrays with the mask `_flexlink`.\n" + _METRICS_DOC)
+
+    def __init__(self, env: gym.vector.VectorEnv, residual_window: float = 0.5):
+        super().__init__(env)
+        self._m = _Metrics(env.single_observation_space, _unwrapped_task(env), self.num_envs, residual_window,
+                           type(self).__name__)
+        self._mode = _mode(env)
+        self._pending = np.zeros(self.num_envs, dtype=bool)  # NEXT_STEP: rows whose next step is a reset
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        mask = (options or {}).get("reset_mask")
+        rows = slice(None) if mask is None else np.asarray(mask, dtype=bool)
+        self._m.clear(rows)
+        self._pending[rows] = False
+        return obs, info
+
+    def step(self, actions):
+        obs, rewards, terminated, truncated, info = self.env.step(actions)
+        done = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
+        stepped = ~self._pending
+        self._m.clear(self._pending)
+        last, step_info = _last_step(obs, info, done, self._mode)
+        rows = np.flatnonzero(stepped)
+        n = self.num_envs
+
+        def field(key):
+            return np.asarray(step_info.get(key, np.zeros(n)), dtype=np.float64)[rows]
+
+        self._m.add(rows, np.asarray(rewards, dtype=np.float64)[rows], field("tip_deflection"),
+                    field("static_tip_deflection"), field("torque"), field("time"))
+        if done.any():
+            failure = np.zeros(n, dtype=bool)
+            if "failure" in step_info:
+                mask = step_info.get("_failure", np.ones(n, dtype=bool))
+                failure = np.asarray([bool(mask[i] and step_info["failure"][i]) for i in range(n)])
+            full = self._m.finish(np.arange(n), last, failure)
+            metrics = {k: np.where(done, v, np.zeros_like(v)) for k, v in full.items()}
+            self._m.clear(done)
+            info = dict(info)
+            if self._mode == AutoresetMode.SAME_STEP and "final_info" in info:
+                info["final_info"] = {**info["final_info"], "flexlink": metrics, "_flexlink": done.copy()}
+            else:
+                info["flexlink"], info["_flexlink"] = metrics, done.copy()
+        self._pending = done.copy() if self._mode == AutoresetMode.NEXT_STEP else np.zeros(n, dtype=bool)
+        return obs, rewards, terminated, truncated, info
+
+
+# ---------------------------------------------------------------------------------------------
+# training-only reward shaping
+
+
+class _Shaping:
+    def __init__(self, space, task, w_angle, angle_scale, w_vib, vib_scale, wrapper):
+        self.target_index = _state_size(space, task, wrapper)
+        self.w_angle = _check_weight("w_angle", w_angle)
+        self.angle_scale = _check_weight("angle_scale", angle_scale, positive=True)
+        self.w_vib = _check_weight("w_vib", w_vib)
+        self.vib_scale = _check_weight("vib_scale", vib_scale, positive=True)
+
+    def cost(self, last_obs: np.ndarray, tip, sag) -> np.ndarray:
+        last = np.asarray(last_obs, dtype=np.float64)
+        e = np.abs(last[..., 0] - last[..., self.target_index])
+        dv = np.abs(np.asarray(tip, dtype=np.float64) - np.asarray(sag, dtype=np.float64))
+        return self.w_angle * np.minimum(e / self.angle_scale, 1.0) + self.w_vib * np.minimum(dv / self.vib_scale, 1.0)
+
+
+_SHAPING_DOC = """
+    Training-only reward shaping: r' = r − w_angle·min(|e|/angle_scale, 1) − w_vib·min(|δv|/vib_scale, 1),
+    with e = θ − target [rad] and δv = v_t − v_s(θ) [m] after the step. The env's reward is
+    quadratic near the goal (its gradient vanishes there); these linear terms keep a constant
+    pull towards exact rest at the target. The env's own reward is kept in `info["env_reward"]`;
+    evaluation returns are always the env's reward. Spaces are unchanged; it reads the raw
+    observation, so place it below `AgentObservation`.
+
+    Args:
+        w_angle, w_vib: weights (>= 0); angle_scale [rad], vib_scale [m]: the errors where each
+            term saturates (> 0).
+"""
+
+
+class PrecisionReward(gym.Wrapper):
+    __doc__ = "Linear precision terms added to the reward (single env).\n" + _SHAPING_DOC
+
+    def __init__(self, env: gym.Env, w_angle: float = 0.0, angle_scale: float = 0.05, w_vib: float = 0.0,
+                 vib_scale: float = 0.005):
+        super().__init__(env)
+        self._s = _Shaping(env.observation_space, _unwrapped_task(env), w_angle, angle_scale, w_vib, vib_scale,
+                           type(self).__name__)
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        cost = float(self._s.cost(obs, info.get("tip_deflection", 0.0), info.get("static_tip_deflection", 0.0)))
+        return obs, float(reward) - cost, terminated, truncated, {**info, "env_reward": float(reward)}
+
+
+class VectorPrecisionReward(VectorWrapper):
+    __doc__ = "Linear precision terms added to the rewards (vector env; `info['env_reward']` (N,)).\n" + _SHAPING_DOC
+
+    def __init__(self, env: gym.vector.VectorEnv, w_angle: float = 0.0, angle_scale: float = 0.05,
+                 w_vib: float = 0.0, vib_scale: float = 0.005):
+        super().__init__(env)
+        self._s = _Shaping(env.single_observation_space, _unwrapped_task(env), w_angle, angle_scale, w_vib,
+                           vib_scale, type(self).__name__)
+        self._mode = _mode(env)
+        self._pending = np.zeros(self.num_envs, dtype=bool)
+
+    def reset(self, *, seed=None, options=None):
+        self._pending[:] = False
+        return self.env.reset(seed=seed, options=options)
+
+    def step(self, actions):
+        obs, rewards, terminated, truncated, info = self.env.step(actions)
+        done = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
+        last, step_info = _last_step(obs, info, done, self._mode)
+        n = self.num_envs
+        cost = self._s.cost(last, step_info.get("tip_deflection", np.zeros(n)),
+                            step_info.get("static_tip_deflection", np.zeros(n)))
+        cost[self._pending] = 0.0  # NEXT_STEP reset steps carry no transition
+        env_reward = np.asarray(rewards, dtype=np.float64)
+        info = {**info, "env_reward": env_reward.copy(), "_env_reward": ~self._pending}
+        self._pending = done.copy() if self._mode == AutoresetMode.NEXT_STEP else np.zeros(n, dtype=bool)
+        return obs, env_reward - cost, terminated, truncated, info
+
+
+#: the vector form of each single-env wrapper (what the harness applies to the native vector env)
+VECTOR_FORMS: dict[type, type] = {
+    GravityFeedforwardAction: VectorGravityFeedforwardAction,
+    EpisodeMetrics: VectorEpisodeMetrics,
+    PrecisionReward: VectorPrecisionReward,
+    AgentObservation: VectorAgentObservation,
+}
+
+__all__ = ["AgentObservation", "EpisodeMetrics", "GravityFeedforwardAction", "PrecisionReward", "TASK_FEATURES",
+           "VECTOR_FORMS", "VectorAgentObservation", "VectorEpisodeMetrics", "VectorGravityFeedforwardAction",
+           "VectorPrecisionReward", "typical_scales"]
