@@ -11,6 +11,13 @@
 | `peak_torque` | max \\|τ\\| [N·m] |
 | `control_effort` | ∫τ² dt [N²·m²·s] |
 | `return` | the summed reward (None when no reward is given) |
+| `torque_variation` | Σ\\|τ_k − τ_{k−1}\\| over the control steps, τ_{−1} the holding torque at θ0 [N·m] |
+| `time_optimal_ratio` | settling_time / the time-optimal duration at this run's own max \\|v_t\\| (None if it never settles) |
+
+`torque_variation` is in `episode_metrics` when `initial_torque` is given (the holding torque at
+θ0, `FlexibleLink.holding_torque(theta0)`). `time_optimal_ratio` needs an optimal-control solve
+(`flexlink_gym.optimal.time_optimal_duration`, CasADi), which this module does not import: the
+evaluation solves for the duration and calls `time_optimal_ratio(settling_time, duration)`.
 """
 
 from __future__ import annotations
@@ -23,19 +30,50 @@ METRIC_NAMES = (
     "final_angle_error", "residual_tip_amplitude", "max_tip_deflection", "settling_time", "peak_torque",
     "control_effort", "return",
 )
+#: metrics added by the evaluation beside METRIC_NAMES (DESIGN §3)
+EXTRA_METRIC_NAMES = ("torque_variation", "time_optimal_ratio")
 SETTLE_ANGLE_FRACTION = 0.01  # |θ − target| < 1 % of |move|
 SETTLE_TIP = 1e-3  # |v_t − v_s| < 1 mm [m]
 ZERO_MOVE_ANGLE_TOL = 1e-3  # [rad], the angle band when θ0 == target (1 % of nothing is nothing)
 
 
+def torque_variation(torque, initial_torque: float) -> float:
+    """Σ|τ_k − τ_{k−1}| [N·m] over the control steps, with τ_{−1} = initial_torque (the holding
+    torque at θ0, so a run that starts by holding the link pays nothing for it). Chatter between the
+    limits every step shows here: 2·τ_max per step."""
+    tau = np.asarray(torque, dtype=float).ravel()
+    if not (isinstance(initial_torque, (int, float, np.integer, np.floating)) and math.isfinite(float(initial_torque))):
+        raise ValueError(f"initial_torque={initial_torque!r} is invalid: expected a finite number [N·m]")
+    if tau.size == 0:
+        return 0.0
+    if not np.all(np.isfinite(tau)):
+        raise ValueError("torque has non-finite values: expected finite torques [N·m]")
+    return float(np.sum(np.abs(np.diff(np.concatenate([[float(initial_torque)], tau])))))
+
+
+def time_optimal_ratio(settling_time: float | None, time_optimal_duration: float | None) -> float | None:
+    """settling_time / time_optimal_duration: 1.0 is the physical limit (None if the run never
+    settles). time_optimal_duration [s] is `optimal.time_optimal_duration(...)` of the same
+    manoeuvre with max_tip_deflection = the run's own max |v_t|."""
+    if settling_time is None:
+        return None
+    if time_optimal_duration is None or not (math.isfinite(time_optimal_duration) and time_optimal_duration > 0):
+        raise ValueError(f"time_optimal_duration={time_optimal_duration!r} is invalid: expected a number > 0 [s]")
+    if not (math.isfinite(settling_time) and settling_time >= 0):
+        raise ValueError(f"settling_time={settling_time!r} is invalid: expected None or a number >= 0 [s]")
+    return float(settling_time) / float(time_optimal_duration)
+
+
 def episode_metrics(t, theta, tip_deflection, static_tip_deflection, torque, target: float, theta0: float,
-                    reward=None, residual_window: float = 0.5) -> dict:
+                    reward=None, residual_window: float = 0.5, initial_torque: float | None = None) -> dict:
     """The metrics of DESIGN §3 for one run.
 
     t, theta, tip_deflection (v_t), static_tip_deflection (v_s(θ)): (K+1,) samples [s, rad, m, m].
     torque: (K,) values held over [t_k, t_{k+1}] (zero-order hold), or (K+1,) samples
     (trapezoidal rule). reward: per-step rewards (summed) or None. residual_window [s]: the last
     part of the run over which the residual vibration is measured (t ≥ t_end − window).
+    initial_torque [N·m]: the holding torque at θ0; when given, `torque_variation` is added (for
+    per-step torques; with sampled torques the variation is over the samples).
     """
     t = np.asarray(t, dtype=float).ravel()
     theta = np.asarray(theta, dtype=float).ravel()
@@ -69,7 +107,7 @@ def episode_metrics(t, theta, tip_deflection, static_tip_deflection, torque, tar
         settling = None
     else:
         settling = float(t[bad[-1] + 1])
-    return {
+    out = {
         "final_angle_error": float(abs(theta[-1] - target)),
         "residual_tip_amplitude": float(np.max(vib[window])),
         "max_tip_deflection": float(np.max(np.abs(vt))),
@@ -78,9 +116,13 @@ def episode_metrics(t, theta, tip_deflection, static_tip_deflection, torque, tar
         "control_effort": effort,
         "return": None if reward is None else float(np.sum(np.asarray(reward, dtype=float))),
     }
+    if initial_torque is not None:
+        out["torque_variation"] = torque_variation(tau, initial_torque)
+    return out
 
 
-def trajectory_metrics(traj, target: float, theta0: float, reward=None, residual_window: float = 0.5) -> dict:
+def trajectory_metrics(traj, target: float, theta0: float, reward=None, residual_window: float = 0.5,
+                       initial_torque: float | None = None) -> dict:
     """`episode_metrics` of a `Trajectory` from `FlexibleLink.simulate` (or any object with its fields)."""
     return episode_metrics(traj.t, traj.theta, traj.tip_deflection, traj.static_tip_deflection, traj.torque,
-                           target, theta0, reward, residual_window)
+                           target, theta0, reward, residual_window, initial_torque)
