@@ -19,12 +19,15 @@ import numpy as np
 import numba
 from numba import njit, prange
 
+from . import dispatch
 from .model import LinkModel
 
 # Fixed scalar slots of a coefficient row; vectors and matrices follow (see `layout`).
 _J0, _S0, _G, _GRAV = 0, 1, 2, 3
 
-PARALLEL_MIN_BATCH = 256  # rows from which the multi-threaded kernel pays for its start-up
+# Batches of fewer rows always run the serial kernel; from this size on, `DISPATCH` times the serial
+# and the multi-threaded kernel on the live batch and runs the faster (see `dispatch`).
+PARALLEL_MIN_BATCH = 256
 _THREADS = max(1, min(8, numba.config.NUMBA_NUM_THREADS))
 
 
@@ -289,6 +292,12 @@ def _renamed(func, name):
 _rk4_serial = njit(cache=True)(_renamed(_rk4_rows, "_rk4_rows_serial"))
 _rk4_parallel = njit(cache=True, parallel=True)(_renamed(_rk4_rows, "_rk4_rows_parallel"))
 
+# Both kernels give the same numbers row by row; the choice only changes speed.
+DISPATCH = dispatch.Adaptive(
+    {"parallel": lambda x, tau, h, substeps, coef: _rk4_parallel(x, tau, h, substeps, coef, _THREADS),
+     "serial": lambda x, tau, h, substeps, coef: _rk4_serial(x, tau, h, substeps, coef, 1)},
+    on_first_call=dispatch.launch_threads)
+
 
 @njit(cache=True)
 def _derivative_rows(x, tau, coef, out):
@@ -349,7 +358,7 @@ def step_inplace(x: np.ndarray, torque: np.ndarray, dt: float, substeps: int, co
     torque (B,) [N·m] is held over the whole interval (zero-order hold). No checks: hot path.
     """
     if x.shape[0] >= PARALLEL_MIN_BATCH:
-        _rk4_parallel(x, torque, dt / substeps, substeps, coef, _THREADS)
+        DISPATCH(x, torque, dt / substeps, substeps, coef)
     else:
         _rk4_serial(x, torque, dt / substeps, substeps, coef, 1)
 

@@ -1,0 +1,178 @@
+"""Which RK4 kernel runs a batch: the serial one or the multi-threaded one, chosen by timing both.
+
+On a machine whose cores are shared with other work, the multi-threaded kernel can be several
+times slower than the serial one (its threads wait for a core the other work holds), and faster
+again when the load goes. `Adaptive` therefore times the kernels on the live batch and runs the
+faster one:
+
+- each batch shape (rows, state size, coefficient rows) has its own choice;
+- a probe runs `probes` timed calls of every kernel, interleaved, and picks the one with the lowest
+  mean time (throughput is set by the mean, so a kernel that is sometimes stalled loses);
+- probes recur every `period` calls; the period doubles, up to `max_period`, while the choice
+  stands, and falls back to `period` when it changes;
+- every call of the chosen kernel is timed too (two clock reads), and when their running mean
+  exceeds `slack` × the probe's figure (load appeared), the next call probes at once.
+
+The kernels compute the same numbers row by row, so the choice changes speed only, never results.
+`Adaptive.mode` ("auto", or a kernel's name to force it) serves benchmarks.
+
+`launch_threads` starts numba's threading layer with OpenMP workers that sleep rather than spin
+while they wait for work (`OMP_WAIT_POLICY=PASSIVE`, unless the environment sets a policy), so
+that idle workers do not take a shared core from the process that is running.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import os
+import time
+from typing import Callable, Sequence
+
+import numba
+
+
+def launch_threads() -> str:
+    """Start numba's threading layer once (idempotent); returns its name ("omp", "tbb", "workqueue")."""
+    own = "OMP_WAIT_POLICY" not in os.environ
+    if own:
+        os.environ["OMP_WAIT_POLICY"] = "PASSIVE"  # read by libgomp when the layer loads it
+    try:
+        numba.get_num_threads()  # loads the threading layer
+    finally:
+        if own:
+            del os.environ["OMP_WAIT_POLICY"]
+    return numba.threading_layer()
+
+
+class _Choice:
+    __slots__ = ("kernel", "period", "countdown", "plan", "samples", "ref", "mean", "calls")
+
+    def __init__(self, kernel: int, period: int) -> None:
+        self.kernel = kernel
+        self.period = period
+        self.countdown = 0  # calls left before the next probe; 0: probe now
+        self.plan: list[int] = []  # kernels still to time in the current probe
+        self.samples: dict[int, list[float]] = {}
+        self.ref = 0.0  # the chosen kernel's mean time in the last probe [s]
+        self.mean = 0.0  # running mean of the chosen kernel's time since then [s]
+        self.calls = 0  # calls of the chosen kernel since the last probe
+
+
+class Adaptive:
+    """Call one of `kernels` (same signature, same results) with the arguments of a batch step.
+
+    kernels: name -> callable(x, tau, h, substeps, coef); the first one is the initial choice.
+    clock: seconds as a float (injectable for tests).
+    """
+
+    def __init__(self, kernels: dict[str, Callable], *, period: int = 256, max_period: int = 4096,
+                 probes: int = 2, slack: float = 1.5, clock: Callable[[], float] = time.perf_counter,
+                 on_first_call: Callable[[], object] | None = None) -> None:
+        if len(kernels) < 1:
+            raise ValueError(f"kernels={kernels!r} is invalid: expected at least one kernel")
+        if period < 1 or max_period < period:
+            raise ValueError(f"period={period!r}, max_period={max_period!r} are invalid: "
+                             "expected 1 <= period <= max_period")
+        if probes < 1:
+            raise ValueError(f"probes={probes!r} is invalid: expected an integer >= 1")
+        if not slack > 1.0:
+            raise ValueError(f"slack={slack!r} is invalid: expected a number > 1")
+        self.names: tuple[str, ...] = tuple(kernels)
+        self._kernels: Sequence[Callable] = tuple(kernels.values())
+        self.period, self.max_period, self.probes, self.slack = period, max_period, probes, slack
+        self.clock = clock
+        self._warm = [False] * len(self._kernels)  # first call of a kernel loads or compiles it: untimed
+        self._choices: dict[tuple, _Choice] = {}
+        self._forced: int | None = None
+        self._on_first_call = on_first_call
+        self.probe_count = 0
+
+    # -- mode -------------------------------------------------------------------------------------
+    @property
+    def mode(self) -> str:
+        return "auto" if self._forced is None else self.names[self._forced]
+
+    @mode.setter
+    def mode(self, value: str) -> None:
+        if value == "auto":
+            self._forced = None
+        elif value in self.names:
+            self._forced = self.names.index(value)
+        else:
+            raise ValueError(f"mode={value!r} is invalid: expected one of {('auto',) + self.names}")
+
+    @contextlib.contextmanager
+    def forced(self, value: str):
+        """Run with `mode = value` inside the block, then restore the previous mode."""
+        before = self.mode
+        self.mode = value
+        try:
+            yield self
+        finally:
+            self.mode = before
+
+    def choice(self, x, coef) -> str:
+        """Name of the kernel the next call with this batch shape would run (outside probes)."""
+        c = self._choices.get((x.shape, coef.shape[0]))
+        return self.names[0 if c is None else c.kernel]
+
+    def choices(self) -> dict[tuple, str]:
+        """The current choice for every batch key seen: ((rows, state size), coefficient rows) -> name."""
+        return {key: self.names[c.kernel] for key, c in self._choices.items()}
+
+    # -- call -------------------------------------------------------------------------------------
+    def _run(self, k: int, args) -> float:
+        if self._on_first_call is not None:
+            hook, self._on_first_call = self._on_first_call, None
+            hook()
+        if not self._warm[k]:
+            self._kernels[k](*args)
+            self._warm[k] = True
+            return -1.0
+        clock = self.clock
+        t0 = clock()
+        self._kernels[k](*args)
+        return clock() - t0
+
+    def __call__(self, x, tau, h, substeps, coef) -> None:
+        args = (x, tau, h, substeps, coef)
+        if self._forced is not None:
+            self._run(self._forced, args)
+            return
+        key = (x.shape, coef.shape[0])
+        c = self._choices.get(key)
+        if c is None:
+            c = self._choices[key] = _Choice(0, self.period)
+        if c.countdown > 0:
+            c.countdown -= 1
+            dt = self._run(c.kernel, args)
+            if dt >= 0.0:
+                c.calls += 1
+                c.mean += (dt - c.mean) / min(c.calls, 8)  # running mean over ~8 calls
+                if c.calls >= 16 and c.mean > self.slack * c.ref:
+                    c.countdown = 0  # the chosen kernel slowed down: probe on the next call
+            return
+        if not c.plan:  # start a probe: interleave the others with the current choice
+            n = len(self._kernels)
+            order = [(c.kernel + 1 + i) % n for i in range(n)]
+            c.plan = order * self.probes
+            c.samples = {k: [] for k in range(n)}
+        k = c.plan[0]
+        dt = self._run(k, args)
+        if dt < 0.0:
+            return  # a warm-up call: time this kernel again
+        c.plan.pop(0)
+        c.samples[k].append(dt)
+        if not c.plan:
+            self._decide(c)
+
+    def _decide(self, c: _Choice) -> None:
+        self.probe_count += 1
+        means = {k: sum(v) / len(v) for k, v in c.samples.items()}
+        best = min(means, key=lambda k: (means[k], k != c.kernel))  # a tie keeps the choice
+        c.period = min(2 * c.period, self.max_period) if best == c.kernel else self.period
+        c.kernel = best
+        c.countdown = c.period
+        c.ref = means[best]
+        c.mean = means[best]
+        c.calls = 0
