@@ -18,6 +18,7 @@ import os
 import numpy as np
 
 from .physics.link import FlexibleLink
+from .task import EP_TARGET
 
 
 def _pygame():
@@ -128,7 +129,7 @@ class LinkRenderer:
 
     def frame_row(self, batch, row: int, max_torque: float) -> np.ndarray:
         """The frame of row `row` of a `task.TaskBatch` (its state, target, payload and torque)."""
-        return self.frame(batch.x[row], target=float(batch.ep[row, 0]), payload_mass=float(batch.payload_mass[row]),
+        return self.frame(batch.x[row], target=float(batch.ep[row, EP_TARGET]), payload_mass=float(batch.payload_mass[row]),
                           torque=float(batch.tau[row]), max_torque=max_torque)
 
     def close(self) -> None:

@@ -118,7 +118,7 @@ def test_bad_observations_and_impossible_manoeuvres_raise(baselines):
 
 
 def test_through_the_gym_env_matches_the_direct_physics(baselines):
-    """FlexLink-v0 gives the same run as stepping the physics core above."""
+    """FlexLink-v0 gives the same run as the rollout above."""
     import gymnasium as gym
 
     import flexlink_gym  # noqa: F401  (registers FlexLink-v0)

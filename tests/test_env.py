@@ -14,7 +14,7 @@ import pytest
 import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
 from flexlink_gym import FlexibleLink, FlexLinkEnv, LinkParams
 from flexlink_gym.manoeuvres import PAPER_MANOEUVRE
-from flexlink_gym.task import ANGLE_LIMIT, REWARD_TERMS
+from flexlink_gym.task import ANGLE_LIMIT, FAILURES, OUT_TIP, REWARD_TERMS
 
 N_MODES = 2
 S = 2 + 2 * N_MODES  # state size; the target is obs[S], θ0 obs[S + 1], time obs[S + 2]
@@ -197,15 +197,61 @@ def test_failure_non_finite_state_rolls_back_to_last_finite_state():
     np.testing.assert_array_equal(obs[:S], obs0[:S])
 
 
-def test_hub_rate_and_spin_failures_are_named():
-    env = FlexLinkEnv(params={"gravity": 0.0}, max_torque=8.0)
+@pytest.mark.parametrize("max_torque, failure", [(8.0, "spin_limit"), (20.0, "hub_rate_limit")])
+def test_spinning_the_hub_ends_in_its_failure(max_torque, failure):
+    """Horizontal plane, constant torque: 8 N·m passes 2π at θ̇ ≈ 17 rad/s; 20 N·m reaches 20 rad/s by 3.8 rad."""
+    env = FlexLinkEnv(params={"gravity": 0.0}, max_torque=max_torque)
     env.reset(seed=0, options={"theta0": 0.0, "target": 0.0})
     for _ in range(200):
-        obs, r, te, tr, info = env.step(np.array([8.0]))
+        obs, r, te, tr, info = env.step(np.array([max_torque]))
         if te:
             break
-    assert te and info["failure"] in ("hub_rate_limit", "spin_limit")
+    assert te and info["failure"] == failure
     assert env.observation_space.contains(obs)
+
+
+def _failure_state(task, name):
+    """A state (2+2n,) that breaks exactly the rule `name` (failure limits of the env docstring)."""
+    n, L = task.n, task.params.length
+    tip = task.link.model.tip
+    x = task.link.static_state(0.0)
+    if name == "non_finite_state":
+        x[1] = np.nan
+    elif name == "deflection_limit":
+        x[1:n + 1] = 0.0
+        x[1] = 0.6 * L / tip[0]  # v_t = 0.6 L, |a_1| within its bound L/|ψ_1(L)|
+    elif name == "spin_limit":
+        x[0] = 2 * np.pi + 0.1
+    elif name == "hub_rate_limit":
+        x[n + 1] = 20.5
+    elif name == "modal_limit":
+        x[n + 2] = 1.01 * float(task.obs_high[n + 2])  # ȧ_1 beyond its bound; deflection, angle and rate fine
+    return x
+
+
+@pytest.mark.parametrize("name", [f for f in FAILURES if f is not None])
+def test_every_failure_name_is_forced(name):
+    task = FlexLinkEnv().task
+    batch = task.episode(theta0=0.0, target=0.5)
+    score = task.score(batch, _failure_state(task, name), 5.0)
+    assert score.terminated and score.info["failure"] == name
+    assert np.all(np.isfinite(score.observation)) and np.isfinite(score.reward)
+    assert score.info["reward_failure"] < 0
+
+
+def test_score_equals_the_env_step():
+    env = FlexLinkEnv()
+    env.reset(seed=0, options={"theta0": 0.0, "target": 0.5})
+    task = env.task
+    batch = task.episode(0.0, 0.5)
+    for k in range(30):
+        obs, r, te, tr, info = env.step(np.array([30.0 if k < 10 else -10.0], np.float32))
+        score = task.score(batch, info["state"], info["torque"])
+        np.testing.assert_array_equal(score.observation, obs)
+        assert score.reward == r and score.terminated == te and score.truncated == tr
+        assert score.info.keys() == info.keys()
+        for key in info:
+            np.testing.assert_array_equal(score.info[key], info[key])
 
 
 @pytest.mark.parametrize("theta0", [-0.5, 0.0, 0.3, PAPER_MANOEUVRE.target])
@@ -307,6 +353,42 @@ def test_rgb_array_frame_changes_when_the_link_bends():
     rigid = env.render()
     b.x[0] = x
     assert np.count_nonzero(np.any(bent != rigid, axis=-1)) > 100
+    env.close()
+
+
+def _link_pixels(env, frame):
+    """Fraction of the points along the drawn (deflected, exaggerated) link that have the link's colour,
+    and of the mirror points (θ → −θ, away from the link) that do."""
+    r = env.unwrapped._renderer
+    task, x = env.unwrapped.task, env.unwrapped._batch.x[0]
+    n, L = task.n, task.params.length
+    xs = np.linspace(0.1 * L, 0.85 * L, 30)  # clear of the hub disc and the tip marker
+    w = r.exaggeration * task.link.deflection(xs, x[1:n + 1])
+    hits, mirror = 0, 0
+    for th in (x[0], -x[0] - 1.0):
+        px = r.width / 2 + r.scale * (xs * np.cos(th) - w * np.sin(th))
+        py = r.height / 2 - r.scale * (xs * np.sin(th) + w * np.cos(th))
+        on = np.all(frame[np.round(py).astype(int), np.round(px).astype(int)] == r.link_colour, axis=-1)
+        if th == x[0]:
+            hits = on.mean()
+        else:
+            mirror = on.mean()
+    return hits, mirror
+
+
+def test_rgb_array_frame_draws_the_link_where_it_is():
+    env = gym.make("FlexLink-v0", render_mode="rgb_array")
+    env.reset(seed=0, options={"theta0": 0.3, "target": -0.4})
+    frame = env.render()
+    assert _link_pixels(env, frame) == (1.0, 0.0)  # at rest: along θ0 = 0.3 rad, nowhere else
+    for _ in range(12):
+        env.step(np.array([45.0], np.float32))
+    bent = env.render()
+    tip = env.unwrapped._batch.out[0, OUT_TIP]
+    assert abs(tip) > 0.05  # a visibly bent link (5 cm, ×3 on screen) ...
+    assert _link_pixels(env, bent) == (1.0, 0.0)  # ... drawn along its deflected shape
+    r = env.unwrapped._renderer
+    assert np.any(np.all(bent == r.rigid_colour, axis=-1))  # and the undeformed link beside it
     env.close()
 
 
