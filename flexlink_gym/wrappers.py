@@ -38,6 +38,7 @@ from typing import Any, Mapping, Sequence
 import gymnasium as gym
 import numpy as np
 from gymnasium import spaces
+from gymnasium.utils import RecordConstructorArgs
 from gymnasium.vector import AutoresetMode, VectorWrapper
 from gymnasium.vector.utils import batch_space
 
@@ -178,11 +179,12 @@ _FEEDFORWARD_DOC = """
 """
 
 
-class GravityFeedforwardAction(gym.ActionWrapper):
+class GravityFeedforwardAction(gym.ActionWrapper, RecordConstructorArgs):
     __doc__ = "Torque rescaled to [-1, 1] around the gravity holding torque (single env).\n" + _FEEDFORWARD_DOC
 
     def __init__(self, env: gym.Env, params: LinkParams | Mapping[str, Any] | None = None, feedforward: bool = True):
-        super().__init__(env)
+        RecordConstructorArgs.__init__(self, params=params, feedforward=feedforward)
+        gym.ActionWrapper.__init__(self, env)
         self._ff = _Feedforward(env.action_space, params, feedforward, _unwrapped_task(env), type(self).__name__)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self._theta = np.zeros(1)
@@ -330,11 +332,12 @@ _OBSERVATION_DOC = """
 """
 
 
-class AgentObservation(gym.ObservationWrapper):
+class AgentObservation(gym.ObservationWrapper, RecordConstructorArgs):
     __doc__ = "The agent's observation of FlexLink-v0 (single env; also transforms (B, D) batches).\n" + _OBSERVATION_DOC
 
     def __init__(self, env: gym.Env, drop: Sequence[str] = (), angle_error: bool = False, scale: str | None = None):
-        super().__init__(env)
+        RecordConstructorArgs.__init__(self, drop=list(drop), angle_error=angle_error, scale=scale)
+        gym.ObservationWrapper.__init__(self, env)
         self._transform = _Observation(env.observation_space, drop, angle_error, scale, _unwrapped_task(env),
                                        type(self).__name__)
         self.observation_space = self._transform.space
@@ -432,11 +435,12 @@ _METRICS_DOC = """
 """
 
 
-class EpisodeMetrics(gym.Wrapper):
+class EpisodeMetrics(gym.Wrapper, RecordConstructorArgs):
     __doc__ = "FlexLink's episode metrics in the final step's info (single env).\n" + _METRICS_DOC
 
     def __init__(self, env: gym.Env, residual_window: float = 0.5):
-        super().__init__(env)
+        RecordConstructorArgs.__init__(self, residual_window=residual_window)
+        gym.Wrapper.__init__(self, env)
         self._m = _Metrics(env.observation_space, _unwrapped_task(env), 1, residual_window, type(self).__name__)
 
     def reset(self, *, seed=None, options=None):
@@ -537,12 +541,13 @@ _SHAPING_DOC = """
 """
 
 
-class PrecisionReward(gym.Wrapper):
+class PrecisionReward(gym.Wrapper, RecordConstructorArgs):
     __doc__ = "Linear precision terms added to the reward (single env).\n" + _SHAPING_DOC
 
     def __init__(self, env: gym.Env, w_angle: float = 0.0, angle_scale: float = 0.05, w_vib: float = 0.0,
                  vib_scale: float = 0.005):
-        super().__init__(env)
+        RecordConstructorArgs.__init__(self, w_angle=w_angle, angle_scale=angle_scale, w_vib=w_vib, vib_scale=vib_scale)
+        gym.Wrapper.__init__(self, env)
         self._s = _Shaping(env.observation_space, _unwrapped_task(env), w_angle, angle_scale, w_vib, vib_scale,
                            type(self).__name__)
 

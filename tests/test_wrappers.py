@@ -1,0 +1,174 @@
+"""flexlink_gym.wrappers: the agent-side transforms, single-env and vector forms, against each other and the env."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+from gymnasium.utils.env_checker import check_env
+from gymnasium.vector import AutoresetMode
+
+import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
+from flexlink_gym import FlexibleLink, LinkParams
+from flexlink_gym.wrappers import (
+    AgentObservation, EpisodeMetrics, GravityFeedforwardAction, PrecisionReward, VectorAgentObservation,
+    VectorEpisodeMetrics, VectorGravityFeedforwardAction, VectorPrecisionReward, typical_scales,
+)
+
+PAPER = {"theta0": 0.0, "target": 0.5}
+
+
+def agent_env(**kw):
+    env = gym.make("FlexLink-v0", **kw)
+    return AgentObservation(EpisodeMetrics(GravityFeedforwardAction(env)), drop=["time"], angle_error=True)
+
+
+def agent_vec(n, mode, **kw):
+    venv = gym.make_vec("FlexLink-v0", num_envs=n, vectorization_mode="vector_entry_point", autoreset_mode=mode, **kw)
+    return VectorAgentObservation(VectorEpisodeMetrics(VectorGravityFeedforwardAction(venv)), drop=["time"],
+                                  angle_error=True)
+
+
+def test_feedforward_action_zero_holds_the_link_at_rest():
+    """a = 0 is the holding torque FlexibleLink.holding_torque(θ) (G cos θ − g sin θ γᵀq_s): rest stays rest."""
+    env = GravityFeedforwardAction(gym.make("FlexLink-v0"))
+    assert env.action_space == gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    obs, _ = env.reset(seed=0, options={"theta0": 0.3, "target": 0.3})
+    tau_hold = FlexibleLink(LinkParams()).holding_torque(0.3)
+    assert 4.0 < tau_hold < 6.0  # about 5.4 N·m cos θ on the Table-1 link
+    for _ in range(50):
+        obs, reward, _, _, info = env.step(np.zeros(1, np.float32))
+    assert info["torque"] == pytest.approx(tau_hold, rel=1e-5)
+    assert abs(obs[0] - 0.3) < 1e-6 and abs(obs[3]) < 1e-5 and reward > -1e-6
+
+
+def test_feedforward_torque_is_clipped_and_without_feedforward_is_a_rescale():
+    env = GravityFeedforwardAction(gym.make("FlexLink-v0", max_torque=20.0), feedforward=False)
+    env.reset(seed=0, options=PAPER)
+    torques = [env.step(np.array([a], np.float32))[4]["torque"] for a in (1.0, -0.25, 3.0)]
+    assert torques == [20.0, -5.0, 20.0]
+    ff = GravityFeedforwardAction(gym.make("FlexLink-v0", max_torque=20.0))
+    hold = FlexibleLink(LinkParams()).holding_torque(0.0)
+    np.testing.assert_allclose(ff.torque(np.array([[1.0], [0.0], [-1.0]]), np.zeros(3)).ravel(),
+                               [20.0, hold, -20.0 + hold], rtol=1e-6)
+
+
+def test_feedforward_uses_the_given_nominal_link():
+    heavy = {"payload_mass": 0.5}
+    env = GravityFeedforwardAction(gym.make("FlexLink-v0"), params=heavy)
+    expected = FlexibleLink(LinkParams(payload_mass=0.5)).holding_torque(0.2)
+    assert float(env.torque(np.zeros((1, 1)), np.array([0.2]))[0, 0]) == pytest.approx(expected, rel=1e-6)
+    assert expected > FlexibleLink(LinkParams()).holding_torque(0.2) + 1.0  # the payload adds m_p g L cos θ ≈ 3.6 N·m
+
+
+def test_agent_observation_drops_features_and_appends_the_angle_error():
+    raw = gym.make("FlexLink-v0")
+    env = AgentObservation(raw, drop=["time"], angle_error=True)
+    assert env.observation_space.shape == (9,)  # 9 raw - time + e
+    obs, _ = env.reset(seed=1, options=PAPER)
+    raw_obs = raw.unwrapped._batch.obs[0]
+    np.testing.assert_array_equal(obs[:8], raw_obs[:8])
+    assert obs[8] == np.float32(raw_obs[0] - raw_obs[6]) == np.float32(-0.5)
+    assert env.observation_space.contains(obs)
+    dropped = AgentObservation(gym.make("FlexLink-v0"), drop=["target", "theta0", "time"])
+    assert dropped.observation_space.shape == (6,)
+    batch = env.observation(np.stack([raw_obs, raw_obs]))
+    assert batch.shape == (2, 9)
+
+
+def test_scaled_observation_is_within_unit_bounds_and_typical_scales_are_physical():
+    env = AgentObservation(gym.make("FlexLink-v0"), scale="bounds")
+    assert np.all(env.observation_space.high <= 1.0 + 1e-6) and np.all(env.observation_space.low >= -1.0 - 1e-6)
+    raw = gym.make("FlexLink-v0")
+    scales = typical_scales(raw.observation_space)
+    assert scales[0] == 0.5 and scales[3] == 5.0 and scales[8] == 1.0
+    assert scales[1] == pytest.approx(0.01 * raw.observation_space.high[1])
+
+
+@pytest.mark.parametrize("kwargs, field", [
+    ({"drop": ["tme"]}, "drop"), ({"drop": "time"}, "drop"), ({"angle_error": "yes"}, "angle_error"),
+    ({"scale": "unit"}, "scale"),
+])
+def test_agent_observation_rejects_bad_kwargs(kwargs, field):
+    with pytest.raises(ValueError, match=field):
+        AgentObservation(gym.make("FlexLink-v0"), **kwargs)
+
+
+def test_wrappers_reject_bad_kwargs_and_a_wrong_order():
+    with pytest.raises(ValueError, match="feedforward=1"):
+        GravityFeedforwardAction(gym.make("FlexLink-v0"), feedforward=1)
+    with pytest.raises(ValueError, match="params"):
+        GravityFeedforwardAction(gym.make("FlexLink-v0"), params={"no_such_field": 1.0})
+    with pytest.raises(ValueError, match="w_angle=-1"):
+        PrecisionReward(gym.make("FlexLink-v0"), w_angle=-1)
+    with pytest.raises(ValueError, match="vib_scale=0"):
+        PrecisionReward(gym.make("FlexLink-v0"), vib_scale=0)
+    with pytest.raises(ValueError, match="residual_window"):
+        EpisodeMetrics(gym.make("FlexLink-v0"), residual_window=0.0)
+    with pytest.raises(ValueError, match="raw FlexLink-v0 observation"):
+        EpisodeMetrics(AgentObservation(gym.make("FlexLink-v0"), drop=["time"]))
+
+
+def test_wrapped_env_passes_the_gymnasium_checker():
+    check_env(agent_env().unwrapped)  # the raw env
+    check_env(agent_env(), skip_render_check=True)
+
+
+@pytest.mark.parametrize("mode", [AutoresetMode.SAME_STEP, AutoresetMode.NEXT_STEP])
+def test_vector_forms_match_the_single_env_forms_across_autoresets(mode):
+    """Same seed, same actions: the vector wrappers give the single-env wrappers' transitions and metrics."""
+    n, steps = 3, 430
+    rng = np.random.default_rng(0)
+    actions = rng.uniform(-0.05, 0.05, (steps, n, 1)).astype(np.float32)
+    actions[:, 0] = 1.0  # sub-env 0 spins up and fails; the others time out
+    venv = agent_vec(n, mode)
+    obs, _ = venv.reset(seed=5, options=PAPER)
+    assert venv.single_action_space == gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
+    assert venv.single_observation_space.shape == (9,)
+    envs = [agent_env() for _ in range(n)]
+    singles = [e.reset(seed=5, options=PAPER)[0] for e in envs]
+    np.testing.assert_array_equal(obs, np.stack(singles))
+    pending = np.zeros(n, dtype=bool)
+    ended = {i: [] for i in range(n)}
+    raw = venv.unwrapped._batch.obs  # the raw observations [θ, a, θ̇, ȧ, target, θ0, time] of the batch
+
+    def realign(i):  # the vector env drew sub-env i's next episode: start the single env on it
+        envs[i].reset(options={"theta0": float(raw[i][7]), "target": float(raw[i][6])})
+
+    for k in range(steps):
+        obs, rew, term, trunc, info = venv.step(actions[k])
+        for i in range(n):
+            if pending[i]:  # NEXT_STEP: this step reset sub-env i
+                pending[i] = False
+                realign(i)
+                continue
+            o, r, te, tr, inf = envs[i].step(actions[k, i])
+            # after the first episode the single env starts from the float32 θ0, target of the observation
+            rel = 1e-12 if not ended[i] else 1e-6
+            if te or tr:
+                final = info["final_obs"][i] if mode == AutoresetMode.SAME_STEP else obs[i]
+                np.testing.assert_allclose(final, o, rtol=rel, atol=1e-7)
+                where = info["final_info"] if mode == AutoresetMode.SAME_STEP else info
+                assert where["_flexlink"][i]
+                for key, value in inf["flexlink"].items():
+                    assert where["flexlink"][key][i] == pytest.approx(value, rel=rel, abs=1e-9), key
+                ended[i].append(inf["flexlink"])
+                if mode == AutoresetMode.SAME_STEP:
+                    realign(i)
+                else:
+                    pending[i] = True
+            else:
+                np.testing.assert_allclose(obs[i], o, rtol=rel, atol=1e-7 if ended[i] else 0)
+                assert rew[i] == pytest.approx(r, rel=rel)
+    assert ended[0] and ended[0][0]["failure"] and ended[0][0]["peak_torque"] == 50.0
+    assert ended[1] and not ended[1][0]["failure"]
+    assert ended[1][0]["final_angle_error"] > 0 and ended[1][0]["residual_vibration"] > 0
+
+
+def test_vector_precision_reward_keeps_the_env_reward():
+    venv = gym.make_vec("FlexLink-v0", num_envs=2, vectorization_mode="vector_entry_point")
+    shaped = VectorPrecisionReward(VectorGravityFeedforwardAction(venv), w_angle=1.0, angle_scale=0.05)
+    shaped.reset(seed=0, options={"theta0": 0.0, "target": 0.5})
+    _, rew, _, _, info = shaped.step(np.zeros((2, 1), np.float32))
+    # |e| = 0.5 rad ≥ angle_scale: the angle term is saturated at w_angle = 1
+    np.testing.assert_allclose(info["env_reward"] - rew, 1.0, rtol=1e-6)
