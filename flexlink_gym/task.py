@@ -11,8 +11,12 @@ Per step, for each row b (a sub-env) of the batch, with the torque already clipp
    checks the failure conditions, computes the reward terms and writes the observation
    (float32, noise added and clipped to the bounds) and the outputs (reward, flags, info fields).
 
+A plant other than the core (the FE model of the evaluation) is scored by `FlexLinkTask.score`:
+the same kernel, on a state reached elsewhere (`LinkSimulator.rollout`), gives the env's
+observation, reward and termination. `FlexLinkTask.step_info` names the output row.
+
 Conventions (units SI): the state row is x = [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n]; the observation is
-[x, target, θ0, time]; the tip deflection is v_t = ψ(L)·a; the static sag at hub angle θ is
+[x, target, θ0, time] (indices by name: `ObservationLayout`, `FlexLinkTask.obs_index`); the tip deflection is v_t = ψ(L)·a; the static sag at hub angle θ is
 v_s(θ) = cos θ · ψ(L)·q_s (q_s the static coordinates at θ = 0).
 """
 
