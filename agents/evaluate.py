@@ -42,13 +42,15 @@ from typing import Any, Mapping
 import numpy as np
 
 from flexlink_gym import FiniteElementLink, FlexibleLink, LinkParams
-from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES, PAPER_MANOEUVRE, Manoeuvre
 from flexlink_gym.defaults import CONTROL_DT, MAX_TORQUE
+from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES, PAPER_MANOEUVRE, Manoeuvre
 from flexlink_gym.metrics import METRIC_NAMES, episode_metrics
 from flexlink_gym.profiles import OPEN_LOOP, PAPER_PROFILES
 from flexlink_gym.task import FlexLinkTask
 
-CONTROLLERS = ("bang_bang", "triangular", "trapezoidal", "zv", "zvd", "lqr", "ppo")
+from .baselines import BASELINE_NAMES
+
+CONTROLLERS = BASELINE_NAMES + ("ppo",)
 PAYLOAD_RATIOS = (0.0, 0.15, 0.3)  # m_p / m of the robustness grid
 DAMPING_RATIOS = (0.0, 0.01, 0.03)  # ξ of the robustness grid
 FE_ELEMENTS = 10
