@@ -146,6 +146,40 @@ def test_probe_period_backs_off_while_the_choice_stands():
     assert d.probe_count <= 3 + 5000 // 128 + 2
 
 
+def test_probing_costs_at_most_its_budget_on_a_noisy_machine():
+    """The serial kernel's time jumps about (so the watch fires often); the other kernel is 20× slower:
+    the calls spent on it stay within the probe budget of the run time."""
+    rng = np.random.default_rng(0)
+    clock, log = FakeClock(), []
+    spent = {"parallel": 0.0, "serial": 0.0}
+
+    def kernel(name):
+        def run(*args):
+            dt = 20.0 if name == "parallel" else float(rng.choice([1.0, 1.0, 3.0]))
+            clock.t += dt
+            spent[name] += dt
+            log.append(name)
+        return run
+    d = dispatch.Adaptive({"serial": kernel("serial"), "parallel": kernel("parallel")}, clock=clock,
+                          period=32, probes=3, budget=0.03)
+    calls(d, 20000)
+    assert d.choice(X, COEF) == "serial"
+    assert d.probe_count > 10  # the watch and the period keep probing...
+    assert spent["parallel"] < 0.04 * clock.t  # ...within the 3 % budget (plus the first probe)
+
+
+def test_a_preempted_probe_call_does_not_decide():
+    clock, log = FakeClock(), []
+    costs = {"parallel": 1.0, "serial": 2.0}
+    d = fake(costs, clock, log, period=1000, probes=3)
+    calls(d, 3)  # warm-up of serial, a timed serial call, warm-up of parallel
+    costs["parallel"] = 50.0  # one parallel probe call is preempted by another process
+    calls(d, 2)
+    costs["parallel"] = 1.0
+    calls(d, 4)
+    assert d.probe_count == 1 and d.choice(X, COEF) == "parallel"
+
+
 def test_batch_shapes_have_their_own_choice_and_mode_can_be_forced():
     clock, log = FakeClock(), []
     costs = {"parallel": 1.0, "serial": 2.0}
@@ -176,6 +210,8 @@ def test_bad_settings_raise_a_value_error_naming_them():
         dispatch.Adaptive(k, probes=0)
     with pytest.raises(ValueError, match="slack"):
         dispatch.Adaptive(k, slack=1.0)
+    with pytest.raises(ValueError, match="budget"):
+        dispatch.Adaptive(k, budget=0.0)
     with pytest.raises(ValueError, match="kernels"):
         dispatch.Adaptive({})
 

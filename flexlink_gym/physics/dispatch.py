@@ -7,11 +7,14 @@ faster one:
 
 - each batch shape (rows, state size, coefficient rows) has its own choice;
 - a probe runs `probes` timed calls of every kernel, interleaved, and picks the one with the lowest
-  mean time (throughput is set by the mean, so a kernel that is sometimes stalled loses);
+  median time (a call that another process preempted does not decide alone);
 - probes recur every `period` calls; the period doubles, up to `max_period`, while the choice
   stands, and falls back to `period` when it changes;
 - every call of the chosen kernel is timed too (two clock reads), and when their running mean
-  exceeds `slack` × the probe's figure (load appeared), the next call probes at once.
+  exceeds `slack` × the probe's figure (load appeared), the next call probes at once;
+- probes are paid from a budget: calls of the choice earn `budget` × their time, a probe spends
+  what its calls of the other kernels took beyond the choice's time. While the budget is spent
+  no probe starts, so on a noisy machine probing costs at most about `budget` of the run time.
 
 The kernels compute the same numbers row by row, so the choice changes speed only, never results.
 `Adaptive.mode` ("auto", or a kernel's name to force it) serves benchmarks.
@@ -45,7 +48,7 @@ def launch_threads() -> str:
 
 
 class _Choice:
-    __slots__ = ("kernel", "period", "countdown", "plan", "samples", "ref", "mean", "calls")
+    __slots__ = ("kernel", "period", "countdown", "plan", "samples", "ref", "mean", "calls", "credit")
 
     def __init__(self, kernel: int, period: int) -> None:
         self.kernel = kernel
@@ -56,6 +59,7 @@ class _Choice:
         self.ref = 0.0  # the chosen kernel's mean time in the last probe [s]
         self.mean = 0.0  # running mean of the chosen kernel's time since then [s]
         self.calls = 0  # calls of the chosen kernel since the last probe
+        self.credit = 0.0  # probe budget left [s]: earned by calls of the choice, spent by probes
 
 
 class Adaptive:
@@ -66,7 +70,8 @@ class Adaptive:
     """
 
     def __init__(self, kernels: dict[str, Callable], *, period: int = 256, max_period: int = 4096,
-                 probes: int = 2, slack: float = 1.5, clock: Callable[[], float] = time.perf_counter,
+                 probes: int = 3, slack: float = 1.5, budget: float = 0.03,
+                 clock: Callable[[], float] = time.perf_counter,
                  on_first_call: Callable[[], object] | None = None) -> None:
         if len(kernels) < 1:
             raise ValueError(f"kernels={kernels!r} is invalid: expected at least one kernel")
@@ -77,9 +82,12 @@ class Adaptive:
             raise ValueError(f"probes={probes!r} is invalid: expected an integer >= 1")
         if not slack > 1.0:
             raise ValueError(f"slack={slack!r} is invalid: expected a number > 1")
+        if not 0.0 < budget < 1.0:
+            raise ValueError(f"budget={budget!r} is invalid: expected a fraction in (0, 1)")
         self.names: tuple[str, ...] = tuple(kernels)
         self._kernels: Sequence[Callable] = tuple(kernels.values())
         self.period, self.max_period, self.probes, self.slack = period, max_period, probes, slack
+        self.budget = budget
         self.clock = clock
         self._warm = [False] * len(self._kernels)  # first call of a kernel loads or compiles it: untimed
         self._choices: dict[tuple, _Choice] = {}
@@ -143,36 +151,47 @@ class Adaptive:
         c = self._choices.get(key)
         if c is None:
             c = self._choices[key] = _Choice(0, self.period)
-        if c.countdown > 0:
+        if c.countdown <= 0 and not c.plan:
+            if c.credit < 0.0:
+                c.countdown = 16  # the probe budget is spent: look again later
+            else:  # start a probe: the other kernels interleaved with the current choice
+                n = len(self._kernels)
+                c.plan = [(c.kernel + 1 + i) % n for i in range(n)] * self.probes
+                c.samples = {k: [] for k in range(n)}
+        if not c.plan:
             c.countdown -= 1
             dt = self._run(c.kernel, args)
             if dt >= 0.0:
                 c.calls += 1
                 c.mean += (dt - c.mean) / min(c.calls, 8)  # running mean over ~8 calls
+                c.credit = min(c.credit + self.budget * dt, 16.0 * c.ref)
                 if c.calls >= 16 and c.mean > self.slack * c.ref:
-                    c.countdown = 0  # the chosen kernel slowed down: probe on the next call
+                    c.countdown = 0  # the chosen kernel slowed down: probe (budget permitting)
             return
-        if not c.plan:  # start a probe: interleave the others with the current choice
-            n = len(self._kernels)
-            order = [(c.kernel + 1 + i) % n for i in range(n)]
-            c.plan = order * self.probes
-            c.samples = {k: [] for k in range(n)}
         k = c.plan[0]
         dt = self._run(k, args)
         if dt < 0.0:
             return  # a warm-up call: time this kernel again
         c.plan.pop(0)
         c.samples[k].append(dt)
+        if k != c.kernel and c.ref > 0.0:
+            c.credit -= max(0.0, dt - c.ref)  # what the probe cost beyond running the choice
         if not c.plan:
             self._decide(c)
 
     def _decide(self, c: _Choice) -> None:
         self.probe_count += 1
-        means = {k: sum(v) / len(v) for k, v in c.samples.items()}
-        best = min(means, key=lambda k: (means[k], k != c.kernel))  # a tie keeps the choice
+        figure = {k: _median(v) for k, v in c.samples.items()}
+        best = min(figure, key=lambda k: (figure[k], k != c.kernel))  # a tie keeps the choice
         c.period = min(2 * c.period, self.max_period) if best == c.kernel else self.period
         c.kernel = best
         c.countdown = c.period
-        c.ref = means[best]
-        c.mean = means[best]
+        c.ref = figure[best]
+        c.mean = figure[best]
         c.calls = 0
+
+
+def _median(v: list[float]) -> float:
+    v = sorted(v)
+    m = len(v) // 2
+    return v[m] if len(v) % 2 else 0.5 * (v[m - 1] + v[m])
