@@ -256,3 +256,28 @@ def test_bad_arguments_fail_fast(tmp_path, capsys, args, names):
     err = capsys.readouterr().err
     assert names in err, err
     assert not (tmp_path / "run").exists()
+
+
+# --- video ------------------------------------------------------------------------------------------
+
+
+def test_video_subsamples_the_control_steps_and_encodes_mp4_and_gif(tmp_path):
+    import imageio.v2 as imageio
+
+    from agents.video import frame_indices, write_video
+
+    t = np.arange(201) * 0.005  # 200 Hz control steps over 1 s
+    assert frame_indices(t, 50.0).tolist() == list(range(0, 201, 4))  # 50 fps: every 4th step
+    assert frame_indices(t, 50.0, slow_motion=4.0).tolist() == list(range(201))
+    theta = np.linspace(0.0, 0.5, 201)
+    a = np.outer(np.sin(2 * np.pi * 5 * t), [0.05, 0.0])  # a vibrating first mode [m]
+    runs = {"one": {"t": t, "theta": theta, "a": a, "target": 0.5},
+            "two": {"t": t, "state": np.column_stack([theta, a, np.zeros((201, 3))]), "target": 0.5}}
+    mp4 = write_video(runs, tmp_path / "v.mp4", fps=50.0)
+    reader = imageio.get_reader(mp4)
+    assert reader.get_meta_data()["fps"] == 50.0 and reader.count_frames() == 51
+    assert reader.get_data(0).shape == (272, 960, 3)
+    gif = write_video(runs, tmp_path / "v.gif", fps=25.0, width=320, height=128)
+    assert len(imageio.mimread(gif)) == 26 and gif.stat().st_size < 300_000
+    with pytest.raises(ValueError, match="path="):
+        write_video(runs, tmp_path / "v.avi")
