@@ -69,7 +69,7 @@ class Adaptive:
     clock: seconds as a float (injectable for tests).
     """
 
-    def __init__(self, kernels: dict[str, Callable], *, period: int = 256, max_period: int = 4096,
+    def __init__(self, kernels: dict[str, Callable], *, period: int = 128, max_period: int = 1024,
                  probes: int = 3, slack: float = 1.5, budget: float = 0.03,
                  clock: Callable[[], float] = time.perf_counter,
                  on_first_call: Callable[[], object] | None = None) -> None:
