@@ -1,6 +1,6 @@
 """Step-rate benchmark of FlexLink-v0 against Gymnasium's own envs, measured in the same run.
 
-    python -m flexlink_gym.bench [--seconds 0.5] [--repeats 5]
+    python -m flexlink_gym.bench [--seconds 0.5] [--repeats 5] [--no-threads]
 
 Rows:
 
@@ -8,6 +8,12 @@ Rows:
   wrappers): FlexLink-v0 against CartPole-v1 and Pendulum-v1; env-steps/s;
 - vector env at N = 1, 64, 1024: FlexLink-v0's native `FlexLinkVectorEnv` (through
   `gym.make_vec`) against Gymnasium's `CartPoleVectorEnv`; env-steps/s = N × vector steps/s.
+
+- threads, at N = 1024: `FlexLinkVectorEnv` with the core's kernel choice left to its
+  dispatcher ("auto", the default), forced serial and forced multi-threaded, each with and without
+  a competing busy process (a CPU-bound Python loop started by the bench, bounded in time and
+  stopped when the section ends) against `CartPoleVectorEnv` under the same condition; the windows
+  of the variants are interleaved so that they see the same machine.
 
 Every env is driven by pre-drawn uniform random actions (a random policy, as in early
 training), cycled, and resets when an episode ends. Each figure is the best of `--repeats`
@@ -18,15 +24,21 @@ single ≥ 0.5 × CartPole-v1; vector at N = 1024 ≥ 0.25 × CartPoleVectorEnv.
 from __future__ import annotations
 
 import argparse
+import contextlib
+import subprocess
+import sys
 import time
 
 import gymnasium as gym
 
 import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
+from flexlink_gym.physics import core
 
 TARGET_SINGLE = 0.5  # FlexLink-v0 / CartPole-v1
 TARGET_VECTOR = 0.25  # FlexLinkVectorEnv / CartPoleVectorEnv at N = 1024
 SIZES = (1, 64, 1024)
+THREADS_N = 1024
+KERNEL_MODES = ("auto", "serial", "parallel")  # core.DISPATCH.mode for the threads section
 
 
 def _actions(space: gym.Space, count: int, seed: int = 0) -> list:
@@ -56,28 +68,90 @@ def single_rate(env: gym.Env, seconds: float, repeats: int) -> float:
     return best
 
 
-def vector_rate(envs: gym.vector.VectorEnv, seconds: float, repeats: int) -> float:
-    """Best env-steps/s (num_envs × steps/s) of a vector env (it autoresets by itself)."""
-    envs.reset(seed=0)
-    actions = _actions(envs.action_space, 64)
-    best, k = 0.0, 0
-    chunk = max(5, 5000 // envs.num_envs)
-    for _ in range(repeats):
+class _VectorWindow:
+    """Timed windows of a vector env driven by cycled random actions (it autoresets by itself)."""
+
+    def __init__(self, envs: gym.vector.VectorEnv) -> None:
+        self.envs = envs
+        envs.reset(seed=0)
+        self.actions = _actions(envs.action_space, 64)
+        self.k = 0
+        self.chunk = max(5, 5000 // envs.num_envs)
+
+    def __call__(self, seconds: float) -> float:
+        """env-steps/s (num_envs × steps/s) over one window of about `seconds`."""
         steps, start = 0, time.perf_counter()
         while True:
-            for _ in range(chunk):
-                envs.step(actions[k % 64])
-                k += 1
-            steps += chunk
+            for _ in range(self.chunk):
+                self.envs.step(self.actions[self.k % 64])
+                self.k += 1
+            steps += self.chunk
             elapsed = time.perf_counter() - start
             if elapsed >= seconds:
-                break
-        best = max(best, steps * envs.num_envs / elapsed)
+                return steps * self.envs.num_envs / elapsed
+
+
+def vector_rate(envs: gym.vector.VectorEnv, seconds: float, repeats: int) -> float:
+    """Best env-steps/s (num_envs × steps/s) of a vector env over `repeats` windows."""
+    window = _VectorWindow(envs)
+    best = max(window(seconds) for _ in range(repeats))
     envs.close()
     return best
 
 
-def run(seconds: float = 0.5, repeats: int = 5) -> dict:
+@contextlib.contextmanager
+def busy_process(limit: float):
+    """A competing CPU-bound process for the duration of the block; it also ends by itself after
+    `limit` seconds, so that it cannot outlive the bench."""
+    code = f"import time\nend = time.monotonic() + {float(limit)!r}\nwhile time.monotonic() < end:\n    pass\n"
+    proc = subprocess.Popen([sys.executable, "-c", code], stdin=subprocess.DEVNULL)
+    try:
+        time.sleep(0.2)  # let it start and take a core
+        yield proc
+    finally:
+        proc.kill()
+        proc.wait()
+
+
+def threads_rates(seconds: float, repeats: int, n: int = THREADS_N) -> dict:
+    """env-steps/s at N = n for each kernel mode and CartPoleVectorEnv, idle and under a busy process.
+
+    The variants' windows are interleaved (round-robin) and the best window of each is kept.
+    """
+    from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
+
+    flex = gym.make_vec("FlexLink-v0", num_envs=n)
+    windows = {"CartPoleVectorEnv": _VectorWindow(CartPoleVectorEnv(num_envs=n)), "flex": _VectorWindow(flex)}
+    out = {}
+    before = core.DISPATCH.mode
+    try:
+        for condition in ("idle", "loaded"):
+            load = busy_process(10.0 + 2.0 * repeats * (len(KERNEL_MODES) + 1) * seconds) \
+                if condition == "loaded" else contextlib.nullcontext()
+            best = dict.fromkeys(("CartPoleVectorEnv",) + KERNEL_MODES, 0.0)
+            probes = core.DISPATCH.probe_count
+            with load:
+                for mode in KERNEL_MODES:  # warm-up of each kernel under this condition
+                    core.DISPATCH.mode = mode
+                    windows["flex"](0.05)
+                for _ in range(repeats):
+                    best["CartPoleVectorEnv"] = max(best["CartPoleVectorEnv"], windows["CartPoleVectorEnv"](seconds))
+                    for mode in KERNEL_MODES:
+                        core.DISPATCH.mode = mode
+                        best[mode] = max(best[mode], windows["flex"](seconds))
+            core.DISPATCH.mode = "auto"
+            best["auto choice"] = "/".join(sorted({name for (shape, _), name in core.DISPATCH.choices().items()
+                                                   if shape[0] == n})) or "?"
+            best["probes"] = core.DISPATCH.probe_count - probes
+            out[condition] = best
+    finally:
+        core.DISPATCH.mode = before
+        for w in windows.values():
+            w.envs.close()
+    return out
+
+
+def run(seconds: float = 0.5, repeats: int = 5, threads: bool = True) -> dict:
     from gymnasium.envs.classic_control.cartpole import CartPoleVectorEnv
 
     # warm-up: numba kernels load from the cache (or compile) outside the timed windows
@@ -91,7 +165,26 @@ def run(seconds: float = 0.5, repeats: int = 5) -> dict:
             "FlexLink-v0": vector_rate(gym.make_vec("FlexLink-v0", num_envs=n), seconds, repeats),
             "CartPoleVectorEnv": vector_rate(CartPoleVectorEnv(num_envs=n), seconds, repeats),
         }
+    if threads:
+        out["threads"] = threads_rates(seconds, repeats)
     return out
+
+
+def threads_table(rows: dict, n: int = THREADS_N) -> list[str]:
+    lines = [
+        "",
+        f"| FlexLinkVectorEnv N={n} | core kernel | env-steps/s | CartPoleVectorEnv env-steps/s | ratio | "
+        "/ serial | target |",
+        "|---|---|---:|---:|---:|---:|---:|",
+    ]
+    for condition, best in rows.items():
+        ref = best["CartPoleVectorEnv"]
+        label = "idle" if condition == "idle" else "+ 1 busy process"
+        for mode in KERNEL_MODES:
+            kernel = f"auto (chose {best['auto choice']}, {best['probes']} probes)" if mode == "auto" else mode
+            lines.append(f"| {label} | {kernel} | {best[mode]:,.0f} | {ref:,.0f} | {best[mode] / ref:.2f} | "
+                         f"{best[mode] / best['serial']:.2f} | >= {TARGET_VECTOR} |")
+    return lines
 
 
 def table(result: dict) -> str:
@@ -105,7 +198,7 @@ def table(result: dict) -> str:
         target = f">= {TARGET_SINGLE}" if ref == "CartPole-v1" else ""
         lines.append(f"| FlexLink-v0 (make) | 1 | {flex:,.0f} | {ref} (make) | {s[ref]:,.0f} | "
                      f"{flex / s[ref]:.2f} | {target} |")
-    for n, row in result["vector"].items():
+    for n, row in result["vector"].items():  # the default kernel choice
         target = f">= {TARGET_VECTOR}" if n == 1024 else ""
         lines.append(f"| FlexLinkVectorEnv | {n} | {row['FlexLink-v0']:,.0f} | CartPoleVectorEnv | "
                      f"{row['CartPoleVectorEnv']:,.0f} | {row['FlexLink-v0'] / row['CartPoleVectorEnv']:.2f} | {target} |")
@@ -115,6 +208,13 @@ def table(result: dict) -> str:
     lines.append("")
     lines.append(f"single-env target {'met' if single_ok else 'MISSED'}; "
                  f"vector N={max(result['vector'])} target {'met' if vector_ok else 'MISSED'}")
+    if "threads" in result:
+        lines.extend(threads_table(result["threads"]))
+        t = result["threads"]
+        worst = min(t[c]["auto"] / t[c]["serial"] for c in t)
+        lines.append("")
+        lines.append(f"auto kernel choice vs serial-only, worst condition: {worst:.2f} "
+                     f"({'not slower' if worst >= 0.95 else 'SLOWER'} than serial, 5 % noise allowed)")
     return "\n".join(lines)
 
 
@@ -122,12 +222,14 @@ def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m flexlink_gym.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=0.5, help="length of one timed window [s] (> 0)")
     parser.add_argument("--repeats", type=int, default=5, help="timed windows per figure; the best is kept (>= 1)")
+    parser.add_argument("--no-threads", action="store_true",
+                        help="skip the threads section (kernel choice, idle and under a busy process)")
     args = parser.parse_args(argv)
     if not args.seconds > 0:
         parser.error(f"--seconds={args.seconds!r} is invalid: expected a number > 0")
     if args.repeats < 1:
         parser.error(f"--repeats={args.repeats!r} is invalid: expected an integer >= 1")
-    print(table(run(args.seconds, args.repeats)))
+    print(table(run(args.seconds, args.repeats, threads=not args.no_threads)))
 
 
 if __name__ == "__main__":
