@@ -168,16 +168,25 @@ def test_probing_costs_at_most_its_budget_on_a_noisy_machine():
     assert spent["parallel"] < 0.04 * clock.t  # ...within the 3 % budget (plus the first probe)
 
 
-def test_a_preempted_probe_call_does_not_decide():
+def test_a_kernel_that_stalls_now_and_then_loses_to_a_steady_one():
+    """Two calls in three of the parallel kernel are fast, the third stalls (mean 2.33 vs 1.0):
+    lucky probes may pick it, but its running mean sends the choice back, and the run takes
+    little longer than the serial kernel alone would."""
     clock, log = FakeClock(), []
-    costs = {"parallel": 1.0, "serial": 2.0}
-    d = fake(costs, clock, log, period=1000, probes=3)
-    calls(d, 3)  # warm-up of serial, a timed serial call, warm-up of parallel
-    costs["parallel"] = 50.0  # one parallel probe call is preempted by another process
-    calls(d, 2)
-    costs["parallel"] = 1.0
-    calls(d, 4)
-    assert d.probe_count == 1 and d.choice(X, COEF) == "parallel"
+    count = [0]
+
+    def parallel(*args):
+        count[0] += 1
+        clock.t += 6.0 if count[0] % 3 == 0 else 0.5
+        log.append("parallel")
+
+    def serial(*args):
+        clock.t += 1.0
+        log.append("serial")
+    d = dispatch.Adaptive({"parallel": parallel, "serial": serial}, clock=clock, period=32, probes=3)
+    calls(d, 20000)
+    assert d.choice(X, COEF) == "serial"
+    assert clock.t < 1.08 * 20000 * 1.0
 
 
 def test_batch_shapes_have_their_own_choice_and_mode_can_be_forced():

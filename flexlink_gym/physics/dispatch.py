@@ -7,7 +7,8 @@ faster one:
 
 - each batch shape (rows, state size, coefficient rows) has its own choice;
 - a probe runs `probes` timed calls of every kernel, interleaved, and picks the one with the lowest
-  median time (a call that another process preempted does not decide alone);
+  mean time, the chosen kernel's recent calls included (throughput is set by the mean, so a
+  kernel whose threads stall now and then loses even when some of its calls are fast);
 - probes recur every `period` calls; the period doubles, up to `max_period`, while the choice
   stands, and falls back to `period` when it changes;
 - every call of the chosen kernel is timed too (two clock reads), and when their running mean
@@ -165,7 +166,7 @@ class Adaptive:
                 c.calls += 1
                 c.mean += (dt - c.mean) / min(c.calls, 8)  # running mean over ~8 calls
                 c.credit = min(c.credit + self.budget * dt, 16.0 * c.ref)
-                if c.calls >= 16 and c.mean > self.slack * c.ref:
+                if c.calls >= 8 and c.mean > self.slack * c.ref:
                     c.countdown = 0  # the chosen kernel slowed down: probe (budget permitting)
             return
         k = c.plan[0]
@@ -181,7 +182,10 @@ class Adaptive:
 
     def _decide(self, c: _Choice) -> None:
         self.probe_count += 1
-        figure = {k: _median(v) for k, v in c.samples.items()}
+        figure = {k: sum(v) / len(v) for k, v in c.samples.items()}
+        if c.calls >= 8:  # the choice's recent calls count too (as 8 samples)
+            own = c.samples[c.kernel]
+            figure[c.kernel] = (sum(own) + 8.0 * c.mean) / (len(own) + 8)
         best = min(figure, key=lambda k: (figure[k], k != c.kernel))  # a tie keeps the choice
         c.period = min(2 * c.period, self.max_period) if best == c.kernel else self.period
         c.kernel = best
@@ -189,9 +193,3 @@ class Adaptive:
         c.ref = figure[best]
         c.mean = figure[best]
         c.calls = 0
-
-
-def _median(v: list[float]) -> float:
-    v = sorted(v)
-    m = len(v) // 2
-    return v[m] if len(v) % 2 else 0.5 * (v[m - 1] + v[m])
