@@ -9,6 +9,12 @@
 Every run directory holds model.zip, vecnormalize.pkl, config.yml, args.yml, command.txt,
 checkpoints/, eval/ and, at the end, evaluation/ (see agents/training.py). Ctrl-C saves the model
 and its statistics before exiting.
+
+The hyperparameter file is an RL Zoo file: the same experiment (with the zoo's own vector env,
+evaluation and logging) runs with
+
+    python -m rl_zoo3.train --algo ppo --env FlexLink-v0 --gym-packages flexlink_gym \
+        --conf-file agents/hyperparams/ppo.yml
 """
 
 from __future__ import annotations
