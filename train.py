@@ -13,7 +13,7 @@ and its statistics before exiting.
 The hyperparameter file is an RL Zoo file: the same experiment (with the zoo's own vector env,
 evaluation and logging) runs with
 
-    python -m rl_zoo3.train --algo ppo --env FlexLink-v0 --gym-packages flexlink_gym \
+    python -m rl_zoo3.train --algo ppo --env FlexLink-v0 --gym-packages flexlink_gym \\
         --conf-file agents/hyperparams/ppo.yml
 """
 
