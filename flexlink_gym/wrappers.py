@@ -47,8 +47,7 @@ from .physics.params import LinkParams
 
 #: names of the task features after the physical state [θ, a, θ̇, ȧ] in FlexLink-v0 observations
 TASK_FEATURES = ("target", "theta0", "time")
-#: the observation scales `AgentObservation(scale="typical")` divides by: θ, a_i [m], θ̇ [rad/s],
-#: ȧ_i [m/s], target, θ0 [rad], time [s] (see `typical_scales`)
+#: the fixed scalings of `AgentObservation(scale=...)`: by the bounds, or by `typical_scales`
 OBS_SCALES = ("bounds", "typical")
 
 
@@ -287,18 +286,21 @@ class _Observation:
 def typical_scales(space: spaces.Box, task=None) -> np.ndarray:
     """Typical magnitudes of the raw observation entries (2n+5,), the divisors of `scale="typical"`.
 
-    θ, target, θ0: 0.5 rad (the paper's move); θ̇: 5 rad/s (its peak rate); a_i: 1 % of each
-    mode's bound (about the static sag and the paper manoeuvre's transient); ȧ_i: 1 % of its
-    bound; time: the episode duration (the time bound).
+    From the paper manoeuvre (0 → 0.5 rad in 0.2 s) under PPO, the LQR and the open-loop
+    profiles: θ, target, θ0: 0.5 rad (the move); θ̇: 5 rad/s (its peak rate); a_i: 0.05 m·(ω_1/ω_i)²
+    (a_1 peaks at 0.03..0.11 m, a_2 at 1..4 mm); ȧ_i: 2 m/s·(ω_1/ω_i) (ȧ_1 1.3..4.6 m/s, ȧ_2
+    0.1..0.6 m/s); time: the episode duration. ω_i are the link's clamped natural frequencies.
     """
     high = np.asarray(space.high, dtype=np.float64)
     state = _state_size(space, task, "typical_scales")
     n = (state - 2) // 2
+    link = task.link if task is not None and getattr(task, "link", None) is not None else FlexibleLink(LinkParams(n_modes=n))
+    ratio = float(link.natural_frequencies[0]) / np.asarray(link.natural_frequencies, dtype=np.float64)
     out = np.empty_like(high)
     out[0] = 0.5
-    out[1:n + 1] = 0.01 * high[1:n + 1]
+    out[1:n + 1] = 0.05 * ratio**2
     out[n + 1] = 5.0
-    out[n + 2:state] = 0.01 * high[n + 2:state]
+    out[n + 2:state] = 2.0 * ratio
     out[state:state + 2] = 0.5
     out[state + 2] = high[state + 2]
     return out
@@ -317,9 +319,9 @@ _OBSERVATION_DOC = """
 
     With `scale`, every entry (and its bounds) is divided by a fixed scale: "bounds" by the
     larger magnitude of its bounds (so the space is within [-1, 1]), "typical" by
-    `typical_scales` (θ, e by 0.5 rad, θ̇ by 5 rad/s, ...). The raw entries span about 0.38 to
-    140 in their bounds (a_i to ȧ_i), so a learner without running normalisation (SB3's
-    VecNormalize, Gymnasium's NormalizeObservation) needs one of them.
+    `typical_scales` (θ, e by 0.5 rad, θ̇ by 5 rad/s, a_1 by 5 cm, ...). The raw bounds span 0.38
+    (a_i [m]) to 140 (ȧ_i [m/s]) and the values of a move 1e-3 to 8, so a learner without running
+    normalisation (SB3's VecNormalize, Gymnasium's NormalizeObservation) needs one of them.
 
     Args:
         drop: task features hidden from the agent, any of "target", "theta0", "time". Without

@@ -82,7 +82,12 @@ def test_scaled_observation_is_within_unit_bounds_and_typical_scales_are_physica
     raw = gym.make("FlexLink-v0")
     scales = typical_scales(raw.observation_space)
     assert scales[0] == 0.5 and scales[3] == 5.0 and scales[8] == 1.0
-    assert scales[1] == pytest.approx(0.01 * raw.observation_space.high[1])
+    w = FlexibleLink(LinkParams()).natural_frequencies
+    assert scales[1] == 0.05 and scales[2] == pytest.approx(0.05 * (w[0] / w[1]) ** 2)  # ≈ 1.3 mm
+    assert 1e-3 < scales[2] < 2e-3 and scales[5] == pytest.approx(2.0 * w[0] / w[1])
+    typical = AgentObservation(raw, scale="typical")
+    obs, _ = typical.reset(seed=0, options=PAPER)
+    np.testing.assert_allclose(obs, raw.unwrapped._batch.obs[0] / scales.astype(np.float32), rtol=1e-6)
 
 
 @pytest.mark.parametrize("kwargs, field", [
