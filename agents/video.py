@@ -1,5 +1,7 @@
 """Videos of the paper manoeuvre: controllers side by side, the link's deflection at true scale.
 
+    python -m agents.video agents/pretrained --out agents/pretrained/evaluation   # paper_manoeuvre.mp4 + .gif
+
     from agents import load_policy
     from agents.video import render_paper_manoeuvre_video
     policy = load_policy("agents/pretrained")
@@ -248,3 +250,31 @@ def render_paper_manoeuvre_video(policy, env_kwargs: Mapping[str, Any], out_dir:
         out["gif"] = write_video(motions, out_dir / "paper_manoeuvre.gif", fps=25.0, params=params, width=640,
                                  height=192, title="paper manoeuvre, true scale (grey: undeformed link)")
     return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    """python -m agents.video RUN_DIR --out DIR [--fps 50] [--no-gif]: the paper manoeuvre video of a run."""
+    import argparse
+
+    from .policy import load_policy
+
+    p = argparse.ArgumentParser(description="Video of the paper manoeuvre: PPO, the best paper profile, the LQR.")
+    p.add_argument("run_dir", help="training run directory (e.g. agents/pretrained)")
+    p.add_argument("--out", required=True, help="output directory for paper_manoeuvre.mp4 (and .gif)")
+    p.add_argument("--fps", type=float, default=50.0, help="frames per second of the mp4 (default 50: every 4th 5 ms step)")
+    p.add_argument("--no-gif", dest="gif", action="store_false", help="skip the small gif")
+    args = p.parse_args(argv)
+    try:
+        policy = load_policy(args.run_dir)
+        paths = render_paper_manoeuvre_video(policy, policy.env_kwargs, args.out, fps=args.fps, gif=args.gif)
+    except ValueError as exc:
+        p.error(str(exc))
+    for path in paths.values():
+        print(f"wrote {path} ({path.stat().st_size / 1e3:.0f} kB)")
+    return 0
+
+
+if __name__ == "__main__":
+    import sys
+
+    sys.exit(main())
