@@ -20,11 +20,11 @@ through every wrapper.
 |----------------------------|---------------------------------------------------------------------|
 | `GravityFeedforwardAction` | action in [-1, 1] → torque [N·m], plus the gravity holding torque   |
 | `EpisodeMetrics`           | `info["flexlink"]` at each episode's end: residual vibration, ...   |
-| `PrecisionReward`          | training-only linear pull towards rest at the target (reward shaping)|
+| `PrecisionReward`          | training-only linear pull to rest at the target (reward shaping)    |
 | `AgentObservation`         | the agent's observation: task features dropped, θ − target, scaling |
 
-The vector forms work with every autoreset mode of the native vector env (`NEXT_STEP`, the
-default, and `SAME_STEP`, where a finished sub-env's last observation is `info["final_obs"]` and
+The vector forms work with both autoreset modes of the native vector env that reset by
+themselves (`NEXT_STEP`, the default, and `SAME_STEP`, where a finished sub-env's last observation is `info["final_obs"]` and
 its last step info `info["final_info"]`); `VectorAgentObservation` transforms `final_obs` too.
 
 This module needs gymnasium and numpy only (no torch).
