@@ -108,14 +108,27 @@ def test_picks_the_faster_kernel_from_fake_timings():
 def test_first_call_of_each_kernel_is_untimed_warm_up():
     """A first call (numba loads or compiles the kernel) that looks slow does not decide."""
     clock, log = FakeClock(), []
-    costs = {"parallel": 100.0, "serial": 2.0}  # the parallel kernel's first call is slow
+    costs = {"parallel": 1.0, "serial": 2.0}
     d = fake(costs, clock, log, period=16, probes=2)
-    calls(d, 1)  # warm-up of serial (the probe times the other kernel first)
+    calls(d, 4)  # the first probe: serial's warm-up, its switch-in call and 2 timed calls
+    assert log == ["serial"] * 4
     costs["parallel"] = 100.0
-    calls(d, 1)  # warm-up of parallel
+    calls(d, 1)  # the parallel kernel's first call is slow
     costs["parallel"] = 1.0
-    calls(d, 4)  # 2 timed calls of each
+    calls(d, 3)  # its switch-in call and 2 timed calls
+    assert log == ["serial"] * 4 + ["parallel"] * 4
     assert d.choice(X, COEF) == "parallel" and d.probe_count == 1
+
+
+def test_a_probe_runs_a_block_of_consecutive_calls_of_the_other_kernel():
+    clock, log = FakeClock(), []
+    d = fake({"parallel": 1.0, "serial": 2.0}, clock, log, period=16, max_period=16, probes=3)
+    calls(d, 10 + 16)  # first probe: warm-up and 1 + 3 calls of each kernel; then 16 calls
+    del log[:]
+    calls(d, 4)  # the periodic probe: switch-in plus 3 timed serial calls in a row
+    assert log == ["serial"] * 4
+    calls(d, 16)
+    assert log[4:] == ["parallel"] * 16
 
 
 def test_adapts_when_load_appears_and_when_it_goes():

@@ -6,9 +6,11 @@ again when the load goes. `Adaptive` therefore times the kernels on the live bat
 faster one:
 
 - each batch shape (rows, state size, coefficient rows) has its own choice;
-- a probe runs `probes` timed calls of every kernel, interleaved, and picks the one with the lowest
-  mean time, the chosen kernel's recent calls included (throughput is set by the mean, so a
-  kernel whose threads stall now and then loses even when some of its calls are fast);
+- a probe runs each other kernel for a block of 1 + `probes` consecutive calls (the first one
+  switches the kernel in and is not timed: interleaving single calls would charge every
+  multi-threaded call with waking its sleeping workers), and compares their mean time with the
+  running mean of the chosen kernel's recent calls (throughput is set by the mean, so a kernel
+  whose threads stall now and then loses even when some of its calls are fast);
 - probes recur every `period` calls; the period doubles, up to `max_period`, while the choice
   stands, and falls back to `period` when it changes;
 - every call of the chosen kernel is timed too (two clock reads), and when their running mean
@@ -71,7 +73,7 @@ class Adaptive:
     """
 
     def __init__(self, kernels: dict[str, Callable], *, period: int = 128, max_period: int = 1024,
-                 probes: int = 3, slack: float = 1.5, budget: float = 0.03,
+                 probes: int = 4, slack: float = 1.5, budget: float = 0.03,
                  clock: Callable[[], float] = time.perf_counter,
                  on_first_call: Callable[[], object] | None = None) -> None:
         if len(kernels) < 1:
@@ -155,10 +157,14 @@ class Adaptive:
         if c.countdown <= 0 and not c.plan:
             if c.credit < 0.0:
                 c.countdown = 16  # the probe budget is spent: look again later
-            else:  # start a probe: the other kernels interleaved with the current choice
+            else:  # start a probe: a block of calls of each other kernel (and of the choice if new)
                 n = len(self._kernels)
-                c.plan = [(c.kernel + 1 + i) % n for i in range(n)] * self.probes
-                c.samples = {k: [] for k in range(n)}
+                order = [(c.kernel + 1 + i) % n for i in range(n - 1)]
+                if c.calls < 8:
+                    order.append(c.kernel)
+                block = [False] + [True] * self.probes  # the first call of a block switches in: untimed
+                c.plan = [(k, timed) for k in order for timed in block]
+                c.samples = {k: [] for k in order}
         if not c.plan:
             c.countdown -= 1
             dt = self._run(c.kernel, args)
@@ -169,12 +175,13 @@ class Adaptive:
                 if c.calls >= 8 and c.mean > self.slack * c.ref:
                     c.countdown = 0  # the chosen kernel slowed down: probe (budget permitting)
             return
-        k = c.plan[0]
+        k, timed = c.plan[0]
         dt = self._run(k, args)
         if dt < 0.0:
             return  # a warm-up call: time this kernel again
         c.plan.pop(0)
-        c.samples[k].append(dt)
+        if timed:
+            c.samples[k].append(dt)
         if k != c.kernel and c.ref > 0.0:
             c.credit -= max(0.0, dt - c.ref)  # what the probe cost beyond running the choice
         if not c.plan:
@@ -183,9 +190,8 @@ class Adaptive:
     def _decide(self, c: _Choice) -> None:
         self.probe_count += 1
         figure = {k: sum(v) / len(v) for k, v in c.samples.items()}
-        if c.calls >= 8:  # the choice's recent calls count too (as 8 samples)
-            own = c.samples[c.kernel]
-            figure[c.kernel] = (sum(own) + 8.0 * c.mean) / (len(own) + 8)
+        if c.kernel not in figure:
+            figure[c.kernel] = c.mean  # the choice: the running mean of its recent calls
         best = min(figure, key=lambda k: (figure[k], k != c.kernel))  # a tie keeps the choice
         c.period = min(2 * c.period, self.max_period) if best == c.kernel else self.period
         c.kernel = best
