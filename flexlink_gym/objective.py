@@ -63,22 +63,23 @@ def v0_cost(e, vib, rate, tip, tau_rel, dtau, move, w, exp):
 # --- the proposed reward: band cost plus shaping -------------------------------------------
 #: slots of `w` for `band_cost`
 (B_BAND_ANGLE, B_BAND_VIB, B_GUIDE, B_EFFORT, B_RATE, B_PEAK, B_EPS_ANGLE, B_EPS_VIB, B_GUIDE_SCALE,
- B_TORQUE_SCALE, B_PEAK_SCALE, B_EPS_MIN) = range(12)
-BAND_SIZE = 12
+ B_TORQUE_SCALE, B_PEAK_SCALE, B_EPS_MIN, B_BAND) = range(13)
+BAND_SIZE = 13
 
 
 def band_weights(band_angle=1.0, band_vib=1.0, guide=0.05, effort=0.02, torque_rate=1.0, peak=0.2,
                  eps_angle=0.01, eps_vib=1e-3, guide_scale=0.5, max_torque=50.0, peak_scale=0.1,
-                 eps_min=1e-3) -> np.ndarray:
+                 eps_min=1e-3, band=0.0) -> np.ndarray:
     """`w` of `band_cost`.
 
     band_angle, band_vib: weights of the two band terms; guide, effort, torque_rate, peak: weights
     of the shaping terms; eps_angle: the angle band as a fraction of the move (1 %); eps_vib: the
     vibration band [m] (1 mm); guide_scale [rad]; max_torque [N·m] scales τ_rel and Δτ;
-    peak_scale [m]; eps_min [rad]: the angle band when the move is zero.
+    peak_scale [m]; eps_min [rad]: the angle band when the move is zero; band: weight of the joint
+    band term (outside the settling band in angle OR vibration).
     """
     return np.array([band_angle, band_vib, guide, effort, torque_rate, peak, eps_angle, eps_vib, guide_scale,
-                     max_torque, peak_scale, eps_min], dtype=float)
+                     max_torque, peak_scale, eps_min, band], dtype=float)
 
 
 def band_cost(e, vib, rate, tip, tau_rel, dtau, move, w, exp):
@@ -98,10 +99,11 @@ def band_cost(e, vib, rate, tip, tau_rel, dtau, move, w, exp):
     eps = w[B_EPS_ANGLE] * move
     if eps < w[B_EPS_MIN]:
         eps = w[B_EPS_MIN]
-    u = e / eps
-    c = w[B_BAND_ANGLE] * (1.0 - exp(-(u * u)))
-    u = vib / w[B_EPS_VIB]
-    c = c + w[B_BAND_VIB] * (1.0 - exp(-(u * u)))
+    ua = e / eps
+    ua = ua * ua
+    uv = vib / w[B_EPS_VIB]
+    uv = uv * uv
+    c = w[B_BAND_ANGLE] * (1.0 - exp(-ua)) + w[B_BAND_VIB] * (1.0 - exp(-uv)) + w[B_BAND] * (1.0 - exp(-(ua + uv)))
     u = e / w[B_GUIDE_SCALE]
     c = c + w[B_GUIDE] * (u * u)
     u = tau_rel / w[B_TORQUE_SCALE]

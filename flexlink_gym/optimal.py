@@ -550,29 +550,37 @@ def write_frontier_csv(front: Frontier, path, points: Mapping[str, tuple[float, 
 
 
 def plot_frontier(front: Frontier, points: Mapping[str, tuple[float, float | None]] | None, path) -> None:
-    """Figure: minimum rest-to-rest time against the peak-deflection bound, with each controller's
-    (max |v_t|, settling time) point (controllers that never settle are drawn at the top edge)."""
+    """Figure at `path`: minimum rest-to-rest time against the peak-deflection bound, with each
+    controller's (max |v_t| [m], settling time [s] or None) point from `points`; controllers that
+    never settle are drawn at the top edge. Needs matplotlib (the `plots` extra)."""
     import matplotlib
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(6.4, 4.2))
-    peaks = front.peaks * 1e3
-    order = np.argsort(peaks)
-    # the frontier is a staircase: bound b needs at least the duration of the tightest solved bound >= b
-    ax.step(peaks[order], front.durations[order], where="post", color="k", lw=1.6, label="time-optimal frontier")
-    ax.plot(peaks, front.durations, "ko", ms=3)
-    ax.fill_between(peaks[order], 0, front.durations[order], step="post", color="0.9", label="infeasible")
-    top = max(front.durations.max(), *[s for _, s in (points or {}).values() if s is not None], 0) * 1.15
-    for name, (peak, settle) in (points or {}).items():
-        y = settle if settle is not None else top * 0.97
-        ax.plot(peak * 1e3, y, "o" if settle is not None else "^", label=name + ("" if settle is not None
-                                                                                   else " (never settles)"))
+    fig, ax = plt.subplots(figsize=(7.0, 4.4))
+    pts = dict(points or {})
+    order = np.argsort(front.peaks)
+    peaks, durs = front.peaks[order] * 1e3, front.durations[order]
+    right = max([peaks[-1]] + [1e3 * p for p, _ in pts.values()]) * 1.05
+    # beyond the unconstrained peak the bound no longer binds: the frontier is flat
+    px, py = np.append(peaks, right), np.append(durs, durs[-1])
+    ax.plot(px, py, "k-", lw=1.6, label="time-optimal frontier")
+    ax.plot(peaks, durs, "ko", ms=3)
+    # certainly infeasible: below the duration of the next looser solved bound (tighter is never faster)
+    ax.fill_between(px, 0, py, step="pre", color="0.9", label="infeasible")
+    settled = [s for _, s in pts.values() if s is not None]
+    top = max([durs.max()] + settled) * 1.15
+    for name, (peak, settle) in pts.items():
+        if settle is None:
+            ax.plot(peak * 1e3, top * 0.97, "^", ms=7, label=f"{name} (never settles)")
+        else:
+            ax.plot(peak * 1e3, settle, "o", ms=7, label=name)
     ax.set_xlabel("peak tip deflection max |v_t| [mm]")
     ax.set_ylabel("rest-to-rest / settling time [s]")
     ax.set_ylim(0, top)
     ax.set_title(f"Time-optimal frontier, θ {front.theta0:g} → {front.target:g} rad")
-    ax.legend(fontsize=7, loc="upper right")
+    ax.set_xlim(0, right)
+    ax.legend(fontsize=7, loc="center left", bbox_to_anchor=(1.01, 0.5))
     ax.grid(alpha=0.3)
     fig.tight_layout()
     fig.savefig(path, dpi=130)
