@@ -391,18 +391,24 @@ def _rliable():
 
 
 def iqm_interval(scores: np.ndarray, reps: int, seed: int = 0) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
-    """Per column of scores (runs × tasks): IQM and its 95 % stratified-bootstrap interval (lo, hi)."""
+    """Per column of scores (runs × tasks): IQM (rliable's aggregate_iqm of the column) and its 95 %
+    stratified-bootstrap interval (lo, hi) from rliable's get_interval_estimates."""
+    from scipy.stats import trim_mean
+
     library, metrics = _rliable()
     scores = np.asarray(scores, dtype=float)
+    iqm = np.array([metrics.aggregate_iqm(scores[:, j]) for j in range(scores.shape[1])])
 
     def per_task_iqm(x: np.ndarray) -> np.ndarray:
-        return np.array([metrics.aggregate_iqm(x[:, j]) for j in range(x.shape[1])])
+        # aggregate_iqm is trim_mean(·, 0.25) of the whole matrix: the same, column by column, in one call
+        return trim_mean(x, proportiontocut=0.25, axis=0)
 
     with warnings.catch_warnings():
         warnings.simplefilter("ignore")  # arch's random_state deprecation
         point, interval = library.get_interval_estimates({CONTROLLER: scores}, per_task_iqm, reps=reps,
                                                          random_state=np.random.RandomState(seed))
-    return point[CONTROLLER], interval[CONTROLLER][0], interval[CONTROLLER][1]
+    assert np.allclose(point[CONTROLLER], iqm, rtol=1e-12, atol=0.0)
+    return iqm, interval[CONTROLLER][0], interval[CONTROLLER][1]
 
 
 def _leaves(entry: Mapping[str, Any]) -> dict[tuple, Any]:
