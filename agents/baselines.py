@@ -14,8 +14,13 @@ treat them exactly like a PPO model.
   J0·θ̈_R part. The time in the observation (float32) is snapped to the control grid first.
   Profiles are cached per (θ0, target).
 - `LQRPolicy` applies `flexlink_gym.lqr.LQRController` about the target (cached per target).
+- `PlanPolicy` plays an open-loop torque plan of `flexlink_gym.optimal` for the manoeuvre in the
+  observation, one torque per control step, and hands over to a feedback policy (the LQR) when
+  the plan ends: `time_optimal` (the shortest rest-to-rest move under the torque limit, then the
+  LQR holds the target) and `optimal` (the `min_cost` plan: the open-loop optimum of the env's
+  own return over one episode). Plans are cached per (θ0, target).
 
-`make_baselines(params)` builds the six baselines of the evaluation by name.
+`make_baselines(params)` builds the baselines of the evaluation by name (BASELINE_NAMES).
 """
 
 from __future__ import annotations
@@ -25,14 +30,15 @@ from typing import Callable
 
 import numpy as np
 
-from flexlink_gym.defaults import CONTROL_DT, MAX_TORQUE
+from flexlink_gym.defaults import CONTROL_DT, MAX_TORQUE, SIM_DT
 from flexlink_gym.lqr import LQRController, LQRWeights
 from flexlink_gym.physics.checks import check_real
 from flexlink_gym.physics.params import LinkParams
 from flexlink_gym.profiles import OPEN_LOOP, TorqueProfile, make_profile
 from flexlink_gym.task import ObservationLayout
 
-BASELINE_NAMES = OPEN_LOOP + ("lqr",)
+PLAN_NAMES = ("time_optimal", "optimal")
+BASELINE_NAMES = OPEN_LOOP + ("lqr",) + PLAN_NAMES
 
 
 def _batch(obs, n_modes: int | None) -> tuple[np.ndarray, bool, ObservationLayout]:
@@ -123,13 +129,50 @@ class LQRPolicy(_Policy):
         return out
 
 
+class PlanPolicy(_Policy):
+    """Plays `plan_factory(theta0, target)` (torques [N·m], one per control step from t = 0) open
+    loop, then `hold` (a feedback policy) once the plan's steps are used up."""
+
+    def __init__(self, plan_factory: Callable[[float, float], np.ndarray], hold: _Policy,
+                 control_dt: float = CONTROL_DT, max_torque: float = MAX_TORQUE, n_modes: int | None = None):
+        check_real("control_dt", control_dt, 0.0, low_open=True, unit="s")
+        check_real("max_torque", max_torque, 0.0, low_open=True, unit="N·m")
+        self.plan_factory, self.hold, self.control_dt, self.max_torque, self.n_modes = (
+            plan_factory, hold, float(control_dt), float(max_torque), n_modes)
+        self._cache: dict[tuple[float, float], np.ndarray] = {}
+
+    def plan(self, theta0: float, target: float) -> np.ndarray:
+        key = (float(theta0), float(target))
+        if key not in self._cache:
+            self._cache[key] = np.asarray(self.plan_factory(*key), dtype=np.float64).ravel()
+        return self._cache[key]
+
+    def _torques(self, obs2: np.ndarray, lay: ObservationLayout) -> np.ndarray:
+        target, theta0 = obs2[:, lay.target], obs2[:, lay.theta0]
+        step = np.round(obs2[:, lay.time] / self.control_dt).astype(np.int64)  # float32 time to the step index
+        out = np.empty(obs2.shape[0])
+        pairs, inverse = np.unique(np.stack([theta0, target], 1), axis=0, return_inverse=True)
+        for k, (th0, tf) in enumerate(pairs):
+            rows = np.flatnonzero(inverse.ravel() == k)
+            torques = self.plan(th0, tf)
+            playing = step[rows] < torques.size
+            out[rows[playing]] = torques[step[rows[playing]]]
+            if not playing.all():
+                rest = rows[~playing]
+                out[rest] = self.hold._torques(obs2[rest], lay)
+        return out
+
+
 def make_baselines(params: LinkParams | dict | None = None, max_torque: float = MAX_TORQUE,
-                   duration: float = 0.2, control_dt: float = CONTROL_DT) -> dict[str, _Policy]:
+                   duration: float = 0.2, control_dt: float = CONTROL_DT,
+                   env_kwargs: dict | None = None) -> dict[str, _Policy]:
     """The evaluation's baselines by name (BASELINE_NAMES), all sized for `params`.
 
     Open-loop profiles move in `duration` [s] (ZV/ZVD then last longer by half / one damped
     period of the free-hub mode); a manoeuvre they cannot do within max_torque raises ValueError
-    when first met.
+    when first met. The plans (`time_optimal`, `optimal`) are solved for `params` when first met
+    (CasADi; cached on disk by `flexlink_gym.optimal`); `optimal` optimises the return of
+    FlexLink-v0 made with `env_kwargs` (its episode length and reward weights).
     """
     params = LinkParams.coerce(params)
     check_real("duration", duration, 0.0, low_open=True, unit="s")
@@ -141,4 +184,19 @@ def make_baselines(params: LinkParams | dict | None = None, max_torque: float = 
         name: OpenLoopPolicy(factory(name), control_dt, max_torque, params.n_modes) for name in OPEN_LOOP
     }
     out["lqr"] = LQRPolicy(params, max_torque)
+    plan_kwargs = {**dict(env_kwargs or {}), "params": params, "max_torque": max_torque, "control_dt": control_dt}
+
+    def time_optimal_plan(theta0: float, target: float) -> np.ndarray:
+        from flexlink_gym.optimal import time_optimal
+
+        sim_dt = plan_kwargs.get("sim_dt", SIM_DT)
+        return time_optimal(params, theta0, target, max_torque, None, control_dt, sim_dt, cache=True).torques
+
+    def min_cost_plan(theta0: float, target: float) -> np.ndarray:
+        from flexlink_gym.optimal import min_cost
+
+        return min_cost(params, theta0, target, env_kwargs=plan_kwargs).torques
+
+    for name, factory in (("time_optimal", time_optimal_plan), ("optimal", min_cost_plan)):
+        out[name] = PlanPolicy(factory, out["lqr"], control_dt, max_torque, params.n_modes)
     return out

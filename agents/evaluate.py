@@ -1,9 +1,11 @@
 """Evaluation of a trained PPO run against every baseline, with the metrics of DESIGN §3.
 
-    python -m agents.evaluate agents/pretrained --out out/eval [--seed 0] [--quick]
+    python -m agents.evaluate agents/pretrained --out out/eval [--seed 0] [--quick] [--video]
 
-writes OUT/evaluation.json, OUT/evaluation.md and OUT/paper_manoeuvre.png (θ(t), v_t(t), τ(t) of
-every controller on the paper manoeuvre). The JSON:
+writes OUT/evaluation.json, OUT/evaluation.md, OUT/paper_manoeuvre.png (θ(t), v_t(t), τ(t) of
+every controller on the paper manoeuvre), OUT/frontier_<manoeuvre>.png/.csv (the time-optimal
+frontier of each manoeuvre with every controller's (max |v_t|, settling time) on it) and, with
+--video, OUT/paper_manoeuvre.mp4/.gif. The JSON:
 
     {"paper_manoeuvre": {CONTROLLER: {METRIC: value}},
      "manoeuvres":      {NAME: {CONTROLLER: {METRIC: value}}},   # the other EVALUATION_MANOEUVRES
@@ -14,14 +16,17 @@ every controller on the paper manoeuvre). The JSON:
      "fe_plant":        {"n_elements": 10, "controllers": {CONTROLLER: {METRIC: value}}},
      "meta":            {...}}
 
-Controllers: `bang_bang`, `triangular`, `trapezoidal`, `zv`, `zvd`, `lqr` (agents.baselines) and
-`ppo`. Every run is one deterministic episode of the manoeuvre's horizon from rest in static
+Controllers: `bang_bang`, `triangular`, `trapezoidal`, `zv`, `zvd`, `lqr`, `time_optimal` (the
+unconstrained time-optimal plan, then the LQR holds the target), `optimal` (the `min_cost` plan:
+the open-loop optimum of the env's return) (agents.baselines) and `ppo`. Metrics: DESIGN §3, with
+`torque_variation` and `time_optimal_ratio` (settling time over the time-optimal duration at the
+run's own peak |v_t|; on the nominal manoeuvres and the FE plant, null on the robustness grid). Every run is one deterministic episode of the manoeuvre's horizon from rest in static
 equilibrium, with no domain randomisation and no observation noise, so the evaluation is
 deterministic given the seed (the seed only reaches env.reset).
 
 - **Robustness grid** (paper manoeuvre): payload ratio m_p/m × damping ratio ξ. The open-loop
   profiles (and ZV/ZVD) are re-sized for each payload and re-tuned to each plant, as the paper
-  does; PPO and the LQR are unchanged (the LQR keeps the nominal gain).
+  does; PPO, the LQR and the two plans are unchanged (nominal gain, nominal plans).
 - **FE plant** (paper manoeuvre): the plant is `FiniteElementLink(params, n_elements=10)`. The
   controllers see [θ, a, θ̇, ȧ, target, θ0, t] with a the assumed-mode coordinates of the FE
   deflection (see `ModalProjection`); the metrics use the FE tip deflection, and FlexLink-v0's
@@ -44,13 +49,15 @@ import numpy as np
 from flexlink_gym import FiniteElementLink, FlexibleLink, LinkParams
 from flexlink_gym.defaults import CONTROL_DT, MAX_TORQUE
 from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES, PAPER_MANOEUVRE, Manoeuvre
-from flexlink_gym.metrics import METRIC_NAMES, episode_metrics
+from flexlink_gym.metrics import EXTRA_METRIC_NAMES, METRIC_NAMES, episode_metrics, time_optimal_ratio
 from flexlink_gym.profiles import OPEN_LOOP, PAPER_PROFILES
 from flexlink_gym.task import FlexLinkTask
 
 from .baselines import BASELINE_NAMES
 
 CONTROLLERS = BASELINE_NAMES + ("ppo",)
+#: controllers that keep the nominal link's design on a perturbed plant (the others are re-sized to it)
+NOMINAL_CONTROLLERS = ("lqr", "time_optimal", "optimal")
 PAYLOAD_RATIOS = (0.0, 0.15, 0.3)  # m_p / m of the robustness grid
 DAMPING_RATIOS = (0.0, 0.01, 0.03)  # ξ of the robustness grid
 FE_ELEMENTS = 10
@@ -123,16 +130,17 @@ def rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], params:
             rew.append(float(reward))
             failure = bool(info.get("failure", False))
             done = terminated or truncated
+        hold0 = env.unwrapped.task.link.holding_torque(manoeuvre.theta0)
     finally:
         env.close()
     arrays = [np.asarray(v) for v in (t, theta, vt, vs, tau, rew)]
-    return _finish(arrays, manoeuvre, failure)
+    return _finish(arrays, manoeuvre, failure, hold0)
 
 
-def _finish(arrays, manoeuvre: Manoeuvre, failure: bool) -> Rollout:
+def _finish(arrays, manoeuvre: Manoeuvre, failure: bool, initial_torque: float) -> Rollout:
     t, theta, vt, vs, tau, rew = arrays
     metrics = episode_metrics(t, theta, vt, vs, tau, manoeuvre.target, manoeuvre.theta0, rew,
-                              residual_window=manoeuvre.residual_window)
+                              residual_window=manoeuvre.residual_window, initial_torque=initial_torque)
     if failure:
         metrics["failure"] = True
     return Rollout(t, theta, vt, vs, tau, rew, manoeuvre.theta0, manoeuvre.target, failure, metrics)
@@ -207,7 +215,8 @@ def fe_rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], n_el
                       substeps=fe.substeps_for(task.control_dt), stop=stop)
     arrays = [traj.t, traj.theta, traj.tip_deflection, traj.static_tip_deflection, traj.torque, np.asarray(rew)]
     # a run cut short without a task failure met a non-finite FE state
-    return _finish(arrays, manoeuvre, failure[0] or traj.torque.size < task.episode_steps)
+    return _finish(arrays, manoeuvre, failure[0] or traj.torque.size < task.episode_steps,
+                   fe.holding_torque(manoeuvre.theta0))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -221,9 +230,13 @@ def make_controllers(policy, params: LinkParams, manoeuvre: Manoeuvre, env_kwarg
 
     max_torque = float(env_kwargs.get("max_torque", MAX_TORQUE))
     control_dt = float(env_kwargs.get("control_dt", CONTROL_DT))
-    out = dict(make_baselines(params, max_torque=max_torque, duration=manoeuvre.duration, control_dt=control_dt))
-    if lqr_params is not None:
-        out["lqr"] = make_baselines(lqr_params, max_torque=max_torque, duration=manoeuvre.duration, control_dt=control_dt)["lqr"]
+    plan_kwargs = eval_env_kwargs(env_kwargs, manoeuvre)
+    out = dict(make_baselines(params, max_torque=max_torque, duration=manoeuvre.duration, control_dt=control_dt,
+                              env_kwargs=plan_kwargs))
+    if lqr_params is not None:  # the feedback law and the plans stay those of the nominal link
+        nominal = make_baselines(lqr_params, max_torque=max_torque, duration=manoeuvre.duration, control_dt=control_dt,
+                                 env_kwargs=plan_kwargs)
+        out.update({name: nominal[name] for name in NOMINAL_CONTROLLERS})
     out["ppo"] = policy
     return {name: out[name] for name in CONTROLLERS}
 
@@ -238,7 +251,7 @@ def evaluate_manoeuvre(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, An
         try:
             out[name] = rollout(c, manoeuvre, env_kwargs, params=plant, seed=seed)
         except ValueError as exc:
-            if name == "ppo" or name == "lqr":
+            if name == "ppo" or name in NOMINAL_CONTROLLERS:
                 raise
             out[name] = Infeasible(str(exc))  # e.g. the profile needs more than max_torque on this plant
     return out
@@ -249,7 +262,7 @@ class Infeasible:
 
     def __init__(self, reason: str):
         self.reason = reason
-        self.metrics = {**{name: None for name in METRIC_NAMES}, "infeasible": reason}
+        self.metrics = {**{name: None for name in METRIC_NAMES + EXTRA_METRIC_NAMES}, "infeasible": reason}
 
 
 def robustness_grid(policy, env_kwargs: Mapping[str, Any], seed: int = 0, payload_ratios=PAYLOAD_RATIOS,
@@ -278,7 +291,7 @@ def robustness_grid(policy, env_kwargs: Mapping[str, Any], seed: int = 0, payloa
 
 
 def evaluate_run(run_dir: str | Path, out_dir: str | Path, seed: int = 0, quick: bool = False, verbose: int = 1,
-                 model_file: str | None = None) -> dict[str, Any]:
+                 model_file: str | None = None, video: bool = False) -> dict[str, Any]:
     """Evaluate the run's policy and every baseline; writes evaluation.json, evaluation.md, plots."""
     from .policy import load_policy
 
@@ -289,30 +302,81 @@ def evaluate_run(run_dir: str | Path, out_dir: str | Path, seed: int = 0, quick:
     env_kwargs = policy.env_kwargs
     paper_runs = evaluate_manoeuvre(policy, PAPER_MANOEUVRE, env_kwargs, seed)
     results: dict[str, Any] = {"paper_manoeuvre": {name: r.metrics for name, r in paper_runs.items()}}
+    frontiers = {"paper_manoeuvre": PAPER_MANOEUVRE}
     if not quick:
         results["manoeuvres"] = {
             name: {c: r.metrics for c, r in evaluate_manoeuvre(policy, man, env_kwargs, seed).items()}
             for name, man in EVALUATION_MANOEUVRES.items() if man != PAPER_MANOEUVRE
         }
+        frontiers.update({name: man for name, man in EVALUATION_MANOEUVRES.items() if man != PAPER_MANOEUVRE})
         results["robustness"] = robustness_grid(policy, env_kwargs, seed)
         ctrls = make_controllers(policy, nominal_params(env_kwargs), PAPER_MANOEUVRE, env_kwargs)
         results["fe_plant"] = {
             "n_elements": FE_ELEMENTS, "manoeuvre": "paper_manoeuvre",
             "controllers": {name: fe_rollout(c, PAPER_MANOEUVRE, env_kwargs).metrics for name, c in ctrls.items()},
         }
+        add_time_optimal_ratios(results["fe_plant"]["controllers"], PAPER_MANOEUVRE, env_kwargs)
+    for name, man in frontiers.items():
+        per = results["paper_manoeuvre"] if name == "paper_manoeuvre" else results["manoeuvres"][name]
+        add_time_optimal_ratios(per, man, env_kwargs)
+        write_frontier(per, man, env_kwargs, out_dir / f"frontier_{name}")
     results["summary"] = summarise(results, env_kwargs)
     results["meta"] = {
         "run_dir": str(run_dir), "model_file": model_file or "model.zip", "seed": int(seed), "quick": bool(quick),
-        "env_kwargs": _plain(env_kwargs), "metrics": list(METRIC_NAMES), "controllers": list(CONTROLLERS),
+        "env_kwargs": _plain(env_kwargs), "metrics": list(METRIC_NAMES + EXTRA_METRIC_NAMES), "controllers": list(CONTROLLERS),
         "wall_time_s": round(time.time() - start, 2),
     }
     (out_dir / "evaluation.json").write_text(json.dumps(_plain(results), indent=1, allow_nan=False))
     (out_dir / "evaluation.md").write_text(markdown_report(results))
     plot_paper_manoeuvre(paper_runs, out_dir / "paper_manoeuvre.png")
+    if video:
+        from .video import render_paper_manoeuvre_video
+
+        render_paper_manoeuvre_video(policy, env_kwargs, out_dir, seed=seed)
     if verbose:
         print(markdown_table(results["paper_manoeuvre"], "paper manoeuvre (0 → 0.5 rad in 0.2 s)"))
         print(f"evaluation written to {out_dir} in {time.time() - start:.1f} s")
     return results
+
+
+def _time_optimal_kwargs(manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any]) -> dict[str, Any]:
+    task = FlexLinkTask(**eval_env_kwargs(env_kwargs, manoeuvre))
+    return dict(params=task.params, theta0=manoeuvre.theta0, target=manoeuvre.target, max_torque=task.max_torque,
+                control_dt=task.control_dt, sim_dt=task.sim_dt)
+
+
+def add_time_optimal_ratios(per_controller: dict[str, dict[str, Any]], manoeuvre: Manoeuvre,
+                            env_kwargs: Mapping[str, Any]) -> None:
+    """Adds `time_optimal_ratio` to each controller's metrics: its settling time over the duration
+    of the time-optimal move with |v_t| bounded by the run's own max |v_t| (nominal link; cached)."""
+    from flexlink_gym.optimal import time_optimal_duration
+
+    kw = _time_optimal_kwargs(manoeuvre, env_kwargs)
+    link = FlexibleLink(kw["params"])
+    sag = max(abs(link.static_tip_deflection(manoeuvre.theta0)), abs(link.static_tip_deflection(manoeuvre.target)))
+    for m in per_controller.values():
+        if m.get("settling_time") is None or m.get("max_tip_deflection") is None:
+            m["time_optimal_ratio"] = None
+            continue
+        bound = max(float(m["max_tip_deflection"]), sag * (1 + 1e-9))
+        m["time_optimal_ratio"] = time_optimal_ratio(m["settling_time"], time_optimal_duration(
+            max_tip_deflection=bound, cache=True, **kw))
+
+
+FRONTIER_BOUNDS = (None, 0.13, 0.1, 0.08, 0.065, 0.05, 0.04, 0.03)  # [m] peak |v_t| bounds of the frontier figures
+
+
+def write_frontier(per_controller: Mapping[str, Mapping[str, Any]], manoeuvre: Manoeuvre,
+                   env_kwargs: Mapping[str, Any], stem: Path) -> None:
+    """STEM.csv and STEM.png: the minimum rest-to-rest time against the peak-|v_t| bound, with every
+    controller's (max |v_t|, settling time) on it."""
+    from flexlink_gym.optimal import frontier, plot_frontier, write_frontier_csv
+
+    front = frontier(bounds=FRONTIER_BOUNDS, cache=True, **_time_optimal_kwargs(manoeuvre, env_kwargs))
+    points = {name: (m["max_tip_deflection"], m["settling_time"]) for name, m in per_controller.items()
+              if m.get("max_tip_deflection") is not None}
+    write_frontier_csv(front, stem.with_suffix(".csv"), points)
+    plot_frontier(front, points, stem.with_suffix(".png"))
 
 
 def summarise(results: Mapping[str, Any], env_kwargs: Mapping[str, Any]) -> dict[str, Any]:
@@ -365,6 +429,8 @@ _COLUMNS = (
     ("settling_time", "settling [s]", 1.0, "{:.3f}"),
     ("peak_torque", "peak τ [N·m]", 1.0, "{:.1f}"),
     ("control_effort", "∫τ² dt [N²m²s]", 1.0, "{:.1f}"),
+    ("torque_variation", "Σ|Δτ| [N·m]", 1.0, "{:.0f}"),
+    ("time_optimal_ratio", "settling / frontier", 1.0, "{:.2f}"),
     ("return", "return", 1.0, "{:.2f}"),
 )
 
@@ -445,9 +511,11 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--seed", type=int, default=0, help="seed of env.reset (default 0)")
     parser.add_argument("--quick", action="store_true", help="paper manoeuvre only (no other manoeuvres, grid or FE plant)")
     parser.add_argument("--model", default=None, help="model file in the run (default model.zip; e.g. best_model.zip)")
+    parser.add_argument("--video", action="store_true",
+                        help="also write paper_manoeuvre.mp4/.gif: PPO beside the best paper profile and the LQR")
     ns = parser.parse_args(argv)
     try:
-        evaluate_run(ns.run_dir, ns.out, seed=ns.seed, quick=ns.quick, model_file=ns.model)
+        evaluate_run(ns.run_dir, ns.out, seed=ns.seed, quick=ns.quick, model_file=ns.model, video=ns.video)
     except ValueError as exc:
         parser.error(str(exc))
     return 0
