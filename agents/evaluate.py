@@ -275,7 +275,8 @@ def robustness_grid(policy, env_kwargs: Mapping[str, Any], seed: int = 0, payloa
             runs = evaluate_manoeuvre(policy, manoeuvre, env_kwargs, seed, params=plant, lqr_params=nominal)
             points.append({
                 "payload_ratio": float(ratio), "payload_mass": plant.payload_mass, "damping_ratio": float(xi),
-                "controllers": {name: r.metrics for name, r in runs.items()},
+                # the frontier is solved for the nominal link only
+                "controllers": {name: {**r.metrics, "time_optimal_ratio": None} for name, r in runs.items()},
             })
     summary = {}
     for group, names in (("paper_profiles", PAPER_PROFILES), ("all_open_loop", OPEN_LOOP)):
