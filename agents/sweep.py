@@ -351,14 +351,50 @@ def run_trial(config: Mapping[str, Any], plan: Mapping[str, Any]) -> None:
         if run_dir.exists():
             shutil.rmtree(run_dir)  # an interrupted or replaced run restarts from scratch (reproducible)
         with _as_train_process(argv):
-            train(args, resolve(args))
+            _train_reporting_evaluations(lambda: train(args, resolve(args)), run_dir, plan, seed)
     evaluation = json.loads((run_dir / EVALUATION_FILE).read_text())
-    metrics = {k: v for k, v in flat_metrics(evaluation).items() if v is not None}
+    metrics = _with_objective({k: v for k, v in flat_metrics(evaluation).items() if v is not None}, plan)
+    tune.report({**metrics, "seed": seed, "run_dir": str(run_dir), "skipped": skipped, "phase": "final",
+                 "trial_time_s": round(time.time() - start, 2)})
+
+
+def _with_objective(metrics: dict[str, Any], plan: Mapping[str, Any]) -> dict[str, Any]:
     objective = plan.get("metric")
     if objective and objective not in metrics:  # null (never settled) or absent counts as the worst value
         metrics[objective] = math.inf if plan.get("mode") == "min" else -math.inf
-    tune.report({**metrics, "seed": seed, "run_dir": str(run_dir), "skipped": skipped,
-                 "trial_time_s": round(time.time() - start, 2)})
+    return metrics
+
+
+def _train_reporting_evaluations(run, run_dir: Path, plan: Mapping[str, Any], seed: int, poll_s: float = 2.0) -> None:
+    """Run training in a thread while this (the trial's) thread reports every new entry of the
+    run's eval/evaluations.json to Tune: per-trial progress with evaluation metrics during training."""
+    from ray import tune
+
+    failure: list[BaseException] = []
+
+    def target():
+        try:
+            run()
+        except BaseException as exc:  # noqa: BLE001 - re-raised in the trial's thread
+            failure.append(exc)
+
+    worker = threading.Thread(target=target, name=f"train-seed-{seed}", daemon=True)
+    worker.start()
+    reported = 0
+    while worker.is_alive():
+        worker.join(poll_s)
+        try:
+            history = load_curves(run_dir)
+        except (OSError, ValueError):  # being written: read it at the next poll
+            continue
+        for entry in history[reported:] if worker.is_alive() else []:
+            metrics = {f"{name}/{metric}": value for name, per in (entry.get("manoeuvres") or {}).items()
+                       for metric, value in per.items() if value is not None}
+            tune.report({**_with_objective(metrics, plan), "seed": seed, "run_dir": str(run_dir), "skipped": False,
+                         "phase": "training", "timesteps": int(entry["timesteps"])})
+        reported = max(reported, len(history))
+    if failure:
+        raise failure[0]
 
 
 # ---------------------------------------------------------------------------------------------
@@ -594,14 +630,17 @@ def plot_curves(curves: Mapping[str, list[dict[str, Any]]], path: Path, reps: in
 
 
 def write_sweep_reports(out: Path, seeds: Sequence[int], reps: int, meta: Mapping[str, Any] | None = None,
-                        trial_times: Mapping[int, float] | None = None) -> dict[str, Any]:
-    """DIR/sweep.json, DIR/sweep.md and DIR/sweep_curves.png from the seeds' run directories."""
+                        trial_times: Mapping[int, float] | None = None, shown_as: str | Path | None = None) -> dict[str, Any]:
+    """DIR/sweep.json, DIR/sweep.md and DIR/sweep_curves.png from the seeds' run directories.
+
+    shown_as: DIR as the run_dir entries name it (default: DIR itself), e.g. the --out as given."""
     entries: dict[str, dict[str, Any]] = {}
     missing = []
     for seed in seeds:
         run_dir = out / f"seed_{seed}"
         if (run_dir / EVALUATION_FILE).is_file():
             entries[str(seed)] = seed_entry(run_dir)
+            entries[str(seed)]["run_dir"] = str(Path(shown_as if shown_as is not None else out) / f"seed_{seed}")
             if trial_times and seed in trial_times:
                 entries[str(seed)]["timing"]["trial_s"] = trial_times[seed]
         else:
@@ -609,7 +648,7 @@ def write_sweep_reports(out: Path, seeds: Sequence[int], reps: int, meta: Mappin
     sweep: dict[str, Any] = {"seeds": entries, "aggregate": aggregate(entries, reps) if entries else {}}
     if missing:
         sweep["missing_seeds"] = missing
-    curves = {s: load_curves(Path(e["run_dir"])) for s, e in entries.items()}
+    curves = {s: load_curves(out / f"seed_{s}") for s in entries}
     has_curves = bool(entries) and plot_curves(curves, out / "sweep_curves.png", min(reps, 2000))
     sweep["meta"] = {**(meta or {}), "controller": CONTROLLER, "curves": "sweep_curves.png" if has_curves else None}
     (out / "sweep.json").write_text(json.dumps(sweep, indent=1, allow_nan=False))
@@ -654,7 +693,8 @@ def _init_ray(address: str | None) -> bool:
     if address:
         ray.init(address=address)
     else:
-        ray.init(num_cpus=_local_cpus(), include_dashboard=False)
+        # "local": a Ray of our own, even when another `ray start` instance runs on this machine
+        ray.init(address="local", num_cpus=_local_cpus(), include_dashboard=False)
     return True
 
 
@@ -671,6 +711,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         if out is not None and Path(out).resolve() != Path(ns.resume).resolve():
             parser.error(f"--resume={ns.resume!r} is invalid: it differs from --out={out!r}")
         out = ns.resume
+    shown_as = out
     if out is None:
         parser.error("--out is required (the sweep directory)" if not ns.resume else "--resume needs DIR or --out DIR")
     out = Path(out).resolve()
@@ -795,7 +836,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     rows = []
     for result in results:
         m = result.metrics or {}
-        rows.append({"trial_id": m.get("trial_id"), "seed": m.get("seed"), "run_dir": m.get("run_dir"),
+        rows.append({"trial_id": m.get("trial_id") or Path(result.path).name, "seed": m.get("seed"), "run_dir": m.get("run_dir"),
                      "metrics": m, "error": None if result.error is None else str(result.error).splitlines()[-1]})
     errors = [r for r in rows if r["error"]]
     for r in errors:
@@ -820,7 +861,7 @@ def main(argv: Sequence[str] | None = None) -> int:
               f"{best['objective'] if best else None} ({best['run_dir'] if best else '-'}) -> {out / 'search.md'}")
     else:
         times = {int(r["seed"]): r["metrics"].get("trial_time_s") for r in rows if r["seed"] is not None}
-        sweep = write_sweep_reports(out, seeds, ns.bootstrap_reps, meta, times)
+        sweep = write_sweep_reports(out, seeds, ns.bootstrap_reps, meta, times, shown_as=shown_as)
         done = len(sweep["seeds"])
         print(f"sweep: {done}/{len(seeds)} seeds finished -> {out / 'sweep.json'}, {out / 'sweep.md'}")
         if done < len(seeds):

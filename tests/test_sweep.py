@@ -7,6 +7,7 @@ from __future__ import annotations
 import io
 import json
 import math
+import os
 import shutil
 import zipfile
 from pathlib import Path
@@ -32,11 +33,14 @@ def _run_files(run_dir: Path) -> dict[str, float]:
 
 @pytest.fixture(scope="module")
 def local_ray():
-    ray.init(num_cpus=2, include_dashboard=False, log_to_driver=False)
+    address = os.environ.pop("RAY_ADDRESS", None)  # a local Ray even inside a cluster's shell
+    ray.init(address="local", num_cpus=2, include_dashboard=False, log_to_driver=False)  # our own Ray
     try:
         yield
     finally:
         ray.shutdown()
+        if address is not None:
+            os.environ["RAY_ADDRESS"] = address
 
 
 @pytest.fixture(scope="module")
