@@ -63,13 +63,13 @@ def v0_cost(e, vib, rate, tip, tau_rel, dtau, move, w, exp):
 # --- the proposed reward: band cost plus shaping -------------------------------------------
 #: slots of `w` for `band_cost`
 (B_BAND_ANGLE, B_BAND_VIB, B_GUIDE, B_EFFORT, B_RATE, B_PEAK, B_EPS_ANGLE, B_EPS_VIB, B_GUIDE_SCALE,
- B_TORQUE_SCALE, B_PEAK_SCALE, B_EPS_MIN, B_BAND) = range(13)
-BAND_SIZE = 13
+ B_TORQUE_SCALE, B_PEAK_SCALE, B_EPS_MIN, B_BAND, B_PEAK4) = range(14)
+BAND_SIZE = 14
 
 
 def band_weights(band_angle=1.0, band_vib=1.0, guide=0.05, effort=0.02, torque_rate=1.0, peak=0.2,
                  eps_angle=0.01, eps_vib=1e-3, guide_scale=0.5, max_torque=50.0, peak_scale=0.1,
-                 eps_min=1e-3, band=0.0) -> np.ndarray:
+                 eps_min=1e-3, band=0.0, peak4=0.0) -> np.ndarray:
     """`w` of `band_cost`.
 
     band_angle, band_vib: weights of the two band terms; guide, effort, torque_rate, peak: weights
@@ -79,7 +79,7 @@ def band_weights(band_angle=1.0, band_vib=1.0, guide=0.05, effort=0.02, torque_r
     band term (outside the settling band in angle OR vibration).
     """
     return np.array([band_angle, band_vib, guide, effort, torque_rate, peak, eps_angle, eps_vib, guide_scale,
-                     max_torque, peak_scale, eps_min, band], dtype=float)
+                     max_torque, peak_scale, eps_min, band, peak4], dtype=float)
 
 
 def band_cost(e, vib, rate, tip, tau_rel, dtau, move, w, exp):
@@ -111,7 +111,8 @@ def band_cost(e, vib, rate, tip, tau_rel, dtau, move, w, exp):
     u = dtau / w[B_TORQUE_SCALE]
     c = c + w[B_RATE] * (u * u)
     u = vib / w[B_PEAK_SCALE]
-    c = c + w[B_PEAK] * (u * u)
+    u = u * u
+    c = c + w[B_PEAK] * u + w[B_PEAK4] * (u * u)
     return c
 
 

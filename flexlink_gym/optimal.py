@@ -621,7 +621,8 @@ def stage_costs(stage_cost: StageCost, w, s_or_plan, states: np.ndarray, torques
 
 def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float = 0.0, target: float = 0.5,
              env_kwargs: Mapping[str, Any] | None = None, stage_cost: StageCost | None = None, weights=None,
-             warm_start: np.ndarray | None = None, max_iter: int = 400, expand: bool = False) -> Plan:
+             warm_start: np.ndarray | None = None, max_iter: int = 400, expand: bool = False,
+             rigid_durations: Sequence[float] = (0.2, 0.3)) -> Plan:
     """The open-loop optimum over one episode of Σ stage costs (default: FlexLink-v0's own reward).
 
     The episode is that of FlexLink-v0 made with `env_kwargs` (params given here override its
@@ -629,12 +630,13 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
     (default `objective.v0_cost` with the env's weights); weights: its `w` (default: the env's
     for v0_cost, `objective.band_weights(max_torque=...)` for band_cost). The torque limit and the
     env's failure limits (|v_t| ≤ 0.5 L, |θ̇| ≤ 20 rad/s) are constraints, so the plan never fails.
-    warm_start: initial torques (episode steps,) (default: a rigid bang-bang move over 0.3 s).
+    warm_start: initial torques (episode steps,), or several as rows (starts, episode steps)
+    (default: rigid bang-bang moves, with gravity feedforward, over each of `rigid_durations` [s]).
+    The problem is not convex (the band costs are not): IPOPT runs from each start and the best
+    return is kept (plan.info["starts"] has each start's return).
     plan.torques (episode steps,), plan.ret = −Σ cost = the return the env gives those torques
-    (with the default cost). Local optimum: IPOPT from the warm start.
+    (with the default cost).
     """
-    from . import task as task_mod
-
     kw = dict(env_kwargs or {})
     if params is not None:
         kw["params"] = params
@@ -650,13 +652,31 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
     s = _setup(t.params, theta0, target, t.max_torque, t.control_dt, t.sim_dt)
     K = t.episode_steps
     if warm_start is None:
-        N = min(K, max(1, int(round(0.3 / s.control_dt))))
-        warm_start = np.concatenate([_rigid_torques(s, N), np.full(K - N, s.hold_f)])
-    warm_start = np.asarray(warm_start, dtype=float).ravel()
-    if warm_start.size != K:
-        raise ValueError(f"warm_start has {warm_start.size} torques: expected {K} (one per episode step)")
-    states0 = s.simulate(np.clip(warm_start, -s.max_torque, s.max_torque))
-    tr = _Transcription(s, K, _scale(s, states0))
+        starts = []
+        for d in rigid_durations:
+            N = min(K, max(1, int(round(d / s.control_dt))))
+            starts.append(np.concatenate([_rigid_torques(s, N), np.full(K - N, s.hold_f)]))
+    else:
+        starts = np.atleast_2d(np.asarray(warm_start, dtype=float))
+        if starts.shape[1] != K:
+            raise ValueError(f"warm_start has {starts.shape[1]} torques: expected {K} (one per episode step)")
+    solve = _min_cost_solver(s, K, stage_cost, weights, max_iter, expand)
+    best, tried, elapsed = None, [], 0.0
+    for ws in starts:
+        plan, info = solve(ws)
+        elapsed += info["time"]
+        tried.append(plan.ret)
+        if best is None or plan.ret > best[0].ret:
+            best = (plan, info)
+    plan, info = best
+    return dataclasses.replace(plan, solve_time=elapsed, info={**info, "starts": tried})
+
+
+def _min_cost_solver(s: _Setup, K: int, stage_cost, weights, max_iter: int, expand: bool):
+    """A function warm-start torques -> (plan, info) for the min-cost problem over K steps."""
+    from . import task as task_mod
+
+    tr = _Transcription(s, K, _scale(s, s.simulate(_rigid_torques(s, min(K, 60)))))
     tr.tip_bound(getattr(task_mod, "DEFLECTION_LIMIT", 0.5) * s.params.length * (1 - 1e-6))
     rate_lim = getattr(task_mod, "HUB_RATE_LIMIT", 20.0) * (1 - 1e-6)
     tr.lbz[s.n + 1, 1:] = -rate_lim / tr.D[s.n + 1]
@@ -676,21 +696,88 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
     stage = ca.Function("stage", [xs_, t_, tp_], [c_])
     f = ca.sum2(stage.map(K)(X[:, 1:], tau, prev))
     opts = dict(_IPOPT, max_iter=max_iter, tol=1e-9)
-    t0 = time.perf_counter()
     nlp = {"x": tr.w, "f": f, "g": ca.vertcat(*tr.g)}
     solver = ca.nlpsol("solver", "ipopt", nlp, {"ipopt": opts, "print_time": False, "expand": expand})
-    z0 = (states0 / tr.D).T
-    w0 = np.concatenate([z0.ravel(order="F"), np.clip(warm_start / s.max_torque, -1, 1)])
-    w0[:s.S] = s.x0 / tr.D
     lbx = np.concatenate([tr.lbz.ravel(order="F"), tr.lbu])
     ubx = np.concatenate([tr.ubz.ravel(order="F"), tr.ubu])
-    sol = solver(x0=np.clip(w0, lbx, ubx), lbx=lbx, ubx=ubx, lbg=np.concatenate(tr.lbg), ubg=np.concatenate(tr.ubg))
-    elapsed = time.perf_counter() - t0
-    stats = solver.stats()
-    torques = np.asarray(sol["x"]).ravel()[s.S * (K + 1):] * s.max_torque
-    plan = s.plan(torques)
-    costs = stage_costs(stage_cost, weights, s, plan.states, plan.torques, s.theta0, s.target, s.hold0, s.hold_f,
-                        tip_vec, sag0)
-    return dataclasses.replace(plan, ret=-float(costs.sum()), solve_time=elapsed,
-                               info={"status": stats.get("return_status", ""), "iters": stats.get("iter_count", -1),
-                                     "objective": float(sol["f"]), "costs": costs})
+
+    def solve(warm: np.ndarray):
+        warm = np.clip(np.asarray(warm, dtype=float), -s.max_torque, s.max_torque)
+        z0 = (s.simulate(warm) / tr.D).T
+        w0 = np.concatenate([z0.ravel(order="F"), warm / s.max_torque])
+        t0 = time.perf_counter()
+        sol = solver(x0=np.clip(w0, lbx, ubx), lbx=lbx, ubx=ubx, lbg=np.concatenate(tr.lbg),
+                     ubg=np.concatenate(tr.ubg))
+        elapsed = time.perf_counter() - t0
+        stats = solver.stats()
+        plan = s.plan(np.asarray(sol["x"]).ravel()[s.S * (K + 1):] * s.max_torque)
+        costs = stage_costs(stage_cost, weights, s, plan.states, plan.torques, s.theta0, s.target, s.hold0,
+                            s.hold_f, tip_vec, sag0)
+        info = {"status": stats.get("return_status", ""), "iters": stats.get("iter_count", -1),
+                "objective": float(sol["f"]), "costs": costs, "time": elapsed}
+        return dataclasses.replace(plan, ret=-float(costs.sum()), solve_time=elapsed), info
+
+    return solve
+
+
+# --- the objective's optimum, checked against the frontier ----------------------------------------
+
+#: manoeuvres on which the objective's optimum is checked (θ0, target) [rad]
+CHECK_MANOEUVRES = {"paper_manoeuvre": (0.0, 0.5), "reverse": (0.5, 0.0), "large_up": (-0.3, 0.5)}
+
+
+def optimum_properties(stage_cost: StageCost | None = None, weights=None, manoeuvres=None,
+                       env_kwargs: Mapping[str, Any] | None = None, cache: bool | str | os.PathLike = True) -> dict:
+    """For each manoeuvre {name: (θ0, target)}: the `min_cost` optimum of the stage cost and its
+    settling time, peak |v_t|, torque variation, residual vibration and time-optimal ratio (the
+    duration of `time_optimal` at its own peak, from the cached frontier), as in DESIGN §3."""
+    from . import metrics
+
+    kw = dict(env_kwargs or {})
+    out = {}
+    for name, (theta0, target) in (manoeuvres or CHECK_MANOEUVRES).items():
+        plan = min_cost(None, theta0, target, kw, stage_cost, weights)
+        m = metrics.episode_metrics(plan.t, plan.states[:, 0], plan.tip_deflection, plan.static_tip_deflection,
+                                    plan.torques, target, theta0, initial_torque=plan.initial_torque)
+        s = _setup(kw.get("params"), theta0, target, kw.get("max_torque", 50.0), kw.get("control_dt", 0.005),
+                   kw.get("sim_dt", 0.001))
+        t0 = time.perf_counter()
+        duration = time_optimal_duration(s.params, theta0, target, s.max_torque, m["max_tip_deflection"],
+                                         s.control_dt, s.sim_dt, cache=cache)
+        out[name] = {"return": plan.ret, "settling_time": m["settling_time"],
+                     "max_tip_deflection": m["max_tip_deflection"], "torque_variation": m["torque_variation"],
+                     "residual_tip_amplitude": m["residual_tip_amplitude"], "time_optimal_duration": duration,
+                     "time_optimal_ratio": metrics.time_optimal_ratio(m["settling_time"], duration),
+                     "min_cost_solve_s": plan.solve_time, "time_optimal_solve_s": time.perf_counter() - t0}
+    return out
+
+
+def main(argv: Sequence[str] | None = None) -> int:
+    """`python -m flexlink_gym.optimal [frontier|objective]`: print the paper manoeuvre's frontier,
+    or the optimum of the proposed objective (`objective.band_cost`) and of the current reward on
+    the check manoeuvres."""
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m flexlink_gym.optimal", description=main.__doc__)
+    ap.add_argument("what", choices=("frontier", "objective"), nargs="?", default="objective")
+    ap.add_argument("--cost", choices=("band", "v0"), default="band", help="stage cost of `objective`")
+    args = ap.parse_args(argv)
+    if args.what == "frontier":
+        front = frontier()
+        for r in front.rows():
+            b = "none" if r["bound_m"] is None else f"{1e3 * r['bound_m']:.0f} mm"
+            print(f"bound {b:>7}: {r['duration_s']:.3f} s (peak {1e3 * r['peak_tip_deflection_m']:.1f} mm, "
+                  f"solve {r['solve_time_s']:.1f} s)")
+        return 0
+    cost = objective.band_cost if args.cost == "band" else None
+    for name, r in optimum_properties(cost).items():
+        st = "never" if r["settling_time"] is None else f"{r['settling_time']:.3f} s"
+        ratio = "-" if r["time_optimal_ratio"] is None else f"{r['time_optimal_ratio']:.3f}"
+        print(f"{name:>16}: settles {st}, ratio {ratio} (frontier {r['time_optimal_duration']:.3f} s at its peak), "
+              f"peak {1e3 * r['max_tip_deflection']:.1f} mm, TV {r['torque_variation']:.0f} N·m, "
+              f"residual {1e3 * r['residual_tip_amplitude']:.3f} mm, return {r['return']:.2f}")
+    return 0
+
+
+if __name__ == "__main__":  # pragma: no cover
+    raise SystemExit(main())
