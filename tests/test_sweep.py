@@ -15,11 +15,9 @@ from pathlib import Path
 import numpy as np
 import pytest
 
-ray = pytest.importorskip("ray")
-pytest.importorskip("rliable")
-pytest.importorskip("optuna")
+import ray
 
-from agents import sweep as sw  # noqa: E402
+from agents import sweep as sw
 
 TINY = ["--timesteps", "2048", "--n-envs", "8", "--hyperparams", "n_steps=128", "batch_size=256",
         "policy_kwargs={net_arch: [16]}", "--eval-freq", "1024", "--quick-eval", "--verbose", "0"]
