@@ -42,7 +42,6 @@ import math
 import os
 import shlex
 import shutil
-import signal
 import sys
 import threading
 import time
@@ -283,23 +282,13 @@ def run_state(run_dir: Path, config: Mapping[str, Any], quick: bool) -> str:
 
 @contextlib.contextmanager
 def _as_train_process(argv: list[str]):
-    """Inside a Tune trial: sys.argv is the equivalent train.py command (for command.txt), and
-    signal handlers, which train() installs for Ctrl-C safety but which only the main thread may
-    set, are left to Ray in the trial's runner thread."""
+    """Inside a Tune trial: sys.argv is the equivalent train.py command (for command.txt)."""
     old_argv = sys.argv
-    real_signal = signal.signal
-    in_main = threading.current_thread() is threading.main_thread()
-
-    def thread_safe_signal(signum, handler):
-        return real_signal(signum, handler) if in_main else signal.getsignal(signum)
-
     sys.argv = argv
-    signal.signal = thread_safe_signal
     try:
         yield
     finally:
         sys.argv = old_argv
-        signal.signal = real_signal
 
 
 def flat_metrics(evaluation: Mapping[str, Any]) -> dict[str, Any]:

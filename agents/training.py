@@ -21,6 +21,7 @@ import re
 import shlex
 import signal
 import sys
+import threading
 import time
 from dataclasses import asdict, dataclass, field
 from pathlib import Path
@@ -220,7 +221,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         print(f"training {run_dir}: {model.num_timesteps} -> {total} steps with {n_envs} envs", flush=True)
     interrupted = False
     start = time.time()
-    previous_term = signal.signal(signal.SIGTERM, _raise_keyboard_interrupt)
+    previous_term = _set_signal(signal.SIGTERM, _raise_keyboard_interrupt)
     try:
         if remaining > 0:
             model.learn(
@@ -231,7 +232,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         interrupted = True
         print(f"\ninterrupted at {model.num_timesteps} steps: saving model and VecNormalize stats to {run_dir}", file=sys.stderr)
     finally:
-        signal.signal(signal.SIGTERM, previous_term)
+        _set_signal(signal.SIGTERM, previous_term)
         save_run(model, run_dir, finished=not interrupted, wall_time=time.time() - start)
         venv.close()
     if interrupted:
@@ -245,6 +246,14 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
     return run_dir
 
 
+def _set_signal(signum, handler):
+    """signal.signal on the main thread; elsewhere (a Ray Tune trial's runner thread, which may not
+    set handlers) the handler stays the process's own. Returns the previous handler."""
+    if threading.current_thread() is not threading.main_thread():
+        return signal.getsignal(signum)
+    return signal.signal(signum, handler)
+
+
 def _raise_keyboard_interrupt(signum, frame):  # SIGTERM is handled like Ctrl-C
     raise KeyboardInterrupt
 
@@ -256,7 +265,7 @@ def save_run(model, run_dir: Path, finished: bool, wall_time: float) -> None:
     from .vec_env import find_wrapper
 
     # Ctrl-C is ignored while writing, so that a second one cannot leave a half-written zip.
-    previous = signal.signal(signal.SIGINT, signal.SIG_IGN)
+    previous = _set_signal(signal.SIGINT, signal.SIG_IGN)
     try:
         model.save(run_dir / MODEL_FILE)
         vecnorm = find_wrapper(model.get_env(), VecNormalize)
@@ -268,4 +277,4 @@ def save_run(model, run_dir: Path, finished: bool, wall_time: float) -> None:
         state["wall_time_s"] = float(state.get("wall_time_s", 0.0)) + float(wall_time)
         state_path.write_text(json.dumps(state, indent=1))
     finally:
-        signal.signal(signal.SIGINT, previous)
+        _set_signal(signal.SIGINT, previous)
