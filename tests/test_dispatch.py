@@ -117,6 +117,7 @@ def test_first_call_of_each_kernel_is_untimed_warm_up():
     costs["parallel"] = 1.0
     calls(d, 3)  # its switch-in call and 2 timed calls
     assert log == ["serial"] * 4 + ["parallel"] * 4
+    calls(d, 1)  # the last call's cycle ends with the next call, which decides
     assert d.choice(X, COEF) == "parallel" and d.probe_count == 1
 
 
@@ -200,6 +201,22 @@ def test_a_kernel_that_stalls_now_and_then_loses_to_a_steady_one():
     calls(d, 20000)
     assert d.choice(X, COEF) == "serial"
     assert clock.t < 1.08 * 20000 * 1.0
+
+
+def test_the_callers_work_between_calls_counts_and_a_pause_does_not_decide():
+    """Both kernels take 1.0, but after the parallel one the caller's own work takes 0.2 instead of
+    0.5 (the scheduler favours a thread that slept in the kernel): the step as a whole is faster
+    with it. A long pause of the caller (a training phase) is capped and does not flip the choice."""
+    clock, log = FakeClock(), []
+    d = fake({"parallel": 1.0, "serial": 1.0}, clock, log, period=32, max_period=256)
+    after = {"parallel": 0.2, "serial": 0.5}
+    for k in range(3000):
+        d(X, None, 0.001, 5, COEF)
+        clock.t += after[log[-1]]
+        if k % 500 == 499:
+            clock.t += 1000.0  # the caller pauses
+    assert d.choice(X, COEF) == "parallel"
+    assert log[100:].count("serial") < 0.05 * len(log[100:])
 
 
 def test_batch_shapes_have_their_own_choice_and_mode_can_be_forced():

@@ -13,8 +13,13 @@ faster one:
   whose threads stall now and then loses even when some of its calls are fast);
 - probes recur every `period` calls; the period doubles, up to `max_period`, while the choice
   stands, and falls back to `period` when it changes;
-- every call of the chosen kernel is timed too (two clock reads), and when their running mean
-  exceeds `slack` × the probe's figure (load appeared), the next call probes at once;
+- every call of the chosen kernel is timed too, and when their running mean exceeds `slack` ×
+  the probe's figure (load appeared), the next call probes at once;
+- a call's time is its cycle: from its start to the start of the next call of the same batch,
+  so the caller's own work in between counts (capped at `cycle_cap` × the kernel's time, so that
+  a pause of the caller is not a sample). On a loaded machine the kernel's threads change how
+  the scheduler treats the caller's thread afterwards: the multi-threaded kernel can win the
+  step as a whole while it only ties inside the kernel;
 - probes are paid from a budget: calls of the choice earn `budget` × their time, a probe spends
   what its calls of the other kernels took beyond the choice's time. While the budget is spent
   no probe starts, so on a noisy machine probing costs at most about `budget` of the run time.
@@ -51,29 +56,37 @@ def launch_threads() -> str:
 
 
 class _Choice:
-    __slots__ = ("kernel", "period", "countdown", "plan", "samples", "ref", "mean", "calls", "credit")
+    __slots__ = ("kernel", "period", "countdown", "plan", "samples", "ref", "mean", "calls", "credit",
+                 "start", "pending")
 
     def __init__(self, kernel: int, period: int) -> None:
         self.kernel = kernel
         self.period = period
         self.countdown = 0  # calls left before the next probe; 0: probe now
-        self.plan: list[int] = []  # kernels still to time in the current probe
+        self.plan: list[tuple[int, bool]] = []  # (kernel, timed) calls left in the current probe
         self.samples: dict[int, list[float]] = {}
-        self.ref = 0.0  # the chosen kernel's mean time in the last probe [s]
+        self.ref = 0.0  # the chosen kernel's figure at the last probe [s]
         self.mean = 0.0  # running mean of the chosen kernel's time since then [s]
         self.calls = 0  # calls of the chosen kernel since the last probe
         self.credit = 0.0  # probe budget left [s]: earned by calls of the choice, spent by probes
+        self.start = 0.0  # clock at the start of the last timed call
+        self.pending: tuple | None = None  # (kernel, "choice", "switch" or "probe", kernel time)
 
 
 class Adaptive:
     """Call one of `kernels` (same signature, same results) with the arguments of a batch step.
 
     kernels: name -> callable(x, tau, h, substeps, coef); the first one is the initial choice.
-    clock: seconds as a float (injectable for tests).
+    period, max_period: calls between probes while the choice changes / at most while it stands.
+    probes: timed calls of a kernel in a probe. slack: slow-down of the chosen kernel that
+    triggers a probe. budget: fraction of the run time that probes may cost. cycle_cap: a call's
+    cycle counts up to this multiple of its kernel time.
+    clock: seconds as a float (injectable for tests). on_first_call: run once, before the first
+    kernel call (`launch_threads` for the core).
     """
 
     def __init__(self, kernels: dict[str, Callable], *, period: int = 128, max_period: int = 1024,
-                 probes: int = 4, slack: float = 1.5, budget: float = 0.03,
+                 probes: int = 4, slack: float = 1.5, budget: float = 0.03, cycle_cap: float = 4.0,
                  clock: Callable[[], float] = time.perf_counter,
                  on_first_call: Callable[[], object] | None = None) -> None:
         if len(kernels) < 1:
@@ -87,10 +100,12 @@ class Adaptive:
             raise ValueError(f"slack={slack!r} is invalid: expected a number > 1")
         if not 0.0 < budget < 1.0:
             raise ValueError(f"budget={budget!r} is invalid: expected a fraction in (0, 1)")
+        if not cycle_cap >= 1.0:
+            raise ValueError(f"cycle_cap={cycle_cap!r} is invalid: expected a number >= 1")
         self.names: tuple[str, ...] = tuple(kernels)
         self._kernels: Sequence[Callable] = tuple(kernels.values())
         self.period, self.max_period, self.probes, self.slack = period, max_period, probes, slack
-        self.budget = budget
+        self.budget, self.cycle_cap = budget, cycle_cap
         self.clock = clock
         self._warm = [False] * len(self._kernels)  # first call of a kernel loads or compiles it: untimed
         self._choices: dict[tuple, _Choice] = {}
@@ -105,6 +120,8 @@ class Adaptive:
 
     @mode.setter
     def mode(self, value: str) -> None:
+        for c in self._choices.values():
+            c.pending = None  # a cycle that spans a change of mode is not a sample
         if value == "auto":
             self._forced = None
         elif value in self.names:
@@ -132,28 +149,23 @@ class Adaptive:
         return {key: self.names[c.kernel] for key, c in self._choices.items()}
 
     # -- call -------------------------------------------------------------------------------------
-    def _run(self, k: int, args) -> float:
+    def __call__(self, x, tau, h, substeps, coef) -> None:
+        args = (x, tau, h, substeps, coef)
         if self._on_first_call is not None:
             hook, self._on_first_call = self._on_first_call, None
             hook()
-        if not self._warm[k]:
-            self._kernels[k](*args)
-            self._warm[k] = True
-            return -1.0
-        clock = self.clock
-        t0 = clock()
-        self._kernels[k](*args)
-        return clock() - t0
-
-    def __call__(self, x, tau, h, substeps, coef) -> None:
-        args = (x, tau, h, substeps, coef)
         if self._forced is not None:
-            self._run(self._forced, args)
+            self._call(self._forced, args)
             return
+        now = self.clock()
         key = (x.shape, coef.shape[0])
         c = self._choices.get(key)
         if c is None:
             c = self._choices[key] = _Choice(0, self.period)
+        if c.pending is not None:  # the previous call's cycle ends now
+            k, kind, kernel_dt = c.pending
+            c.pending = None
+            self._record(c, k, kind, min(now - c.start, self.cycle_cap * kernel_dt))
         if c.countdown <= 0 and not c.plan:
             if c.credit < 0.0:
                 c.countdown = 16  # the probe budget is spent: look again later
@@ -165,27 +177,43 @@ class Adaptive:
                 block = [False] + [True] * self.probes  # the first call of a block switches in: untimed
                 c.plan = [(k, timed) for k in order for timed in block]
                 c.samples = {k: [] for k in order}
-        if not c.plan:
+        if c.plan:
+            k, timed = c.plan.pop(0)
+            kind = "probe" if timed else "switch"
+        else:
             c.countdown -= 1
-            dt = self._run(c.kernel, args)
-            if dt >= 0.0:
-                c.calls += 1
-                c.mean += (dt - c.mean) / min(c.calls, 8)  # running mean over ~8 calls
-                c.credit = min(c.credit + self.budget * dt, 16.0 * c.ref)
-                if c.calls >= 8 and c.mean > self.slack * c.ref:
-                    c.countdown = 0  # the chosen kernel slowed down: probe (budget permitting)
+            k, kind = c.kernel, "choice"
+        if not self._warm[k]:  # numba loads or compiles the kernel: untimed, and not a probe call
+            self._call(k, args)
+            self._warm[k] = True
+            if kind != "choice":
+                c.plan.insert(0, (k, timed))
             return
-        k, timed = c.plan[0]
-        dt = self._run(k, args)
-        if dt < 0.0:
-            return  # a warm-up call: time this kernel again
-        c.plan.pop(0)
-        if timed:
-            c.samples[k].append(dt)
+        c.start = now
+        t0 = self.clock()
+        self._kernels[k](*args)
+        c.pending = (k, kind, self.clock() - t0)
+
+    def _call(self, k: int, args) -> None:
+        self._kernels[k](*args)
+        self._warm[k] = True
+
+    def _record(self, c: _Choice, k: int, kind: str, dt: float) -> None:
+        if kind == "choice":
+            if k != c.kernel:
+                return
+            c.calls += 1
+            c.mean += (dt - c.mean) / min(c.calls, 8)  # running mean over ~8 calls
+            c.credit = min(c.credit + self.budget * dt, 16.0 * c.ref)
+            if c.calls >= 8 and c.mean > self.slack * c.ref:
+                c.countdown = 0  # the chosen kernel slowed down: probe (budget permitting)
+            return
         if k != c.kernel and c.ref > 0.0:
             c.credit -= max(0.0, dt - c.ref)  # what the probe cost beyond running the choice
-        if not c.plan:
-            self._decide(c)
+        if kind == "probe":
+            c.samples[k].append(dt)
+            if not c.plan:
+                self._decide(c)
 
     def _decide(self, c: _Choice) -> None:
         self.probe_count += 1
