@@ -109,7 +109,7 @@ def test_first_call_of_each_kernel_is_untimed_warm_up():
     """A first call (numba loads or compiles the kernel) that looks slow does not decide."""
     clock, log = FakeClock(), []
     costs = {"parallel": 1.0, "serial": 2.0}
-    d = fake(costs, clock, log, period=16, probes=2)
+    d = fake(costs, clock, log, period=16, probes=2, switch_in=1)
     calls(d, 4)  # the first probe: serial's warm-up, its switch-in call and 2 timed calls
     assert log == ["serial"] * 4
     costs["parallel"] = 100.0
@@ -123,7 +123,7 @@ def test_first_call_of_each_kernel_is_untimed_warm_up():
 
 def test_a_probe_runs_a_block_of_consecutive_calls_of_the_other_kernel():
     clock, log = FakeClock(), []
-    d = fake({"parallel": 1.0, "serial": 2.0}, clock, log, period=16, max_period=16, probes=3)
+    d = fake({"parallel": 1.0, "serial": 2.0}, clock, log, period=16, max_period=16, probes=3, switch_in=1)
     calls(d, 10 + 16)  # first probe: warm-up and 1 + 3 calls of each kernel; then 16 calls
     del log[:]
     calls(d, 4)  # the periodic probe: switch-in plus 3 timed serial calls in a row
@@ -178,7 +178,7 @@ def test_probing_costs_at_most_its_budget_on_a_noisy_machine():
                           period=32, probes=3, budget=0.03)
     calls(d, 20000)
     assert d.choice(X, COEF) == "serial"
-    assert d.probe_count > 10  # the watch and the period keep probing...
+    assert d.probe_count > 5  # the watch and the period keep probing...
     assert spent["parallel"] < 0.04 * clock.t  # ...within the 3 % budget (plus the first probe)
 
 
@@ -251,6 +251,10 @@ def test_bad_settings_raise_a_value_error_naming_them():
         dispatch.Adaptive(k, slack=1.0)
     with pytest.raises(ValueError, match="budget"):
         dispatch.Adaptive(k, budget=0.0)
+    with pytest.raises(ValueError, match="switch_in"):
+        dispatch.Adaptive(k, switch_in=-1)
+    with pytest.raises(ValueError, match="cycle_cap"):
+        dispatch.Adaptive(k, cycle_cap=0.5)
     with pytest.raises(ValueError, match="kernels"):
         dispatch.Adaptive({})
 

@@ -6,11 +6,13 @@ again when the load goes. `Adaptive` therefore times the kernels on the live bat
 faster one:
 
 - each batch shape (rows, state size, coefficient rows) has its own choice;
-- a probe runs each other kernel for a block of 1 + `probes` consecutive calls (the first one
-  switches the kernel in and is not timed: interleaving single calls would charge every
-  multi-threaded call with waking its sleeping workers), and compares their mean time with the
-  running mean of the chosen kernel's recent calls (throughput is set by the mean, so a kernel
-  whose threads stall now and then loses even when some of its calls are fast);
+- a probe runs each other kernel for a block of `switch_in` + `probes` consecutive calls and
+  times the last `probes` of them, then compares their mean time with the running mean of the
+  chosen kernel's recent calls (throughput is set by the mean, so a kernel whose threads stall
+  now and then loses even when some of its calls are fast). The first calls after a switch are
+  not typical: under load, the multi-threaded kernel's first calls wake sleeping workers and wait
+  for a core, and the serial kernel's first calls still enjoy the scheduler's credit of a thread
+  that slept; interleaving single calls would favour the serial kernel every time;
 - probes recur every `period` calls; the period doubles, up to `max_period`, while the choice
   stands, and falls back to `period` when it changes;
 - every call of the chosen kernel is timed too, and when their running mean exceeds `slack` ×
@@ -77,16 +79,18 @@ class Adaptive:
     """Call one of `kernels` (same signature, same results) with the arguments of a batch step.
 
     kernels: name -> callable(x, tau, h, substeps, coef); the first one is the initial choice.
-    period, max_period: calls between probes while the choice changes / at most while it stands.
-    probes: timed calls of a kernel in a probe. slack: slow-down of the chosen kernel that
-    triggers a probe. budget: fraction of the run time that probes may cost. cycle_cap: a call's
-    cycle counts up to this multiple of its kernel time.
-    clock: seconds as a float (injectable for tests). on_first_call: run once, before the first
-    kernel call (`launch_threads` for the core).
+    period, max_period: calls between probes after a change of choice / at most while it stands.
+    probes: timed calls of a kernel in a probe, after `switch_in` untimed ones.
+    slack: slow-down of the chosen kernel that triggers a probe.
+    budget: fraction of the run time that probes may cost.
+    cycle_cap: a call's cycle counts up to this multiple of its kernel time.
+    clock: seconds as a float (injectable for tests).
+    on_first_call: run once, before the first kernel call (`launch_threads` for the core).
     """
 
     def __init__(self, kernels: dict[str, Callable], *, period: int = 128, max_period: int = 1024,
-                 probes: int = 4, slack: float = 1.5, budget: float = 0.03, cycle_cap: float = 4.0,
+                 probes: int = 8, switch_in: int = 4, slack: float = 1.5, budget: float = 0.03,
+                 cycle_cap: float = 4.0,
                  clock: Callable[[], float] = time.perf_counter,
                  on_first_call: Callable[[], object] | None = None) -> None:
         if len(kernels) < 1:
@@ -96,6 +100,8 @@ class Adaptive:
                              "expected 1 <= period <= max_period")
         if probes < 1:
             raise ValueError(f"probes={probes!r} is invalid: expected an integer >= 1")
+        if switch_in < 0:
+            raise ValueError(f"switch_in={switch_in!r} is invalid: expected an integer >= 0")
         if not slack > 1.0:
             raise ValueError(f"slack={slack!r} is invalid: expected a number > 1")
         if not 0.0 < budget < 1.0:
@@ -105,7 +111,7 @@ class Adaptive:
         self.names: tuple[str, ...] = tuple(kernels)
         self._kernels: Sequence[Callable] = tuple(kernels.values())
         self.period, self.max_period, self.probes, self.slack = period, max_period, probes, slack
-        self.budget, self.cycle_cap = budget, cycle_cap
+        self.budget, self.cycle_cap, self.switch_in = budget, cycle_cap, switch_in
         self.clock = clock
         self._warm = [False] * len(self._kernels)  # first call of a kernel loads or compiles it: untimed
         self._choices: dict[tuple, _Choice] = {}
@@ -174,7 +180,7 @@ class Adaptive:
                 order = [(c.kernel + 1 + i) % n for i in range(n - 1)]
                 if c.calls < 8:
                     order.append(c.kernel)
-                block = [False] + [True] * self.probes  # the first call of a block switches in: untimed
+                block = [False] * self.switch_in + [True] * self.probes  # switch-in calls: untimed
                 c.plan = [(k, timed) for k in order for timed in block]
                 c.samples = {k: [] for k in order}
         if c.plan:
