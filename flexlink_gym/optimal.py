@@ -622,7 +622,7 @@ def stage_costs(stage_cost: StageCost, w, s_or_plan, states: np.ndarray, torques
 def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float = 0.0, target: float = 0.5,
              env_kwargs: Mapping[str, Any] | None = None, stage_cost: StageCost | None = None, weights=None,
              warm_start: np.ndarray | None = None, max_iter: int = 400, expand: bool = False,
-             rigid_durations: Sequence[float] = (0.2, 0.3)) -> Plan:
+             rigid_durations: Sequence[float] = (0.2, 0.25, 0.3)) -> Plan:
     """The open-loop optimum over one episode of Σ stage costs (default: FlexLink-v0's own reward).
 
     The episode is that of FlexLink-v0 made with `env_kwargs` (params given here override its

@@ -148,3 +148,30 @@ def test_stage_costs_compile_in_numba_and_agree():
     assert v0(*args, w_0, objective.nb_exp) == pytest.approx(objective.v0_cost(*args, w_0, math.exp), rel=1e-14)
     # at rest on target with the holding torque, every term vanishes
     assert objective.band_cost(0.0, 0.0, 0.0, -0.017, 0.0, 0.0, 0.5, w_b, math.exp) == 0.0
+
+
+def test_band_cost_optimum_meets_issue_9_bars():
+    # the recommended objective's open-loop optimum on the paper manoeuvre (a 0.4 s episode keeps it
+    # small): issue 9's bars. The frontier at any peak <= 100 mm is >= 0.185 s (time_optimal at
+    # 100 mm), so settling by 0.24 s is within 1.3x of it at the optimum's own peak.
+    plan = optimal.min_cost(theta0=0.0, target=0.5, env_kwargs={"episode_duration": 0.4},
+                            stage_cost=objective.band_cost)
+    from flexlink_gym import metrics
+
+    m = metrics.episode_metrics(plan.t, plan.states[:, 0], plan.tip_deflection, plan.static_tip_deflection,
+                                plan.torques, 0.5, 0.0, initial_torque=plan.initial_torque, residual_window=0.1)
+    assert m["settling_time"] is not None and m["settling_time"] <= 1.3 * 0.185
+    assert m["max_tip_deflection"] <= 0.1
+    assert m["torque_variation"] <= 300.0
+    assert m["residual_tip_amplitude"] < 1e-4
+
+
+def test_band_worst_bounds_every_live_step():
+    w = objective.band_weights()
+    worst = objective.band_worst(w, 3 * math.pi, 0.4)
+    assert worst == pytest.approx(1 + 0.0125 * (6 * math.pi) ** 2 + 0.02 + 20 + 0.125 * 16 + 256, rel=1e-12)
+    rng = np.random.default_rng(1)
+    for _ in range(200):  # any state inside the failure limits costs less
+        e, vib = rng.uniform(-3 * math.pi, 3 * math.pi), rng.uniform(-0.4, 0.4)
+        tau_rel, dtau = rng.uniform(-100, 100, 2)
+        assert objective.band_cost(e, vib, 0.0, vib, tau_rel, dtau, 0.5, w, math.exp) <= worst
