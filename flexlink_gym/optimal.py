@@ -423,13 +423,15 @@ def time_optimal(params: LinkParams | Mapping[str, Any] | None = None, theta0: f
         hit = store.get(max_tip_deflection)
         if hit is not None:
             return s.plan(np.asarray(hit["torques"]), solve_time=0.0,
-                          info={"bracket": (hit["steps"] - 1, hit["steps"]), "cached": True})
+                          info={"bracket": (hit["lower"], hit["steps"]), "cached": True,
+                                "first_solve_time": hit.get("solve_time", 0.0)})
         lo, hi, hi_tq = store.bracket(max_tip_deflection)
     else:
         lo, hi, hi_tq = None, None, None
     N, tq, lo, log = _bisect(s, max_tip_deflection, lo, hi, hi_tq)
     elapsed = time.perf_counter() - t0
-    plan = s.plan(tq, solve_time=elapsed, info={"bracket": (lo, N), "log": log, "cached": False})
+    plan = s.plan(tq, solve_time=elapsed, info={"bracket": (lo, N), "log": log, "cached": False,
+                                                "first_solve_time": elapsed})
     if store is not None:
         store.put(max_tip_deflection, plan, lo)
     return plan
@@ -512,13 +514,16 @@ class Frontier:
     bounds: tuple  # [m] or None
     durations: np.ndarray  # [s]
     peaks: np.ndarray  # max |v_t| of each plan [m]
-    solve_times: np.ndarray  # [s] (0 when cached)
+    solve_times: np.ndarray  # [s] of the solve when it was first made (cached or not)
     theta0: float
     target: float
+    cached: tuple = ()  # per bound: read from the cache
 
     def rows(self) -> list[dict]:
-        return [{"bound_m": b, "duration_s": float(d), "peak_tip_deflection_m": float(p), "solve_time_s": float(t)}
-                for b, d, p, t in zip(self.bounds, self.durations, self.peaks, self.solve_times)]
+        return [{"bound_m": b, "duration_s": float(d), "peak_tip_deflection_m": float(p), "solve_time_s": float(t),
+                 "cached": bool(c)}
+                for b, d, p, t, c in zip(self.bounds, self.durations, self.peaks, self.solve_times,
+                                         self.cached or (False,) * len(self.bounds))]
 
 
 def frontier(params=None, theta0: float = 0.0, target: float = 0.5,
@@ -534,7 +539,8 @@ def frontier(params=None, theta0: float = 0.0, target: float = 0.5,
     got = [plans[_bound_key(b)] for b in bounds]
     return Frontier(bounds=tuple(bounds), durations=np.array([p.duration for p in got]),
                     peaks=np.array([p.max_tip_deflection for p in got]),
-                    solve_times=np.array([p.solve_time for p in got]), theta0=float(theta0), target=float(target))
+                    solve_times=np.array([p.info.get("first_solve_time", p.solve_time) for p in got]),
+                    theta0=float(theta0), target=float(target), cached=tuple(p.info.get("cached", False) for p in got))
 
 
 def write_frontier_csv(front: Frontier, path, points: Mapping[str, tuple[float, float | None]] | None = None) -> None:
@@ -767,7 +773,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for r in front.rows():
             b = "none" if r["bound_m"] is None else f"{1e3 * r['bound_m']:.0f} mm"
             print(f"bound {b:>7}: {r['duration_s']:.3f} s (peak {1e3 * r['peak_tip_deflection_m']:.1f} mm, "
-                  f"solve {r['solve_time_s']:.1f} s)")
+                  f"solve {r['solve_time_s']:.1f} s{', cached' if r['cached'] else ''})")
         return 0
     cost = objective.band_cost if args.cost == "band" else None
     for name, r in optimum_properties(cost).items():

@@ -101,7 +101,7 @@ def test_frontier_cache_and_duration(tmp_path):
     assert front.durations[0] < front.durations[1]
     assert front.peaks[1] <= 0.06 + 1e-7
     again = optimal.frontier(bounds=(None, 0.06), **kw)
-    assert np.array_equal(again.durations, front.durations) and np.all(again.solve_times == 0.0)
+    assert np.array_equal(again.durations, front.durations) and all(again.cached) and not any(front.cached)
     # a bound above the unconstrained peak is the unconstrained duration; no new solve
     assert optimal.time_optimal_duration(max_tip_deflection=0.5, **kw) == front.durations[0]
     # a bound between two cached ones is bracketed by them
