@@ -52,6 +52,16 @@ def test_stiff_link_tends_to_rigid_bang_bang():
     assert plan.info["bracket"] == (24, 25)
 
 
+def test_very_stiff_link_tends_to_rigid_bang_bang_as_the_control_step_shrinks():
+    # 1e4x the Young's modulus (free-hub mode ~5300 rad/s): the move must still leave that mode
+    # exactly at rest, with torque switches only on the control grid, which costs a few steps at
+    # 5 ms (27 steps, 0.135 s) but tends to the rigid 2·sqrt(Δθ·J0/τ_max) as the step shrinks.
+    p = {"youngs_modulus": 2e15, "gravity": 0.0, "n_modes": 1}
+    rigid = 2.0 * math.sqrt(0.5 * FlexibleLink(p).model.J0 / 50.0)
+    plan = optimal.time_optimal(p, 0.0, 0.5, control_dt=0.001, sim_dt=0.00025)
+    assert rigid <= plan.duration <= rigid + 2 * 0.001
+
+
 @pytest.fixture(scope="module")
 def paper_plan():
     return optimal.time_optimal()  # the paper manoeuvre 0 -> 0.5 rad, |τ| <= 50 N·m, no deflection bound
