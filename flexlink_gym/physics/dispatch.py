@@ -30,8 +30,12 @@ The kernels compute the same numbers row by row, so the choice changes speed onl
 `Adaptive.mode` ("auto", or a kernel's name to force it) serves benchmarks.
 
 `launch_threads` starts numba's threading layer with OpenMP workers that sleep rather than spin
-while they wait for work (`OMP_WAIT_POLICY=PASSIVE`, unless the environment sets a policy), so
-that idle workers do not take a shared core from the process that is running.
+while they wait for work (`OMP_WAIT_POLICY=PASSIVE`, unless the environment sets
+`OMP_WAIT_POLICY` or `GOMP_SPINCOUNT`), so that idle workers do not take a shared core from the
+process that is running. On a 2-core machine, libgomp's default (spin for a few ms, then sleep)
+runs the multi-threaded step up to ~1.5× the serial one when the machine is quiet but collapses to
+0.1–0.3× when another process is busy; passive workers give ~1.05× quiet and stay ≥ 1× loaded.
+`GOMP_SPINCOUNT=300000` restores libgomp's default (the dispatcher still falls back to serial).
 """
 
 from __future__ import annotations
@@ -46,7 +50,7 @@ import numba
 
 def launch_threads() -> str:
     """Start numba's threading layer once (idempotent); returns its name ("omp", "tbb", "workqueue")."""
-    own = "OMP_WAIT_POLICY" not in os.environ
+    own = "OMP_WAIT_POLICY" not in os.environ and "GOMP_SPINCOUNT" not in os.environ
     if own:
         os.environ["OMP_WAIT_POLICY"] = "PASSIVE"  # read by libgomp when the layer loads it
     try:
