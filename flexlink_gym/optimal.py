@@ -214,13 +214,11 @@ class _Setup:
 
 def _setup(params, theta0, target, max_torque, control_dt, sim_dt) -> _Setup:
     p = LinkParams.coerce(params)
-    for name, v in (("theta0", theta0), ("target", target), ("max_torque", max_torque), ("control_dt", control_dt),
-                    ("sim_dt", sim_dt)):
-        if not (isinstance(v, (int, float, np.integer, np.floating)) and math.isfinite(float(v))):
-            raise ValueError(f"{name}={v!r} is invalid: expected a finite number")
-    if max_torque <= 0 or control_dt <= 0 or sim_dt <= 0:
-        bad = next(k for k, v in (("max_torque", max_torque), ("control_dt", control_dt), ("sim_dt", sim_dt)) if v <= 0)
-        raise ValueError(f"{bad}={locals()[bad]!r} is invalid: expected a number > 0")
+    for name, v, positive in (("theta0", theta0, False), ("target", target, False), ("max_torque", max_torque, True),
+                              ("control_dt", control_dt, True), ("sim_dt", sim_dt, True)):
+        ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
+        if not (ok and math.isfinite(float(v)) and (float(v) > 0 or not positive)):
+            raise ValueError(f"{name}={v!r} is invalid: expected a finite number{' > 0' if positive else ''}")
     link = FlexibleLink(p)
     substeps = _substeps(control_dt, sim_dt)
     hold0, hold_f = link.holding_torque(float(theta0)), link.holding_torque(float(target))
@@ -242,7 +240,7 @@ _IPOPT = {"print_level": 0, "sb": "yes", "tol": 1e-10, "constr_viol_tol": 1e-10,
 class _Transcription:
     """Scaled decision variables w = [z (S·(N+1)), u (N)], x_k = D z_k, τ_k = τ_max u_k.
 
-    g = [defects (S·N), v_t at steps 0..N (N+1)]; `extra_g` adds more rows.
+    g = [defects (S·N), v_t at steps 0..N (N+1)]; x_0 is fixed by the variable bounds.
     """
 
     def __init__(self, s: _Setup, N: int, scale: np.ndarray):
@@ -505,6 +503,24 @@ def time_optimal_duration(params=None, theta0: float = 0.0, target: float = 0.5,
             return free.duration
     return time_optimal(params, theta0, target, max_torque, max_tip_deflection, control_dt, sim_dt,
                         cache=cache).duration
+
+
+def time_optimal_ratio(settling_time: float | None, max_tip_deflection: float, params=None, theta0: float = 0.0,
+                       target: float = 0.5, max_torque: float = 50.0, control_dt: float = 0.005,
+                       sim_dt: float = 0.001, cache: bool | str | os.PathLike = True) -> float | None:
+    """The `time_optimal_ratio` metric of a run (DESIGN §3): settling_time / the time-optimal
+    duration of the same manoeuvre at the run's own max |v_t| [m]; None if it never settles (no
+    solve then). A peak below the static sag (only possible for a run that never moves) is raised
+    to it."""
+    from . import metrics
+
+    if settling_time is None:
+        return None
+    s = _setup(params, theta0, target, max_torque, control_dt, sim_dt)
+    sag = max(abs(s.link.tip_deflection(s.x0)), abs(s.link.tip_deflection(s.xf)))
+    bound = max(float(max_tip_deflection), sag * (1 + 1e-9))
+    duration = time_optimal_duration(s.params, theta0, target, max_torque, bound, control_dt, sim_dt, cache=cache)
+    return metrics.time_optimal_ratio(settling_time, duration)
 
 
 @dataclass(frozen=True)

@@ -117,6 +117,9 @@ def test_frontier_cache_and_duration(tmp_path):
     # a bound between two cached ones is bracketed by them
     plan = optimal.time_optimal(max_tip_deflection=0.1, **kw)
     assert front.durations[0] <= plan.duration <= front.durations[1]
+    # the metric: settling time over the frontier at the run's own peak
+    assert optimal.time_optimal_ratio(2 * front.durations[1], 0.06, **kw) == pytest.approx(2.0)
+    assert optimal.time_optimal_ratio(None, 0.06, **kw) is None
     csv = tmp_path / "f.csv"
     optimal.write_frontier_csv(front, csv, {"lqr": (0.065, 0.455), "ppo": (0.2, None)})
     lines = csv.read_text().splitlines()
