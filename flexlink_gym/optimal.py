@@ -615,10 +615,14 @@ StageCost = Callable[..., Any]
 
 
 def env_stage_cost(env_kwargs: Mapping[str, Any] | None = None):
-    """(stage_cost, w, task) of FlexLink-v0's CURRENT reward for these env kwargs (task._evaluate_rows)."""
+    """(stage_cost, w, task): FlexLink-v0's own reward for these env kwargs, as an `objective` stage
+    cost. A task with `reward_weights` rewards −objective.band_cost with them; an older task, the
+    saturated squares of `objective.v0_cost` with its weights."""
     from . import task as task_mod
 
     t = task_mod.FlexLinkTask(**dict(env_kwargs or {}))
+    if hasattr(t, "reward_weights"):
+        return objective.band_cost, np.asarray(t.reward_weights, dtype=float), t
     w = t.weights
     weights = objective.v0_weights(
         w["w_angle"], w["w_vib"], w["w_rate"], w["w_torque"], getattr(task_mod, "ANGLE_SCALE", 0.5),
@@ -649,8 +653,8 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
 
     The episode is that of FlexLink-v0 made with `env_kwargs` (params given here override its
     `params`), from rest in static equilibrium at θ0. stage_cost: an `objective` stage cost
-    (default `objective.v0_cost` with the env's weights); weights: its `w` (default: the env's
-    for v0_cost, `objective.band_weights(max_torque=...)` for band_cost). The torque limit and the
+    (default: the env's own reward, `env_stage_cost`); weights: its `w` (default: the env's for
+    the env's cost, `objective.band_weights(max_torque=...)` for band_cost otherwise). The torque limit and the
     env's failure limits (|v_t| ≤ 0.5 L, |θ̇| ≤ 20 rad/s) are constraints, so the plan never fails.
     warm_start: initial torques (episode steps,), or several as rows (starts, episode steps)
     (default: rigid bang-bang moves, with gravity feedforward, over each of `rigid_durations` [s]).
@@ -662,11 +666,13 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
     kw = dict(env_kwargs or {})
     if params is not None:
         kw["params"] = params
-    v0_cost, v0_w, t = env_stage_cost(kw)
+    env_cost, env_w, t = env_stage_cost(kw)
     if stage_cost is None:
-        stage_cost, weights = v0_cost, (v0_w if weights is None else weights)
+        stage_cost, weights = env_cost, (env_w if weights is None else weights)
     elif weights is None:
-        if stage_cost is objective.band_cost:
+        if stage_cost is env_cost:
+            weights = env_w
+        elif stage_cost is objective.band_cost:
             weights = objective.band_weights(max_torque=t.max_torque)
         else:
             raise ValueError("weights=None is invalid with a custom stage_cost: pass its w")
@@ -775,14 +781,15 @@ def optimum_properties(stage_cost: StageCost | None = None, weights=None, manoeu
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m flexlink_gym.optimal [frontier|objective]`: print the paper manoeuvre's frontier,
-    or the optimum of the proposed objective (`objective.band_cost`) and of the current reward on
-    the check manoeuvres."""
+    """`python -m flexlink_gym.optimal [frontier|objective [--cost band|v0|env]]`: print the paper
+    manoeuvre's time-optimal frontier, or the min-cost optimum of a stage cost (default
+    `objective.band_cost` with its recommended weights) on the check manoeuvres, against the frontier."""
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m flexlink_gym.optimal", description=main.__doc__)
     ap.add_argument("what", choices=("frontier", "objective"), nargs="?", default="objective")
-    ap.add_argument("--cost", choices=("band", "v0"), default="band", help="stage cost of `objective`")
+    ap.add_argument("--cost", choices=("band", "v0", "env"), default="band",
+                    help="stage cost of `objective`: band_cost, the v0 saturated squares, or the env's own reward")
     args = ap.parse_args(argv)
     if args.what == "frontier":
         front = frontier()
@@ -791,8 +798,9 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"bound {b:>7}: {r['duration_s']:.3f} s (peak {1e3 * r['peak_tip_deflection_m']:.1f} mm, "
                   f"solve {r['solve_time_s']:.1f} s{', cached' if r['cached'] else ''})")
         return 0
-    cost = objective.band_cost if args.cost == "band" else None
-    for name, r in optimum_properties(cost).items():
+    cost, w = {"band": (objective.band_cost, None), "v0": (objective.v0_cost, objective.v0_weights()),
+               "env": (None, None)}[args.cost]
+    for name, r in optimum_properties(cost, w).items():
         st = "never" if r["settling_time"] is None else f"{r['settling_time']:.3f} s"
         ratio = "-" if r["time_optimal_ratio"] is None else f"{r['time_optimal_ratio']:.3f}"
         print(f"{name:>16}: settles {st}, ratio {ratio} (frontier {r['time_optimal_duration']:.3f} s at its peak), "

@@ -168,7 +168,7 @@ def test_band_cost_optimum_meets_issue_9_bars():
     # small): issue 9's bars. The frontier at any peak <= 100 mm is >= 0.185 s (time_optimal at
     # 100 mm), so settling by 0.24 s is within 1.3x of it at the optimum's own peak.
     plan = optimal.min_cost(theta0=0.0, target=0.5, env_kwargs={"episode_duration": 0.4},
-                            stage_cost=objective.band_cost)
+                            stage_cost=objective.band_cost, rigid_durations=(0.25,))
     from flexlink_gym import metrics
 
     m = metrics.episode_metrics(plan.t, plan.states[:, 0], plan.tip_deflection, plan.static_tip_deflection,
