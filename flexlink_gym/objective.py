@@ -23,7 +23,7 @@ It uses only +, −, ·, / and `exp`, so the same function is compiled by numba 
 `casadi.exp`) by `optimal.min_cost`: the env and its optimum share one definition. The module
 imports only numpy.
 
-`v0_cost` is the reward FlexLink-v0 ships today (saturated squares; see `task._evaluate_rows`).
+`v0_cost` is FlexLink-v0's reward before issue 9 (saturated squares).
 `band_cost` is the proposed replacement (issue 9): the time spent outside the settling band plus
 shaping terms that never saturate; `band_weights()` gives its recommended weights, `band_worst`
 the failure cost's per-step bound. See `band_cost` for the terms, why, and the trade-off.
@@ -38,7 +38,7 @@ import math
 
 import numpy as np
 
-# --- the reward FlexLink-v0 ships today (task._evaluate_rows) ------------------------------
+# --- the reward of FlexLink-v0 before issue 9 ------------------------------------------------
 #: slots of `w` for `v0_cost`
 V0_WA, V0_WV, V0_WR, V0_WT, V0_SA, V0_SV, V0_SR, V0_ST, V0_CAP = range(9)
 
@@ -51,7 +51,13 @@ def v0_weights(w_angle=1.0, w_vib=0.5, w_rate=0.05, w_torque=0.01, angle_scale=0
 
 
 def v0_cost(e, vib, rate, tip, tau_rel, dtau, move, w, exp):
-    """w_a·ρ(e/s_a) + w_v·ρ(vib/s_v) + w_r·ρ(θ̇/s_r) + w_t·ρ(τ_rel/τ_max), ρ(u) = u²/(1 + u²/cap)."""
+    """w_a·ρ(e/s_a) + w_v·ρ(vib/s_v) + w_r·ρ(θ̇/s_r) + w_t·ρ(τ_rel/τ_max), ρ(u) = u²/(1 + u²/cap).
+
+    Its open-loop optimum (1 s episode) chatters: torque variation ~1500 N·m on the paper
+    manoeuvre and 0.5 → 0 rad, where it never settles (2.9 mm residual); on −0.3 → 0.5 rad it settles
+    at 0.72 s (3.8× the frontier) with a 177 mm peak. The saturation makes large deflections cheap
+    and the 0.01 torque weight makes chatter free (`python -m flexlink_gym.optimal objective --cost v0`).
+    """
     cap = w[V0_CAP]
     u = e / w[V0_SA]
     c = w[V0_WA] * (u * u / (1.0 + u * u / cap))
