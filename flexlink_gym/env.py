@@ -53,7 +53,7 @@ class FlexLinkEnv(BatchRendering, gym.Env):
 
     ## Observation Space
 
-    `Box(low, high, (2n+5,), float32)`, with n = `params.n_modes`; ψ_i(L) is mode i at the tip
+    `Box(low, high, (2n+6,), float32)`, with n = `params.n_modes`; ψ_i(L) is mode i at the tip
     (±2 for the clamped-free shapes) and ω_max the highest free-hub frequency (`FlexibleLink.
     highest_frequency`, at the stiffest randomised link). The state bounds are the failure limits
     (see Episode End), so a state inside them is never clipped. Only a terminal observation, or
@@ -69,35 +69,62 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     | 2n+2      | target angle                        | -π/2              | π/2               | rad   |
     | 2n+3      | start angle θ0 of the episode       | -π/2              | π/2               | rad   |
     | 2n+4      | time since reset                    | 0                 | episode_duration  | s     |
+    | 2n+5      | previous applied torque τ_prev      | -max_torque       | max_torque        | N·m   |
+
+    τ_prev is the torque applied on the last step (at reset, the holding torque at θ0): the reward's
+    torque-rate term depends on it, so with it in the observation the reward is Markov.
+
+    Normalisation is expected: the bounds span θ ±7.85 rad, a_i ±0.381 m, θ̇ ±20 rad/s,
+    ȧ_i ±139.8 m/s (ratios from 0.38 to 140 between entries), and a move is smaller still (on the
+    paper manoeuvre a_1 peaks at 0.03-0.11 m, a_2 at 1-4 mm, θ̇ at 3-8 rad/s, ȧ_1 at 1.3-4.6 m/s).
+    Use running statistics (SB3's `VecNormalize(norm_obs=True)`, Gymnasium's
+    `NormalizeObservation`) or the fixed scales of `flexlink_gym.wrappers.AgentObservation(
+    scale="typical")` (θ, target, θ0 by 0.5 rad, θ̇ by 5 rad/s, a_i by 0.05 m·(ω₁/ω_i)², ȧ_i by
+    2 m/s·(ω₁/ω_i), time by the episode duration, τ_prev by max_torque).
 
     ## Rewards
 
-    With e = θ − target, δv = v_t − v_s(θ) the tip deflection about the static sag at the
-    current angle, τ_hold the holding torque at the target and the saturation
-    ρ(u) = u² / (1 + u²/4) (quadratic near the goal, below 4 far from it):
+    The reward is the benchmark: its optimum is the move a controls engineer wants, near the
+    time-optimal frontier with a modest peak deflection, smooth torque and no residual vibration.
+    With e = θ − target, δv = v_t − v_s(θ) the tip vibration about the static sag at the current
+    angle, τ_hold the holding torque at the target, Δτ = τ − τ_prev and the settling band of the
+    settling-time metric (ε_θ = 1 % of |target − θ0|, 1 mrad for a zero move; ε_v = 1 mm), the
+    cost of a step is `flexlink_gym.objective.band_cost`:
 
-        r = −[ w_angle·ρ(e/0.5) + w_vib·ρ(δv/0.01) + w_rate·ρ(θ̇/5) + w_torque·ρ((τ − τ_hold)/max_torque) ]
-            + r_failure
+        cost = w_band·(1 − exp(−[(e/ε_θ)² + (δv/ε_v)²]))       ~1 per step outside the settling band
+             + w_guide·(e/0.5 rad)²                           a weak pull towards the target
+             + w_effort·((τ − τ_hold)/max_torque)²             effort beyond holding the target
+             + w_torque_rate·(Δτ/max_torque)²                  chatter: a jump between the limits costs 20
+             + w_peak·(δv/0.1 m)² + w_peak4·(δv/0.1 m)⁴        peak deflection (16 a step at 200 mm)
+        r = −cost + r_failure
 
-    with defaults (w_angle, w_vib, w_rate, w_torque) = (1, 0.5, 0.05, 0.01). The scales are the
-    paper's move (0.5 rad), 1 cm of tip vibration and the manoeuvre's peak rate (5 rad/s), so a
-    step costs O(1) (at most 4·Σw = 6.24) and exactly 0 at rest in static equilibrium at the
-    target with τ = τ_hold. Each term is in `info` (`reward_angle`, `reward_vibration`,
-    `reward_rate`, `reward_torque`, `reward_failure`).
+    with defaults (w_band, w_guide, w_effort, w_torque_rate, w_peak, w_peak4) = (1, 0.0125,
+    0.005, 5, 0.125, 1). Each term is in `info` (`reward_band`, `reward_guide`, `reward_effort`,
+    `reward_torque_rate`, `reward_deflection`, `reward_failure`); all vanish together only at rest
+    in static equilibrium at the target with τ = τ_hold.
 
-    Why the minimiser is the vibration-free rest-to-rest manoeuvre: every term is ≥ 0 in cost and
-    all vanish together only when θ = target, θ̇ = 0, the tip sits on its static sag and the
-    torque equals τ_hold, i.e. at rest in static equilibrium at the target (a link still
-    vibrating there moves δv, and through the coupling the hub). The cost of every step spent
-    away from it is paid until the episode's end, and with little damping a residual vibration
-    is paid on every remaining step, so the best return moves quickly and arrives at rest
-    without residual vibration; the transient deflection during the move trades against the
-    move's speed through w_vib/w_angle.
+    Why: the band term makes the return count the steps outside the settling band, so the best
+    return settles early; it is one term of (e, δv) jointly, so damping the vibration in mid-move
+    does not pay. The band is flat far from the target, hence the weak quadratic guide (a pure
+    quadratic never enters the band within 1 s). No shaping term saturates, so neither a large
+    deflection nor torque chatter is ever nearly free. A step costs ~1 outside the band and
+    ~0 inside it; the shaping terms are O(0.01-1) on good moves.
 
-    Shaping, and the one exception to O(1): a failure (termination) adds
-    r_failure = −w_failure·(4·Σw)·(steps left until episode_duration), the worst possible cost
-    of the rest of the episode, so that ending an episode early can never pay more than staying
-    (with negative rewards, termination would otherwise be a reward). It adds no bonus.
+    The optimum (`flexlink_gym.optimal.min_cost`, the open-loop best return of an episode, nominal
+    link), against the time-optimal duration at its own peak deflection (`optimal.time_optimal`):
+    θ 0 → 0.5 rad: 1.20× the frontier, peak |v_t| 85 mm, torque variation 131 N·m; 0.5 → 0:
+    1.23×, 82 mm, 123 N·m; −0.3 → 0.5: 1.19×, 92 mm, 163 N·m; no residual vibration (< 0.05 mm).
+    Check with `python -m flexlink_gym.optimal objective`. w_torque_rate trades smoothness against
+    speed: 1.25 gives 1.13-1.20× with 195-285 N·m (and a 103 mm peak on the large move), 20 gives
+    1.21-1.25× with 82-111 N·m.
+
+    Failure (termination) adds r_failure = −w_failure·c_worst·(steps left until
+    episode_duration), c_worst the largest cost of a live step (every term at the failure limits,
+    `objective.band_worst`; ≈ 283 on the default link), so ending an episode early never pays.
+    This makes one step's reward as low as about −5.6e4. Learners that normalise rewards by a
+    running std and then clip to ±10 (SB3's `VecNormalize` default `clip_reward=10`, CleanRL's
+    `TransformReward` clip) distort such a step; normalise without clipping (or clip above the
+    worst failure, e.g. `VecNormalize(clip_reward=1e5)`), or divide the reward by c_worst.
 
     ## Starting State
 
@@ -139,7 +166,8 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     | `damping_ratio_range` | `None`      | (low, high) [-] per episode (all modes), or None: `params`        |
     | `hub_inertia_range`   | `None`      | (low, high) [kg·m²] per episode, or None: `params.hub_inertia`    |
     | `obs_noise_std`       | 0.0         | std of Gaussian noise on the state part of the observation (SI)   |
-    | `w_angle`, `w_vib`, `w_rate`, `w_torque` | 1, 0.5, 0.05, 0.01 | reward weights (see Rewards)      |
+    | `w_band`, `w_guide`, `w_effort` | 1, 0.0125, 0.005 | reward weights (see Rewards)          |
+    | `w_torque_rate`, `w_peak`, `w_peak4` | 5, 0.125, 1 | reward weights (see Rewards)          |
     | `w_failure`           | 1.0         | scale of the failure cost (see Rewards)                           |
     | `render_mode`         | `None`      | `"rgb_array"` (or `"human"` through `gym.make`)                   |
 
@@ -153,7 +181,7 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     >>> env = gym.make("FlexLink-v0")
     >>> obs, info = env.reset(seed=42, options={"theta0": 0.0, "target": 0.5})
     >>> obs.shape, float(obs[6])
-    ((9,), 0.5)
+    ((10,), 0.5)
 
     ## Vectorized environment
 
@@ -163,11 +191,13 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     >>> envs = gym.make_vec("FlexLink-v0", num_envs=64)
     >>> obs, info = envs.reset(seed=42)
     >>> obs.shape
-    (64, 9)
+    (64, 10)
 
     ## Version History
 
-    * v0: initial version.
+    * v0: the reward is the settling-band objective above (it was a sum of saturated squares of
+      the angle error, vibration, hub rate and torque, whose optimum let large deflections and
+      torque chatter cost almost nothing); the observation gained τ_prev (2n+6 entries).
 
     ## References
 

@@ -29,6 +29,7 @@ from typing import Any, Mapping, NamedTuple, Sequence
 import numpy as np
 from numba import njit
 
+from . import objective
 from .physics import core
 from .physics.link import FlexibleLink, LinkFamily
 from .defaults import CONTROL_DT, MAX_TORQUE, SIM_DT
@@ -43,34 +44,44 @@ DEFLECTION_LIMIT = 0.5  # failure when |v_t| > 0.5·L: the model's small-deflect
 MODAL_LIMIT = 1.0  # |a_i| ≤ MODAL_LIMIT·L/|ψ_i(L)|: one mode alone would bend the tip by a full L
 MODAL_RATE_FACTOR = 2.0  # |ȧ_i| ≤ MODAL_RATE_FACTOR·ω_max·a_max,i (ω_max the highest free-hub frequency)
 
-ANGLE_SCALE = 0.5  # [rad] angle error of cost ~1 (the paper's move)
-VIBRATION_SCALE = 0.01  # [m] tip vibration about static equilibrium of cost ~1
-RATE_SCALE = 5.0  # [rad/s] hub rate of cost ~1 (the paper manoeuvre's peak rate)
-COST_CAP = 4.0  # each normalised squared error u² is saturated as u² / (1 + u²/COST_CAP)
+# reward (objective.band_cost): the settling band of the settling-time metric and the shaping scales
+BAND_ANGLE = 0.01  # angle band: 1 % of the move [-]
+BAND_ANGLE_MIN = 1e-3  # [rad] the angle band of a zero move
+BAND_VIBRATION = 1e-3  # [m] vibration band: |v_t − v_s| < 1 mm
+GUIDE_SCALE = 0.5  # [rad] angle error of guide cost w_guide (the paper's move)
+DEFLECTION_SCALE = 0.1  # [m] tip vibration of deflection cost w_peak + w_peak4
 
 #: failure codes of the kernel (index) and the names in info["failure"]
 FAILURES = (None, "non_finite_state", "deflection_limit", "spin_limit", "hub_rate_limit", "modal_limit")
 #: reward terms in info (each a non-positive float; the reward is their sum)
-REWARD_TERMS = ("reward_angle", "reward_vibration", "reward_rate", "reward_torque", "reward_failure")
+REWARD_TERMS = ("reward_band", "reward_guide", "reward_effort", "reward_torque_rate", "reward_deflection",
+                "reward_failure")
+#: the reward weights (env kwargs) and their defaults, and the slots of objective.band_weights each sets
+REWARD_WEIGHTS = {"w_band": 1.0, "w_guide": 0.0125, "w_effort": 0.005, "w_torque_rate": 5.0, "w_peak": 0.125,
+                  "w_peak4": 1.0}
+_TERM_SLOTS = ((objective.B_BAND, objective.B_BAND_ANGLE, objective.B_BAND_VIB), (objective.B_GUIDE,),
+               (objective.B_EFFORT,), (objective.B_RATE,), (objective.B_PEAK, objective.B_PEAK4))
 
-# cfg slots of the kernel
-_MAXT, _DT, _EP_STEPS, _TRUNC, _WA, _WV, _WR, _WT, _WF = range(9)
-_SA, _SV, _SR, _CAP, _DLIM, _SPIN, _RLIM, _NOISE = range(9, 17)
-_CFG_HEAD = 17
+# cfg slots of the kernel: scalars, then one objective weight vector per reward term, then the bounds
+_MAXT, _DT, _EP_STEPS, _TRUNC, _WF, _WORST, _DLIM, _SPIN, _RLIM, _NOISE = range(10)
+_N_TERMS = len(REWARD_TERMS) - 1  # the cost terms (failure apart)
+_W = 10  # first weight vector: term j at _W + j·BAND_SIZE
+_CFG_HEAD = _W + _N_TERMS * objective.BAND_SIZE
 # per-row episode slots (ep)
-EP_TARGET, EP_THETA0, EP_HOLD, EP_STEP = range(4)
+EP_TARGET, EP_THETA0, EP_HOLD, EP_STEP, EP_PREV = range(5)
+EP_SIZE = 5
 # output columns (out)
 OUT_REWARD, OUT_TERM, OUT_TRUNC, OUT_FAIL, OUT_TIP, OUT_SLOPE, OUT_STATIC, OUT_TIME = range(8)
 OUT_TERMS = 8  # the five reward terms follow, in the order of REWARD_TERMS (FlexLinkEnv.step relies on it)
 OUT_SIZE = OUT_TERMS + len(REWARD_TERMS)
 
 #: observation features after the 2+2n state entries, in order (see `ObservationLayout`)
-OBS_FEATURES = ("target", "theta0", "time")
+OBS_FEATURES = ("target", "theta0", "time", "previous_torque")
 
 
 @dataclass(frozen=True)
 class ObservationLayout:
-    """Indices of the FlexLink-v0 observation [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, θ0, time] for n modes."""
+    """Indices of the FlexLink-v0 observation [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, θ0, time, τ_prev] for n modes."""
 
     n: int
 
@@ -105,6 +116,10 @@ class ObservationLayout:
         return 2 + 2 * self.n + OBS_FEATURES.index("time")
 
     @property
+    def previous_torque(self) -> int:
+        return 2 + 2 * self.n + OBS_FEATURES.index("previous_torque")
+
+    @property
     def size(self) -> int:
         return 2 + 2 * self.n + len(OBS_FEATURES)
 
@@ -114,7 +129,7 @@ class ObservationLayout:
         n = (size - 2 - len(OBS_FEATURES)) // 2
         if n < 1 or cls(n).size != size:
             raise ValueError(f"{name} has {size} entries per row: expected 2+2n+{len(OBS_FEATURES)} with n >= 1 "
-                             "([θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time])")
+                             "([θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time, previous_torque])")
         return cls(n)
 
 
@@ -141,6 +156,7 @@ def _observe(x, ep, cfg, noise, obs, b, S, O, time):
     obs[b, S] = ep[b, EP_TARGET]
     obs[b, S + 1] = ep[b, EP_THETA0]
     obs[b, S + 2] = min(time, cfg[hi + S + 2])
+    obs[b, S + 3] = ep[b, EP_PREV]
 
 
 @njit(cache=True)
@@ -152,13 +168,16 @@ def _observe_rows(x, ep, cfg, noise, obs, rows):
         _observe(x, ep, cfg, noise, obs, b, S, O, 0.0)
 
 
+_stage_cost = njit(cache=True, inline="always")(objective.band_cost)
+
+
 @njit(cache=True)
 def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
     """Task after a physics step, for every row b: failure, reward, observation and outputs.
 
     x, x_prev: (B, S) states after and before the step (x_prev is updated to x);
-    tau (B,) applied torque [N·m]; coef (1 or B, P); ep (B, 4) [target, θ0, τ_hold, step count];
-    cfg (17 + 2·O,) constants and observation bounds; noise (B, S) standard normals (read only
+    tau (B,) applied torque [N·m]; coef (1 or B, P); ep (B, EP_SIZE) [target, θ0, τ_hold, step count,
+    τ_prev] (τ_prev is updated to tau); cfg (_CFG_HEAD + 2·O,) constants, reward weights and observation bounds; noise (B, S) standard normals (read only
     when cfg[_NOISE] > 0); obs (B, O) float32 and out (B, OUT_SIZE) are written.
     """
     B, S = x.shape
@@ -169,7 +188,6 @@ def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
     o_slope = core._vec(core._V_SLOPE, n)
     o_static = core._vec(core._V_STATIC, n)
     hi = _CFG_HEAD + O
-    worst = cfg[_CAP] * (cfg[_WA] + cfg[_WV] + cfg[_WR] + cfg[_WT])
     for b in range(B):
         cf = coef[0] if shared else coef[b]
         fail = 0
@@ -210,23 +228,22 @@ def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
         k = ep[b, EP_STEP] + 1.0
         ep[b, EP_STEP] = k
         time = k * cfg[_DT]
-        # normalised errors, squared and saturated: u² / (1 + u²/cap)
-        u = (th - ep[b, EP_TARGET]) / cfg[_SA]
-        c_angle = u * u / (1.0 + u * u / cfg[_CAP])
-        u = (tip - sag) / cfg[_SV]
-        c_vib = u * u / (1.0 + u * u / cfg[_CAP])
-        u = thd / cfg[_SR]
-        c_rate = u * u / (1.0 + u * u / cfg[_CAP])
-        u = (tau[b] - ep[b, EP_HOLD]) / cfg[_MAXT]
-        c_torque = u * u / (1.0 + u * u / cfg[_CAP])
+        # the reward: objective.band_cost, one weight vector per term (their sum is the whole cost)
+        e = th - ep[b, EP_TARGET]
+        move = abs(ep[b, EP_TARGET] - ep[b, EP_THETA0])
+        tau_rel = tau[b] - ep[b, EP_HOLD]
+        dtau = tau[b] - ep[b, EP_PREV]
+        ep[b, EP_PREV] = tau[b]
+        total = 0.0
+        for j in range(_N_TERMS):
+            w = cfg[_W + j * objective.BAND_SIZE:_W + (j + 1) * objective.BAND_SIZE]
+            r = -_stage_cost(e, tip - sag, thd, tip, tau_rel, dtau, move, w, objective.nb_exp)
+            out[b, OUT_TERMS + j] = r
+            total += r
         r_fail = 0.0
-        if fail > 0:
-            r_fail = -cfg[_WF] * worst * max(cfg[_EP_STEPS] - k, 0.0)
-        r_angle = -cfg[_WA] * c_angle
-        r_vib = -cfg[_WV] * c_vib
-        r_rate = -cfg[_WR] * c_rate
-        r_torque = -cfg[_WT] * c_torque
-        out[b, OUT_REWARD] = r_angle + r_vib + r_rate + r_torque + r_fail
+        if fail > 0:  # the worst cost of a live step, for every step left: failing never pays
+            r_fail = -cfg[_WF] * cfg[_WORST] * max(cfg[_EP_STEPS] - k, 0.0)
+        out[b, OUT_REWARD] = total + r_fail
         out[b, OUT_TERM] = 1.0 if fail > 0 else 0.0
         out[b, OUT_TRUNC] = 1.0 if k >= cfg[_TRUNC] else 0.0
         out[b, OUT_FAIL] = fail
@@ -234,11 +251,7 @@ def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
         out[b, OUT_SLOPE] = slope
         out[b, OUT_STATIC] = sag
         out[b, OUT_TIME] = time
-        out[b, OUT_TERMS] = r_angle
-        out[b, OUT_TERMS + 1] = r_vib
-        out[b, OUT_TERMS + 2] = r_rate
-        out[b, OUT_TERMS + 3] = r_torque
-        out[b, OUT_TERMS + 4] = r_fail
+        out[b, OUT_TERMS + _N_TERMS] = r_fail
         _observe(x, ep, cfg, noise, obs, b, S, O, time)
 
 
@@ -252,7 +265,7 @@ class TaskBatch:
         self.x_prev = np.zeros((size, S))  # last finite states (B, S)
         self.tau = np.zeros(size)  # applied torque (B,) [N·m]
         self.coef = task.link.coef.copy() if not task.randomised else np.repeat(task.link.coef, size, axis=0)
-        self.ep = np.zeros((size, 4))  # target [rad], θ0 [rad], τ_hold at target [N·m], step count
+        self.ep = np.zeros((size, EP_SIZE))  # target [rad], θ0 [rad], τ_hold at target [N·m], step count, τ_prev [N·m]
         self.noise = np.zeros((size if task.obs_noise_std > 0 else 1, S))
         self.obs = np.zeros((size, O), dtype=np.float32)
         self.out = np.zeros((size, OUT_SIZE))
@@ -273,7 +286,9 @@ class FlexLinkTask:
                  theta0_range: Sequence[float] = (-0.5, 0.5), move_range: Sequence[float] = (-0.6, 0.6),
                  payload_mass_range: Sequence[float] | None = None, damping_ratio_range: Sequence[float] | None = None,
                  hub_inertia_range: Sequence[float] | None = None, obs_noise_std: float = 0.0,
-                 w_angle: float = 1.0, w_vib: float = 0.5, w_rate: float = 0.05, w_torque: float = 0.01,
+                 w_band: float = REWARD_WEIGHTS["w_band"], w_guide: float = REWARD_WEIGHTS["w_guide"],
+                 w_effort: float = REWARD_WEIGHTS["w_effort"], w_torque_rate: float = REWARD_WEIGHTS["w_torque_rate"],
+                 w_peak: float = REWARD_WEIGHTS["w_peak"], w_peak4: float = REWARD_WEIGHTS["w_peak4"],
                  w_failure: float = 1.0):
         self.params = LinkParams.coerce(params)
         self.max_torque = check_real("max_torque", max_torque, 0.0, low_open=True)
@@ -305,7 +320,8 @@ class FlexLinkTask:
         self.hub_inertia_range = check_range("hub_inertia_range", hub_inertia_range, 0.0, low_open=True, optional=True)
         self.obs_noise_std = check_real("obs_noise_std", obs_noise_std, 0.0)
         self.weights = {name: check_real(name, value, 0.0) for name, value in
-                        (("w_angle", w_angle), ("w_vib", w_vib), ("w_rate", w_rate), ("w_torque", w_torque),
+                        (("w_band", w_band), ("w_guide", w_guide), ("w_effort", w_effort),
+                         ("w_torque_rate", w_torque_rate), ("w_peak", w_peak), ("w_peak4", w_peak4),
                          ("w_failure", w_failure))}
         self.randomised = any(r is not None for r in
                               (self.payload_mass_range, self.damping_ratio_range, self.hub_inertia_range))
@@ -337,21 +353,44 @@ class FlexLinkTask:
         a_max = MODAL_LIMIT * L / np.abs(self.link.model.tip)
         high = np.concatenate([
             [ANGLE_LIMIT + SPIN_LIMIT], a_max, [HUB_RATE_LIMIT], MODAL_RATE_FACTOR * self.highest_frequency * a_max,
-            [ANGLE_LIMIT, ANGLE_LIMIT, self.episode_duration],
+            [ANGLE_LIMIT, ANGLE_LIMIT, self.episode_duration, self.max_torque],
         ])
         low = -high
-        low[-1] = 0.0
+        low[self.obs_index.time] = 0.0
         # the kernel clips to these float32 values, so a clipped observation is exactly on the bound
         return low.astype(np.float32), high.astype(np.float32)
 
-    def _cfg(self, trunc_steps: int) -> np.ndarray:
+    @property
+    def reward_weights(self) -> np.ndarray:
+        """`w` of objective.band_cost for this task's weights and scales (the whole cost)."""
         w = self.weights
+        return objective.band_weights(
+            band=w["w_band"], guide=w["w_guide"], effort=w["w_effort"], torque_rate=w["w_torque_rate"],
+            peak=w["w_peak"], peak4=w["w_peak4"], eps_angle=BAND_ANGLE, eps_vib=BAND_VIBRATION,
+            guide_scale=GUIDE_SCALE, max_torque=self.max_torque, peak_scale=DEFLECTION_SCALE, eps_min=BAND_ANGLE_MIN)
+
+    @property
+    def worst_step_cost(self) -> float:
+        """The largest cost of a step that has not failed (objective.band_worst at the failure limits)."""
+        L = self.params.length
+        sag = abs(float(self.link.model.tip @ self.link.model.static_coordinates))
+        if self.payload_mass_range is not None:  # the heaviest payload sags most
+            heavy = FlexibleLink(self.params.replace(payload_mass=self.payload_mass_range[1])).model
+            sag = max(sag, abs(float(heavy.tip @ heavy.static_coordinates)))
+        e_max = SPIN_LIMIT + max(abs(self.move_range[0]), abs(self.move_range[1]), 2 * ANGLE_LIMIT)
+        return float(objective.band_worst(self.reward_weights, e_max, DEFLECTION_LIMIT * L + sag))
+
+    def _cfg(self, trunc_steps: int) -> np.ndarray:
         head = np.zeros(_CFG_HEAD)
         head[[_MAXT, _DT, _EP_STEPS, _TRUNC]] = self.max_torque, self.control_dt, self.episode_steps, trunc_steps
-        head[[_WA, _WV, _WR, _WT, _WF]] = w["w_angle"], w["w_vib"], w["w_rate"], w["w_torque"], w["w_failure"]
-        head[[_SA, _SV, _SR, _CAP]] = ANGLE_SCALE, VIBRATION_SCALE, RATE_SCALE, COST_CAP
+        head[[_WF, _WORST]] = self.weights["w_failure"], self.worst_step_cost
         head[[_DLIM, _SPIN, _RLIM, _NOISE]] = DEFLECTION_LIMIT * self.params.length, SPIN_LIMIT, HUB_RATE_LIMIT, \
             self.obs_noise_std
+        whole = self.reward_weights
+        for j, slots in enumerate(_TERM_SLOTS):
+            w = whole.copy()
+            w[[i for other in _TERM_SLOTS if other is not slots for i in other]] = 0.0  # this term's weights; scales stay
+            head[_W + j * objective.BAND_SIZE:_W + (j + 1) * objective.BAND_SIZE] = w
         return np.concatenate([head, self.obs_low.astype(np.float64), self.obs_high.astype(np.float64)])
 
     def truncation_cfg(self, max_episode_steps: int | None) -> np.ndarray:
@@ -427,6 +466,7 @@ class FlexLinkTask:
         batch.ep[rows, EP_THETA0] = th0
         batch.ep[rows, EP_HOLD] = core.holding_torque(tgt, rows_coef)
         batch.ep[rows, EP_STEP] = 0.0
+        batch.ep[rows, EP_PREV] = core.holding_torque(th0, rows_coef)  # held at rest before the episode
         if self.obs_noise_std > 0:
             batch.noise[rows] = rng.standard_normal((k, self.state_size))
         _observe_rows(batch.x, batch.ep, self.cfg, batch.noise, batch.obs, rows)
