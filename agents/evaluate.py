@@ -364,16 +364,13 @@ def add_time_optimal_ratios(per_controller: dict[str, dict[str, Any]], manoeuvre
             max_tip_deflection=bound, cache=True, **kw))
 
 
-FRONTIER_BOUNDS = (None, 0.13, 0.1, 0.08, 0.065, 0.05, 0.04, 0.03)  # [m] peak |v_t| bounds of the frontier figures
-
-
 def write_frontier(per_controller: Mapping[str, Mapping[str, Any]], manoeuvre: Manoeuvre,
                    env_kwargs: Mapping[str, Any], stem: Path) -> None:
     """STEM.csv and STEM.png: the minimum rest-to-rest time against the peak-|v_t| bound, with every
     controller's (max |v_t|, settling time) on it."""
     from flexlink_gym.optimal import frontier, plot_frontier, write_frontier_csv
 
-    front = frontier(bounds=FRONTIER_BOUNDS, cache=True, **_time_optimal_kwargs(manoeuvre, env_kwargs))
+    front = frontier(cache=True, **_time_optimal_kwargs(manoeuvre, env_kwargs))
     points = {name: (m["max_tip_deflection"], m["settling_time"]) for name, m in per_controller.items()
               if m.get("max_tip_deflection") is not None}
     write_frontier_csv(front, stem.with_suffix(".csv"), points)

@@ -118,7 +118,7 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     speed: 1.25 gives 1.13-1.20× with 195-285 N·m (and a 103 mm peak on the large move), 20 gives
     1.21-1.25× with 82-111 N·m.
 
-    Failure (termination) adds r_failure = −w_failure·c_worst·(steps left until
+    Failure (termination) adds r_failure = −w_failure·c_worst·(1 + steps left until
     episode_duration), c_worst the largest cost of a live step (every term at the failure limits,
     `objective.band_worst`; ≈ 283 on the default link), so ending an episode early never pays.
     This makes one step's reward as low as about −5.6e4. Learners that normalise rewards by a

@@ -39,6 +39,7 @@ from typing import Iterable, Sequence
 import numpy as np
 
 from .manoeuvres import PAPER_MANOEUVRE
+from .metrics import episode_metrics
 from .physics.fem import FiniteElementLink
 from .physics.link import FlexibleLink
 from .physics.params import LinkParams
@@ -304,6 +305,24 @@ def study_claim_conditions(out: str, grids: Grids, jobs: int) -> list[dict]:
     return rows
 
 
+def study_frontier(out: str, shaped_rows: list[dict]) -> dict:
+    """The time-optimal frontier on the paper manoeuvre (minimum rest-to-rest time against the bound
+    on peak |v_t|, `optimal.frontier`, cached on disk) with every controller's (max |v_t|, settling
+    time): the undamped runs of `study_shaped` and the `min_cost` optimum of FlexLink-v0's reward."""
+    from .optimal import frontier, min_cost, plot_frontier, write_frontier_csv
+
+    man = PAPER_MANOEUVRE
+    front = frontier(theta0=man.theta0, target=man.target, cache=True)
+    points = {r["controller"]: (r["max_tip_deflection"], r["settling_time"]) for r in shaped_rows if r["damping"] == 0}
+    plan = min_cost(theta0=man.theta0, target=man.target)
+    m = episode_metrics(plan.t, plan.states[:, 0], plan.tip_deflection, plan.static_tip_deflection, plan.torques,
+                        man.target, man.theta0, residual_window=man.residual_window)
+    points["optimal (min_cost)"] = (m["max_tip_deflection"], m["settling_time"])
+    write_frontier_csv(front, os.path.join(out, "frontier.csv"), points)
+    plot_frontier(front, points, os.path.join(out, "frontier.png"))
+    return {"rows": front.rows(), "points": points}
+
+
 # --------------------------------------------------------------------------------------------
 # the claims report
 # --------------------------------------------------------------------------------------------
@@ -395,6 +414,18 @@ def write_report(out: str, res: dict, grids: Grids, elapsed: float, quick: bool)
         lines.append(f"| {r['controller']} | {r['damping']:g} | {r['max_tip_deflection']:.4f} | "
                      f"{r['max_tip_deflection'] / L:.1%} | {r['residual_tip_amplitude']:.4f} | "
                      f"{r['final_angle_error']:.4f} | {st} | {r['peak_torque']:.1f} | {r['control_effort']:.1f} |")
+    lines += ["", "## The time-optimal frontier (paper manoeuvre, |τ| ≤ 50 N·m)", "",
+              "The shortest move that ends exactly at rest at the target with |v_t| bounded at every control step "
+              "(`flexlink_gym.optimal.time_optimal`), against the bound; `frontier.png` puts every controller's "
+              "(max |v_t|, settling time) on it.", "",
+              "| bound on max \\|v_t\\| [mm] | min. rest-to-rest time [s] | peak \\|v_t\\| of the move [mm] |",
+              "|---|---|---|"]
+    for r in res["frontier"]["rows"]:
+        bound = "none" if r["bound_m"] is None else f"{1e3 * r['bound_m']:.0f}"
+        lines.append(f"| {bound} | {r['duration_s']:.3f} | {1e3 * r['peak_tip_deflection_m']:.1f} |")
+    lines += ["", "| controller | max \\|v_t\\| [mm] | settling [s] |", "|---|---|---|"]
+    for name, (peak, settle) in res["frontier"]["points"].items():
+        lines.append(f"| {name} | {1e3 * peak:.1f} | {'never' if settle is None else f'{settle:.3f}'} |")
     worst = max(r["max_tip_deflection"] for r in res["collective"])
     lines += ["", f"Largest tip deflection in the collective study: {worst:.3f} m = {worst / L:.0%} of L "
               "(the model is linear-elastic: read deflections above ~10 % of L as qualitative).", "",
@@ -403,7 +434,7 @@ def write_report(out: str, res: dict, grids: Grids, elapsed: float, quick: bool)
               "so θ drifts after T; the final angle errors above include that drift.", "",
               "Files: " + ", ".join(f"`{name}.png`/`.csv`" for name in
                                    ("validation", "time_histories", "damping", "payload", "profiles", "collective",
-                                    "shaped", "claim_conditions")), ""]
+                                    "shaped", "claim_conditions", "frontier")), ""]
     with open(os.path.join(out, "report.md"), "w") as f:
         f.write("\n".join(lines))
 
@@ -423,7 +454,8 @@ def run_all(out: str, quick: bool = False, jobs: int = 1) -> dict:
              ("damping", lambda: study_damping(out, grids, jobs)), ("payload", lambda: study_payload(out, grids, jobs)),
              ("profiles", lambda: study_profiles(out)), ("collective", lambda: study_collective(out, grids, jobs)),
              ("shaped", lambda: study_shaped(out, grids, jobs)),
-             ("claim_conditions", lambda: study_claim_conditions(out, grids, jobs))]
+             ("claim_conditions", lambda: study_claim_conditions(out, grids, jobs)),
+             ("frontier", lambda: study_frontier(out, res["shaped"]))]
     for name, fn in steps:
         print(f"[{time.perf_counter() - t0:6.1f} s] {name}", flush=True)
         res[name] = fn()

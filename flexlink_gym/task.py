@@ -241,8 +241,8 @@ def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
             out[b, OUT_TERMS + j] = r
             total += r
         r_fail = 0.0
-        if fail > 0:  # the worst cost of a live step, for every step left: failing never pays
-            r_fail = -cfg[_WF] * cfg[_WORST] * max(cfg[_EP_STEPS] - k, 0.0)
+        if fail > 0:  # the worst cost of a live step, for this step and every step left: failing never pays
+            r_fail = -cfg[_WF] * cfg[_WORST] * max(cfg[_EP_STEPS] - k + 1.0, 1.0)
         out[b, OUT_REWARD] = total + r_fail
         out[b, OUT_TERM] = 1.0 if fail > 0 else 0.0
         out[b, OUT_TRUNC] = 1.0 if k >= cfg[_TRUNC] else 0.0
