@@ -2,7 +2,10 @@
 
 Every policy here takes FlexLink-v0 observations, one (D,) or a batch (N, D), laid out as
 
-    [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time]     (D = 2 + 2n + 3, SI units)
+    [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time, previous_torque]     (D = 2 + 2n + 4, SI units)
+
+(`flexlink_gym.task.ObservationLayout` names the indices; the policies read θ, θ̇, a, ȧ, target,
+theta0 and time through it and ignore previous_torque)
 
 and returns `(actions, state)` with actions the hub torque [N·m], shape (N, 1) (or (1,) for a
 single observation), clipped to ±max_torque, so `evaluate_policy` and the project's evaluation
@@ -50,7 +53,7 @@ def _batch(obs, n_modes: int | None) -> tuple[np.ndarray, bool, ObservationLayou
     lay = ObservationLayout.from_size(obs2.shape[1])
     if n_modes is not None and lay.n != n_modes:
         raise ValueError(f"obs has {obs2.shape[1]} entries per row: expected {ObservationLayout(n_modes).size} "
-                         "([θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time])")
+                         "([θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time, previous_torque])")
     if not np.all(np.isfinite(obs2)):
         raise ValueError("obs has non-finite entries: expected finite observations")
     return obs2, single, lay

@@ -56,7 +56,7 @@ HARNESS_KEYS = {
     "env_wrapper": "RL Zoo's list of flexlink_gym.wrappers with their kwargs (the agent-side transforms)",
     # older run configs (agents/pretrained/config.yml) carry the agent-side settings as flat keys
     "gravity_feedforward": "(older configs) add the nominal link's gravity holding torque at θ to the action",
-    "drop_obs": "(older configs) task features hidden from the agent: any of target, theta0, time",
+    "drop_obs": "(older configs) task features hidden from the agent: any of target, theta0, time, previous_torque",
     "angle_error_obs": "(older configs) append θ − target to what the agent sees",
 }
 #: the keys of HARNESS_KEYS that RL Zoo reads too (they stay in the env id's entry)
@@ -288,7 +288,7 @@ class AgentSettings:
 
     gravity_feedforward: bool = False  # add the nominal link's holding torque τ_hold(θ) to the action
     feedforward_params: Mapping[str, Any] | None = None  # the nominal link of the feedforward (None: the env's)
-    drop_obs: tuple[str, ...] = ()  # task features hidden from the agent: any of target, theta0, time
+    drop_obs: tuple[str, ...] = ()  # task features hidden from the agent: any of target, theta0, time, previous_torque
     angle_error_obs: bool = False  # append θ − target [rad] to what the agent sees
     obs_scale: str | None = None  # AgentObservation's scale: None, "bounds" or "typical"
     reward_shaping: Mapping[str, float] | None = field(default=None, compare=False)  # training only
@@ -322,7 +322,8 @@ class AgentSettings:
             kw["reward_shaping"] = dict(hp["reward_shaping"])
         drop = kw.get("drop_obs") or ()
         if isinstance(drop, str) or not isinstance(drop, (list, tuple)):
-            raise ValueError(f"drop_obs={drop!r} is invalid: expected a list among ['target', 'theta0', 'time']")
+            raise ValueError(f"drop_obs={drop!r} is invalid: expected a list among "
+                             "['target', 'theta0', 'time', 'previous_torque']")
         kw["drop_obs"] = tuple(drop)
         for key in ("gravity_feedforward", "angle_error_obs"):
             if key in kw and not isinstance(kw[key], bool):

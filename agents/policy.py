@@ -9,10 +9,19 @@
 The VecNormalize observation normalisation of training is applied inside, with the saved
 statistics and no updates; the [-1, 1] action of the network becomes a torque through the run's
 `flexlink_gym.wrappers.GravityFeedforwardAction` (the run's `AgentSettings`, from config.yml).
+
+Runs trained before FlexLink-v0 observed the previous torque (its 2n+6th entry, `previous_torque`)
+keep loading: when the saved model's observation size is the one its settings give with
+`previous_torque` dropped too, the policy's `AgentObservation` drops it (`policy.legacy_observation`),
+so the network sees exactly the observation it was trained on. Their configs' reward weights of
+the old reward (`w_angle`, `w_vib`, `w_rate`, `w_torque`: OBSOLETE_ENV_KWARGS) are left out of
+`policy.env_kwargs` (kept in `policy.obsolete_env_kwargs`): they no longer exist, and the env's
+current reward is what evaluation reports.
 """
 
 from __future__ import annotations
 
+import dataclasses
 import pickle
 from pathlib import Path
 from typing import Any, Mapping
@@ -27,6 +36,10 @@ from .config import AgentSettings
 MODEL_FILE = "model.zip"
 VECNORMALIZE_FILE = "vecnormalize.pkl"
 CONFIG_FILE = "config.yml"
+#: env kwargs of run configs that FlexLink-v0 no longer accepts (the reward weights before the settling-band reward)
+OBSOLETE_ENV_KWARGS = ("w_angle", "w_vib", "w_rate", "w_torque")
+#: the observation feature that runs trained on the older FlexLink-v0 observation did not see
+LEGACY_FEATURE = "previous_torque"
 
 
 class FlexLinkPolicy:
@@ -44,6 +57,8 @@ class FlexLinkPolicy:
         self.env_kwargs = dict(env_kwargs or {})
         self.agent = agent if agent is not None else AgentSettings()
         self.observation_space = model.observation_space
+        self.legacy_observation = False  # load_policy: True for a run trained without previous_torque
+        self.obsolete_env_kwargs: dict[str, Any] = {}  # load_policy: the run's env kwargs FlexLink-v0 dropped
         env = self.agent.wrap_env(_make_env(self.env_kwargs))
         self._obs_wrapper = env if isinstance(env, AgentObservation) else None
         self._action_wrapper = env if self._obs_wrapper is None else env.env
@@ -117,4 +132,28 @@ def load_policy(run_dir: str | Path, model_file: str | None = None, device: str 
     elif config.get("hyperparams", {}).get("normalize"):
         raise ValueError(f"run_dir={str(run_dir)!r} is invalid: the run normalises observations but has no {stats_name}")
     env_kwargs = dict(config.get("env_kwargs", {}))
-    return FlexLinkPolicy(model, vecnormalize, env_kwargs, AgentSettings.from_hyperparams(config.get("hyperparams", {})))
+    obsolete = {k: env_kwargs.pop(k) for k in OBSOLETE_ENV_KWARGS if k in env_kwargs}
+    agent = AgentSettings.from_hyperparams(config.get("hyperparams", {}))
+    legacy = _legacy_settings(agent, env_kwargs, model.observation_space.shape)
+    policy = FlexLinkPolicy(model, vecnormalize, env_kwargs, legacy or agent)
+    policy.legacy_observation = legacy is not None
+    policy.obsolete_env_kwargs = obsolete
+    return policy
+
+
+def _agent_obs_shape(agent: AgentSettings, env_kwargs: Mapping[str, Any]) -> tuple[int, ...]:
+    env = agent.wrap_env(_make_env(env_kwargs))
+    try:
+        return tuple(env.observation_space.shape)
+    finally:
+        env.close()
+
+
+def _legacy_settings(agent: AgentSettings, env_kwargs: Mapping[str, Any],
+                     model_shape: tuple[int, ...]) -> AgentSettings | None:
+    """The settings with `previous_torque` dropped when only they match the model's observation
+    shape (a run trained on the older FlexLink-v0 observation), else None."""
+    if LEGACY_FEATURE in agent.drop_obs or _agent_obs_shape(agent, env_kwargs) == tuple(model_shape):
+        return None
+    legacy = dataclasses.replace(agent, drop_obs=tuple(agent.drop_obs) + (LEGACY_FEATURE,))
+    return legacy if _agent_obs_shape(legacy, env_kwargs) == tuple(model_shape) else None

@@ -13,7 +13,7 @@ CleanRL `make_env` or an RLlib config can name them:
     envs = VectorAgentObservation(VectorGravityFeedforwardAction(gym.make_vec("FlexLink-v0", 8)), drop=["time"])
 
 Order: each wrapper reads the raw FlexLink-v0 observation [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target,
-θ0, time] of the env it wraps, so `AgentObservation` goes last (outermost). θ stays at index 0
+θ0, time, τ_prev] of the env it wraps, so `AgentObservation` goes last (outermost). θ stays at index 0
 through every wrapper.
 
 | wrapper                    | what it does                                                        |
@@ -44,9 +44,10 @@ from gymnasium.vector.utils import batch_space
 
 from .physics.link import FlexibleLink
 from .physics.params import LinkParams
+from .task import OBS_FEATURES
 
 #: names of the task features after the physical state [θ, a, θ̇, ȧ] in FlexLink-v0 observations
-TASK_FEATURES = ("target", "theta0", "time")
+TASK_FEATURES = OBS_FEATURES
 #: the fixed scalings of `AgentObservation(scale=...)`: by the bounds, or by `typical_scales`
 OBS_SCALES = ("bounds", "typical")
 
@@ -76,12 +77,13 @@ def _unwrapped_task(env):
 def _state_size(space: spaces.Space, task, wrapper: str) -> int:
     """2 + 2n of a raw FlexLink-v0 observation space; ValueError if the space is not one."""
     if not isinstance(space, spaces.Box) or len(space.shape) != 1:
-        raise ValueError(f"{wrapper}: observation_space={space!r} is invalid: expected the raw FlexLink-v0 Box (2n+5,)")
+        raise ValueError(f"{wrapper}: observation_space={space!r} is invalid: expected the raw FlexLink-v0 Box (2n+6,)")
     dim = int(space.shape[0])
     n = (dim - 2 - len(TASK_FEATURES)) // 2
     if n < 1 or 2 + 2 * n + len(TASK_FEATURES) != dim or (task is not None and int(task.n) != n):
         raise ValueError(f"{wrapper}: observation_space has {dim} entries: expected the raw FlexLink-v0 observation "
-                         "[θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time] (apply it below AgentObservation)")
+                         "[θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time, previous_torque] "
+                         "(apply it below AgentObservation)")
     return 2 + 2 * n
 
 
@@ -284,12 +286,13 @@ class _Observation:
 
 
 def typical_scales(space: spaces.Box, task=None) -> np.ndarray:
-    """Typical magnitudes of the raw observation entries (2n+5,), the divisors of `scale="typical"`.
+    """Typical magnitudes of the raw observation entries (2n+6,), the divisors of `scale="typical"`.
 
     From the paper manoeuvre (0 → 0.5 rad in 0.2 s) under PPO, the LQR and the open-loop
     profiles: θ, target, θ0: 0.5 rad (the move); θ̇: 5 rad/s (its peak rate); a_i: 0.05 m·(ω_1/ω_i)²
     (a_1 peaks at 0.03..0.11 m, a_2 at 1..4 mm); ȧ_i: 2 m/s·(ω_1/ω_i) (ȧ_1 1.3..4.6 m/s, ȧ_2
-    0.1..0.6 m/s); time: the episode duration. ω_i are the link's clamped natural frequencies.
+    0.1..0.6 m/s); time: the episode duration; τ_prev: max_torque (its bound). ω_i are the link's
+    clamped natural frequencies.
     """
     high = np.asarray(space.high, dtype=np.float64)
     state = _state_size(space, task, "typical_scales")
@@ -302,31 +305,33 @@ def typical_scales(space: spaces.Box, task=None) -> np.ndarray:
     out[n + 1] = 5.0
     out[n + 2:state] = 2.0 * ratio
     out[state:state + 2] = 0.5
-    out[state + 2] = high[state + 2]
+    out[state + 2] = high[state + 2]  # time: the episode duration
+    out[state + 3] = high[state + 3]  # previous torque: max_torque
     return out
 
 
 _OBSERVATION_DOC = """
-    Of the raw observation [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, θ0, time] (2n+5 entries), keeps the
+    Of the raw observation [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, θ0, time, τ_prev] (2n+6 entries), keeps the
     physical state and the task features not in `drop`, in their order, then appends the angle
     error e = θ − target when `angle_error`:
 
     | Num     | Observation                                  | Min             | Max            | Unit  |
     |---------|----------------------------------------------|-----------------|----------------|-------|
     | 0..2n+1 | [θ, a, θ̇, ȧ] as in FlexLink-v0               | as FlexLink-v0  | as FlexLink-v0 | SI    |
-    | next    | target, θ0, time: those not dropped, in order | as FlexLink-v0  | as FlexLink-v0 | rad, s|
+    | next    | target, θ0, time, τ_prev: those not dropped, in order | as FlexLink-v0 | as FlexLink-v0 | rad, s, N·m |
     | last    | e = θ − target (only with angle_error)        | -(θ_max+π/2)    | θ_max + π/2    | rad   |
 
     With `scale`, every entry (and its bounds) is divided by a fixed scale: "bounds" by the
     larger magnitude of its bounds (so the space is within [-1, 1]), "typical" by
-    `typical_scales` (θ, e by 0.5 rad, θ̇ by 5 rad/s, a_1 by 5 cm, ...). The raw bounds span 0.38
+    `typical_scales` (θ, e by 0.5 rad, θ̇ by 5 rad/s, a_1 by 5 cm, τ_prev by max_torque, ...). The raw bounds span 0.38
     (a_i [m]) to 140 (ȧ_i [m/s]) and the values of a move 1e-3 to 8, so a learner without running
     normalisation (SB3's VecNormalize, Gymnasium's NormalizeObservation) needs one of them.
 
     Args:
-        drop: task features hidden from the agent, any of "target", "theta0", "time". Without
-            "time" the policy is a time-invariant feedback law and the time limit is a truncation
-            that the learner bootstraps through.
+        drop: task features hidden from the agent, any of "target", "theta0", "time",
+            "previous_torque". Without "time" the policy is a time-invariant feedback law and the
+            time limit is a truncation that the learner bootstraps through. Without
+            "previous_torque" the reward's torque-rate term is not Markov in what the agent sees.
         angle_error: append e = θ − target [rad], the regulation error, so that a network need
             not form the difference of two separately normalised inputs to the precision the
             final angle needs.

@@ -1,7 +1,8 @@
 """Baseline policies: SB3's predict() contract on FlexLink-v0 observations, and closed-loop runs.
 
 The link is stepped by the physics package's one loop, `LinkSimulator.rollout` (control_dt = 5 ms,
-RK4 at 1 ms), with the observation built as FlexLink-v0 lays it out: [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time].
+RK4 at 1 ms), with the observation built as FlexLink-v0 lays it out: [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time,
+previous_torque] (τ_prev: the torque of the last step, the holding torque at θ0 before the first).
 References: the profile's own step average (open loop); the LQR's closed form u = τ_eq − K(x − x_eq).
 """
 
@@ -17,17 +18,19 @@ from flexlink_gym.profiles import make_profile
 CONTROL_DT, SIM_DT = 0.005, 0.001
 
 
-def observation(x, target, theta0, t):
-    return np.concatenate([x, [target, theta0, t]]).astype(np.float32)
+def observation(x, target, theta0, t, tau_prev=0.0):
+    return np.concatenate([x, [target, theta0, t, tau_prev]]).astype(np.float32)
 
 
 def rollout(policy, params, theta0=0.0, target=0.5, horizon=1.0):
     """The policy in closed loop with the link (`LinkSimulator.rollout`); returns metrics and the actions."""
     link = FlexibleLink(params)
+    last = [float(link.holding_torque(theta0))]
 
     def controller(k, x):
-        action, _ = policy.predict(observation(x, target, theta0, k * CONTROL_DT), deterministic=True)
+        action, _ = policy.predict(observation(x, target, theta0, k * CONTROL_DT, last[0]), deterministic=True)
         assert action.shape == (1,) and action.dtype == np.float32
+        last[0] = float(action[0])
         return float(action[0])
 
     sub = link.substeps_for(SIM_DT) * int(round(CONTROL_DT / SIM_DT))
@@ -42,7 +45,8 @@ def baselines():
 
 
 def test_make_baselines_names(baselines):
-    assert tuple(baselines) == BASELINE_NAMES == ("bang_bang", "triangular", "trapezoidal", "zv", "zvd", "lqr")
+    assert tuple(baselines) == BASELINE_NAMES == ("bang_bang", "triangular", "trapezoidal", "zv", "zvd", "lqr",
+                                                  "time_optimal", "optimal")
 
 
 @pytest.mark.parametrize("name", ["bang_bang", "triangular", "trapezoidal", "zv", "zvd"])
@@ -100,17 +104,19 @@ def test_closed_loop_runs(baselines):
 
 
 def test_bad_observations_and_impossible_manoeuvres_raise(baselines):
-    with pytest.raises(ValueError, match="obs has 8 entries"):
+    with pytest.raises(ValueError, match="obs has 9 entries"):  # the old 2-mode size: no 2+2n+4
+        baselines["bang_bang"].predict(np.zeros((2, 9)))
+    with pytest.raises(ValueError, match="obs has 8 entries"):  # a 1-mode observation for the 2-mode baselines
         baselines["bang_bang"].predict(np.zeros((2, 8)))
-    bad = np.zeros(9)
+    bad = np.zeros(10)
     bad[0] = np.nan
     with pytest.raises(ValueError, match="non-finite"):
         baselines["lqr"].predict(bad)
     with pytest.raises(ValueError, match="obs has shape"):
-        baselines["lqr"].predict(np.zeros((2, 3, 9)))
+        baselines["lqr"].predict(np.zeros((2, 3, 10)))
     short = make_baselines(LinkParams(), duration=0.05)
     with pytest.raises(ValueError, match=r"duration=0\.05.*max_torque=50"):
-        short["bang_bang"].predict(np.zeros(9, dtype=np.float32) + np.r_[np.zeros(6), 0.5, 0.0, 0.0])
+        short["bang_bang"].predict(np.zeros(10, dtype=np.float32) + np.r_[np.zeros(6), 0.5, 0.0, 0.0, 0.0])
     with pytest.raises(ValueError, match="duration=-1"):
         make_baselines(LinkParams(), duration=-1)
     with pytest.raises(ValueError, match="control_dt=0"):
