@@ -17,7 +17,24 @@ from flexlink_gym.manoeuvres import PAPER_MANOEUVRE
 from flexlink_gym.task import ANGLE_LIMIT, FAILURES, OUT_TIP, REWARD_TERMS
 
 N_MODES = 2
-S = 2 + 2 * N_MODES  # state size; the target is obs[S], θ0 obs[S + 1], time obs[S + 2]
+S = 2 + 2 * N_MODES  # state size; the target is obs[S], θ0 obs[S + 1], time obs[S + 2], τ_prev obs[S + 3]
+OBS = S + 4  # observation size 2n+6
+
+# the reward's defaults and scales (env docstring, Rewards): band_cost's closed form is checked against these
+W_BAND, W_GUIDE, W_EFFORT, W_RATE, W_PEAK, W_PEAK4 = 1.0, 0.0125, 0.005, 5.0, 0.125, 1.0
+EPS_ANGLE, EPS_MIN, EPS_VIB, GUIDE_SCALE, PEAK_SCALE, MAX_TORQUE = 0.01, 1e-3, 1e-3, 0.5, 0.1, 50.0
+
+
+def closed_form_terms(e, dv, tau_rel, dtau, move):
+    """The reward terms of the env docstring's cost (each −cost), written out from the formula."""
+    eps = max(EPS_ANGLE * abs(move), EPS_MIN)
+    return {
+        "reward_band": -W_BAND * (1.0 - math.exp(-((e / eps) ** 2 + (dv / EPS_VIB) ** 2))),
+        "reward_guide": -W_GUIDE * (e / GUIDE_SCALE) ** 2,
+        "reward_effort": -W_EFFORT * (tau_rel / MAX_TORQUE) ** 2,
+        "reward_torque_rate": -W_RATE * (dtau / MAX_TORQUE) ** 2,
+        "reward_deflection": -W_PEAK * (dv / PEAK_SCALE) ** 2 - W_PEAK4 * (dv / PEAK_SCALE) ** 4,
+    }
 
 
 def rollout(env, actions, seed=None, options=None):
@@ -48,19 +65,26 @@ def test_registration_make_and_spec():
     assert env.action_space.high[0] == pytest.approx(30.0)
     assert env.unwrapped.metadata["render_fps"] == 250
     assert env.unwrapped.task.substeps == 4
-    assert env.observation_space.shape == (S + 3,)
+    assert env.observation_space.shape == (OBS,)
+    # the previous-torque entry is bounded by the torque limit
+    assert env.observation_space.low[S + 3] == np.float32(-30.0) and env.observation_space.high[S + 3] == np.float32(30.0)
 
 
 def test_observation_layout_and_time_limit():
     env = gym.make("FlexLink-v0")
     obs, info = env.reset(seed=3, options={"theta0": 0.1, "target": 0.4})
-    assert obs.dtype == np.float32
+    assert obs.dtype == np.float32 and obs.shape == (OBS,)
+    np.testing.assert_array_equal(obs[:S], info["state"].astype(np.float32))  # the first 2+2n are the state
     assert obs[S] == np.float32(0.4) and obs[S + 1] == np.float32(0.1) and obs[S + 2] == 0.0
     assert info["theta0"] == 0.1 and info["target"] == 0.4
-    hold = FlexibleLink(LinkParams()).holding_torque(0.1)
+    link = FlexibleLink(LinkParams())
+    hold = link.holding_torque(0.1)
+    assert obs[S + 3] == np.float32(hold)  # τ_prev at reset: the holding torque at θ0
     for k in range(1, 201):
-        obs, r, te, tr, info = env.step(np.array([hold]))
+        tau = hold + (2.0 if k % 2 else -1.0)
+        obs, r, te, tr, info = env.step(np.array([tau]))
         assert obs[S + 2] == np.float32(k * 0.005)
+        assert obs[S + 3] == np.float32(tau) and info["torque"] == pytest.approx(tau)  # τ_prev: this step's torque
         assert info["time"] == pytest.approx(k * 0.005)
         assert not te
         assert tr == (k == 200)
@@ -152,7 +176,9 @@ def test_bad_reset_options_raise(options, match):
     (dict(move_range=(-1.5, 1.5)), "move_range"),
     (dict(episode_duration=0.0123), "episode_duration"),
     (dict(obs_noise_std=-0.1), "obs_noise_std"),
-    (dict(w_vib=-1.0), "w_vib"),
+    (dict(w_band=-1.0), "w_band"),
+    (dict(w_torque_rate=float("nan")), "w_torque_rate"),
+    (dict(w_failure=-0.5), "w_failure"),
     (dict(params={"lenght": 1.0}), "lenght"),
     (dict(render_mode="human"), "render_mode"),
 ])
@@ -181,10 +207,24 @@ def test_failure_deflection_limit_terminates_with_finite_in_bounds_observation()
     assert info["failure"] == "deflection_limit"
     assert abs(info["tip_deflection"]) > 0.5 * LinkParams().length
     assert env.observation_space.contains(obs)
-    # the failure costs the worst case of every remaining step: 4·Σw per step
-    worst = 4.0 * (1.0 + 0.5 + 0.05 + 0.01)
-    assert info["reward_failure"] == pytest.approx(-worst * (200 - (k + 1)))
-    assert r == pytest.approx(sum(info[t] for t in REWARD_TERMS))
+    # the failure costs the worst live step (objective.band_worst at the failure limits) for the failing
+    # step and every step left: each term at its limit, |e| ≤ 2π + π, |δv| ≤ 0.5·L + |v_s|, |τ_rel|, |Δτ| ≤ 2·τ_max
+    sag = abs(FlexibleLink(LinkParams()).static_tip_deflection(0.0))
+    e_max, v_max = 2 * np.pi + np.pi, 0.5 * LinkParams().length + sag
+    worst = (W_BAND + W_GUIDE * (e_max / GUIDE_SCALE) ** 2 + 4 * W_EFFORT + 4 * W_RATE
+             + W_PEAK * (v_max / PEAK_SCALE) ** 2 + W_PEAK4 * (v_max / PEAK_SCALE) ** 4)
+    assert env.task.worst_step_cost == pytest.approx(worst, rel=1e-12)
+    assert 280 < worst < 290  # the env docstring's ≈ 283
+    steps_left = 200 - (k + 1)
+    assert info["reward_failure"] == pytest.approx(-worst * (1 + steps_left), rel=1e-12)
+    assert r == pytest.approx(sum(info[t] for t in REWARD_TERMS), rel=1e-12)
+    assert r < -worst * (1 + steps_left)  # the live terms are charged too
+    # w_failure scales it
+    half = FlexLinkEnv(w_failure=0.5)
+    half.reset(seed=0, options={"theta0": 0.0, "target": 0.0})
+    for j in range(k + 1):
+        *_, info_half = half.step(np.array([50.0 if (j // 12) % 2 == 0 else -50.0], np.float32))
+    assert info_half["reward_failure"] == pytest.approx(0.5 * info["reward_failure"], rel=1e-12)
 
 
 def test_failure_non_finite_state_rolls_back_to_last_finite_state():
@@ -266,8 +306,10 @@ def test_holding_torque_keeps_link_at_rest(theta0):
     assert not te
     assert np.max(np.abs(info["state"] - info0["state"])) < 1e-9
     assert np.max(np.abs(obs[:S] - obs0[:S])) < 1e-9
-    # at rest at the target with the holding torque the reward is ~0
+    # at rest at the target with the holding torque every reward term is 0 (band: exp(0) = 1)
     assert abs(r) < 1e-12
+    for term in REWARD_TERMS:
+        assert abs(info[term]) < 1e-12, term
     assert info["tip_deflection"] == pytest.approx(info["static_tip_deflection"], abs=1e-12)
 
 
@@ -302,7 +344,9 @@ def test_randomised_holding_torque_and_hub_inertia():
     for _ in range(50):
         _, r, _, _, step_info = env.step(hold)
     assert np.max(np.abs(step_info["state"] - info["state"])) < 1e-9
-    assert abs(step_info["reward_torque"]) < 1e-12  # τ_hold at the target is the drawn link's
+    # τ_hold at the target is the drawn link's, and so is τ_prev at reset (the holding torque at θ0 = target)
+    assert abs(step_info["reward_effort"]) < 1e-12
+    assert abs(step_info["reward_torque_rate"]) < 1e-12
 
 
 def test_observation_noise_on_state_only_info_keeps_truth():
@@ -314,23 +358,89 @@ def test_observation_noise_on_state_only_info_keeps_truth():
     assert obs[S] == np.float32(0.5) and obs[S + 1] == 0.0 and obs[S + 2] == np.float32(0.005)
 
 
-def test_reward_terms_and_scale():
+def test_reward_terms_are_the_closed_form_after_env_steps():
+    """Two steps of the env against the docstring's cost, from the step's own state."""
     env = FlexLinkEnv()
+    link = FlexibleLink(LinkParams())
+    env.reset(seed=0, options={"theta0": 0.0, "target": 0.5})
+    hold0, hold_target = link.holding_torque(0.0), link.holding_torque(0.5)
+    prev = hold0  # τ_prev of the first step: the holding torque at θ0
+    for tau in (0.0, 30.0):
+        obs, r, _, _, info = env.step(np.array([tau]))
+        assert set(REWARD_TERMS) <= set(info)
+        e = info["state"][0] - 0.5
+        dv = info["tip_deflection"] - info["static_tip_deflection"]
+        expected = closed_form_terms(e, dv, tau - hold_target, tau - prev, 0.5)
+        for term, value in expected.items():
+            assert info[term] == pytest.approx(value, rel=1e-9, abs=1e-15), term
+        assert info["reward_failure"] == 0.0
+        assert r == pytest.approx(sum(info[t] for t in REWARD_TERMS), rel=1e-12)
+        prev = tau
+    # step 1 (τ = 0 from rest at θ0 = 0): the torque-rate term is w_r·(τ_hold(0)/τ_max)² with
+    # τ_hold(0) ≈ 5.40 N·m; the band term is ~1 (far outside the 5 mrad band)
     env.reset(seed=0, options={"theta0": 0.0, "target": 0.5})
     _, r, _, _, info = env.step(np.array([0.0]))
-    # angle error ≈ −0.5 rad: u = −1 → ρ(u) = 1/(1 + 1/4) = 0.8, weight 1
-    assert info["reward_angle"] == pytest.approx(-0.8, abs=2e-3)
-    hold_target = FlexibleLink(LinkParams()).holding_torque(0.5)
-    u = hold_target / 50.0
-    assert info["reward_torque"] == pytest.approx(-0.01 * u * u / (1 + u * u / 4), rel=1e-9)
-    assert r == pytest.approx(sum(info[t] for t in REWARD_TERMS))
-    assert -4.0 * 1.56 <= r <= 0.0
+    assert info["reward_torque_rate"] == pytest.approx(-5.0 * (hold0 / 50.0) ** 2, rel=1e-12)
+    assert info["reward_torque_rate"] == pytest.approx(-0.0583, abs=1e-4)
+    assert info["reward_band"] == pytest.approx(-1.0, abs=1e-12)
+    assert info["reward_guide"] == pytest.approx(-0.0125, rel=5e-3)  # e ≈ −0.5 rad (the link barely moved in 5 ms)
+
+
+def test_reward_terms_are_the_closed_form_in_a_known_state():
+    """task.score in a state chosen inside the settling band: every term of the cost is non-trivial."""
+    env = FlexLinkEnv()
+    task, link = env.task, FlexibleLink(LinkParams())
+    n = task.n
+    e, dv = 0.003, 5e-4  # 3 mrad (band 5 mrad: 1 % of the 0.5 rad move), 0.5 mm (band 1 mm)
+    x = link.static_state(0.5 + e)
+    x[1] += dv / float(link.model.tip[0])  # the tip vibrates dv about its static sag
+    batch = task.episode(theta0=0.0, target=0.5)
+    tau = link.holding_torque(0.5) + 5.0
+    score = task.score(batch, x, tau)
+    assert not score.terminated
+    got_dv = score.info["tip_deflection"] - score.info["static_tip_deflection"]
+    assert got_dv == pytest.approx(dv, rel=1e-9)
+    expected = closed_form_terms(e, dv, 5.0, tau - link.holding_torque(0.0), 0.5)
+    # band: 1 − exp(−(0.6² + 0.5²)) = 1 − exp(−0.61) ≈ 0.4567
+    assert expected["reward_band"] == pytest.approx(-(1 - math.exp(-0.61)), rel=1e-12)
+    assert score.info["reward_band"] == pytest.approx(-0.45665, abs=1e-5)
+    for term, value in expected.items():
+        assert score.info[term] == pytest.approx(value, rel=1e-9), term
+    assert score.reward == pytest.approx(sum(expected.values()), rel=1e-9)
+    # the next step's torque rate is against this step's torque
+    x2 = x.copy()
+    x2[n + 1] = 0.0
+    score2 = task.score(batch, x2, tau - 2.5)
+    assert score2.info["reward_torque_rate"] == pytest.approx(-5.0 * (2.5 / 50.0) ** 2, rel=1e-9)
+    assert score2.observation[S + 3] == np.float32(tau - 2.5)
+    # a zero move uses the 1 mrad band
+    still = task.episode(theta0=0.5, target=0.5)
+    score3 = task.score(still, link.static_state(0.5 + 5e-4), link.holding_torque(0.5))
+    assert score3.info["reward_band"] == pytest.approx(-(1 - math.exp(-0.25)), rel=1e-6)
+
+
+def test_reward_weights_scale_their_terms():
+    kw = dict(w_band=2.0, w_guide=0.1, w_effort=0.5, w_torque_rate=1.0, w_peak=3.0, w_peak4=0.0)
+    envs = (FlexLinkEnv(), FlexLinkEnv(**kw))
+    infos = []
+    for env in envs:
+        env.reset(seed=0, options={"theta0": 0.0, "target": 0.5})
+        for tau in (20.0, 40.0, -10.0):
+            *_, info = env.step(np.array([tau]))
+        infos.append(info)
+    base, scaled = infos
+    np.testing.assert_array_equal(base["state"], scaled["state"])  # the weights do not change the physics
+    ratio = {"reward_band": 2.0, "reward_guide": 0.1 / 0.0125, "reward_effort": 0.5 / 0.005, "reward_torque_rate": 0.2}
+    for term, k in ratio.items():
+        assert scaled[term] == pytest.approx(k * base[term], rel=1e-9), term
+    dv = base["tip_deflection"] - base["static_tip_deflection"]
+    assert scaled["reward_deflection"] == pytest.approx(-3.0 * (dv / 0.1) ** 2, rel=1e-9)
 
 
 def test_more_modes_change_the_observation_size():
     env = FlexLinkEnv(params={"n_modes": 3})
     obs, _ = env.reset(seed=0)
-    assert obs.shape == (11,) and env.observation_space.shape == (11,)
+    assert obs.shape == (12,) and env.observation_space.shape == (12,)  # 2·3 + 6
     obs, *_ = env.step(np.array([5.0], np.float32))
     assert env.observation_space.contains(obs)
 
@@ -414,7 +524,7 @@ def test_sb3_subproc_vec_env_with_two_workers():
     venv = make_vec_env("flexlink_gym:FlexLink-v0", n_envs=2, seed=0, vec_env_cls=SubprocVecEnv)
     try:
         obs = venv.reset()
-        assert obs.shape == (2, S + 3)
+        assert obs.shape == (2, OBS)
         for _ in range(5):
             obs, rewards, dones, infos = venv.step(np.full((2, 1), 5.0, np.float32))
         assert rewards.shape == (2,) and np.all(np.isfinite(obs))
