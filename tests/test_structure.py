@@ -10,7 +10,7 @@ import pytest
 import flexlink_gym
 from flexlink_gym import FlexLinkEnv
 from flexlink_gym.physics import core
-from flexlink_gym.task import OUT_SIZE, ObservationLayout, _evaluate_rows
+from flexlink_gym.task import EP_SIZE, OBS_FEATURES, OUT_SIZE, ObservationLayout, _evaluate_rows
 
 PHYSICS = pathlib.Path(flexlink_gym.__file__).parent / "physics"
 ABOVE = ("gymnasium", "torch", "stable_baselines3", "sb3_contrib", "agents", "flexlink_gym")  # absolute imports
@@ -80,7 +80,7 @@ def test_kernels_read_the_rows_they_are_given(n):
     out = np.zeros((1, OUT_SIZE))
     env = FlexLinkEnv(params={"n_modes": n})
     cfg = env.task.cfg
-    _evaluate_rows(x[None].copy(), x[None].copy(), np.zeros(1), coef, np.zeros((1, 4)), cfg, np.zeros((1, 2 + 2 * n)),
+    _evaluate_rows(x[None].copy(), x[None].copy(), np.zeros(1), coef, np.zeros((1, EP_SIZE)), cfg, np.zeros((1, 2 + 2 * n)),
                    np.zeros((1, env.task.obs_size), np.float32), out)
     from flexlink_gym.task import OUT_SLOPE, OUT_TIP
     lay = core.layout(n)
@@ -105,7 +105,16 @@ def test_observation_layout_names_the_env_observation(n):
     assert obs[lay.target] == np.float32(0.4) and obs[lay.theta0] == np.float32(0.1) and obs[lay.time] == 0.0
     assert obs[lay.theta] == obs[0] and lay.theta_dot == n + 1
     assert lay.a == slice(1, n + 1) and lay.a_dot == slice(n + 2, 2 + 2 * n)
+    # the task features follow the state in OBS_FEATURES order: target, θ0, time, τ_prev
+    assert OBS_FEATURES == ("target", "theta0", "time", "previous_torque")
+    assert (lay.target, lay.theta0, lay.time, lay.previous_torque) == tuple(range(2 + 2 * n, 6 + 2 * n))
+    assert lay.size == 2 * n + 6
+    hold = flexlink_gym.FlexibleLink({"n_modes": n}).holding_torque(0.1)
+    assert obs[lay.previous_torque] == np.float32(hold)  # at reset: the holding torque at θ0
     obs, *_ = env.step(np.array([5.0], np.float32))
     assert obs[lay.time] == np.float32(env.task.control_dt)
-    with pytest.raises(ValueError, match="obs has 8 entries"):
-        ObservationLayout.from_size(8)
+    assert obs[lay.previous_torque] == np.float32(5.0)
+    with pytest.raises(ValueError, match="obs has 9 entries"):  # the 2-mode size before τ_prev: no 2+2n+4
+        ObservationLayout.from_size(9)
+    with pytest.raises(ValueError, match="obs has 6 entries"):
+        ObservationLayout.from_size(6)

@@ -10,8 +10,10 @@ from gymnasium.vector import AutoresetMode
 import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
 from flexlink_gym import FlexibleLink, FlexLinkVectorEnv, LinkParams
 from flexlink_gym.physics.core import PARALLEL_MIN_BATCH
+from flexlink_gym.task import REWARD_TERMS
 
-S = 6  # state size with two modes; obs[S] target, obs[S + 1] θ0, obs[S + 2] time
+S = 6  # state size with two modes; obs[S] target, obs[S + 1] θ0, obs[S + 2] time, obs[S + 3] τ_prev
+OBS = S + 4  # observation size 2n+6
 KW = dict(payload_mass_range=(0.0, 0.5), damping_ratio_range=(0.0, 0.02), obs_noise_std=1e-4)
 
 
@@ -33,10 +35,10 @@ def test_make_vec_picks_native_vector_env_and_passes_kwargs():
     assert envs.metadata["autoreset_mode"] == AutoresetMode.NEXT_STEP
     assert envs.metadata["render_fps"] == 250
     assert envs.single_action_space.high[0] == pytest.approx(30.0)
-    assert envs.action_space.shape == (64, 1) and envs.observation_space.shape == (64, S + 3)
+    assert envs.action_space.shape == (64, 1) and envs.observation_space.shape == (64, OBS)
     assert envs.unwrapped.max_episode_steps == 200  # the registered time limit
     obs, info = envs.reset(seed=0)
-    assert obs.shape == (64, S + 3) and obs.dtype == np.float32
+    assert obs.shape == (64, OBS) and obs.dtype == np.float32
     for k in range(125):
         obs, rew, term, trunc, info = envs.step(np.zeros((64, 1), np.float32))
     assert trunc.all()  # episode_duration 0.5 s / 4 ms = 125 steps, before the 200-step limit
@@ -95,7 +97,10 @@ def test_same_step_vector_env_of_one_equals_single_env():
 
 def test_next_step_autoreset_semantics():
     envs = FlexLinkVectorEnv(num_envs=3, episode_duration=0.05)  # 10 steps
-    envs.reset(seed=0, options={"theta0": [0.0, 0.1, 0.2], "target": 0.3})
+    obs, _ = envs.reset(seed=0, options={"theta0": [0.0, 0.1, 0.2], "target": 0.3})
+    link = FlexibleLink(LinkParams())
+    # τ_prev at reset: each row's holding torque at its θ0
+    np.testing.assert_array_equal(obs[:, S + 3], np.float32(link.holding_torque(np.array([0.0, 0.1, 0.2]))))
     hold = np.zeros((3, 1), np.float32)
     for k in range(10):
         obs, rew, term, trunc, info = envs.step(hold)
@@ -105,11 +110,14 @@ def test_next_step_autoreset_semantics():
     obs, rew, term, trunc, info = envs.step(np.full((3, 1), 50.0, np.float32))  # action ignored
     assert np.all(rew == 0.0) and not term.any() and not trunc.any()
     assert np.all(obs[:, S + 2] == 0.0)
-    assert info["_payload_mass"].all() and not info["_torque"].any() and not info["_reward_angle"].any()
+    assert info["_payload_mass"].all() and not info["_torque"].any() and not info["_reward_band"].any()
     np.testing.assert_array_equal(obs[:, :S], info["state"].astype(np.float32))
+    # the reset rows' τ_prev is the holding torque at their new θ0, not the last episode's torque
+    np.testing.assert_allclose(obs[:, S + 3], link.holding_torque(info["theta0"]), rtol=1e-6)
     assert np.all(info["state"][:, S // 2] == 0.0)  # at rest: the 50 N·m were not applied
     obs, rew, *_ , info = envs.step(hold)
     assert np.all(obs[:, S + 2] == np.float32(0.005)) and info["_torque"].all()
+    assert np.all(obs[:, S + 3] == 0.0)  # τ_prev: the torque just applied
 
 
 def test_same_step_autoreset_semantics_final_obs_and_final_info():
@@ -124,11 +132,13 @@ def test_same_step_autoreset_semantics_final_obs_and_final_info():
     assert np.all(obs[:, S + 2] == 0.0)  # already the next episode's first observation
     assert info["_final_obs"].all() and info["_final_info"].all()
     final = np.stack(info["final_obs"])
-    assert final.shape == (4, S + 3) and np.all(final[:, S + 2] == np.float32(0.05))
+    assert final.shape == (4, OBS) and np.all(final[:, S + 2] == np.float32(0.05))
+    assert np.all(final[:, S + 3] == 0.0)  # the last episode's last torque
     fi = info["final_info"]
-    assert np.all(fi["time"] == pytest.approx(0.05)) and fi["_time"].all() and fi["_reward_angle"].all()
-    assert rew[0] == pytest.approx(sum(fi[t][0] for t in ("reward_angle", "reward_vibration", "reward_rate",
-                                                          "reward_torque", "reward_failure")))
+    assert np.all(fi["time"] == pytest.approx(0.05)) and fi["_time"].all() and fi["_reward_band"].all()
+    assert rew[0] == pytest.approx(sum(fi[t][0] for t in REWARD_TERMS), rel=1e-12)
+    assert REWARD_TERMS == ("reward_band", "reward_guide", "reward_effort", "reward_torque_rate",
+                            "reward_deflection", "reward_failure")
     # the returned info of a reset sub-env is its reset info
     assert info["_payload_mass"].all() and not info["_torque"].any()
     np.testing.assert_array_equal(info["time"], np.zeros(4))
