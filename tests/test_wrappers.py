@@ -64,16 +64,24 @@ def test_feedforward_uses_the_given_nominal_link():
 def test_agent_observation_drops_features_and_appends_the_angle_error():
     raw = gym.make("FlexLink-v0")
     env = AgentObservation(raw, drop=["time"], angle_error=True)
-    assert env.observation_space.shape == (9,)  # 9 raw - time + e
+    assert env.observation_space.shape == (10,)  # 10 raw [θ, a, θ̇, ȧ, target, θ0, time, τ_prev] - time + e
     obs, _ = env.reset(seed=1, options=PAPER)
     raw_obs = raw.unwrapped._batch.obs[0]
-    np.testing.assert_array_equal(obs[:8], raw_obs[:8])
-    assert obs[8] == np.float32(raw_obs[0] - raw_obs[6]) == np.float32(-0.5)
+    np.testing.assert_array_equal(obs[:8], raw_obs[:8])  # state, target, θ0
+    hold = FlexibleLink(LinkParams()).holding_torque(0.0)
+    assert obs[8] == raw_obs[9] == np.float32(hold)  # τ_prev, after the dropped time
+    assert obs[9] == np.float32(raw_obs[0] - raw_obs[6]) == np.float32(-0.5)
     assert env.observation_space.contains(obs)
-    dropped = AgentObservation(gym.make("FlexLink-v0"), drop=["target", "theta0", "time"])
+    assert env.observation_space.high[8] == np.float32(50.0)  # τ_prev's bound: max_torque
+    dropped = AgentObservation(gym.make("FlexLink-v0"), drop=["target", "theta0", "time", "previous_torque"])
     assert dropped.observation_space.shape == (6,)
+    # dropping τ_prev too gives the observation before it existed: [θ, a, θ̇, ȧ, target, θ0, e]
+    legacy = AgentObservation(gym.make("FlexLink-v0"), drop=["time", "previous_torque"], angle_error=True)
+    assert legacy.observation_space.shape == (9,)
+    lobs, _ = legacy.reset(seed=1, options=PAPER)
+    np.testing.assert_array_equal(lobs, np.r_[obs[:8], obs[9]])
     batch = env.observation(np.stack([raw_obs, raw_obs]))
-    assert batch.shape == (2, 9)
+    assert batch.shape == (2, 10)
 
 
 def test_scaled_observation_is_within_unit_bounds_and_typical_scales_are_physical():
@@ -81,7 +89,10 @@ def test_scaled_observation_is_within_unit_bounds_and_typical_scales_are_physica
     assert np.all(env.observation_space.high <= 1.0 + 1e-6) and np.all(env.observation_space.low >= -1.0 - 1e-6)
     raw = gym.make("FlexLink-v0")
     scales = typical_scales(raw.observation_space)
-    assert scales[0] == 0.5 and scales[3] == 5.0 and scales[8] == 1.0
+    assert scales.shape == (10,)
+    assert scales[0] == 0.5 and scales[3] == 5.0 and scales[8] == 1.0  # time: the 1 s episode
+    assert scales[9] == 50.0  # τ_prev: max_torque
+    assert typical_scales(gym.make("FlexLink-v0", max_torque=20.0).observation_space)[9] == 20.0
     w = FlexibleLink(LinkParams()).natural_frequencies
     assert scales[1] == 0.05 and scales[2] == pytest.approx(0.05 * (w[0] / w[1]) ** 2)  # ≈ 1.3 mm
     assert 1e-3 < scales[2] < 2e-3 and scales[5] == pytest.approx(2.0 * w[0] / w[1])
@@ -129,16 +140,18 @@ def test_vector_forms_match_the_single_env_forms_across_autoresets(mode):
     venv = agent_vec(n, mode)
     obs, _ = venv.reset(seed=5, options=PAPER)
     assert venv.single_action_space == gym.spaces.Box(-1.0, 1.0, (1,), np.float32)
-    assert venv.single_observation_space.shape == (9,)
+    assert venv.single_observation_space.shape == (10,)
     envs = [agent_env() for _ in range(n)]
     singles = [e.reset(seed=5, options=PAPER)[0] for e in envs]
     np.testing.assert_array_equal(obs, np.stack(singles))
     pending = np.zeros(n, dtype=bool)
     ended = {i: [] for i in range(n)}
-    raw = venv.unwrapped._batch.obs  # the raw observations [θ, a, θ̇, ȧ, target, θ0, time] of the batch
+    from flexlink_gym.task import EP_TARGET, EP_THETA0
 
-    def realign(i):  # the vector env drew sub-env i's next episode: start the single env on it
-        envs[i].reset(options={"theta0": float(raw[i][7]), "target": float(raw[i][6])})
+    ep = venv.unwrapped._batch.ep  # per-row episode data [target, θ0, ...] of the batch (float64)
+
+    def realign(i):  # the vector env drew sub-env i's next episode: start the single env on it, exactly
+        envs[i].reset(options={"theta0": float(ep[i, EP_THETA0]), "target": float(ep[i, EP_TARGET])})
 
     for k in range(steps):
         obs, rew, term, trunc, info = venv.step(actions[k])
@@ -148,8 +161,8 @@ def test_vector_forms_match_the_single_env_forms_across_autoresets(mode):
                 realign(i)
                 continue
             o, r, te, tr, inf = envs[i].step(actions[k, i])
-            # after the first episode the single env starts from the float32 θ0, target of the observation
-            rel = 1e-12 if not ended[i] else 1e-6
+            # the single env runs the same episodes (same θ0, target, float64): the same arithmetic
+            rel = 1e-12
             if te or tr:
                 final = info["final_obs"][i] if mode == AutoresetMode.SAME_STEP else obs[i]
                 np.testing.assert_allclose(final, o, rtol=rel, atol=1e-7)
@@ -163,7 +176,7 @@ def test_vector_forms_match_the_single_env_forms_across_autoresets(mode):
                 else:
                     pending[i] = True
             else:
-                np.testing.assert_allclose(obs[i], o, rtol=rel, atol=1e-7 if ended[i] else 0)
+                np.testing.assert_allclose(obs[i], o, rtol=rel, atol=0)
                 assert rew[i] == pytest.approx(r, rel=rel)
     assert ended[0] and ended[0][0]["failure"] and ended[0][0]["peak_torque"] == 50.0
     assert ended[1] and not ended[1][0]["failure"]
