@@ -288,6 +288,7 @@ class AgentSettings:
 
     gravity_feedforward: bool = False  # add the nominal link's holding torque τ_hold(θ) to the action
     feedforward_params: Mapping[str, Any] | None = None  # the nominal link of the feedforward (None: the env's)
+    max_torque_rate: float | None = None  # the action as a torque rate [N·m per control step] (None: a torque)
     drop_obs: tuple[str, ...] = ()  # task features hidden from the agent: any of target, theta0, time, previous_torque
     angle_error_obs: bool = False  # append θ − target [rad] to what the agent sees
     obs_scale: str | None = None  # AgentObservation's scale: None, "bounds" or "typical"
@@ -300,9 +301,10 @@ class AgentSettings:
         for name, kwargs in _wrapper_entries(hp.get("env_wrapper")):
             kwargs = dict(kwargs or {})
             if name == _FEEDFORWARD:
-                _only(name, kwargs, ("feedforward", "params"))
+                _only(name, kwargs, ("feedforward", "params", "max_rate"))
                 kw["gravity_feedforward"] = kwargs.get("feedforward", True)
                 kw["feedforward_params"] = kwargs.get("params")
+                kw["max_torque_rate"] = kwargs.get("max_rate")
             elif name == _OBSERVATION:
                 _only(name, kwargs, ("drop", "angle_error", "scale"))
                 kw["drop_obs"] = kwargs.get("drop", ())
@@ -336,6 +338,8 @@ class AgentSettings:
         ff: dict[str, Any] = {} if self.gravity_feedforward else {"feedforward": False}
         if self.feedforward_params is not None:
             ff["params"] = to_plain(self.feedforward_params)
+        if self.max_torque_rate is not None:
+            ff["max_rate"] = float(self.max_torque_rate)
         out = [{_FEEDFORWARD: ff}]
         if self.reward_shaping:
             out.append({_SHAPING: dict(self.reward_shaping)})
@@ -345,7 +349,8 @@ class AgentSettings:
         return out
 
     def feedforward_kwargs(self) -> dict[str, Any]:
-        return {"feedforward": self.gravity_feedforward, "params": self.feedforward_params}
+        return {"feedforward": self.gravity_feedforward, "params": self.feedforward_params,
+                "max_rate": self.max_torque_rate}
 
     def observation_kwargs(self) -> dict[str, Any]:
         out: dict[str, Any] = {}

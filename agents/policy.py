@@ -80,8 +80,7 @@ class FlexLinkPolicy:
     def predict(self, observation: np.ndarray, state=None, episode_start=None, deterministic: bool = True):
         """Raw observation(s) (obs_dim,) or (B, obs_dim) -> (torque(s) [N·m], state)."""
         action, state = self.model.predict(self.normalize(observation), state, episode_start, deterministic)
-        theta = np.asarray(observation, dtype=np.float64)[..., 0].reshape(-1)
-        return self._action_wrapper.torque(action, theta), state
+        return self._action_wrapper.torque_for(action, observation), state
 
     def reset(self) -> None:
         """Stateless policy: nothing to reset (kept for the baselines' interface)."""

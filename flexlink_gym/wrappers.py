@@ -131,28 +131,44 @@ def _last_step(obs: np.ndarray, info: Mapping[str, Any], done: np.ndarray, mode:
 
 
 class _Feedforward:
-    """τ = clip(τ_hold(θ) + low + (a + 1)/2·(high − low), low, high) with a clipped to [-1, 1] (float32 out)."""
+    """The agent's [-1, 1] action as a hub torque (float32 out); see `_FEEDFORWARD_DOC`."""
 
-    def __init__(self, action_space: spaces.Box, params, feedforward: bool, task, wrapper: str):
+    def __init__(self, action_space: spaces.Box, params, feedforward: bool, task, wrapper: str,
+                 max_rate: float | None = None, observation_space: spaces.Space | None = None):
         if not isinstance(action_space, spaces.Box) or action_space.shape != (1,):
             raise ValueError(f"{wrapper}: action_space={action_space!r} is invalid: expected the FlexLink-v0 torque Box (1,)")
         self.low = action_space.low.astype(np.float64)
         self.high = action_space.high.astype(np.float64)
         self.feedforward = _check_bool("feedforward", feedforward)
-        self.link = FlexibleLink(_nominal_params(params, task)) if self.feedforward else None
+        self.max_rate = None if max_rate is None else _check_weight("max_rate", max_rate, positive=True)
+        self.link = FlexibleLink(_nominal_params(params, task)) if self.feedforward and self.max_rate is None else None
+        self.prev_index = None
+        if self.max_rate is not None:  # τ_prev is read from the raw observation
+            S = _state_size(observation_space, task, wrapper)
+            self.prev_index = S + TASK_FEATURES.index("previous_torque")
 
     def holding_torque(self, theta: np.ndarray) -> np.ndarray:
         """τ_hold(θ) [N·m] of the nominal link, θ (B,) [rad]."""
         return np.asarray(self.link.holding_torque(np.asarray(theta, dtype=np.float64)), dtype=np.float64)
 
-    def torque(self, actions: np.ndarray, theta: np.ndarray | None) -> np.ndarray:
-        """actions (1,) or (B, 1) in [-1, 1], θ (B,) -> torques of the same shape [N·m] (float32)."""
+    def torque(self, actions: np.ndarray, theta: np.ndarray | None, previous: np.ndarray | None = None) -> np.ndarray:
+        """actions (1,) or (B, 1) in [-1, 1], θ (B,) [rad], τ_prev (B,) [N·m] -> torques of the actions' shape."""
         a = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
+        if self.max_rate is not None:
+            prev = np.asarray(previous, dtype=np.float64).reshape(-1)
+            out = (prev[:, None] if a.ndim == 2 else prev.reshape(a.shape)) + self.max_rate * a
+            return np.clip(out, self.low, self.high).astype(np.float32)
         out = self.low + 0.5 * (a + 1.0) * (self.high - self.low)
         if self.link is not None:
             ff = self.holding_torque(np.asarray(theta, dtype=np.float64).reshape(-1))
             out = np.clip(out + (ff[:, None] if out.ndim == 2 else ff.reshape(out.shape)), self.low, self.high)
         return out.astype(np.float32)
+
+    def remember(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
+        """(θ, τ_prev) of raw observations (D,) or (B, D), as float64 arrays (B,)."""
+        obs2 = np.asarray(obs, dtype=np.float64).reshape(-1, np.shape(obs)[-1])
+        prev = obs2[:, self.prev_index].copy() if self.prev_index is not None else None
+        return obs2[:, 0].copy(), prev
 
 
 _FEEDFORWARD_DOC = """
@@ -177,35 +193,47 @@ _FEEDFORWARD_DOC = """
             fields); None: the wrapped env's nominal `params` (its randomised episodes are not
             known to the agent, so the nominal link is what a controller would compensate).
         feedforward: False gives the plain rescale τ = max_torque·a (no holding torque).
+        max_rate: None (the above), or a torque rate [N·m per control step]: the action is then the
+            change of torque, τ = clip(τ_prev + max_rate·a, −max_torque, max_torque), τ_prev the
+            previous applied torque of the raw observation (at reset the holding torque at θ0, so
+            a = 0 holds the link still). Torque chatter is then impossible by construction, and the
+            exploration noise of a Gaussian policy perturbs the torque rate, not the torque.
 """
 
 
 class GravityFeedforwardAction(gym.ActionWrapper, RecordConstructorArgs):
     __doc__ = "Torque rescaled to [-1, 1] around the gravity holding torque (single env).\n" + _FEEDFORWARD_DOC
 
-    def __init__(self, env: gym.Env, params: LinkParams | Mapping[str, Any] | None = None, feedforward: bool = True):
-        RecordConstructorArgs.__init__(self, params=params, feedforward=feedforward)
+    def __init__(self, env: gym.Env, params: LinkParams | Mapping[str, Any] | None = None, feedforward: bool = True,
+                 max_rate: float | None = None):
+        RecordConstructorArgs.__init__(self, params=params, feedforward=feedforward, max_rate=max_rate)
         gym.ActionWrapper.__init__(self, env)
-        self._ff = _Feedforward(env.action_space, params, feedforward, _unwrapped_task(env), type(self).__name__)
+        self._ff = _Feedforward(env.action_space, params, feedforward, _unwrapped_task(env), type(self).__name__,
+                                max_rate, env.observation_space)
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
-        self._theta = np.zeros(1)
+        self._theta, self._prev = np.zeros(1), np.zeros(1)
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
         obs, info = self.env.reset(seed=seed, options=options)
-        self._theta = np.array([float(obs[0])])
+        self._theta, self._prev = self._ff.remember(obs)
         return obs, info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(self.action(action))
-        self._theta = np.array([float(obs[0])])
+        self._theta, self._prev = self._ff.remember(obs)
         return obs, reward, terminated, truncated, info
 
     def action(self, action):
-        return self._ff.torque(np.asarray(action).reshape(1), self._theta)
+        return self._ff.torque(np.asarray(action).reshape(1), self._theta, self._prev)
 
-    def torque(self, actions: np.ndarray, theta: np.ndarray) -> np.ndarray:
-        """actions (1,) or (B, 1) in [-1, 1] at hub angles θ (B,) [rad] -> torques [N·m] (float32)."""
-        return self._ff.torque(actions, theta)
+    def torque(self, actions: np.ndarray, theta: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
+        """actions (1,) or (B, 1) in [-1, 1] at hub angles θ (B,) [rad] (and previous torques (B,) [N·m]
+        with max_rate) -> torques [N·m] (float32)."""
+        return self._ff.torque(actions, theta, previous)
+
+    def torque_for(self, actions: np.ndarray, observation: np.ndarray) -> np.ndarray:
+        """The torques [N·m] of actions (1,) or (B, 1) taken at raw observations (D,) or (B, D)."""
+        return self._ff.torque(actions, *self._ff.remember(observation))
 
 
 class VectorGravityFeedforwardAction(VectorWrapper):
@@ -213,26 +241,30 @@ class VectorGravityFeedforwardAction(VectorWrapper):
                + _FEEDFORWARD_DOC)
 
     def __init__(self, env: gym.vector.VectorEnv, params: LinkParams | Mapping[str, Any] | None = None,
-                 feedforward: bool = True):
+                 feedforward: bool = True, max_rate: float | None = None):
         super().__init__(env)
-        self._ff = _Feedforward(env.single_action_space, params, feedforward, _unwrapped_task(env), type(self).__name__)
+        self._ff = _Feedforward(env.single_action_space, params, feedforward, _unwrapped_task(env), type(self).__name__,
+                                max_rate, env.single_observation_space)
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
-        self._theta = np.zeros(self.num_envs)
+        self._theta, self._prev = np.zeros(self.num_envs), np.zeros(self.num_envs)
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
-        self._theta = np.asarray(obs[:, 0], dtype=np.float64).copy()
+        self._theta, self._prev = self._ff.remember(obs)  # a partial reset returns every row's observation
         return obs, info
 
     def step(self, actions):
         a = np.asarray(actions).reshape(self.num_envs, 1)
-        obs, rewards, terminated, truncated, info = self.env.step(self._ff.torque(a, self._theta))
-        self._theta = np.asarray(obs[:, 0], dtype=np.float64).copy()
+        obs, rewards, terminated, truncated, info = self.env.step(self._ff.torque(a, self._theta, self._prev))
+        self._theta, self._prev = self._ff.remember(obs)  # autoreset rows: θ0 and τ_hold(θ0) of the new episode
         return obs, rewards, terminated, truncated, info
 
-    def torque(self, actions: np.ndarray, theta: np.ndarray) -> np.ndarray:
-        return self._ff.torque(actions, theta)
+    def torque(self, actions: np.ndarray, theta: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
+        return self._ff.torque(actions, theta, previous)
+
+    def torque_for(self, actions: np.ndarray, observation: np.ndarray) -> np.ndarray:
+        return self._ff.torque(actions, *self._ff.remember(observation))
 
 
 # ---------------------------------------------------------------------------------------------
