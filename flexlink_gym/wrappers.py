@@ -552,12 +552,21 @@ class VectorEpisodeMetrics(VectorWrapper):
 
 
 class _Shaping:
-    def __init__(self, space, task, w_angle, angle_scale, w_vib, vib_scale, wrapper):
+    def __init__(self, space, task, w_angle, angle_scale, w_vib, vib_scale, wrapper, w_progress=0.0, gamma=0.995):
         self.target_index = _state_size(space, task, wrapper)
         self.w_angle = _check_weight("w_angle", w_angle)
         self.angle_scale = _check_weight("angle_scale", angle_scale, positive=True)
         self.w_vib = _check_weight("w_vib", w_vib)
         self.vib_scale = _check_weight("vib_scale", vib_scale, positive=True)
+        self.w_progress = _check_weight("w_progress", w_progress)
+        self.gamma = _check_weight("gamma", gamma, positive=True)
+        if self.gamma > 1.0:
+            raise ValueError(f"gamma={gamma!r} is invalid: expected a number in (0, 1]")
+
+    def potential(self, obs: np.ndarray) -> np.ndarray:
+        """Φ(s) = −w_progress·|θ − target| / 0.5 rad of raw observations (D,) or (B, D)."""
+        o = np.asarray(obs, dtype=np.float64)
+        return -self.w_progress * np.abs(o[..., 0] - o[..., self.target_index]) / PROGRESS_SCALE
 
     def cost(self, last_obs: np.ndarray, tip, sag) -> np.ndarray:
         last = np.asarray(last_obs, dtype=np.float64)
@@ -566,17 +575,26 @@ class _Shaping:
         return self.w_angle * np.minimum(e / self.angle_scale, 1.0) + self.w_vib * np.minimum(dv / self.vib_scale, 1.0)
 
 
+PROGRESS_SCALE = 0.5  # [rad] angle error of progress potential −w_progress (the paper's move)
+
 _SHAPING_DOC = """
-    Training-only reward shaping: r' = r − w_angle·min(|e|/angle_scale, 1) − w_vib·min(|δv|/vib_scale, 1),
-    with e = θ − target [rad] and δv = v_t − v_s(θ) [m] after the step. The env's reward is
-    quadratic near the goal (its gradient vanishes there); these linear terms keep a constant
-    pull towards exact rest at the target. The env's own reward is kept in `info["env_reward"]`;
-    evaluation returns are always the env's reward. Spaces are unchanged; it reads the raw
-    observation, so place it below `AgentObservation`.
+    Training-only reward shaping:
+
+        r' = r − w_angle·min(|e|/angle_scale, 1) − w_vib·min(|δv|/vib_scale, 1) + γΦ(s') − Φ(s)
+
+    with e = θ − target [rad] and δv = v_t − v_s(θ) [m] after the step, and the progress
+    potential Φ(s) = −w_progress·|e|/0.5 rad (Φ = 0 at a failure). The linear terms keep a
+    constant pull towards exact rest at the target, and they move the optimum. The potential term
+    does not (Ng, Harada & Russell 1999: potential-based shaping leaves the optimal policies of the
+    γ-discounted return unchanged): FlexLink-v0's settling-band reward is flat far from the
+    target, and the potential pays each step's progress towards it at once. The env's own reward
+    is kept in `info["env_reward"]`; evaluation returns are always the env's reward. Spaces are
+    unchanged; it reads the raw observation, so place it below `AgentObservation`.
 
     Args:
         w_angle, w_vib: weights (>= 0); angle_scale [rad], vib_scale [m]: the errors where each
-            term saturates (> 0).
+            term saturates (> 0); w_progress: weight of the potential (>= 0); gamma: the learner's
+            discount (in (0, 1]), for which the potential term leaves the optimum unchanged.
 """
 
 
@@ -584,32 +602,45 @@ class PrecisionReward(gym.Wrapper, RecordConstructorArgs):
     __doc__ = "Linear precision terms added to the reward (single env).\n" + _SHAPING_DOC
 
     def __init__(self, env: gym.Env, w_angle: float = 0.0, angle_scale: float = 0.05, w_vib: float = 0.0,
-                 vib_scale: float = 0.005):
-        RecordConstructorArgs.__init__(self, w_angle=w_angle, angle_scale=angle_scale, w_vib=w_vib, vib_scale=vib_scale)
+                 vib_scale: float = 0.005, w_progress: float = 0.0, gamma: float = 0.995):
+        RecordConstructorArgs.__init__(self, w_angle=w_angle, angle_scale=angle_scale, w_vib=w_vib, vib_scale=vib_scale,
+                                       w_progress=w_progress, gamma=gamma)
         gym.Wrapper.__init__(self, env)
         self._s = _Shaping(env.observation_space, _unwrapped_task(env), w_angle, angle_scale, w_vib, vib_scale,
-                           type(self).__name__)
+                           type(self).__name__, w_progress, gamma)
+        self._phi = 0.0
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._phi = float(self._s.potential(obs))
+        return obs, info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         cost = float(self._s.cost(obs, info.get("tip_deflection", 0.0), info.get("static_tip_deflection", 0.0)))
-        return obs, float(reward) - cost, terminated, truncated, {**info, "env_reward": float(reward)}
+        phi = 0.0 if terminated else float(self._s.potential(obs))
+        shaped = float(reward) - cost + self._s.gamma * phi - self._phi
+        self._phi = phi
+        return obs, shaped, terminated, truncated, {**info, "env_reward": float(reward)}
 
 
 class VectorPrecisionReward(VectorWrapper):
     __doc__ = "Linear precision terms added to the rewards (vector env; `info['env_reward']` (N,)).\n" + _SHAPING_DOC
 
     def __init__(self, env: gym.vector.VectorEnv, w_angle: float = 0.0, angle_scale: float = 0.05,
-                 w_vib: float = 0.0, vib_scale: float = 0.005):
+                 w_vib: float = 0.0, vib_scale: float = 0.005, w_progress: float = 0.0, gamma: float = 0.995):
         super().__init__(env)
         self._s = _Shaping(env.single_observation_space, _unwrapped_task(env), w_angle, angle_scale, w_vib,
-                           vib_scale, type(self).__name__)
+                           vib_scale, type(self).__name__, w_progress, gamma)
         self._mode = _mode(env)
         self._pending = np.zeros(self.num_envs, dtype=bool)
+        self._phi = np.zeros(self.num_envs)
 
     def reset(self, *, seed=None, options=None):
         self._pending[:] = False
-        return self.env.reset(seed=seed, options=options)
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._phi = self._s.potential(obs)  # a partial reset returns every row's observation
+        return obs, info
 
     def step(self, actions):
         obs, rewards, terminated, truncated, info = self.env.step(actions)
@@ -618,7 +649,10 @@ class VectorPrecisionReward(VectorWrapper):
         n = self.num_envs
         cost = self._s.cost(last, step_info.get("tip_deflection", np.zeros(n)),
                             step_info.get("static_tip_deflection", np.zeros(n)))
+        phi = np.where(np.asarray(terminated, dtype=bool), 0.0, self._s.potential(last))
+        cost -= self._s.gamma * phi - self._phi
         cost[self._pending] = 0.0  # NEXT_STEP reset steps carry no transition
+        self._phi = self._s.potential(obs)  # the new episode's start where a row was reset
         env_reward = np.asarray(rewards, dtype=np.float64)
         info = {**info, "env_reward": env_reward.copy(), "_env_reward": ~self._pending}
         self._pending = done.copy() if self._mode == AutoresetMode.NEXT_STEP else np.zeros(n, dtype=bool)
