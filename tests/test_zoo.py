@@ -43,7 +43,8 @@ def test_rl_zoo_trains_from_our_yml(tmp_path):
     from stable_baselines3 import PPO
 
     model = PPO.load(run / "FlexLink-v0.zip", device="cpu")
-    # the agent's spaces: 9 raw entries - time + (θ − target); torque in [-1, 1] around the holding torque
-    assert model.observation_space.shape == (9,)
+    # the agent's spaces: 10 raw entries [θ, a, θ̇, ȧ, target, θ0, time, τ_prev] - time + (θ − target);
+    # torque in [-1, 1] around the holding torque
+    assert model.observation_space.shape == (10,)
     assert model.action_space.low.tolist() == [-1.0] and model.action_space.high.tolist() == [1.0]
     assert model.num_timesteps == 2048

@@ -26,8 +26,7 @@ FlexLink-v0:
   env_kwargs:
     move_range: [-0.9, 0.9]              # covers every evaluation manoeuvre (up to 0.8 rad)
     damping_ratio_range: [0.0, 0.03]     # domain randomisation of the modal damping (payload: nominal)
-    w_angle: 10.0                        # reward weights (env defaults 1, 0.5, 0.05, 0.01)
-    w_vib: 1.0
+    # reward weights: the env defaults (w_band, w_guide, w_effort, w_torque_rate, w_peak, w_peak4, w_failure)
   env_wrapper:               # the agent-side transforms; train.py applies their vector forms
     # torque = holding torque of the nominal link at θ + 50·action [N·m]
     - flexlink_gym.wrappers.GravityFeedforwardAction: {}
