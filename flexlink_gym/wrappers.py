@@ -583,7 +583,8 @@ _SHAPING_DOC = """
         r' = r − w_angle·min(|e|/angle_scale, 1) − w_vib·min(|δv|/vib_scale, 1) + γΦ(s') − Φ(s)
 
     with e = θ − target [rad] and δv = v_t − v_s(θ) [m] after the step, and the progress
-    potential Φ(s) = −w_progress·|e|/0.5 rad (Φ = 0 at a failure). The linear terms keep a
+    potential Φ(s) = −w_progress·|e|/0.5 rad (a failed state keeps its Φ: with Φ = 0 there, a
+    failure far from the target would be paid |Φ|). The linear terms keep a
     constant pull towards exact rest at the target, and they move the optimum. The potential term
     does not (Ng, Harada & Russell 1999: potential-based shaping leaves the optimal policies of the
     γ-discounted return unchanged): FlexLink-v0's settling-band reward is flat far from the
@@ -618,7 +619,7 @@ class PrecisionReward(gym.Wrapper, RecordConstructorArgs):
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
         cost = float(self._s.cost(obs, info.get("tip_deflection", 0.0), info.get("static_tip_deflection", 0.0)))
-        phi = 0.0 if terminated else float(self._s.potential(obs))
+        phi = float(self._s.potential(obs))
         shaped = float(reward) - cost + self._s.gamma * phi - self._phi
         self._phi = phi
         return obs, shaped, terminated, truncated, {**info, "env_reward": float(reward)}
@@ -649,8 +650,7 @@ class VectorPrecisionReward(VectorWrapper):
         n = self.num_envs
         cost = self._s.cost(last, step_info.get("tip_deflection", np.zeros(n)),
                             step_info.get("static_tip_deflection", np.zeros(n)))
-        phi = np.where(np.asarray(terminated, dtype=bool), 0.0, self._s.potential(last))
-        cost -= self._s.gamma * phi - self._phi
+        cost -= self._s.gamma * self._s.potential(last) - self._phi
         cost[self._pending] = 0.0  # NEXT_STEP reset steps carry no transition
         self._phi = self._s.potential(obs)  # the new episode's start where a row was reset
         env_reward = np.asarray(rewards, dtype=np.float64)
