@@ -552,8 +552,14 @@ class VectorEpisodeMetrics(VectorWrapper):
 
 
 class _Shaping:
-    def __init__(self, space, task, w_angle, angle_scale, w_vib, vib_scale, wrapper, w_progress=0.0, gamma=0.995):
+    def __init__(self, space, task, w_angle, angle_scale, w_vib, vib_scale, wrapper, w_progress=0.0, gamma=0.995,
+                 w_calm=0.0):
         self.target_index = _state_size(space, task, wrapper)
+        self.n = (self.target_index - 2) // 2
+        self.w_calm = _check_weight("w_calm", w_calm)
+        link = FlexibleLink(_nominal_params(None, task))
+        self.tip = np.asarray(link.model.tip, dtype=np.float64)  # v_t = tip·a [m]
+        self.sag0 = float(self.tip @ link.model.static_coordinates)  # v_s(0) [m]
         self.w_angle = _check_weight("w_angle", w_angle)
         self.angle_scale = _check_weight("angle_scale", angle_scale, positive=True)
         self.w_vib = _check_weight("w_vib", w_vib)
@@ -566,7 +572,11 @@ class _Shaping:
     def potential(self, obs: np.ndarray) -> np.ndarray:
         """Φ(s) = −w_progress·|θ − target| / 0.5 rad of raw observations (D,) or (B, D)."""
         o = np.asarray(obs, dtype=np.float64)
-        return -self.w_progress * np.abs(o[..., 0] - o[..., self.target_index]) / PROGRESS_SCALE
+        phi = -self.w_progress * np.abs(o[..., 0] - o[..., self.target_index]) / PROGRESS_SCALE
+        if self.w_calm > 0:  # the nominal link's tip vibration about its static sag
+            vib = o[..., 1:self.n + 1] @ self.tip - np.cos(o[..., 0]) * self.sag0
+            phi = phi - self.w_calm * np.abs(vib) / CALM_SCALE
+        return phi
 
     def cost(self, last_obs: np.ndarray, tip, sag) -> np.ndarray:
         last = np.asarray(last_obs, dtype=np.float64)
@@ -576,6 +586,7 @@ class _Shaping:
 
 
 PROGRESS_SCALE = 0.5  # [rad] angle error of progress potential −w_progress (the paper's move)
+CALM_SCALE = 0.01  # [m] tip vibration of calm potential −w_calm
 
 _SHAPING_DOC = """
     Training-only reward shaping:
@@ -583,7 +594,7 @@ _SHAPING_DOC = """
         r' = r − w_angle·min(|e|/angle_scale, 1) − w_vib·min(|δv|/vib_scale, 1) + γΦ(s') − Φ(s)
 
     with e = θ − target [rad] and δv = v_t − v_s(θ) [m] after the step, and the progress
-    potential Φ(s) = −w_progress·|e|/0.5 rad (a failed state keeps its Φ: with Φ = 0 there, a
+    potential Φ(s) = −w_progress·|e|/0.5 rad − w_calm·|δv|/0.01 m (a failed state keeps its Φ: with Φ = 0 there, a
     failure far from the target would be paid |Φ|). The linear terms keep a
     constant pull towards exact rest at the target, and they move the optimum. The potential term
     does not (Ng, Harada & Russell 1999: potential-based shaping leaves the optimal policies of the
@@ -594,7 +605,7 @@ _SHAPING_DOC = """
 
     Args:
         w_angle, w_vib: weights (>= 0); angle_scale [rad], vib_scale [m]: the errors where each
-            term saturates (> 0); w_progress: weight of the potential (>= 0); gamma: the learner's
+            term saturates (> 0); w_progress, w_calm: weights of the potential (>= 0); gamma: the learner's
             discount (in (0, 1]), for which the potential term leaves the optimum unchanged.
 """
 
@@ -603,12 +614,12 @@ class PrecisionReward(gym.Wrapper, RecordConstructorArgs):
     __doc__ = "Linear precision terms added to the reward (single env).\n" + _SHAPING_DOC
 
     def __init__(self, env: gym.Env, w_angle: float = 0.0, angle_scale: float = 0.05, w_vib: float = 0.0,
-                 vib_scale: float = 0.005, w_progress: float = 0.0, gamma: float = 0.995):
+                 vib_scale: float = 0.005, w_progress: float = 0.0, gamma: float = 0.995, w_calm: float = 0.0):
         RecordConstructorArgs.__init__(self, w_angle=w_angle, angle_scale=angle_scale, w_vib=w_vib, vib_scale=vib_scale,
-                                       w_progress=w_progress, gamma=gamma)
+                                       w_progress=w_progress, gamma=gamma, w_calm=w_calm)
         gym.Wrapper.__init__(self, env)
         self._s = _Shaping(env.observation_space, _unwrapped_task(env), w_angle, angle_scale, w_vib, vib_scale,
-                           type(self).__name__, w_progress, gamma)
+                           type(self).__name__, w_progress, gamma, w_calm)
         self._phi = 0.0
 
     def reset(self, *, seed=None, options=None):
@@ -629,10 +640,11 @@ class VectorPrecisionReward(VectorWrapper):
     __doc__ = "Linear precision terms added to the rewards (vector env; `info['env_reward']` (N,)).\n" + _SHAPING_DOC
 
     def __init__(self, env: gym.vector.VectorEnv, w_angle: float = 0.0, angle_scale: float = 0.05,
-                 w_vib: float = 0.0, vib_scale: float = 0.005, w_progress: float = 0.0, gamma: float = 0.995):
+                 w_vib: float = 0.0, vib_scale: float = 0.005, w_progress: float = 0.0, gamma: float = 0.995,
+                 w_calm: float = 0.0):
         super().__init__(env)
         self._s = _Shaping(env.single_observation_space, _unwrapped_task(env), w_angle, angle_scale, w_vib,
-                           vib_scale, type(self).__name__, w_progress, gamma)
+                           vib_scale, type(self).__name__, w_progress, gamma, w_calm)
         self._mode = _mode(env)
         self._pending = np.zeros(self.num_envs, dtype=bool)
         self._phi = np.zeros(self.num_envs)
