@@ -605,8 +605,11 @@ _SHAPING_DOC = """
 
     Args:
         w_angle, w_vib: weights (>= 0); angle_scale [rad], vib_scale [m]: the errors where each
-            term saturates (> 0); w_progress, w_calm: weights of the potential (>= 0); gamma: the learner's
-            discount (in (0, 1]), for which the potential term leaves the optimum unchanged.
+            term saturates (> 0); w_progress, w_calm: weights of the potential (>= 0); gamma: the
+            discount of the potential term (in (0, 1]). With the learner's discount the term leaves the
+            optimum exactly unchanged, but standing still then earns (γ − 1)Φ ≥ 0 a step, most far from
+            the target, which a learner of a 200-step episode can settle into; with gamma = 1 it earns
+            nothing, and an episode's shaping sums to Φ(end) − Φ(start): the end state's distance.
 """
 
 
