@@ -553,8 +553,9 @@ class VectorEpisodeMetrics(VectorWrapper):
 
 class _Shaping:
     def __init__(self, space, task, w_angle, angle_scale, w_vib, vib_scale, wrapper, w_progress=0.0, gamma=0.995,
-                 w_calm=0.0):
+                 w_calm=0.0, w_settle=0.0):
         self.target_index = _state_size(space, task, wrapper)
+        self.w_settle = _check_weight("w_settle", w_settle)
         self.n = (self.target_index - 2) // 2
         self.w_calm = _check_weight("w_calm", w_calm)
         link = FlexibleLink(_nominal_params(None, task))
@@ -576,6 +577,14 @@ class _Shaping:
         if self.w_calm > 0:  # the nominal link's tip vibration about its static sag
             vib = o[..., 1:self.n + 1] @ self.tip - np.cos(o[..., 0]) * self.sag0
             phi = phi - self.w_calm * np.abs(vib) / CALM_SCALE
+        if self.w_settle > 0:  # log distances to the settling band (1 % of the move, 1 mm)
+            from .task import BAND_ANGLE, BAND_ANGLE_MIN, BAND_VIBRATION
+
+            e = o[..., 0] - o[..., self.target_index]
+            eps = np.maximum(BAND_ANGLE * np.abs(o[..., self.target_index] - o[..., self.target_index + 1]),
+                             BAND_ANGLE_MIN)
+            vib = o[..., 1:self.n + 1] @ self.tip - np.cos(o[..., 0]) * self.sag0
+            phi = phi - self.w_settle * (np.log1p(np.abs(e) / eps) + np.log1p(np.abs(vib) / BAND_VIBRATION))
         return phi
 
     def cost(self, last_obs: np.ndarray, tip, sag) -> np.ndarray:
@@ -594,7 +603,8 @@ _SHAPING_DOC = """
         r' = r − w_angle·min(|e|/angle_scale, 1) − w_vib·min(|δv|/vib_scale, 1) + γΦ(s') − Φ(s)
 
     with e = θ − target [rad] and δv = v_t − v_s(θ) [m] after the step, and the progress
-    potential Φ(s) = −w_progress·|e|/0.5 rad − w_calm·|δv|/0.01 m (a failed state keeps its Φ: with Φ = 0 there, a
+    potential Φ(s) = −w_progress·|e|/0.5 rad − w_calm·|δv|/0.01 m − w_settle·[ln(1 + |e|/ε_θ) +
+    ln(1 + |δv|/ε_v)] with ε_θ, ε_v the settling band of the reward (a failed state keeps its Φ: with Φ = 0 there, a
     failure far from the target would be paid |Φ|). The linear terms keep a
     constant pull towards exact rest at the target, and they move the optimum. The potential term
     does not (Ng, Harada & Russell 1999: potential-based shaping leaves the optimal policies of the
@@ -605,7 +615,7 @@ _SHAPING_DOC = """
 
     Args:
         w_angle, w_vib: weights (>= 0); angle_scale [rad], vib_scale [m]: the errors where each
-            term saturates (> 0); w_progress, w_calm: weights of the potential (>= 0); gamma: the
+            term saturates (> 0); w_progress, w_calm, w_settle: weights of the potential (>= 0); gamma: the
             discount of the potential term (in (0, 1]). With the learner's discount the term leaves the
             optimum exactly unchanged, but standing still then earns (γ − 1)Φ ≥ 0 a step, most far from
             the target, which a learner of a 200-step episode can settle into; with gamma = 1 it earns
@@ -617,12 +627,13 @@ class PrecisionReward(gym.Wrapper, RecordConstructorArgs):
     __doc__ = "Linear precision terms added to the reward (single env).\n" + _SHAPING_DOC
 
     def __init__(self, env: gym.Env, w_angle: float = 0.0, angle_scale: float = 0.05, w_vib: float = 0.0,
-                 vib_scale: float = 0.005, w_progress: float = 0.0, gamma: float = 0.995, w_calm: float = 0.0):
+                 vib_scale: float = 0.005, w_progress: float = 0.0, gamma: float = 0.995, w_calm: float = 0.0,
+                 w_settle: float = 0.0):
         RecordConstructorArgs.__init__(self, w_angle=w_angle, angle_scale=angle_scale, w_vib=w_vib, vib_scale=vib_scale,
-                                       w_progress=w_progress, gamma=gamma, w_calm=w_calm)
+                                       w_progress=w_progress, gamma=gamma, w_calm=w_calm, w_settle=w_settle)
         gym.Wrapper.__init__(self, env)
         self._s = _Shaping(env.observation_space, _unwrapped_task(env), w_angle, angle_scale, w_vib, vib_scale,
-                           type(self).__name__, w_progress, gamma, w_calm)
+                           type(self).__name__, w_progress, gamma, w_calm, w_settle)
         self._phi = 0.0
 
     def reset(self, *, seed=None, options=None):
@@ -644,10 +655,10 @@ class VectorPrecisionReward(VectorWrapper):
 
     def __init__(self, env: gym.vector.VectorEnv, w_angle: float = 0.0, angle_scale: float = 0.05,
                  w_vib: float = 0.0, vib_scale: float = 0.005, w_progress: float = 0.0, gamma: float = 0.995,
-                 w_calm: float = 0.0):
+                 w_calm: float = 0.0, w_settle: float = 0.0):
         super().__init__(env)
         self._s = _Shaping(env.single_observation_space, _unwrapped_task(env), w_angle, angle_scale, w_vib,
-                           vib_scale, type(self).__name__, w_progress, gamma, w_calm)
+                           vib_scale, type(self).__name__, w_progress, gamma, w_calm, w_settle)
         self._mode = _mode(env)
         self._pending = np.zeros(self.num_envs, dtype=bool)
         self._phi = np.zeros(self.num_envs)

@@ -4,11 +4,11 @@
 #   python -m rl_zoo3.train --algo ppo --env FlexLink-v0 --gym-packages flexlink_gym \
 #       --conf-file agents/hyperparams/ppo.yml                          # RL Zoo, same file
 #
-# The default run (python train.py) takes about 8-9 minutes on 2 CPU cores: the native vector
+# The default run (python train.py) takes about 5-6 minutes on 2 CPU cores: the native vector
 # env steps 32 links in one numba call, so PPO runs at ~15k env steps/s with a 64x64 MLP.
 FlexLink-v0:
   n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
-  n_timesteps: !!float 8.0e6
+  n_timesteps: !!float 5.0e6
   policy: MlpPolicy
   normalize: {norm_obs: true, norm_reward: true}   # obs scales span 0.38 .. 140 (bounds); gamma follows PPO's
   n_steps: 128               # rollout 128 x 32 = 4096 steps (~20 episodes of 200 steps)
@@ -26,10 +26,13 @@ FlexLink-v0:
   env_kwargs:
     move_range: [-0.9, 0.9]              # covers every evaluation manoeuvre (up to 0.8 rad)
     damping_ratio_range: [0.0, 0.03]     # domain randomisation of the modal damping (payload: nominal)
-    # reward weights: the env defaults (w_band, w_guide, w_effort, w_torque_rate, w_peak, w_peak4, w_failure)
+    # a failure costs 0.02 x the worst live step (~5.7) for every step left: still far above any live
+    # step of a move, but early failures no longer swamp VecNormalize's running return scale
+    w_failure: 0.02
+    # reward weights: the env defaults (w_band, w_guide, w_effort, w_torque_rate, w_peak, w_peak4)
   env_wrapper:               # the agent-side transforms; train.py applies their vector forms
-    # torque = holding torque of the nominal link at θ + 50·action [N·m]
-    - flexlink_gym.wrappers.GravityFeedforwardAction: {}
+    # the action is a torque rate: τ = τ_prev + 10·action [N·m per 5 ms step], so chatter is impossible
+    - flexlink_gym.wrappers.GravityFeedforwardAction: {max_rate: 10.0}
     # a time-invariant feedback law (the time limit is bootstrapped through) that also sees θ − target
     - flexlink_gym.wrappers.AgentObservation: {drop: [time], angle_error: true}
 
@@ -39,5 +42,7 @@ harness:
     eval_freq: 250000          # env steps between evaluations on the fixed manoeuvres
     checkpoint_freq: 500000    # env steps between checkpoints
     stop_on_target: null       # {metric: threshold}: stop once every eval mean is at or below it
-    reward_shaping: null       # training-only precision terms (flexlink_gym.wrappers.PrecisionReward kwargs)
+    # training-only shaping (flexlink_gym.wrappers.PrecisionReward): potential-based progress towards the
+    # target and calm (tip vibration) terms; with gamma 1 an episode's shaping is Φ(end) − Φ(start)
+    reward_shaping: {w_progress: 50.0, w_calm: 20.0, gamma: 1.0}
     torch_threads: 1
