@@ -81,7 +81,7 @@ def test_adapter_matches_make_vec_transition_by_transition():
     assert truncated_seen >= 2 and failed_seen >= 1
 
 
-def test_adapter_passes_sb3_checks_and_learns():
+def test_adapter_passes_sb3_checks_and_ppo_steps_through_it():
     from stable_baselines3 import PPO
 
     venv = VecCheckNan(make_training_env(4, seed=0, normalize={"norm_obs": True, "norm_reward": True}), raise_exception=True)
@@ -100,7 +100,8 @@ def test_adapter_passes_sb3_checks_and_learns():
             assert "episode" in infos[i] and set(infos[i]["flexlink"]) >= {"residual_vibration", "final_angle_error"}
             assert venv.observation_space.shape == infos[i]["terminal_observation"].shape
     model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=1, policy_kwargs={"net_arch": [16]}, seed=0)
-    model.learn(128)
+    model.learn(128)  # a smoke test of the plumbing (rollout buffer, updates), not of learning
+    assert model.num_timesteps == 128
 
 
 def test_rescale_action_maps_unit_box_to_torque():
