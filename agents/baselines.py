@@ -198,7 +198,7 @@ def make_baselines(params: LinkParams | dict | None = None, max_torque: float = 
     def min_cost_plan(theta0: float, target: float) -> np.ndarray:
         from flexlink_gym.optimal import min_cost
 
-        return min_cost(params, theta0, target, env_kwargs=plan_kwargs).torques
+        return min_cost(params, theta0, target, env_kwargs=plan_kwargs, cache=True).torques
 
     for name, factory in (("time_optimal", time_optimal_plan), ("optimal", min_cost_plan)):
         out[name] = PlanPolicy(factory, out["lqr"], control_dt, max_torque, params.n_modes)

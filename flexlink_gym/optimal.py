@@ -648,7 +648,8 @@ def stage_costs(stage_cost: StageCost, w, s_or_plan, states: np.ndarray, torques
 def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float = 0.0, target: float = 0.5,
              env_kwargs: Mapping[str, Any] | None = None, stage_cost: StageCost | None = None, weights=None,
              warm_start: np.ndarray | None = None, max_iter: int = 400, expand: bool = False,
-             rigid_durations: Sequence[float] = (0.2, 0.25, 0.3)) -> Plan:
+             rigid_durations: Sequence[float] = (0.2, 0.25, 0.3),
+             cache: bool | str | os.PathLike = False) -> Plan:
     """The open-loop optimum over one episode of Σ stage costs (default: FlexLink-v0's own reward).
 
     The episode is that of FlexLink-v0 made with `env_kwargs` (params given here override its
@@ -661,7 +662,8 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
     The problem is not convex (the band costs are not): IPOPT runs from each start and the best
     return is kept (plan.info["starts"] has each start's return).
     plan.torques (episode steps,), plan.ret = −Σ cost = the return the env gives those torques
-    (with the default cost).
+    (with the default cost). cache: True (the default directory), a directory, or False: with the
+    default starts, reuse and store the optimum's torques (keyed by every input).
     """
     kw = dict(env_kwargs or {})
     if params is not None:
@@ -688,6 +690,26 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
         starts = np.atleast_2d(np.asarray(warm_start, dtype=float))
         if starts.shape[1] != K:
             raise ValueError(f"warm_start has {starts.shape[1]} torques: expected {K} (one per episode step)")
+    store = None
+    if cache and warm_start is None:
+        key = json.dumps({"v": CACHE_VERSION, "problem": "min_cost", "params": dataclasses.asdict(s.params),
+                          "theta0": s.theta0, "target": s.target, "max_torque": s.max_torque,
+                          "control_dt": s.control_dt, "sim_dt": s.sim_dt, "steps": K,
+                          "cost": getattr(stage_cost, "__qualname__", repr(stage_cost)), "weights": weights.tolist(),
+                          "starts": [float(d) for d in rigid_durations], "max_iter": max_iter}, sort_keys=True,
+                         default=list)
+        root = cache_dir() if cache is True else Path(cache)
+        store = root / "min_cost" / (hashlib.sha256(key.encode()).hexdigest()[:24] + ".json")
+        try:
+            hit = json.loads(store.read_text())
+        except (OSError, ValueError):
+            hit = None
+        if hit is not None and hit.get("key") == key:
+            plan = s.plan(np.asarray(hit["torques"]))
+            costs = stage_costs(stage_cost, weights, s, plan.states, plan.torques, s.theta0, s.target, s.hold0,
+                                s.hold_f, s.link.model.tip, float(s.link.model.tip @ s.link.model.static_coordinates))
+            return dataclasses.replace(plan, ret=-float(costs.sum()), solve_time=0.0,
+                                       info={"cached": True, "costs": costs, "first_solve_time": hit.get("solve_time")})
     solve = _min_cost_solver(s, K, stage_cost, weights, max_iter, expand)
     best, tried, elapsed = None, [], 0.0
     for ws in starts:
@@ -697,7 +719,12 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
         if best is None or plan.ret > best[0].ret:
             best = (plan, info)
     plan, info = best
-    return dataclasses.replace(plan, solve_time=elapsed, info={**info, "starts": tried})
+    if store is not None:
+        store.parent.mkdir(parents=True, exist_ok=True)
+        tmp = store.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps({"key": key, "torques": plan.torques.tolist(), "solve_time": elapsed}))
+        os.replace(tmp, store)
+    return dataclasses.replace(plan, solve_time=elapsed, info={**info, "starts": tried, "cached": False})
 
 
 def _min_cost_solver(s: _Setup, K: int, stage_cost, weights, max_iter: int, expand: bool):

@@ -314,7 +314,7 @@ def study_frontier(out: str, shaped_rows: list[dict]) -> dict:
     man = PAPER_MANOEUVRE
     front = frontier(theta0=man.theta0, target=man.target, cache=True)
     points = {r["controller"]: (r["max_tip_deflection"], r["settling_time"]) for r in shaped_rows if r["damping"] == 0}
-    plan = min_cost(theta0=man.theta0, target=man.target)
+    plan = min_cost(theta0=man.theta0, target=man.target, cache=True)
     m = episode_metrics(plan.t, plan.states[:, 0], plan.tip_deflection, plan.static_tip_deflection, plan.torques,
                         man.target, man.theta0, residual_window=man.residual_window)
     points["optimal (min_cost)"] = (m["max_tip_deflection"], m["settling_time"])

@@ -126,10 +126,14 @@ def test_frontier_cache_and_duration(tmp_path):
     assert len(lines) == 1 + 2 + 2 and lines[-1].startswith("controller,ppo,")
 
 
-def test_min_cost_return_replays_through_env():
+def test_min_cost_return_replays_through_env(tmp_path):
     env_kwargs = {"episode_duration": 0.4}
-    plan = optimal.min_cost(theta0=0.0, target=0.5, env_kwargs=env_kwargs)
-    assert plan.torques.shape == (80,)
+    plan = optimal.min_cost(theta0=0.0, target=0.5, env_kwargs=env_kwargs, cache=tmp_path)
+    assert plan.torques.shape == (80,) and not plan.info["cached"]
+    again = optimal.min_cost(theta0=0.0, target=0.5, env_kwargs=env_kwargs, cache=tmp_path)  # from the cache
+    assert again.info["cached"] and np.array_equal(again.torques, plan.torques) and again.ret == plan.ret
+    other = optimal.min_cost(theta0=0.0, target=0.4, env_kwargs=env_kwargs, cache=tmp_path)  # another key
+    assert not other.info["cached"]
     env = gym.make("FlexLink-v0", **env_kwargs)
     env.reset(options={"theta0": 0.0, "target": 0.5})
     ret = 0.0
