@@ -103,21 +103,14 @@ class ObservationLayout:
     def a_dot(self) -> slice:
         return slice(self.n + 2, 2 + 2 * self.n)
 
-    @property
-    def target(self) -> int:
-        return 2 + 2 * self.n + OBS_FEATURES.index("target")
+    def feature(self, name: str) -> int:
+        """Index of the task feature `name` (one of OBS_FEATURES), after the 2+2n state entries."""
+        return 2 + 2 * self.n + OBS_FEATURES.index(name)
 
-    @property
-    def theta0(self) -> int:
-        return 2 + 2 * self.n + OBS_FEATURES.index("theta0")
-
-    @property
-    def time(self) -> int:
-        return 2 + 2 * self.n + OBS_FEATURES.index("time")
-
-    @property
-    def previous_torque(self) -> int:
-        return 2 + 2 * self.n + OBS_FEATURES.index("previous_torque")
+    target = property(lambda self: self.feature("target"))
+    theta0 = property(lambda self: self.feature("theta0"))
+    time = property(lambda self: self.feature("time"))
+    previous_torque = property(lambda self: self.feature("previous_torque"))
 
     @property
     def size(self) -> int:
