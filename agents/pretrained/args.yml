@@ -1,7 +1,7 @@
 timesteps: null
-seed: 0
+seed: 1
 n_envs: null
-out: agents/pretrained
+out: /work/main/sweeps/default/seed_1
 resume: null
 config: null
 env_kwargs: {}

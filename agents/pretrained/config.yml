@@ -1,9 +1,9 @@
 env_id: FlexLink-v0
 algo: ppo
-seed: 0
+seed: 1
 hyperparams:
   n_envs: 32
-  n_timesteps: 8000000.0
+  n_timesteps: 5000000.0
   policy: MlpPolicy
   normalize:
     norm_obs: true
@@ -18,16 +18,8 @@ hyperparams:
   ent_coef: 0.0
   vf_coef: 0.5
   max_grad_norm: 0.5
-  policy_kwargs:
-    net_arch:
-      pi:
-      - 64
-      - 64
-      vf:
-      - 64
-      - 64
-    activation_fn: tanh
-    log_std_init: -1.0
+  policy_kwargs: dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh,
+    log_std_init=-1.0)
   env_kwargs:
     move_range:
     - -0.9
@@ -35,16 +27,25 @@ hyperparams:
     damping_ratio_range:
     - 0.0
     - 0.03
-    w_angle: 10.0
-    w_vib: 1.0
+    w_failure: 0.02
+  env_wrapper:
+  - flexlink_gym.wrappers.GravityFeedforwardAction:
+      max_rate: 10.0
+  - flexlink_gym.wrappers.PrecisionReward:
+      w_progress: 50.0
+      w_calm: 20.0
+      gamma: 1.0
+  - flexlink_gym.wrappers.AgentObservation:
+      drop:
+      - time
+      angle_error: true
   eval_freq: 250000
   checkpoint_freq: 500000
   stop_on_target: null
-  gravity_feedforward: true
-  angle_error_obs: true
-  drop_obs:
-  - time
-  reward_shaping: null
+  reward_shaping:
+    w_progress: 50.0
+    w_calm: 20.0
+    gamma: 1.0
   torch_threads: 1
 env_kwargs:
   move_range:
@@ -53,5 +54,4 @@ env_kwargs:
   damping_ratio_range:
   - 0.0
   - 0.03
-  w_angle: 10.0
-  w_vib: 1.0
+  w_failure: 0.02
