@@ -427,7 +427,7 @@ _COLUMNS = (
     ("settling_time", "settling [s]", 1.0, "{:.3f}"),
     ("peak_torque", "peak τ [N·m]", 1.0, "{:.1f}"),
     ("control_effort", "∫τ² dt [N²m²s]", 1.0, "{:.1f}"),
-    ("torque_variation", "Σ|Δτ| [N·m]", 1.0, "{:.0f}"),
+    ("torque_variation", "Σ\\|Δτ\\| [N·m]", 1.0, "{:.0f}"),
     ("time_optimal_ratio", "settling / frontier", 1.0, "{:.2f}"),
     ("return", "return", 1.0, "{:.2f}"),
 )

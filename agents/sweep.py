@@ -73,7 +73,7 @@ _COLUMNS = {
     "peak_torque": ("peak τ [N·m]", 1.0, "{:.1f}"),
     "control_effort": ("∫τ² dt [N²m²s]", 1.0, "{:.1f}"),
     "return": ("return", 1.0, "{:.2f}"),
-    "torque_variation": ("Σ|Δτ| [N·m]", 1.0, "{:.1f}"),
+    "torque_variation": ("Σ\\|Δτ\\| [N·m]", 1.0, "{:.1f}"),
     "time_optimal_ratio": ("T / T_opt", 1.0, "{:.2f}"),
 }
 
