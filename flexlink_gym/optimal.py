@@ -447,23 +447,42 @@ def _bound_key(bound: float | None) -> str:
     return "none" if bound is None else repr(float(bound))
 
 
+def _cache_file(where, kind: str, key: str) -> Path:
+    """The cache file of problem `kind` for `key` (a JSON string of every input) under `where`
+    (True: `cache_dir()`, or a directory)."""
+    root = cache_dir() if where is True else Path(where)
+    return root / kind / (hashlib.sha256(key.encode()).hexdigest()[:24] + ".json")
+
+
+def _read_cached(path: Path, key: str) -> dict | None:
+    """The cached record at `path` if it was stored for `key`, else None."""
+    try:
+        data = json.loads(path.read_text())
+    except (OSError, ValueError):
+        return None
+    return data if isinstance(data, dict) and data.get("key") == key else None
+
+
+def _write_cached(path: Path, record: dict) -> None:
+    """Stores `record` at `path` atomically (concurrent evaluations share the cache)."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(f".{os.getpid()}.tmp")
+    tmp.write_text(json.dumps(record))
+    os.replace(tmp, path)
+
+
 class _Cache:
     """One JSON file per manoeuvre (keyed by every input): {bound: {steps, lower, peak, torques}}."""
 
     def __init__(self, s: _Setup, where):
-        root = cache_dir() if where is True else Path(where)
-        key = json.dumps({"v": CACHE_VERSION, "params": dataclasses.asdict(s.params), "theta0": s.theta0,
-                          "target": s.target, "max_torque": s.max_torque, "control_dt": s.control_dt,
-                          "sim_dt": s.sim_dt}, sort_keys=True, default=list)
-        self.path = root / "time_optimal" / (hashlib.sha256(key.encode()).hexdigest()[:24] + ".json")
-        self.key = key
+        self.key = json.dumps({"v": CACHE_VERSION, "params": dataclasses.asdict(s.params), "theta0": s.theta0,
+                               "target": s.target, "max_torque": s.max_torque, "control_dt": s.control_dt,
+                               "sim_dt": s.sim_dt}, sort_keys=True, default=list)
+        self.path = _cache_file(where, "time_optimal", self.key)
 
     def _load(self) -> dict:
-        try:
-            data = json.loads(self.path.read_text())
-            return data["moves"] if data.get("key") == self.key else {}
-        except (OSError, ValueError, KeyError):
-            return {}
+        data = _read_cached(self.path, self.key)
+        return data.get("moves", {}) if data is not None else {}
 
     def get(self, bound):
         return self._load().get(_bound_key(bound))
@@ -485,10 +504,7 @@ class _Cache:
         moves = self._load()
         moves[_bound_key(bound)] = {"steps": plan.steps, "lower": int(lower), "peak": plan.max_tip_deflection,
                                     "solve_time": plan.solve_time, "torques": plan.torques.tolist()}
-        self.path.parent.mkdir(parents=True, exist_ok=True)
-        tmp = self.path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"key": self.key, "moves": moves}))
-        os.replace(tmp, self.path)
+        _write_cached(self.path, {"key": self.key, "moves": moves})
 
 
 def time_optimal_duration(params=None, theta0: float = 0.0, target: float = 0.5, max_torque: float = 50.0,
@@ -616,19 +632,11 @@ StageCost = Callable[..., Any]
 
 def env_stage_cost(env_kwargs: Mapping[str, Any] | None = None):
     """(stage_cost, w, task): FlexLink-v0's own reward for these env kwargs, as an `objective` stage
-    cost. A task with `reward_weights` rewards −objective.band_cost with them; an older task, the
-    saturated squares of `objective.v0_cost` with its weights."""
+    cost: −objective.band_cost with the task's `reward_weights`."""
     from . import task as task_mod
 
     t = task_mod.FlexLinkTask(**dict(env_kwargs or {}))
-    if hasattr(t, "reward_weights"):
-        return objective.band_cost, np.asarray(t.reward_weights, dtype=float), t
-    w = t.weights
-    weights = objective.v0_weights(
-        w["w_angle"], w["w_vib"], w["w_rate"], w["w_torque"], getattr(task_mod, "ANGLE_SCALE", 0.5),
-        getattr(task_mod, "VIBRATION_SCALE", 0.01), getattr(task_mod, "RATE_SCALE", 5.0), t.max_torque,
-        getattr(task_mod, "COST_CAP", 4.0))
-    return objective.v0_cost, weights, t
+    return objective.band_cost, np.asarray(t.reward_weights, dtype=float), t
 
 
 def stage_costs(stage_cost: StageCost, w, s_or_plan, states: np.ndarray, torques: np.ndarray, theta0: float,
@@ -698,13 +706,9 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
                           "cost": getattr(stage_cost, "__qualname__", repr(stage_cost)), "weights": weights.tolist(),
                           "starts": [float(d) for d in rigid_durations], "max_iter": max_iter}, sort_keys=True,
                          default=list)
-        root = cache_dir() if cache is True else Path(cache)
-        store = root / "min_cost" / (hashlib.sha256(key.encode()).hexdigest()[:24] + ".json")
-        try:
-            hit = json.loads(store.read_text())
-        except (OSError, ValueError):
-            hit = None
-        if hit is not None and hit.get("key") == key:
+        store = _cache_file(cache, "min_cost", key)
+        hit = _read_cached(store, key)
+        if hit is not None:
             plan = s.plan(np.asarray(hit["torques"]))
             costs = stage_costs(stage_cost, weights, s, plan.states, plan.torques, s.theta0, s.target, s.hold0,
                                 s.hold_f, s.link.model.tip, float(s.link.model.tip @ s.link.model.static_coordinates))
@@ -720,10 +724,7 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
             best = (plan, info)
     plan, info = best
     if store is not None:
-        store.parent.mkdir(parents=True, exist_ok=True)
-        tmp = store.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps({"key": key, "torques": plan.torques.tolist(), "solve_time": elapsed}))
-        os.replace(tmp, store)
+        _write_cached(store, {"key": key, "torques": plan.torques.tolist(), "solve_time": elapsed})
     return dataclasses.replace(plan, solve_time=elapsed, info={**info, "starts": tried, "cached": False})
 
 
@@ -732,8 +733,8 @@ def _min_cost_solver(s: _Setup, K: int, stage_cost, weights, max_iter: int, expa
     from . import task as task_mod
 
     tr = _Transcription(s, K, _scale(s, s.simulate(_rigid_torques(s, min(K, 60)))))
-    tr.tip_bound(getattr(task_mod, "DEFLECTION_LIMIT", 0.5) * s.params.length * (1 - 1e-6))
-    rate_lim = getattr(task_mod, "HUB_RATE_LIMIT", 20.0) * (1 - 1e-6)
+    tr.tip_bound(task_mod.DEFLECTION_LIMIT * s.params.length * (1 - 1e-6))
+    rate_lim = task_mod.HUB_RATE_LIMIT * (1 - 1e-6)
     tr.lbz[s.n + 1, 1:] = -rate_lim / tr.D[s.n + 1]
     tr.ubz[s.n + 1, 1:] = rate_lim / tr.D[s.n + 1]
     X, tau = tr.X, tr.tau

@@ -44,7 +44,7 @@ from gymnasium.vector.utils import batch_space
 
 from .physics.link import FlexibleLink
 from .physics.params import LinkParams
-from .task import OBS_FEATURES
+from .task import BAND_ANGLE, BAND_ANGLE_MIN, BAND_VIBRATION, OBS_FEATURES
 
 #: names of the task features after the physical state [θ, a, θ̇, ȧ] in FlexLink-v0 observations
 TASK_FEATURES = OBS_FEATURES
@@ -571,20 +571,19 @@ class _Shaping:
             raise ValueError(f"gamma={gamma!r} is invalid: expected a number in (0, 1]")
 
     def potential(self, obs: np.ndarray) -> np.ndarray:
-        """Φ(s) = −w_progress·|θ − target| / 0.5 rad of raw observations (D,) or (B, D)."""
+        """Φ(s) of raw observations (D,) or (B, D): the progress, calm and settle potentials (see the doc)."""
         o = np.asarray(obs, dtype=np.float64)
-        phi = -self.w_progress * np.abs(o[..., 0] - o[..., self.target_index]) / PROGRESS_SCALE
-        if self.w_calm > 0:  # the nominal link's tip vibration about its static sag
+        target = o[..., self.target_index]
+        e = o[..., 0] - target
+        phi = -self.w_progress * np.abs(e) / PROGRESS_SCALE
+        if self.w_calm > 0 or self.w_settle > 0:  # the nominal link's tip vibration about its static sag
             vib = o[..., 1:self.n + 1] @ self.tip - np.cos(o[..., 0]) * self.sag0
-            phi = phi - self.w_calm * np.abs(vib) / CALM_SCALE
-        if self.w_settle > 0:  # log distances to the settling band (1 % of the move, 1 mm)
-            from .task import BAND_ANGLE, BAND_ANGLE_MIN, BAND_VIBRATION
-
-            e = o[..., 0] - o[..., self.target_index]
-            eps = np.maximum(BAND_ANGLE * np.abs(o[..., self.target_index] - o[..., self.target_index + 1]),
-                             BAND_ANGLE_MIN)
-            vib = o[..., 1:self.n + 1] @ self.tip - np.cos(o[..., 0]) * self.sag0
-            phi = phi - self.w_settle * (np.log1p(np.abs(e) / eps) + np.log1p(np.abs(vib) / BAND_VIBRATION))
+            if self.w_calm > 0:
+                phi = phi - self.w_calm * np.abs(vib) / CALM_SCALE
+            if self.w_settle > 0:  # log distances to the settling band (1 % of the move, 1 mm)
+                theta0 = o[..., self.target_index + OBS_FEATURES.index("theta0") - OBS_FEATURES.index("target")]
+                eps = np.maximum(BAND_ANGLE * np.abs(target - theta0), BAND_ANGLE_MIN)
+                phi = phi - self.w_settle * (np.log1p(np.abs(e) / eps) + np.log1p(np.abs(vib) / BAND_VIBRATION))
         return phi
 
     def cost(self, last_obs: np.ndarray, tip, sag) -> np.ndarray:
