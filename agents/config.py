@@ -53,6 +53,7 @@ HARNESS_KEYS = {
     "stop_on_target": "mapping of eval metric -> threshold; training stops once all are met (or null)",
     "torch_threads": "torch intra-op threads",
     "reward_shaping": "training-only precision terms (flexlink_gym.wrappers.PrecisionReward kwargs) or null",
+    "warm_start": "behaviour-cloning warm start from the optimum (agents.demonstrations.WarmStart fields) or null",
     "env_wrapper": "RL Zoo's list of flexlink_gym.wrappers with their kwargs (the agent-side transforms)",
     # older run configs (agents/pretrained/config.yml) carry the agent-side settings as flat keys
     "gravity_feedforward": "(older configs) add the nominal link's gravity holding torque at θ to the action",
@@ -283,7 +284,8 @@ class AgentSettings:
     """How the agent sees and acts on FlexLink-v0: one object for training, callbacks and the policy.
 
     The agent acts in [-1, 1] (`GravityFeedforwardAction`, always applied by the harness) and
-    sees `AgentObservation(drop=drop_obs, angle_error=angle_error_obs, scale=obs_scale)`.
+    sees `AgentObservation(drop=drop_obs, angle_error=angle_error_obs, scale=obs_scale,
+    band_features=band_features_obs)`.
     """
 
     gravity_feedforward: bool = False  # add the nominal link's holding torque τ_hold(θ) to the action
@@ -292,6 +294,7 @@ class AgentSettings:
     drop_obs: tuple[str, ...] = ()  # task features hidden from the agent: any of target, theta0, time, previous_torque
     angle_error_obs: bool = False  # append θ − target [rad] to what the agent sees
     obs_scale: str | None = None  # AgentObservation's scale: None, "bounds" or "typical"
+    band_features_obs: bool = False  # append the errors relative to the settling band (AgentObservation)
     reward_shaping: Mapping[str, float] | None = field(default=None, compare=False)  # training only
 
     @classmethod
@@ -306,10 +309,11 @@ class AgentSettings:
                 kw["feedforward_params"] = kwargs.get("params")
                 kw["max_torque_rate"] = kwargs.get("max_rate")
             elif name == _OBSERVATION:
-                _only(name, kwargs, ("drop", "angle_error", "scale"))
+                _only(name, kwargs, ("drop", "angle_error", "scale", "band_features"))
                 kw["drop_obs"] = kwargs.get("drop", ())
                 kw["angle_error_obs"] = kwargs.get("angle_error", False)
                 kw["obs_scale"] = kwargs.get("scale")
+                kw["band_features_obs"] = kwargs.get("band_features", False)
             elif name == _SHAPING:
                 kw["reward_shaping"] = kwargs
             elif name == _WRAPPERS + "EpisodeMetrics":
@@ -327,7 +331,7 @@ class AgentSettings:
             raise ValueError(f"drop_obs={drop!r} is invalid: expected a list among "
                              "['target', 'theta0', 'time', 'previous_torque']")
         kw["drop_obs"] = tuple(drop)
-        for key in ("gravity_feedforward", "angle_error_obs"):
+        for key in ("gravity_feedforward", "angle_error_obs", "band_features_obs"):
             if key in kw and not isinstance(kw[key], bool):
                 raise ValueError(f"{key}={kw[key]!r} is invalid: expected true or false")
         return cls(**kw)
@@ -360,6 +364,8 @@ class AgentSettings:
             out["angle_error"] = True
         if self.obs_scale is not None:
             out["scale"] = self.obs_scale
+        if self.band_features_obs:
+            out["band_features"] = True
         return out
 
     # --- applied to envs ------------------------------------------------------------------

@@ -35,6 +35,7 @@ from .policy import CONFIG_FILE, MODEL_FILE, VECNORMALIZE_FILE
 from .vec_env import make_training_env
 
 STATE_FILE = "state.json"
+WARM_START_FILE = "warm_start.json"  # the report of the behaviour-cloning warm start (agents.demonstrations)
 
 
 @dataclass
@@ -153,6 +154,10 @@ def resolve(args: TrainArgs) -> tuple[Path, dict[str, Any]]:
     if hp.get("batch_size", 64) > batch:
         raise ValueError(f"batch_size={hp['batch_size']!r} is invalid: larger than n_steps·n_envs = {batch}")
     check_env_kwargs(config["env_kwargs"])
+    if hp.get("warm_start"):
+        from .demonstrations import WarmStart
+
+        WarmStart.from_mapping(hp["warm_start"])
     return run_dir, config
 
 
@@ -191,6 +196,11 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
     total = int(hp["n_timesteps"])
     seed = int(config["seed"]) + session  # a resumed session draws fresh episodes
     agent = cfg.AgentSettings.from_hyperparams(hp)  # the agent-side settings, one object for env, callbacks, policy
+    warm = None
+    if hp.get("warm_start"):
+        from .demonstrations import WarmStart
+
+        warm = WarmStart.from_mapping(hp["warm_start"])
     if resuming:
         model_path, stats_path, done_steps = latest_model(run_dir)
         venv = make_training_env(n_envs, env_kwargs, seed=seed, vecnormalize_path=str(stats_path) if stats_path else None,
@@ -202,6 +212,13 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
     else:
         venv = make_training_env(n_envs, env_kwargs, seed=seed, normalize=cfg.normalize_kwargs(hp), agent=agent)
         model = PPO(hp.get("policy", "MlpPolicy"), venv, seed=seed, device="cpu", verbose=0, **cfg.ppo_kwargs(hp))
+        if warm is not None:
+            from .demonstrations import warm_start
+
+            report = warm_start(model, venv, agent, env_kwargs, warm, seed, verbose=args.verbose)
+            (run_dir / WARM_START_FILE).write_text(json.dumps(report, indent=1))
+    if warm is not None and warm.freeze_log_std and hasattr(model.policy, "log_std"):
+        model.policy.log_std.requires_grad_(False)  # no gradient: Adam leaves the exploration noise as it is
     model.set_logger(configure(str(run_dir / "logs" / str(session)), ["csv", "tensorboard"] + (["stdout"] if args.verbose > 1 else [])))
     # tensorboard events go to logs/<session>/ beside progress.csv
 

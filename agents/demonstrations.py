@@ -1,0 +1,281 @@
+"""A behaviour-cloning warm start of PPO from the objective's optimum.
+
+The expert of a manoeuvre is its `flexlink_gym.optimal.min_cost` plan (the open-loop optimum of
+FlexLink-v0's own return), tracked by the LQR gain K of its target:
+
+    τ = clip(τ_plan[k] − K (x − x_plan[k]), −max_torque, max_torque)      [N·m]
+
+The manoeuvres are drawn from the training env's own reset distribution (a fixed draw, `seed`,
+shared by every training seed). The expert is rolled out `rollouts` times per manoeuvre on the
+training env's randomised links, with Gaussian noise of standard deviation 0 .. `noise` on the
+agent's [-1, 1] action (DART, Laskey et al. 2017: the labels are the expert's actions at the
+states the noise visits, so the clone learns to correct its own errors). Then:
+
+- VecNormalize's observation and return statistics start from the demonstrations;
+- the policy network's mean action is fitted to the expert's actions (mean squared error) and the
+  value network to the Monte Carlo returns of the reward PPO sees (shaped, normalised and
+  discounted as in training), for `epochs` passes with Adam;
+- PPO trains from there.
+
+The expert is used before training only: the policy has no controller in its loop. The settings are
+`harness: {FlexLink-v0: {warm_start: {...}}}` in the hyperparameter file (the fields of `WarmStart`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+import time
+from dataclasses import dataclass
+from typing import Any, Mapping
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class WarmStart:
+    """Settings of the warm start (`harness.<env id>.warm_start` in the hyperparameter file)."""
+
+    manoeuvres: int = 48  # drawn manoeuvres, one min_cost plan each (cached on disk)
+    rollouts: int = 8  # noisy expert rollouts per manoeuvre
+    noise: float = 0.3  # largest action-noise standard deviation (the rollouts span 0 .. noise)
+    epochs: int = 30  # passes over the demonstrations
+    learning_rate: float = 1e-3  # Adam
+    batch_size: int = 1024
+    value_weight: float = 1.0  # weight of the value loss against the action loss
+    seed: int = 0  # the draw of the manoeuvres (the noise and the batches follow the training seed)
+    plan_starts: tuple[float, ...] = (0.25,)  # rigid-move durations [s] that start each min_cost solve
+    # train.py keeps the policy's exploration noise at log_std_init through PPO: with it learned, PPO widens the
+    # noise of the clone (to std 18 of the [-1, 1] action within 0.5M steps) and loses its precision
+    freeze_log_std: bool = True
+
+    @classmethod
+    def from_mapping(cls, value: Mapping[str, Any] | None) -> "WarmStart":
+        if not isinstance(value, Mapping):
+            raise ValueError(f"warm_start={value!r} is invalid: expected a mapping of {list(cls.field_names())}")
+        unknown = sorted(set(value) - set(cls.field_names()))
+        if unknown:
+            raise ValueError(f"warm_start: unknown key(s) {unknown}; expected some of {list(cls.field_names())}")
+        kw = dict(value)
+        for name in ("manoeuvres", "rollouts", "epochs", "batch_size"):
+            if name in kw and (isinstance(kw[name], bool) or not isinstance(kw[name], int) or kw[name] < 1):
+                raise ValueError(f"warm_start.{name}={kw[name]!r} is invalid: expected an integer >= 1")
+        if "seed" in kw and (isinstance(kw["seed"], bool) or not isinstance(kw["seed"], int) or kw["seed"] < 0):
+            raise ValueError(f"warm_start.seed={kw['seed']!r} is invalid: expected an integer >= 0")
+        for name, positive in (("noise", False), ("learning_rate", True), ("value_weight", False)):
+            if name in kw:
+                v = kw[name]
+                ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
+                if not ok or v < 0 or (positive and v == 0):
+                    raise ValueError(f"warm_start.{name}={v!r} is invalid: expected a finite number "
+                                     f"{'> 0' if positive else '>= 0'}")
+                kw[name] = float(v)
+        if "freeze_log_std" in kw and not isinstance(kw["freeze_log_std"], bool):
+            raise ValueError(f"warm_start.freeze_log_std={kw['freeze_log_std']!r} is invalid: expected true or false")
+        if "plan_starts" in kw:
+            starts = kw["plan_starts"]
+            if not isinstance(starts, (list, tuple)) or not starts or not all(
+                    isinstance(d, (int, float)) and not isinstance(d, bool) and 0 < d <= 1.0 for d in starts):
+                raise ValueError(f"warm_start.plan_starts={starts!r} is invalid: expected a list of durations in "
+                                 "(0, 1] s")
+            kw["plan_starts"] = tuple(float(d) for d in starts)
+        return cls(**kw)
+
+    @classmethod
+    def field_names(cls) -> tuple[str, ...]:
+        return tuple(f.name for f in dataclasses.fields(cls))
+
+
+def draw_manoeuvres(env_kwargs: Mapping[str, Any], count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
+    """(θ0, target) (count,) [rad] of the training env's first resets with `seed`."""
+    from flexlink_gym.task import ObservationLayout
+
+    from .vec_env import make_native_vec_env
+
+    venv = make_native_vec_env(count, env_kwargs)
+    obs, _ = venv.reset(seed=int(seed))
+    layout = ObservationLayout(venv.task.n)
+    venv.close()
+    return obs[:, layout.theta0].astype(np.float64), obs[:, layout.target].astype(np.float64)
+
+
+def expert_plans(env_kwargs: Mapping[str, Any], theta0: np.ndarray, target: np.ndarray, starts=(0.25,),
+                 verbose: int = 0) -> list:
+    """The `min_cost` plan of each manoeuvre on the env's nominal link (disk-cached)."""
+    from flexlink_gym import optimal
+
+    plans = []
+    for i, (a, b) in enumerate(zip(theta0, target)):
+        plans.append(optimal.min_cost(theta0=float(a), target=float(b), env_kwargs=env_kwargs,
+                                      rigid_durations=tuple(starts), cache=True))
+        if verbose > 1:
+            print(f"  plan {i + 1}/{len(theta0)}: {a:+.3f} -> {b:+.3f} rad, return {plans[-1].ret:.2f}", flush=True)
+    return plans
+
+
+@dataclass
+class Demonstrations:
+    """Noisy expert rollouts, (steps, rows) major: what the agent saw, the expert's action, the reward."""
+
+    observations: np.ndarray  # (K, B, D) the agent's observation before each step (not normalised)
+    actions: np.ndarray  # (K, B) the expert's action in [-1, 1] at that state
+    rewards: np.ndarray  # (K, B) the reward PPO sees (shaped when the harness shapes it), before VecNormalize
+    alive: np.ndarray  # (K, B) bool: the row's episode was still running (False after a failure)
+    noise: np.ndarray  # (B,) action-noise standard deviation of each row
+    env_returns: np.ndarray  # (B,) FlexLink-v0's return of each row
+    plan_returns: np.ndarray  # (B,) the plan's return on the nominal link
+
+
+def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: int, noise: float,
+                   seed: int) -> Demonstrations:
+    """`rollouts` noisy rollouts of each plan's tracking expert through the agent's training stack."""
+    from flexlink_gym.lqr import LQRController
+    from flexlink_gym.wrappers import VectorAgentObservation, VectorGravityFeedforwardAction
+
+    from .vec_env import make_native_vec_env
+
+    M = len(plans)
+    B = M * rollouts
+    native = make_native_vec_env(B, env_kwargs)
+    task = native.task
+    stack = agent.wrap_vector_env(native, training=True)
+    observe = stack.observation if isinstance(stack, VectorAgentObservation) else (lambda o: o)
+    inner = stack.env if isinstance(stack, VectorAgentObservation) else stack
+    act = inner
+    while not isinstance(act, VectorGravityFeedforwardAction):
+        act = act.env
+    plan_of = np.repeat(np.arange(M), rollouts)
+    K = plans[0].torques.size
+    S = plans[0].states.shape[1]
+    tau_plan = np.stack([p.torques for p in plans])[plan_of]  # (B, K)
+    x_plan = np.stack([p.states for p in plans])[plan_of]  # (B, K+1, S)
+    gains = np.stack([LQRController(task.params, p.target, max_torque=None).K[0] for p in plans])[plan_of]  # (B, S)
+    sigma = np.tile(np.linspace(0.0, noise, rollouts), M)
+    rng = np.random.default_rng(seed)
+    raw, _ = inner.reset(seed=int(seed), options={"theta0": np.array([p.theta0 for p in plans])[plan_of],
+                                                  "target": np.array([p.target for p in plans])[plan_of]})
+    obs = np.empty((K, B, stack.single_observation_space.shape[0]), dtype=np.float32)
+    actions = np.empty((K, B), dtype=np.float32)
+    rewards = np.zeros((K, B))
+    alive = np.ones((K, B), dtype=bool)
+    env_returns = np.zeros(B)
+    running = np.ones(B, dtype=bool)
+    max_torque = float(task.max_torque)
+    for k in range(K):
+        alive[k] = running
+        x = raw[:, :S].astype(np.float64)
+        tau = np.clip(tau_plan[:, k] - np.einsum("bs,bs->b", gains, x - x_plan[:, k]), -max_torque, max_torque)
+        a = act.action_for(tau, raw)[:, 0]
+        obs[k] = observe(raw)
+        actions[k] = a
+        executed = np.clip(a + sigma * rng.standard_normal(B), -1.0, 1.0).astype(np.float32)
+        raw, r, terminated, truncated, info = inner.step(executed[:, None])
+        env_r = np.asarray(info.get("env_reward", r), dtype=np.float64)
+        rewards[k] = np.where(running, r, 0.0)
+        env_returns += np.where(running, env_r, 0.0)
+        running &= ~np.asarray(terminated, dtype=bool)
+    stack.close()
+    return Demonstrations(obs, actions, rewards, alive, sigma, env_returns,
+                          np.array([p.ret for p in plans])[plan_of])
+
+
+def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: WarmStart, seed: int,
+               verbose: int = 0) -> dict[str, Any]:
+    """Fit `model`'s policy and value networks (and `venv`'s VecNormalize statistics) to the
+    demonstrations; returns a report (sizes, expert returns, losses, times)."""
+    import torch
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from .vec_env import find_wrapper
+
+    t0 = time.time()
+    theta0, target = draw_manoeuvres(env_kwargs, settings.manoeuvres, settings.seed)
+    plans = expert_plans(env_kwargs, theta0, target, settings.plan_starts, verbose)
+    t_plans = time.time() - t0
+    threads = torch.get_num_threads()
+    demo = rollout_expert(plans, env_kwargs, agent, settings.rollouts, settings.noise, seed)
+    # its large batches start numba's OpenMP workers, which reset the OpenMP thread count that torch reads
+    # (1 -> 2 here: the fit and PPO's updates then ran 5x slower)
+    torch.set_num_threads(threads)
+    K, B, D = demo.observations.shape
+    keep = demo.alive.reshape(-1)
+    flat_obs = demo.observations.reshape(K * B, D)
+    vecnorm = find_wrapper(venv, VecNormalize)
+    gamma = float(model.gamma)
+    rewards = demo.rewards
+    if vecnorm is not None:  # start VecNormalize's statistics from the demonstrations
+        if vecnorm.norm_obs:
+            vecnorm.obs_rms.mean = flat_obs[keep].mean(axis=0).astype(np.float64)
+            vecnorm.obs_rms.var = flat_obs[keep].var(axis=0).astype(np.float64)
+            vecnorm.obs_rms.count = float(keep.sum())
+        if vecnorm.norm_reward:
+            ret, seen = np.zeros(B), []
+            for k in range(K):
+                ret = ret * gamma + rewards[k]
+                seen.append(ret[demo.alive[k]].copy())
+            seen = np.concatenate(seen)
+            vecnorm.ret_rms.mean, vecnorm.ret_rms.var, vecnorm.ret_rms.count = float(seen.mean()), float(seen.var()), float(seen.size)
+            rewards = np.clip(rewards / np.sqrt(vecnorm.ret_rms.var + vecnorm.epsilon), -vecnorm.clip_reward,
+                              vecnorm.clip_reward)
+        norm_obs = vecnorm.normalize_obs(flat_obs).astype(np.float32)
+    else:
+        norm_obs = flat_obs
+    returns = np.zeros((K, B))
+    following = np.zeros(B)
+    for k in range(K - 1, -1, -1):  # Monte Carlo returns; a failed row's return ends at its failure
+        following = np.where(demo.alive[k], rewards[k] + gamma * following, 0.0)
+        returns[k] = following
+    X = torch.as_tensor(norm_obs[keep])
+    A = torch.as_tensor(demo.actions.reshape(-1)[keep, None])
+    G = torch.as_tensor(returns.reshape(-1)[keep, None], dtype=torch.float32)
+    policy = model.policy
+    params = [p for name, p in policy.named_parameters() if name != "log_std"]
+    opt = torch.optim.Adam(params, lr=settings.learning_rate)
+    rng = np.random.default_rng(seed)
+    N = X.shape[0]
+    history = []
+    policy.set_training_mode(True)
+    for epoch in range(settings.epochs):
+        perm = torch.as_tensor(rng.permutation(N))
+        tot_a = tot_v = 0.0
+        for lo in range(0, N, settings.batch_size):
+            idx = perm[lo:lo + settings.batch_size]
+            mean, value = _mean_and_value(policy, X[idx])
+            loss_a = torch.mean((mean - A[idx]) ** 2)
+            loss_v = torch.mean((value - G[idx]) ** 2)
+            opt.zero_grad()
+            (loss_a + settings.value_weight * loss_v).backward()
+            opt.step()
+            tot_a += float(loss_a.detach()) * idx.numel()
+            tot_v += float(loss_v.detach()) * idx.numel()
+        history.append({"epoch": epoch + 1, "action_mse": tot_a / N, "value_mse": tot_v / N})
+        if verbose > 1 or (verbose and epoch + 1 == settings.epochs):
+            print(f"warm start epoch {epoch + 1}: action mse {tot_a / N:.4g}, value mse {tot_v / N:.4g}", flush=True)
+    policy.set_training_mode(False)
+    clean = demo.noise == 0.0
+    report = {
+        "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(settings).items()},
+        "samples": int(N), "plans": len(plans),
+        "plan_return_mean": float(np.mean([p.ret for p in plans])),
+        "expert_return_mean_noise_free": float(demo.env_returns[clean].mean()),
+        "expert_return_mean_noisy": float(demo.env_returns[~clean].mean()) if (~clean).any() else None,
+        "expert_failures": int((~demo.alive[-1]).sum()),
+        "final": history[-1], "history": history,
+        "plans_time_s": t_plans, "total_time_s": time.time() - t0,
+    }
+    if verbose:
+        print(f"warm start: {len(plans)} plans (mean return {report['plan_return_mean']:.2f}), expert "
+              f"{report['expert_return_mean_noise_free']:.2f} noise-free, {N} samples, "
+              f"{report['total_time_s']:.0f} s", flush=True)
+    return report
+
+
+def _mean_and_value(policy, obs):
+    """The Gaussian policy's mean action and the value of normalised observations (one forward pass)."""
+    features = policy.extract_features(obs)
+    if policy.share_features_extractor:
+        latent_pi, latent_vf = policy.mlp_extractor(features)
+    else:
+        latent_pi = policy.mlp_extractor.forward_actor(features[0])
+        latent_vf = policy.mlp_extractor.forward_critic(features[1])
+    return policy.action_net(latent_pi), policy.value_net(latent_vf)

@@ -1,0 +1,104 @@
+"""agents.demonstrations: the tracking expert reproduces its plan, DART noise, and the warm start fits the networks."""
+
+from __future__ import annotations
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
+from agents.config import AgentSettings
+from agents.demonstrations import WarmStart, draw_manoeuvres, expert_plans, rollout_expert, warm_start
+from flexlink_gym.wrappers import VectorGravityFeedforwardAction
+
+SHORT = {"episode_duration": 0.4}  # 80 control steps: a move and its settling
+
+
+@pytest.fixture(scope="module")
+def plans(tmp_path_factory):
+    import os
+
+    os.environ["FLEXLINK_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
+    try:
+        theta0, target = draw_manoeuvres(SHORT, 2, seed=3)
+        return expert_plans(SHORT, theta0, target)
+    finally:
+        del os.environ["FLEXLINK_CACHE_DIR"]
+
+
+def test_manoeuvres_are_the_training_env_resets():
+    theta0, target = draw_manoeuvres({}, 4, seed=5)
+    venv = gym.make_vec("FlexLink-v0", num_envs=4, vectorization_mode="vector_entry_point")
+    obs, _ = venv.reset(seed=5)
+    np.testing.assert_array_equal(theta0, obs[:, 7].astype(np.float64))  # [θ, a1, a2, θ̇, ȧ1, ȧ2, target, θ0, ...]
+    np.testing.assert_array_equal(target, obs[:, 6].astype(np.float64))
+
+
+def test_noise_free_expert_on_the_nominal_link_replays_its_plan(plans):
+    """With x = x_plan the tracking term is zero: τ = τ_plan, and the env's return is the plan's (min_cost's
+    own replay check, to 1e-6 relative). The plain torque action (no rate limit) can give any plan torque."""
+    demo = rollout_expert(plans, SHORT, AgentSettings(gravity_feedforward=True), rollouts=1, noise=0.0, seed=0)
+    assert demo.observations.shape == (80, 2, 10) and demo.alive.all()
+    np.testing.assert_allclose(demo.env_returns, demo.plan_returns, rtol=1e-6)
+    assert np.all(demo.plan_returns < -5.0)  # a real move: the settling band is missed for a few steps
+
+
+def test_noisy_rollouts_visit_other_states_and_the_expert_corrects_them(plans):
+    agent = AgentSettings(max_torque_rate=10.0, drop_obs=("time",), angle_error_obs=True)
+    demo = rollout_expert(plans, SHORT, agent, rollouts=3, noise=0.2, seed=1)
+    np.testing.assert_allclose(demo.noise, [0.0, 0.1, 0.2, 0.0, 0.1, 0.2])
+    assert np.all(np.abs(demo.actions) <= 1.0)
+    # the rows of a plan start at the same state and part once the noise acts
+    assert np.array_equal(demo.observations[0, 0], demo.observations[0, 2])
+    assert np.abs(demo.observations[40, 0] - demo.observations[40, 2]).max() > 1e-3
+    # the expert brings the noisy rows back near the target: final angle error [rad] (last entry: θ − target)
+    assert np.all(np.abs(demo.observations[-1, :, -1]) < 0.02)
+
+
+def test_action_for_inverts_torque_for():
+    for kw in ({}, {"max_rate": 10.0}, {"feedforward": False}):
+        venv = VectorGravityFeedforwardAction(
+            gym.make_vec("FlexLink-v0", num_envs=4, vectorization_mode="vector_entry_point"), **kw)
+        obs, _ = venv.reset(seed=0)
+        a = np.array([[0.3], [-0.5], [0.05], [0.9]], np.float32)
+        np.testing.assert_allclose(venv.action_for(venv.torque_for(a, obs)[:, 0], obs), a, atol=1e-6)
+        assert np.all(venv.action_for(np.full(4, 1e3), obs) == 1.0)  # out of reach: clipped
+
+
+def test_warm_start_fits_the_policy_and_sets_the_statistics(plans, monkeypatch):
+    import torch
+    from stable_baselines3 import PPO
+
+    from agents.vec_env import make_training_env
+
+    monkeypatch.setattr("agents.demonstrations.expert_plans", lambda *a, **k: plans)
+    agent = AgentSettings(max_torque_rate=10.0, drop_obs=("time",), angle_error_obs=True)
+    venv = make_training_env(4, SHORT, seed=0, normalize={"norm_obs": True, "norm_reward": True}, agent=agent)
+    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, seed=0, device="cpu")
+    # 2 x 128 rows: a batch large enough for the multi-threaded kernel, whose OpenMP workers reset the thread
+    # count torch reads unless warm_start restores it
+    settings = WarmStart(manoeuvres=2, rollouts=128, noise=0.2, epochs=10, batch_size=1024)
+    threads = torch.get_num_threads()
+    torch.set_num_threads(1)
+    try:
+        report = warm_start(model, venv, agent, SHORT, settings, seed=0)
+        assert torch.get_num_threads() == 1
+    finally:
+        torch.set_num_threads(threads)
+    first, last = report["history"][0], report["history"][-1]
+    assert last["action_mse"] < 0.5 * first["action_mse"] and last["value_mse"] < first["value_mse"]
+    demo = rollout_expert(plans, SHORT, agent, rollouts=128, noise=0.2, seed=0)  # the same draw
+    obs = demo.observations.reshape(-1, demo.observations.shape[-1])[demo.alive.reshape(-1)]
+    np.testing.assert_allclose(venv.obs_rms.mean, obs.mean(axis=0), rtol=1e-5, atol=1e-6)
+    assert venv.obs_rms.count == report["samples"] == obs.shape[0]
+    assert report["expert_return_mean_noise_free"] > report["expert_return_mean_noisy"]
+    model.learn(64)  # PPO trains on from the warm start
+
+
+@pytest.mark.parametrize("value, field", [
+    ({"manoeuvres": 0}, "manoeuvres"), ({"noise": -0.1}, "noise"), ({"learning_rate": 0}, "learning_rate"),
+    ({"plan_starts": []}, "plan_starts"), ({"epoch": 3}, "epoch"), ("yes", "warm_start"),
+])
+def test_warm_start_settings_reject_bad_values(value, field):
+    with pytest.raises(ValueError, match=field):
+        WarmStart.from_mapping(value)
