@@ -284,8 +284,7 @@ class AgentSettings:
     """How the agent sees and acts on FlexLink-v0: one object for training, callbacks and the policy.
 
     The agent acts in [-1, 1] (`GravityFeedforwardAction`, always applied by the harness) and
-    sees `AgentObservation(drop=drop_obs, angle_error=angle_error_obs, scale=obs_scale,
-    band_features=band_features_obs)`.
+    sees `AgentObservation(drop=drop_obs, angle_error=angle_error_obs, scale=obs_scale)`.
     """
 
     gravity_feedforward: bool = False  # add the nominal link's holding torque τ_hold(θ) to the action
@@ -294,7 +293,6 @@ class AgentSettings:
     drop_obs: tuple[str, ...] = ()  # task features hidden from the agent: any of target, theta0, time, previous_torque
     angle_error_obs: bool = False  # append θ − target [rad] to what the agent sees
     obs_scale: str | None = None  # AgentObservation's scale: None, "bounds" or "typical"
-    band_features_obs: bool = False  # append the errors relative to the settling band (AgentObservation)
     reward_shaping: Mapping[str, float] | None = field(default=None, compare=False)  # training only
 
     @classmethod
@@ -309,11 +307,10 @@ class AgentSettings:
                 kw["feedforward_params"] = kwargs.get("params")
                 kw["max_torque_rate"] = kwargs.get("max_rate")
             elif name == _OBSERVATION:
-                _only(name, kwargs, ("drop", "angle_error", "scale", "band_features"))
+                _only(name, kwargs, ("drop", "angle_error", "scale"))
                 kw["drop_obs"] = kwargs.get("drop", ())
                 kw["angle_error_obs"] = kwargs.get("angle_error", False)
                 kw["obs_scale"] = kwargs.get("scale")
-                kw["band_features_obs"] = kwargs.get("band_features", False)
             elif name == _SHAPING:
                 kw["reward_shaping"] = kwargs
             elif name == _WRAPPERS + "EpisodeMetrics":
@@ -331,7 +328,7 @@ class AgentSettings:
             raise ValueError(f"drop_obs={drop!r} is invalid: expected a list among "
                              "['target', 'theta0', 'time', 'previous_torque']")
         kw["drop_obs"] = tuple(drop)
-        for key in ("gravity_feedforward", "angle_error_obs", "band_features_obs"):
+        for key in ("gravity_feedforward", "angle_error_obs"):
             if key in kw and not isinstance(kw[key], bool):
                 raise ValueError(f"{key}={kw[key]!r} is invalid: expected true or false")
         return cls(**kw)
@@ -364,8 +361,6 @@ class AgentSettings:
             out["angle_error"] = True
         if self.obs_scale is not None:
             out["scale"] = self.obs_scale
-        if self.band_features_obs:
-            out["band_features"] = True
         return out
 
     # --- applied to envs ------------------------------------------------------------------

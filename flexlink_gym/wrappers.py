@@ -50,8 +50,6 @@ from .task import BAND_ANGLE, BAND_ANGLE_MIN, BAND_VIBRATION, OBS_FEATURES
 TASK_FEATURES = OBS_FEATURES
 #: the fixed scalings of `AgentObservation(scale=...)`: by the bounds, or by `typical_scales`
 OBS_SCALES = ("bounds", "typical")
-#: entries appended by `AgentObservation(band_features=True)`
-BAND_FEATURES = 4
 
 
 # ---------------------------------------------------------------------------------------------
@@ -98,24 +96,6 @@ def _nominal_params(params, task) -> LinkParams:
     if task is not None and getattr(task, "params", None) is not None:
         return task.params
     return LinkParams()
-
-
-class _TipVibration:
-    """δv = v_t − v_s(θ) [m] of raw observations and its rate [m/s], on the nominal link of `task`."""
-
-    def __init__(self, n: int, task):
-        link = FlexibleLink(_nominal_params(None, task))
-        self.n = n
-        self.tip = np.asarray(link.model.tip, dtype=np.float64)  # v_t = tip·a [m]
-        self.sag0 = float(self.tip @ link.model.static_coordinates)  # v_s(0) [m]
-        self.omega1 = float(link.natural_frequencies[0])  # [rad/s]
-
-    def __call__(self, o: np.ndarray) -> np.ndarray:
-        return o[..., 1:self.n + 1] @ self.tip - np.cos(o[..., 0]) * self.sag0
-
-    def rate(self, o: np.ndarray) -> np.ndarray:
-        n = self.n
-        return o[..., n + 2:2 * n + 2] @ self.tip + np.sin(o[..., 0]) * o[..., n + 1] * self.sag0
 
 
 def _mode(env) -> AutoresetMode:
@@ -314,7 +294,7 @@ class _Observation:
     """Columns kept, θ − target appended, optional per-entry scaling; works on (D,) and (B, D)."""
 
     def __init__(self, space: spaces.Box, drop: Sequence[str], angle_error: bool, scale: str | None, task,
-                 wrapper: str, band_features: bool = False):
+                 wrapper: str):
         if isinstance(drop, str) or not isinstance(drop, (list, tuple)):
             raise ValueError(f"drop={drop!r} is invalid: expected a list of names among {list(TASK_FEATURES)}")
         unknown = [d for d in drop if d not in TASK_FEATURES]
@@ -328,9 +308,7 @@ class _Observation:
         gone = {state + TASK_FEATURES.index(name) for name in drop}
         self.columns = np.array([i for i in range(dim) if i not in gone], dtype=np.int64)
         self.target_index = state
-        self.band_features = _check_bool("band_features", band_features)
-        self.vibration = _TipVibration((state - 2) // 2, task) if self.band_features else None
-        self.identity = not gone and not self.angle_error and scale is None and not self.band_features
+        self.identity = not gone and not self.angle_error and scale is None
         low, high = space.low[self.columns], space.high[self.columns]
         if self.angle_error:
             span = np.float32(space.high[0] + space.high[self.target_index])
@@ -343,8 +321,6 @@ class _Observation:
                 div = np.append(div, full[0] if scale == "typical" else float(span))
             self.divisor = div.astype(np.float32)
             low, high = low / self.divisor, high / self.divisor
-        if self.band_features:  # in [-1, 1] already: appended after any scaling
-            low, high = np.append(low, -np.ones(BAND_FEATURES)), np.append(high, np.ones(BAND_FEATURES))
         self.space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
 
     def __call__(self, obs: np.ndarray) -> np.ndarray:
@@ -357,20 +333,7 @@ class _Observation:
             out = np.concatenate([out, err], axis=-1)
         if self.divisor is not None:
             out = out / self.divisor
-        if self.band_features:
-            out = np.concatenate([out, self.band(obs)], axis=-1)
         return out
-
-    def band(self, obs: np.ndarray) -> np.ndarray:
-        """[tanh(e/ε_θ), tanh(θ̇/(ω_1ε_θ)), tanh(δv/ε_v), tanh(δv̇/(ω_1ε_v))] (..., 4) of raw observations."""
-        o = np.asarray(obs, dtype=np.float64)
-        target, theta0 = o[..., self.target_index], o[..., self.target_index + 1]
-        eps = np.maximum(BAND_ANGLE * np.abs(target - theta0), BAND_ANGLE_MIN)
-        w1 = self.vibration.omega1
-        n = self.vibration.n
-        f = np.stack([(o[..., 0] - target) / eps, o[..., n + 1] / (w1 * eps), self.vibration(o) / BAND_VIBRATION,
-                      self.vibration.rate(o) / (w1 * BAND_VIBRATION)], axis=-1)
-        return np.tanh(f).astype(np.float32)
 
 
 def typical_scales(space: spaces.Box, task=None) -> np.ndarray:
@@ -430,13 +393,11 @@ _OBSERVATION_DOC = """
 class AgentObservation(gym.ObservationWrapper, RecordConstructorArgs):
     __doc__ = "The agent's observation of FlexLink-v0 (single env; also transforms (B, D) batches).\n" + _OBSERVATION_DOC
 
-    def __init__(self, env: gym.Env, drop: Sequence[str] = (), angle_error: bool = False, scale: str | None = None,
-                 band_features: bool = False):
-        RecordConstructorArgs.__init__(self, drop=list(drop), angle_error=angle_error, scale=scale,
-                                       band_features=band_features)
+    def __init__(self, env: gym.Env, drop: Sequence[str] = (), angle_error: bool = False, scale: str | None = None):
+        RecordConstructorArgs.__init__(self, drop=list(drop), angle_error=angle_error, scale=scale)
         gym.ObservationWrapper.__init__(self, env)
         self._transform = _Observation(env.observation_space, drop, angle_error, scale, _unwrapped_task(env),
-                                       type(self).__name__, band_features)
+                                       type(self).__name__)
         self.observation_space = self._transform.space
 
     def observation(self, observation):
@@ -448,10 +409,10 @@ class VectorAgentObservation(VectorWrapper):
                + _OBSERVATION_DOC)
 
     def __init__(self, env: gym.vector.VectorEnv, drop: Sequence[str] = (), angle_error: bool = False,
-                 scale: str | None = None, band_features: bool = False):
+                 scale: str | None = None):
         super().__init__(env)
         self._transform = _Observation(env.single_observation_space, drop, angle_error, scale, _unwrapped_task(env),
-                                       type(self).__name__, band_features)
+                                       type(self).__name__)
         self.single_observation_space = self._transform.space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
 
@@ -614,8 +575,11 @@ class _Shaping:
                  w_calm=0.0, w_settle=0.0):
         self.target_index = _state_size(space, task, wrapper)
         self.w_settle = _check_weight("w_settle", w_settle)
+        self.n = (self.target_index - 2) // 2
         self.w_calm = _check_weight("w_calm", w_calm)
-        self.vibration = _TipVibration((self.target_index - 2) // 2, task)
+        link = FlexibleLink(_nominal_params(None, task))
+        self.tip = np.asarray(link.model.tip, dtype=np.float64)  # v_t = tip·a [m]
+        self.sag0 = float(self.tip @ link.model.static_coordinates)  # v_s(0) [m]
         self.w_angle = _check_weight("w_angle", w_angle)
         self.angle_scale = _check_weight("angle_scale", angle_scale, positive=True)
         self.w_vib = _check_weight("w_vib", w_vib)
@@ -632,7 +596,7 @@ class _Shaping:
         e = o[..., 0] - target
         phi = -self.w_progress * np.abs(e) / PROGRESS_SCALE
         if self.w_calm > 0 or self.w_settle > 0:  # the nominal link's tip vibration about its static sag
-            vib = self.vibration(o)
+            vib = o[..., 1:self.n + 1] @ self.tip - np.cos(o[..., 0]) * self.sag0
             if self.w_calm > 0:
                 phi = phi - self.w_calm * np.abs(vib) / CALM_SCALE
             if self.w_settle > 0:  # log distances to the settling band (1 % of the move, 1 mm)
