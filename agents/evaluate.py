@@ -4,11 +4,11 @@
 
 writes OUT/evaluation.json, OUT/evaluation.md, OUT/paper_manoeuvre.png (θ(t), v_t(t), τ(t) of
 every controller on the paper manoeuvre), OUT/frontier_<manoeuvre>.png/.csv (the time-optimal
-frontier of each manoeuvre with every controller's (max |v_t|, settling time) on it) and, with
+frontier of each EVALUATION_MANOEUVRES entry with every controller's (max |v_t|, settling time) on it) and, with
 --video, OUT/paper_manoeuvre.mp4/.gif. The JSON:
 
     {"paper_manoeuvre": {CONTROLLER: {METRIC: value}},
-     "manoeuvres":      {NAME: {CONTROLLER: {METRIC: value}}},   # the other EVALUATION_MANOEUVRES
+     "manoeuvres":      {NAME: {CONTROLLER: {METRIC: value}}},   # the other EVALUATION_MANOEUVRES, HELDOUT_MANOEUVRES
      "robustness":      {"payload_ratios": [..], "damping_ratios": [..],
                          "points": [{"payload_ratio", "payload_mass", "damping_ratio",
                                      "controllers": {CONTROLLER: {METRIC: value}}}, ..],
@@ -48,7 +48,7 @@ import numpy as np
 
 from flexlink_gym import FiniteElementLink, FlexibleLink, LinkParams
 from flexlink_gym.defaults import CONTROL_DT, MAX_TORQUE
-from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES, PAPER_MANOEUVRE, Manoeuvre
+from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES, HELDOUT_MANOEUVRES, PAPER_MANOEUVRE, Manoeuvre
 from flexlink_gym.metrics import EXTRA_METRIC_NAMES, METRIC_NAMES, episode_metrics, time_optimal_ratio
 from flexlink_gym.profiles import OPEN_LOOP, PAPER_PROFILES
 from flexlink_gym.task import FlexLinkTask
@@ -58,6 +58,8 @@ from .baselines import BASELINE_NAMES
 CONTROLLERS = BASELINE_NAMES + ("ppo",)
 #: controllers that keep the nominal link's design on a perturbed plant (the others are re-sized to it)
 NOMINAL_CONTROLLERS = ("lqr", "time_optimal", "optimal")
+#: the manoeuvres of the evaluation beside the paper's: the other EVALUATION_MANOEUVRES, then the held-out ones
+OTHER_MANOEUVRES = {**{k: m for k, m in EVALUATION_MANOEUVRES.items() if m != PAPER_MANOEUVRE}, **HELDOUT_MANOEUVRES}
 PAYLOAD_RATIOS = (0.0, 0.15, 0.3)  # m_p / m of the robustness grid
 DAMPING_RATIOS = (0.0, 0.01, 0.03)  # ξ of the robustness grid
 FE_ELEMENTS = 10
@@ -307,7 +309,7 @@ def evaluate_run(run_dir: str | Path, out_dir: str | Path, seed: int = 0, quick:
     if not quick:
         results["manoeuvres"] = {
             name: {c: r.metrics for c, r in evaluate_manoeuvre(policy, man, env_kwargs, seed).items()}
-            for name, man in EVALUATION_MANOEUVRES.items() if man != PAPER_MANOEUVRE
+            for name, man in OTHER_MANOEUVRES.items()
         }
         frontiers.update({name: man for name, man in EVALUATION_MANOEUVRES.items() if man != PAPER_MANOEUVRE})
         results["robustness"] = robustness_grid(policy, env_kwargs, seed)
@@ -321,6 +323,9 @@ def evaluate_run(run_dir: str | Path, out_dir: str | Path, seed: int = 0, quick:
         per = results["paper_manoeuvre"] if name == "paper_manoeuvre" else results["manoeuvres"][name]
         add_time_optimal_ratios(per, man, env_kwargs)
         write_frontier(per, man, env_kwargs, out_dir / f"frontier_{name}")
+    if not quick:  # the held-out manoeuvres get their ratios, not a frontier figure (its solves cost ~1 min each)
+        for name, man in HELDOUT_MANOEUVRES.items():
+            add_time_optimal_ratios(results["manoeuvres"][name], man, env_kwargs)
     results["summary"] = summarise(results, env_kwargs)
     results["meta"] = {
         "run_dir": str(run_dir), "model_file": model_file or "model.zip", "seed": int(seed), "quick": bool(quick),
@@ -448,7 +453,7 @@ def markdown_table(per_controller: Mapping[str, Mapping[str, Any]], title: str) 
 def markdown_report(results: Mapping[str, Any]) -> str:
     parts = ["# FlexLink evaluation", "", markdown_table(results["paper_manoeuvre"], "paper manoeuvre (0 → 0.5 rad in 0.2 s)")]
     for name, per in results.get("manoeuvres", {}).items():
-        man = EVALUATION_MANOEUVRES[name]
+        man = OTHER_MANOEUVRES[name]
         parts.append(markdown_table(per, f"{name} ({man.theta0:g} → {man.target:g} rad in {man.duration:g} s)"))
     if "robustness" in results:
         rob = results["robustness"]

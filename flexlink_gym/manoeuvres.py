@@ -30,3 +30,10 @@ EVALUATION_MANOEUVRES = {
     "small_down": Manoeuvre(theta0=0.0, target=-0.25, duration=0.2),
     "large_up": Manoeuvre(theta0=-0.3, target=0.5, duration=0.3),
 }
+
+#: Manoeuvres outside training: neither its evaluations nor its demonstrations (a random draw) name
+#: them. The evaluation's check of start and target angles a policy was not tuned on, one each way.
+HELDOUT_MANOEUVRES = {
+    "heldout_up": Manoeuvre(theta0=-0.42, target=0.17, duration=0.2),
+    "heldout_down": Manoeuvre(theta0=0.38, target=-0.36, duration=0.25),
+}

@@ -16,13 +16,14 @@ FlexLink-v0:
   n_epochs: 10
   gamma: 0.995               # horizon ~200 steps = one episode: residual vibration is paid late
   gae_lambda: 0.95
-  learning_rate: lin_1e-3    # annealed to 0: the end of training refines the final angle
+  learning_rate: lin_3e-4    # annealed to 0; from the warm start, lin_1e-3 unlearned the clone (back to holding still)
   clip_range: 0.2
   ent_coef: 0.0
   vf_coef: 0.5
   max_grad_norm: 0.5
-  # log_std_init -1: std 0.37 of the [-1, 1] action = 18 N·m of exploration torque
-  policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-1.0)"
+  # log_std_init -2: std 0.135 of the [-1, 1] action = 2 N·m per step of exploration torque rate (kept
+  # fixed through training: warm_start.freeze_log_std)
+  policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-2.0)"
   env_kwargs:
     move_range: [-0.9, 0.9]              # covers every evaluation manoeuvre (up to 0.8 rad)
     damping_ratio_range: [0.0, 0.03]     # domain randomisation of the modal damping (payload: nominal)
@@ -31,8 +32,9 @@ FlexLink-v0:
     w_failure: 0.02
     # reward weights: the env defaults (w_band, w_guide, w_effort, w_torque_rate, w_peak, w_peak4)
   env_wrapper:               # the agent-side transforms; train.py applies their vector forms
-    # the action is a torque rate: τ = τ_prev + 10·action [N·m per 5 ms step], so chatter is impossible
-    - flexlink_gym.wrappers.GravityFeedforwardAction: {max_rate: 10.0}
+    # the action is a torque rate: τ = τ_prev + 15·action [N·m per 5 ms step], so chatter is impossible;
+    # 15 lets the expert follow every optimum of the demonstrations (10 made it fail on 1-2 large moves of 48)
+    - flexlink_gym.wrappers.GravityFeedforwardAction: {max_rate: 15.0}
     # a time-invariant feedback law (the time limit is bootstrapped through) that also sees θ − target
     - flexlink_gym.wrappers.AgentObservation: {drop: [time], angle_error: true}
 
@@ -46,3 +48,6 @@ harness:
     # target and calm (tip vibration) terms; with gamma 1 an episode's shaping is Φ(end) − Φ(start)
     reward_shaping: {w_progress: 50.0, w_calm: 20.0, gamma: 1.0}
     torch_threads: 1
+    # behaviour cloning before PPO (agents/demonstrations.py): 48 min_cost optima of drawn manoeuvres, each
+    # tracked by its LQR gain and rolled out 8 times with action noise 0..0.3 (DART); 30 epochs
+    warm_start: {manoeuvres: 48, rollouts: 8, noise: 0.3, epochs: 30}
