@@ -48,6 +48,9 @@ class WarmStart:
     # train.py keeps the policy's exploration noise at log_std_init through PPO: with it learned, PPO widens the
     # noise of the clone (to std 18 of the [-1, 1] action within 0.5M steps) and loses its precision
     freeze_log_std: bool = True
+    # PPO env steps during which only the value network learns (the clone's actor is held): PPO's first
+    # updates otherwise follow advantages of a critic fitted to the expert rather than to the clone
+    critic_steps: int = 0
 
     @classmethod
     def from_mapping(cls, value: Mapping[str, Any] | None) -> "WarmStart":
@@ -57,11 +60,10 @@ class WarmStart:
         if unknown:
             raise ValueError(f"warm_start: unknown key(s) {unknown}; expected some of {list(cls.field_names())}")
         kw = dict(value)
-        for name in ("manoeuvres", "rollouts", "epochs", "batch_size"):
-            if name in kw and (isinstance(kw[name], bool) or not isinstance(kw[name], int) or kw[name] < 1):
-                raise ValueError(f"warm_start.{name}={kw[name]!r} is invalid: expected an integer >= 1")
-        if "seed" in kw and (isinstance(kw["seed"], bool) or not isinstance(kw["seed"], int) or kw["seed"] < 0):
-            raise ValueError(f"warm_start.seed={kw['seed']!r} is invalid: expected an integer >= 0")
+        for name, low in (("manoeuvres", 1), ("rollouts", 1), ("epochs", 1), ("batch_size", 1), ("seed", 0),
+                          ("critic_steps", 0)):
+            if name in kw and (isinstance(kw[name], bool) or not isinstance(kw[name], int) or kw[name] < low):
+                raise ValueError(f"warm_start.{name}={kw[name]!r} is invalid: expected an integer >= {low}")
         for name, positive in (("noise", False), ("learning_rate", True), ("value_weight", False)):
             if name in kw:
                 v = kw[name]
@@ -279,3 +281,29 @@ def _mean_and_value(policy, obs):
         latent_pi = policy.mlp_extractor.forward_actor(features[0])
         latent_vf = policy.mlp_extractor.forward_critic(features[1])
     return policy.action_net(latent_pi), policy.value_net(latent_vf)
+
+
+def actor_parameters(policy) -> list:
+    """The parameters of the policy's mean action (its MLP branch and action head; not log_std)."""
+    return list(policy.mlp_extractor.policy_net.parameters()) + list(policy.action_net.parameters())
+
+
+def hold_actor_callback(policy, until_steps: int):
+    """An SB3 callback that keeps the actor's parameters out of PPO's updates until `until_steps` env steps."""
+    from stable_baselines3.common.callbacks import BaseCallback
+
+    class HoldActor(BaseCallback):
+        def _on_training_start(self) -> None:
+            self._set(self.model.num_timesteps >= until_steps)
+
+        def _on_step(self) -> bool:
+            if self.model.num_timesteps >= until_steps and not self.released:
+                self._set(True)
+            return True
+
+        def _set(self, trainable: bool) -> None:
+            self.released = trainable
+            for p in actor_parameters(policy):
+                p.requires_grad_(trainable)
+
+    return HoldActor()

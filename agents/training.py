@@ -232,6 +232,10 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         callbacks.append(eval_cb)
     if hp.get("checkpoint_freq"):
         callbacks.append(checkpoint_callback(int(hp["checkpoint_freq"]), n_envs, run_dir / "checkpoints"))
+    if warm is not None and warm.critic_steps > 0:
+        from .demonstrations import hold_actor_callback
+
+        callbacks.append(hold_actor_callback(model.policy, warm.critic_steps))
 
     remaining = total - int(model.num_timesteps)
     if args.verbose:

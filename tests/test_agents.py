@@ -33,7 +33,7 @@ from flexlink_gym.wrappers import VectorGravityFeedforwardAction, VectorPrecisio
 
 ROOT = Path(__file__).resolve().parents[1]
 TINY = ["--n-envs", "4", "--hyperparams", "n_steps=64", "batch_size=128", "n_epochs=2", "policy_kwargs={net_arch: [16]}",
-        "--no-progress-bar"]
+        "warm_start=null", "--no-progress-bar"]
 
 
 def run_train(*args: str, timeout: float = 240) -> subprocess.CompletedProcess:
@@ -135,7 +135,7 @@ def test_zoo_config_values():
     hp = cfg.load_hyperparams()
     kwargs = cfg.ppo_kwargs(hp)
     lr = kwargs["learning_rate"]
-    assert callable(lr) and lr(1.0) == 1e-3 and math.isclose(lr(0.25), 2.5e-4, rel_tol=1e-12) and lr(0.0) == 0.0
+    assert callable(lr) and lr(1.0) == 3e-4 and math.isclose(lr(0.25), 7.5e-5, rel_tol=1e-12) and lr(0.0) == 0.0
     assert cfg.parse_value("0,0.5") == [0.0, 0.5] and cfg.parse_value("1e-3") == 1e-3 and cfg.parse_value("none") is None
     assert cfg.parse_assignments(["payload_mass_range=0,0.5"], "--env-kwargs") == {"payload_mass_range": [0.0, 0.5]}
     with pytest.raises(ValueError, match="learning_rate='lin_x'"):

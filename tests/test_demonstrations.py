@@ -102,3 +102,52 @@ def test_warm_start_fits_the_policy_and_sets_the_statistics(plans, monkeypatch):
 def test_warm_start_settings_reject_bad_values(value, field):
     with pytest.raises(ValueError, match=field):
         WarmStart.from_mapping(value)
+
+
+def test_train_py_warm_starts_and_keeps_the_exploration_noise(tmp_path):
+    """train.py with a warm start: its report in the run, and log_std still log_std_init after PPO (frozen)."""
+    import json
+    import os
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from stable_baselines3 import PPO
+
+    root = Path(__file__).resolve().parents[1]
+    run = tmp_path / "run"
+    res = subprocess.run(
+        [sys.executable, str(root / "train.py"), "--timesteps", "1024", "--n-envs", "4", "--out", str(run), "--no-eval",
+         "--no-progress-bar", "--env-kwargs", "episode_duration=0.4", "--hyperparams", "n_steps=128", "batch_size=128",
+         "n_epochs=2", "policy_kwargs={net_arch: [16], log_std_init: -2.0}",
+         "warm_start={manoeuvres: 2, rollouts: 2, epochs: 2}"],
+        cwd=root, capture_output=True, text=True, timeout=300,
+        env={**os.environ, "FLEXLINK_CACHE_DIR": str(tmp_path / "cache")})
+    assert res.returncode == 0, res.stderr[-2000:]
+    report = json.loads((run / "warm_start.json").read_text())
+    assert report["plans"] == 2 and report["samples"] > 0 and len(report["history"]) == 2
+    log_std = PPO.load(run / "model.zip", device="cpu").policy.log_std.detach().numpy()
+    assert np.all(log_std == np.float32(-2.0))
+
+
+def test_hold_actor_keeps_the_clone_while_the_critic_learns():
+    from stable_baselines3 import PPO
+
+    from agents.demonstrations import actor_parameters, hold_actor_callback
+    from agents.vec_env import make_training_env
+
+    def params(model):
+        actor = [p.detach().clone() for p in actor_parameters(model.policy)]
+        critic = [p.detach().clone() for p in model.policy.mlp_extractor.value_net.parameters()]
+        return actor, critic
+
+    venv = make_training_env(4, SHORT, seed=0, agent=AgentSettings(gravity_feedforward=True))
+    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=2, seed=0, device="cpu")
+    actor0, critic0 = params(model)
+    model.learn(256, callback=hold_actor_callback(model.policy, until_steps=10**9))
+    actor1, critic1 = params(model)
+    assert all(np.array_equal(a, b) for a, b in zip(actor0, actor1))
+    assert not all(np.array_equal(a, b) for a, b in zip(critic0, critic1))
+    model.learn(256, reset_num_timesteps=False, callback=hold_actor_callback(model.policy, until_steps=300))
+    actor2, _ = params(model)
+    assert not all(np.array_equal(a, b) for a, b in zip(actor1, actor2))  # released at 300 steps

@@ -20,7 +20,7 @@ import ray
 from agents import sweep as sw
 
 TINY = ["--timesteps", "2048", "--n-envs", "8", "--hyperparams", "n_steps=128", "batch_size=256",
-        "policy_kwargs={net_arch: [16]}", "--eval-freq", "1024", "--quick-eval", "--verbose", "0"]
+        "policy_kwargs={net_arch: [16]}", "warm_start=null", "--eval-freq", "1024", "--quick-eval", "--verbose", "0"]
 SEEDS = (0, 1)
 
 

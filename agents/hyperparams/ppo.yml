@@ -49,5 +49,7 @@ harness:
     reward_shaping: {w_progress: 50.0, w_calm: 20.0, gamma: 1.0}
     torch_threads: 1
     # behaviour cloning before PPO (agents/demonstrations.py): 48 min_cost optima of drawn manoeuvres, each
-    # tracked by its LQR gain and rolled out 8 times with action noise 0..0.3 (DART); 30 epochs
-    warm_start: {manoeuvres: 48, rollouts: 8, noise: 0.3, epochs: 30}
+    # tracked by its LQR gain and rolled out 8 times with action noise 0..0.3 (DART); 30 epochs; then
+    # 250k PPO steps that train the value network only (without them, seeds 1 and 3 of five unlearned
+    # the clone: eval returns -84 -> -175 and -140 -> -199 within 1.5M steps)
+    warm_start: {manoeuvres: 48, rollouts: 8, noise: 0.3, epochs: 30, critic_steps: 250000}
