@@ -54,6 +54,7 @@ HARNESS_KEYS = {
     "torch_threads": "torch intra-op threads",
     "reward_shaping": "training-only precision terms (flexlink_gym.wrappers.PrecisionReward kwargs) or null",
     "warm_start": "behaviour-cloning warm start from the optimum (agents.demonstrations.WarmStart fields) or null",
+    "final_model": "last (the end of training) or best (the best evaluation of training) as model.zip",
     "env_wrapper": "RL Zoo's list of flexlink_gym.wrappers with their kwargs (the agent-side transforms)",
     # older run configs (agents/pretrained/config.yml) carry the agent-side settings as flat keys
     "gravity_feedforward": "(older configs) add the nominal link's gravity holding torque at θ to the action",

@@ -8,6 +8,7 @@ A run directory holds everything needed to reproduce, resume and evaluate the ru
     model.zip           the final (or interrupted) model
     vecnormalize.pkl    its VecNormalize statistics
     state.json          num_timesteps of model.zip and whether training finished
+    warm_start.json     with a warm start: its demonstrations, the expert's returns, the fit's losses
     checkpoints/        rl_model_{steps}_steps.zip + rl_model_vecnormalize_{steps}_steps.pkl
     eval/               evaluations.json over training, best_model.zip + best_vecnormalize.pkl
     logs/<session>/     progress.csv and TensorBoard events (one folder per training session)
@@ -17,8 +18,10 @@ A run directory holds everything needed to reproduce, resume and evaluate the ru
 from __future__ import annotations
 
 import json
+import math
 import re
 import shlex
+import shutil
 import signal
 import sys
 import threading
@@ -36,6 +39,7 @@ from .vec_env import make_training_env
 
 STATE_FILE = "state.json"
 WARM_START_FILE = "warm_start.json"  # the report of the behaviour-cloning warm start (agents.demonstrations)
+LAST_MODEL_FILE, LAST_VECNORMALIZE_FILE = "last_model.zip", "last_vecnormalize.pkl"  # with final_model: best
 
 
 @dataclass
@@ -73,10 +77,11 @@ def latest_model(run_dir: Path) -> tuple[Path, Path | None, int]:
     """(model, vecnormalize stats or None, num_timesteps) of the most advanced save of a run."""
     candidates: list[tuple[int, Path, Path | None]] = []
     state_path = run_dir / STATE_FILE
-    if (run_dir / MODEL_FILE).is_file():
+    last = (LAST_MODEL_FILE, LAST_VECNORMALIZE_FILE) if (run_dir / LAST_MODEL_FILE).is_file() else (MODEL_FILE, VECNORMALIZE_FILE)
+    if (run_dir / last[0]).is_file():  # the end of training (model.zip is the best evaluation with final_model: best)
         steps = json.loads(state_path.read_text()).get("num_timesteps", 0) if state_path.is_file() else 0
-        stats = run_dir / VECNORMALIZE_FILE
-        candidates.append((int(steps), run_dir / MODEL_FILE, stats if stats.is_file() else None))
+        stats = run_dir / last[1]
+        candidates.append((int(steps), run_dir / last[0], stats if stats.is_file() else None))
     for path in (run_dir / "checkpoints").glob("rl_model_*_steps.zip"):
         m = re.fullmatch(r"rl_model_(\d+)_steps\.zip", path.name)
         if m:
@@ -158,6 +163,8 @@ def resolve(args: TrainArgs) -> tuple[Path, dict[str, Any]]:
         from .demonstrations import WarmStart
 
         WarmStart.from_mapping(hp["warm_start"])
+    if hp.get("final_model", "last") not in ("last", "best"):
+        raise ValueError(f"final_model={hp['final_model']!r} is invalid: expected last or best")
     return run_dir, config
 
 
@@ -258,6 +265,8 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         venv.close()
     if interrupted:
         raise KeyboardInterrupt
+    if hp.get("final_model", "last") == "best" and eval_cb is not None and eval_cb.history:
+        select_best_model(run_dir, eval_cb.history)
     if args.verbose:
         print(f"trained {model.num_timesteps} steps in {time.time() - start:.0f} s -> {run_dir}")
     if args.evaluate:
@@ -277,6 +286,25 @@ def _set_signal(signum, handler):
 
 def _raise_keyboard_interrupt(signum, frame):  # SIGTERM is handled like Ctrl-C
     raise KeyboardInterrupt
+
+
+def select_best_model(run_dir: Path, history: list[dict[str, Any]]) -> None:
+    """final_model: best: model.zip becomes the best evaluation of training (eval/best_model.zip, by the
+    mean return over the evaluation manoeuvres); the end of training stays as last_model.zip."""
+    best = run_dir / "eval" / "best_model.zip"
+    if not best.is_file():
+        return
+    for src, dst in ((MODEL_FILE, LAST_MODEL_FILE), (VECNORMALIZE_FILE, LAST_VECNORMALIZE_FILE)):
+        if (run_dir / src).is_file():
+            shutil.copyfile(run_dir / src, run_dir / dst)
+    shutil.copyfile(best, run_dir / MODEL_FILE)
+    if (run_dir / "eval" / "best_vecnormalize.pkl").is_file():
+        shutil.copyfile(run_dir / "eval" / "best_vecnormalize.pkl", run_dir / VECNORMALIZE_FILE)
+    top = max(history, key=lambda e: e["mean"]["return"] if e["mean"].get("return") is not None else -math.inf)
+    state_path = run_dir / STATE_FILE
+    state = json.loads(state_path.read_text()) if state_path.is_file() else {}
+    state.update(final_model="best", best_timesteps=int(top["timesteps"]), best_eval_return=float(top["mean"]["return"]))
+    state_path.write_text(json.dumps(state, indent=1))
 
 
 def save_run(model, run_dir: Path, finished: bool, wall_time: float) -> None:

@@ -320,3 +320,20 @@ def test_video_subsamples_the_control_steps_and_encodes_mp4_and_gif(tmp_path):
     assert len(imageio.mimread(gif)) == 26 and gif.stat().st_size < 300_000
     with pytest.raises(ValueError, match="path="):
         write_video(runs, tmp_path / "v.avi")
+
+
+def test_final_model_best_ships_the_best_evaluation_and_resumes_from_the_last(tmp_path):
+    from agents.training import latest_model
+
+    run = tmp_path / "best"
+    res = run_train("--timesteps", "1024", "--out", str(run), "--eval-freq", "256", "--no-eval", *TINY[:-1],
+                    "final_model=best", "--no-progress-bar")
+    assert res.returncode == 0, res.stderr[-2000:]
+    assert (run / "model.zip").read_bytes() == (run / "eval" / "best_model.zip").read_bytes()
+    assert (run / "vecnormalize.pkl").read_bytes() == (run / "eval" / "best_vecnormalize.pkl").read_bytes()
+    state = json.loads((run / "state.json").read_text())
+    history = json.loads((run / "eval" / "evaluations.json").read_text())
+    best = max(history, key=lambda e: e["mean"]["return"])
+    assert state["final_model"] == "best" and state["best_timesteps"] == best["timesteps"] and state["num_timesteps"] >= 1024
+    model, stats, steps = latest_model(run)
+    assert model.name == "last_model.zip" and stats.name == "last_vecnormalize.pkl" and steps == state["num_timesteps"]

@@ -53,3 +53,7 @@ harness:
     # 250k PPO steps that train the value network only (without them, seeds 1 and 3 of five unlearned
     # the clone: eval returns -84 -> -175 and -140 -> -199 within 1.5M steps)
     warm_start: {manoeuvres: 48, rollouts: 8, noise: 0.3, epochs: 30, critic_steps: 250000}
+    # model.zip is the best of the 20 evaluations of training (mean return over the four evaluation
+    # manoeuvres; the held-out ones are not among them), the end of training last_model.zip: PPO can still
+    # unlearn the clone late (seed 2 of five fell from -68 at 0.5M steps to -197 at the end)
+    final_model: best
