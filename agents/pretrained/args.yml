@@ -1,7 +1,7 @@
 timesteps: null
-seed: 1
+seed: 4
 n_envs: null
-out: /work/main/sweeps/default/seed_1
+out: /work/main/sweeps/bc3/seed_4
 resume: null
 config: null
 env_kwargs: {}

@@ -1,6 +1,6 @@
 env_id: FlexLink-v0
 algo: ppo
-seed: 1
+seed: 4
 hyperparams:
   n_envs: 32
   n_timesteps: 5000000.0
@@ -13,13 +13,13 @@ hyperparams:
   n_epochs: 10
   gamma: 0.995
   gae_lambda: 0.95
-  learning_rate: lin_1e-3
+  learning_rate: lin_3e-4
   clip_range: 0.2
   ent_coef: 0.0
   vf_coef: 0.5
   max_grad_norm: 0.5
   policy_kwargs: dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh,
-    log_std_init=-1.0)
+    log_std_init=-2.0)
   env_kwargs:
     move_range:
     - -0.9
@@ -30,7 +30,7 @@ hyperparams:
     w_failure: 0.02
   env_wrapper:
   - flexlink_gym.wrappers.GravityFeedforwardAction:
-      max_rate: 10.0
+      max_rate: 15.0
   - flexlink_gym.wrappers.PrecisionReward:
       w_progress: 50.0
       w_calm: 20.0
@@ -47,6 +47,13 @@ hyperparams:
     w_calm: 20.0
     gamma: 1.0
   torch_threads: 1
+  warm_start:
+    manoeuvres: 48
+    rollouts: 8
+    noise: 0.3
+    epochs: 30
+    critic_steps: 250000
+  final_model: best
 env_kwargs:
   move_range:
   - -0.9
