@@ -26,7 +26,7 @@ def test_ppo_yml_is_a_zoo_file_and_the_harness_reads_the_same_settings():
     assert set(entry) - popped <= cfg.ppo_argument_names()
     assert isinstance(entry["policy_kwargs"], str) and "nn.Tanh" in entry["policy_kwargs"]
     agent = cfg.AgentSettings.from_hyperparams(cfg.load_hyperparams())
-    assert agent == cfg.AgentSettings(gravity_feedforward=True, max_torque_rate=10.0, drop_obs=("time",),
+    assert agent == cfg.AgentSettings(gravity_feedforward=True, max_torque_rate=15.0, drop_obs=("time",),
                                       angle_error_obs=True)
     assert agent.reward_shaping == data["harness"]["FlexLink-v0"]["reward_shaping"]
     assert cfg.load_hyperparams()["eval_freq"] == data["harness"]["FlexLink-v0"]["eval_freq"]
