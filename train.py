@@ -1,6 +1,6 @@
 """Train PPO on FlexLink-v0, then evaluate it against the baselines.
 
-    python train.py                                  # the default run (about 10 min on 2 cores)
+    python train.py                                  # the default run (5-13 min on 2 cores)
     python train.py --timesteps 200000 --n-envs 32 --out runs/short
     python train.py --env-kwargs payload_mass_range=0,0.5 damping_ratio_range=0,0.05
     python train.py --hyperparams learning_rate=lin_1e-3 n_epochs=5

@@ -216,18 +216,16 @@ def test_ctrl_c_saves_a_loadable_model(tmp_path):
 
     run = tmp_path / "run"
     proc = subprocess.Popen(
-        [sys.executable, str(ROOT / "train.py"), "--timesteps", "10000000", "--out", str(run), "--no-eval",
-         "--eval-freq", "512", *TINY],
+        [sys.executable, str(ROOT / "train.py"), "--timesteps", "10000000", "--out", str(run), "--no-eval", *TINY],
         cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env={**os.environ, "PYTHONUNBUFFERED": "1"},
+        # as from a terminal: a non-interactive shell starts background jobs with SIGINT ignored, and the child
+        # would inherit that (Python then installs no KeyboardInterrupt handler)
+        preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL),
     )
     try:
         line = proc.stdout.readline()  # "training ...": printed when learning starts
         assert line.startswith("training"), line + proc.stderr.read()
-        # wait for the first evaluation, so that PPO is stepping: in one run on a fresh checkout a SIGINT sent
-        # 1.5 s after "training", while numba was still compiling the kernels, was not acted on
-        line = proc.stdout.readline()
-        assert line.startswith("eval @"), line + proc.stderr.read()
-        time.sleep(0.5)
+        time.sleep(1.5)
         proc.send_signal(signal.SIGINT)
         _, err = proc.communicate(timeout=60)
     finally:

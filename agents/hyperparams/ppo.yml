@@ -4,8 +4,9 @@
 #   python -m rl_zoo3.train --algo ppo --env FlexLink-v0 --gym-packages flexlink_gym \
 #       --conf-file agents/hyperparams/ppo.yml                          # RL Zoo, same file
 #
-# The default run (python train.py) takes about 5-6 minutes on 2 CPU cores: the native vector
-# env steps 32 links in one numba call, so PPO runs at ~15k env steps/s with a 64x64 MLP.
+# The default run (python train.py) trains in about 5 minutes on 2 CPU cores (the native vector env
+# steps 32 links in one numba call: PPO runs at ~18k env steps/s with a 64x64 MLP), after a warm
+# start that takes ~3.5 min the first time (solving its 48 plans) and ~20 s once they are cached.
 FlexLink-v0:
   n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
   n_timesteps: !!float 5.0e6
