@@ -24,12 +24,13 @@ The expert is used before training only: the policy has no controller in its loo
 from __future__ import annotations
 
 import dataclasses
-import math
 import time
 from dataclasses import dataclass
 from typing import Any, Mapping
 
 import numpy as np
+
+from flexlink_gym.physics.checks import check_integer, check_real
 
 
 @dataclass(frozen=True)
@@ -62,25 +63,20 @@ class WarmStart:
         kw = dict(value)
         for name, low in (("manoeuvres", 1), ("rollouts", 1), ("epochs", 1), ("batch_size", 1), ("seed", 0),
                           ("critic_steps", 0)):
-            if name in kw and (isinstance(kw[name], bool) or not isinstance(kw[name], int) or kw[name] < low):
-                raise ValueError(f"warm_start.{name}={kw[name]!r} is invalid: expected an integer >= {low}")
-        for name, positive in (("noise", False), ("learning_rate", True), ("value_weight", False)):
             if name in kw:
-                v = kw[name]
-                ok = isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
-                if not ok or v < 0 or (positive and v == 0):
-                    raise ValueError(f"warm_start.{name}={v!r} is invalid: expected a finite number "
-                                     f"{'> 0' if positive else '>= 0'}")
-                kw[name] = float(v)
+                kw[name] = check_integer(f"warm_start.{name}", kw[name], low)
+        for name, low_open in (("noise", False), ("learning_rate", True), ("value_weight", False)):
+            if name in kw:
+                kw[name] = check_real(f"warm_start.{name}", kw[name], 0.0, low_open=low_open)
         if "freeze_log_std" in kw and not isinstance(kw["freeze_log_std"], bool):
             raise ValueError(f"warm_start.freeze_log_std={kw['freeze_log_std']!r} is invalid: expected true or false")
         if "plan_starts" in kw:
             starts = kw["plan_starts"]
-            if not isinstance(starts, (list, tuple)) or not starts or not all(
-                    isinstance(d, (int, float)) and not isinstance(d, bool) and 0 < d <= 1.0 for d in starts):
+            if not isinstance(starts, (list, tuple)) or not starts:
                 raise ValueError(f"warm_start.plan_starts={starts!r} is invalid: expected a list of durations in "
                                  "(0, 1] s")
-            kw["plan_starts"] = tuple(float(d) for d in starts)
+            kw["plan_starts"] = tuple(check_real("warm_start.plan_starts", d, 0.0, 1.0, low_open=True, unit="s")
+                                      for d in starts)
         return cls(**kw)
 
     @classmethod
@@ -242,7 +238,8 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
         tot_a = tot_v = 0.0
         for lo in range(0, N, settings.batch_size):
             idx = perm[lo:lo + settings.batch_size]
-            mean, value = _mean_and_value(policy, X[idx])
+            mean = policy.get_distribution(X[idx]).distribution.mean
+            value = policy.predict_values(X[idx])
             loss_a = torch.mean((mean - A[idx]) ** 2)
             loss_v = torch.mean((value - G[idx]) ** 2)
             opt.zero_grad()
@@ -270,17 +267,6 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
               f"{report['expert_return_mean_noise_free']:.2f} noise-free, {N} samples, "
               f"{report['total_time_s']:.0f} s", flush=True)
     return report
-
-
-def _mean_and_value(policy, obs):
-    """The Gaussian policy's mean action and the value of normalised observations (one forward pass)."""
-    features = policy.extract_features(obs)
-    if policy.share_features_extractor:
-        latent_pi, latent_vf = policy.mlp_extractor(features)
-    else:
-        latent_pi = policy.mlp_extractor.forward_actor(features[0])
-        latent_vf = policy.mlp_extractor.forward_critic(features[1])
-    return policy.action_net(latent_pi), policy.value_net(latent_vf)
 
 
 def actor_parameters(policy) -> list:

@@ -77,7 +77,8 @@ def latest_model(run_dir: Path) -> tuple[Path, Path | None, int]:
     """(model, vecnormalize stats or None, num_timesteps) of the most advanced save of a run."""
     candidates: list[tuple[int, Path, Path | None]] = []
     state_path = run_dir / STATE_FILE
-    last = (LAST_MODEL_FILE, LAST_VECNORMALIZE_FILE) if (run_dir / LAST_MODEL_FILE).is_file() else (MODEL_FILE, VECNORMALIZE_FILE)
+    last = ((LAST_MODEL_FILE, LAST_VECNORMALIZE_FILE) if (run_dir / LAST_MODEL_FILE).is_file()
+            else (MODEL_FILE, VECNORMALIZE_FILE))
     if (run_dir / last[0]).is_file():  # the end of training (model.zip is the best evaluation with final_model: best)
         steps = json.loads(state_path.read_text()).get("num_timesteps", 0) if state_path.is_file() else 0
         stats = run_dir / last[1]
