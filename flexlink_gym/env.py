@@ -34,7 +34,7 @@ class FlexLinkEnv(BatchRendering, gym.Env):
 
     A single flexible link, an Euler-Bernoulli steel strip clamped to a motor hub, turns in the
     vertical plane under gravity and carries a tip payload (the paper's Table-1 link by default).
-    The model is the assumed-modes model of DESIGN §4 with `params.n_modes` clamped-free modes
+    The model is the assumed-modes model of `flexlink_gym.physics.model` with `params.n_modes` clamped-free modes
     (two by default), integrated by RK4 with the torque held over each control step. The agent
     applies the hub torque and must move the link from rest at θ0 to rest at a target angle
     without leaving the tip vibrating: a rest-to-rest manoeuvre.
@@ -148,7 +148,7 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     - `spin_limit`: |θ − θ0| > 2π;
     - `hub_rate_limit`: |θ̇| > 20 rad/s, four times the paper manoeuvre's peak rate and below the
       lowest clamped frequency (28 rad/s), beyond which the model's centrifugal softening
-      (K − θ̇²M) destabilises the first mode, an artefact of this model class (DESIGN §4);
+      (K − θ̇²M) destabilises the first mode, an artefact of this model class;
     - `modal_limit`: some |a_i| or |ȧ_i| beyond its bound in the table above.
 
     ## Arguments
@@ -202,7 +202,7 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     ## References
 
     * The assumed-modes model of a single flexible link with hub inertia, payload, gravity and
-      modal damping (the paper this project reproduces; DESIGN.md §4).
+      modal damping (the paper this project reproduces; the equations in `flexlink_gym.physics.model`).
     * Gymnasium's classic-control environments (documentation format).
     """
 

@@ -1,4 +1,4 @@
-"""Evaluation metrics of a rest-to-rest run (DESIGN §3), computed from plain arrays.
+"""Evaluation metrics of a rest-to-rest run, computed from plain arrays.
 
 `episode_metrics` returns exactly the names of the evaluation JSON:
 
@@ -26,15 +26,16 @@ import math
 
 import numpy as np
 
+from .task import BAND_ANGLE, BAND_ANGLE_MIN, BAND_VIBRATION
+
 METRIC_NAMES = (
     "final_angle_error", "residual_tip_amplitude", "max_tip_deflection", "settling_time", "peak_torque",
     "control_effort", "return",
 )
-#: metrics added by the evaluation beside METRIC_NAMES (DESIGN §3)
+#: metrics added by the evaluation beside METRIC_NAMES
 EXTRA_METRIC_NAMES = ("torque_variation", "time_optimal_ratio")
-SETTLE_ANGLE_FRACTION = 0.01  # |θ − target| < 1 % of |move|
-SETTLE_TIP = 1e-3  # |v_t − v_s| < 1 mm [m]
-ZERO_MOVE_ANGLE_TOL = 1e-3  # [rad], the angle band when θ0 == target (1 % of nothing is nothing)
+# The settling band is the task's (the reward counts the steps outside it): |θ − target| < BAND_ANGLE·|move|
+# (BAND_ANGLE_MIN [rad] when θ0 == target: 1 % of nothing is nothing) and |v_t − v_s| < BAND_VIBRATION [m].
 
 
 def torque_variation(torque, initial_torque: float) -> float:
@@ -66,7 +67,7 @@ def time_optimal_ratio(settling_time: float | None, time_optimal_duration: float
 
 def episode_metrics(t, theta, tip_deflection, static_tip_deflection, torque, target: float, theta0: float,
                     reward=None, residual_window: float = 0.5, initial_torque: float | None = None) -> dict:
-    """The metrics of DESIGN §3 for one run.
+    """The metrics of the module docstring for one run.
 
     t, theta, tip_deflection (v_t), static_tip_deflection (v_s(θ)): (K+1,) samples [s, rad, m, m].
     torque: (K,) values held over [t_k, t_{k+1}] (zero-order hold), or (K+1,) samples
@@ -98,8 +99,8 @@ def episode_metrics(t, theta, tip_deflection, static_tip_deflection, torque, tar
     vib = np.abs(vt - vs)
     window = t >= t[-1] - residual_window - 1e-12
     move = abs(float(target) - float(theta0))
-    angle_tol = SETTLE_ANGLE_FRACTION * move if move > 0 else ZERO_MOVE_ANGLE_TOL
-    settled = (np.abs(theta - target) < angle_tol) & (vib < SETTLE_TIP)
+    angle_tol = BAND_ANGLE * move if move > 0 else BAND_ANGLE_MIN
+    settled = (np.abs(theta - target) < angle_tol) & (vib < BAND_VIBRATION)
     bad = np.flatnonzero(~settled)
     if bad.size == 0:
         settling = float(t[0])

@@ -62,11 +62,12 @@ REWARD_WEIGHTS = {"w_band": 1.0, "w_guide": 0.0125, "w_effort": 0.005, "w_torque
 _TERM_SLOTS = ((objective.B_BAND, objective.B_BAND_ANGLE, objective.B_BAND_VIB), (objective.B_GUIDE,),
                (objective.B_EFFORT,), (objective.B_RATE,), (objective.B_PEAK, objective.B_PEAK4))
 
-# cfg slots of the kernel: scalars, then one objective weight vector per reward term, then the bounds
-_MAXT, _DT, _EP_STEPS, _TRUNC, _WF, _WORST, _DLIM, _SPIN, _RLIM, _NOISE = range(10)
-_N_TERMS = len(REWARD_TERMS) - 1  # the cost terms (failure apart)
-_W = 10  # first weight vector: term j at _W + j·BAND_SIZE
-_CFG_HEAD = _W + _N_TERMS * objective.BAND_SIZE
+# cfg slots of the kernel: scalars, then one objective weight vector per reward term, then the state bounds
+(_CFG_CONTROL_DT, _CFG_EPISODE_STEPS, _CFG_TRUNCATION_STEPS, _CFG_FAILURE_WEIGHT, _CFG_WORST_STEP_COST,
+ _CFG_DEFLECTION_LIMIT, _CFG_SPIN_LIMIT, _CFG_HUB_RATE_LIMIT, _CFG_OBS_NOISE_STD) = range(9)
+_N_COST_TERMS = len(REWARD_TERMS) - 1  # the cost terms (failure apart)
+_CFG_TERM_WEIGHTS = 9  # first weight vector: term j at _CFG_TERM_WEIGHTS + j·BAND_SIZE
+_CFG_HEAD = _CFG_TERM_WEIGHTS + _N_COST_TERMS * objective.BAND_SIZE
 # per-row episode slots (ep)
 EP_TARGET, EP_THETA0, EP_HOLD, EP_STEP, EP_PREV = range(5)
 EP_SIZE = 5
@@ -140,7 +141,7 @@ class StepScore(NamedTuple):
 def _observe(x, ep, cfg, noise, obs, b, S, O, time):
     lo = _CFG_HEAD
     hi = _CFG_HEAD + O
-    std = cfg[_NOISE]
+    std = cfg[_CFG_OBS_NOISE_STD]
     for i in range(S):
         v = x[b, i]
         if std > 0.0:
@@ -171,15 +172,15 @@ def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
     x, x_prev: (B, S) states after and before the step (x_prev is updated to x);
     tau (B,) applied torque [N·m]; coef (1 or B, P); ep (B, EP_SIZE) [target, θ0, τ_hold, step count,
     τ_prev] (τ_prev is updated to tau); cfg (_CFG_HEAD + 2·O,) constants, reward weights and observation bounds; noise (B, S) standard normals (read only
-    when cfg[_NOISE] > 0); obs (B, O) float32 and out (B, OUT_SIZE) are written.
+    when cfg[_CFG_OBS_NOISE_STD] > 0); obs (B, O) float32 and out (B, OUT_SIZE) are written.
     """
     B, S = x.shape
     n = (S - 2) // 2
     O = obs.shape[1]
     shared = coef.shape[0] == 1
-    o_tip = core._vec(core._V_TIP, n)
-    o_slope = core._vec(core._V_SLOPE, n)
-    o_static = core._vec(core._V_STATIC, n)
+    o_tip = core.vector_offset(core.TIP_VECTOR, n)
+    o_slope = core.vector_offset(core.TIP_SLOPE_VECTOR, n)
+    o_static = core.vector_offset(core.STATIC_VECTOR, n)
     hi = _CFG_HEAD + O
     for b in range(B):
         cf = coef[0] if shared else coef[b]
@@ -210,17 +211,17 @@ def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
                 modal_out = True
         sag = math.cos(th) * sag0
         if fail == 0:
-            if abs(tip) > cfg[_DLIM]:
+            if abs(tip) > cfg[_CFG_DEFLECTION_LIMIT]:
                 fail = 2
-            elif abs(th - ep[b, EP_THETA0]) > cfg[_SPIN]:
+            elif abs(th - ep[b, EP_THETA0]) > cfg[_CFG_SPIN_LIMIT]:
                 fail = 3
-            elif abs(thd) > cfg[_RLIM]:
+            elif abs(thd) > cfg[_CFG_HUB_RATE_LIMIT]:
                 fail = 4
             elif modal_out:
                 fail = 5
         k = ep[b, EP_STEP] + 1.0
         ep[b, EP_STEP] = k
-        time = k * cfg[_DT]
+        time = k * cfg[_CFG_CONTROL_DT]
         # the reward: objective.band_cost, one weight vector per term (their sum is the whole cost)
         e = th - ep[b, EP_TARGET]
         move = abs(ep[b, EP_TARGET] - ep[b, EP_THETA0])
@@ -228,23 +229,23 @@ def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
         dtau = tau[b] - ep[b, EP_PREV]
         ep[b, EP_PREV] = tau[b]
         total = 0.0
-        for j in range(_N_TERMS):
-            w = cfg[_W + j * objective.BAND_SIZE:_W + (j + 1) * objective.BAND_SIZE]
+        for j in range(_N_COST_TERMS):
+            w = cfg[_CFG_TERM_WEIGHTS + j * objective.BAND_SIZE:_CFG_TERM_WEIGHTS + (j + 1) * objective.BAND_SIZE]
             r = -_stage_cost(e, tip - sag, thd, tip, tau_rel, dtau, move, w, objective.nb_exp)
             out[b, OUT_TERMS + j] = r
             total += r
         r_fail = 0.0
         if fail > 0:  # the worst cost of a live step, for this step and every step left: failing never pays
-            r_fail = -cfg[_WF] * cfg[_WORST] * max(cfg[_EP_STEPS] - k + 1.0, 1.0)
+            r_fail = -cfg[_CFG_FAILURE_WEIGHT] * cfg[_CFG_WORST_STEP_COST] * max(cfg[_CFG_EPISODE_STEPS] - k + 1.0, 1.0)
         out[b, OUT_REWARD] = total + r_fail
         out[b, OUT_TERM] = 1.0 if fail > 0 else 0.0
-        out[b, OUT_TRUNC] = 1.0 if k >= cfg[_TRUNC] else 0.0
+        out[b, OUT_TRUNC] = 1.0 if k >= cfg[_CFG_TRUNCATION_STEPS] else 0.0
         out[b, OUT_FAIL] = fail
         out[b, OUT_TIP] = tip
         out[b, OUT_SLOPE] = slope
         out[b, OUT_STATIC] = sag
         out[b, OUT_TIME] = time
-        out[b, OUT_TERMS + _N_TERMS] = r_fail
+        out[b, OUT_TERMS + _N_COST_TERMS] = r_fail
         _observe(x, ep, cfg, noise, obs, b, S, O, time)
 
 
@@ -375,15 +376,16 @@ class FlexLinkTask:
 
     def _cfg(self, trunc_steps: int) -> np.ndarray:
         head = np.zeros(_CFG_HEAD)
-        head[[_MAXT, _DT, _EP_STEPS, _TRUNC]] = self.max_torque, self.control_dt, self.episode_steps, trunc_steps
-        head[[_WF, _WORST]] = self.weights["w_failure"], self.worst_step_cost
-        head[[_DLIM, _SPIN, _RLIM, _NOISE]] = DEFLECTION_LIMIT * self.params.length, SPIN_LIMIT, HUB_RATE_LIMIT, \
-            self.obs_noise_std
+        head[[_CFG_CONTROL_DT, _CFG_EPISODE_STEPS, _CFG_TRUNCATION_STEPS]] = \
+            self.control_dt, self.episode_steps, trunc_steps
+        head[[_CFG_FAILURE_WEIGHT, _CFG_WORST_STEP_COST]] = self.weights["w_failure"], self.worst_step_cost
+        head[[_CFG_DEFLECTION_LIMIT, _CFG_SPIN_LIMIT, _CFG_HUB_RATE_LIMIT, _CFG_OBS_NOISE_STD]] = \
+            DEFLECTION_LIMIT * self.params.length, SPIN_LIMIT, HUB_RATE_LIMIT, self.obs_noise_std
         whole = self.reward_weights
         for j, slots in enumerate(_TERM_SLOTS):
             w = whole.copy()
             w[[i for other in _TERM_SLOTS if other is not slots for i in other]] = 0.0  # this term's weights; scales stay
-            head[_W + j * objective.BAND_SIZE:_W + (j + 1) * objective.BAND_SIZE] = w
+            head[_CFG_TERM_WEIGHTS + j * objective.BAND_SIZE:_CFG_TERM_WEIGHTS + (j + 1) * objective.BAND_SIZE] = w
         return np.concatenate([head, self.obs_low.astype(np.float64), self.obs_high.astype(np.float64)])
 
     def truncation_cfg(self, max_episode_steps: int | None) -> np.ndarray:
@@ -529,12 +531,35 @@ class FlexLinkTask:
         return StepScore(batch.obs[row].copy(), info.pop("reward"), info.pop("terminated"), info.pop("truncated"), info)
 
     def step_info(self, batch: TaskBatch, row: int) -> dict[str, Any]:
-        """Row `row` of the last step's outputs by name: reward, flags, info fields and reward terms."""
-        out = batch.out[row].tolist()
-        info = {"reward": out[OUT_REWARD], "terminated": out[OUT_TERM] != 0.0, "truncated": out[OUT_TRUNC] != 0.0,
-                "tip_deflection": out[OUT_TIP], "tip_slope": out[OUT_SLOPE], "torque": float(batch.tau[row]),
-                "time": out[OUT_TIME], "static_tip_deflection": out[OUT_STATIC], "state": batch.x[row].copy()}
-        info.update(zip(REWARD_TERMS, out[OUT_TERMS:]))
-        if info["terminated"]:
-            info["failure"] = FAILURES[int(out[OUT_FAIL])]
-        return info
+        """Row `row` of the last step's outputs by name (Python scalars): see `decode_outputs`."""
+        return decode_outputs(batch, row)
+
+
+def decode_outputs(batch: TaskBatch, row: int | None = None) -> dict[str, Any]:
+    """The last step's output rows by name: reward, terminated, truncated, the info fields (tip_deflection,
+    tip_slope, torque, time, static_tip_deflection, state), the reward terms and, where terminated,
+    failure. For one `row`: Python floats and bools (failure only when terminated); for row None:
+    arrays (B,) for every row (failure an object array of names, None where not terminated, present
+    only when some row terminated)."""
+    if row is None:
+        out = batch.out
+        get = lambda col: out[:, col].copy()  # noqa: E731
+        torque, state = batch.tau.copy(), batch.x.copy()
+    else:
+        values = batch.out[row].tolist()
+        get = values.__getitem__
+        torque, state = float(batch.tau[row]), batch.x[row].copy()
+    info = {"reward": get(OUT_REWARD), "terminated": get(OUT_TERM) != 0.0, "truncated": get(OUT_TRUNC) != 0.0,
+            "tip_deflection": get(OUT_TIP), "tip_slope": get(OUT_SLOPE), "torque": torque, "time": get(OUT_TIME),
+            "static_tip_deflection": get(OUT_STATIC), "state": state}
+    info.update((name, get(OUT_TERMS + j)) for j, name in enumerate(REWARD_TERMS))
+    if row is None:
+        terminated = info["terminated"]
+        if terminated.any():
+            failure = np.full(batch.size, None, dtype=object)
+            for i in np.flatnonzero(terminated):
+                failure[i] = FAILURES[int(batch.out[i, OUT_FAIL])]
+            info["failure"] = failure
+    elif info["terminated"]:
+        info["failure"] = FAILURES[int(get(OUT_FAIL))]
+    return info

@@ -18,8 +18,7 @@ from gymnasium.vector.utils import batch_space
 from .env import check_action
 from .physics.checks import check_integer
 from .rendering import BatchRendering, check_render_mode
-from .task import FAILURES, OUT_FAIL, OUT_REWARD, OUT_SLOPE, OUT_STATIC, OUT_TERM, OUT_TERMS, OUT_TIME, OUT_TIP, \
-    OUT_TRUNC, REWARD_TERMS, FlexLinkTask
+from .task import REWARD_TERMS, FlexLinkTask, decode_outputs
 
 _STEP_ONLY = ("torque", *REWARD_TERMS)  # step info keys that a reset sub-env does not have
 
@@ -117,11 +116,8 @@ class FlexLinkVectorEnv(BatchRendering, VectorEnv):
         np.clip(a[:, 0], -self.max_torque, self.max_torque, out=b.tau)
         stepped = self._all if pending is None or not pending.any() else np.flatnonzero(~pending)
         task.step(b, self.np_random, self._cfg, None if stepped is self._all else stepped)
-        out = b.out
-        rewards = out[:, OUT_REWARD].copy()
-        terminated = out[:, OUT_TERM] != 0.0
-        truncated = out[:, OUT_TRUNC] != 0.0
-        info = self._step_info(terminated)
+        info = self._step_info()
+        rewards, terminated, truncated = info.pop("reward"), info.pop("terminated"), info.pop("truncated")
         if pending is not None and pending.any():
             rows = np.flatnonzero(pending)
             task.reset_rows(b, rows, self.np_random)
@@ -159,23 +155,15 @@ class FlexLinkVectorEnv(BatchRendering, VectorEnv):
         self._close_renderer()
 
     # --- info -----------------------------------------------------------------------------------
-    def _step_info(self, terminated: np.ndarray) -> dict[str, Any]:
-        out, N = self._batch.out, self.num_envs
-        every = np.ones(N, dtype=bool)
-        info: dict[str, Any] = {
-            "tip_deflection": out[:, OUT_TIP].copy(), "tip_slope": out[:, OUT_SLOPE].copy(),
-            "torque": self._batch.tau.copy(), "time": out[:, OUT_TIME].copy(),
-            "static_tip_deflection": out[:, OUT_STATIC].copy(), "state": self._batch.x.copy(),
-        }
-        for i, name in enumerate(REWARD_TERMS):
-            info[name] = out[:, OUT_TERMS + i].copy()
-        for key in list(info):
+    def _step_info(self) -> dict[str, Any]:
+        """decode_outputs of every row, with the `_key` masks (failure masked where terminated)."""
+        info = decode_outputs(self._batch)
+        failure = info.pop("failure", None)
+        every = np.ones(self.num_envs, dtype=bool)
+        for key in [k for k in info if k not in ("reward", "terminated", "truncated")]:
             info["_" + key] = every
-        if terminated.any():
-            failure = np.full(N, None, dtype=object)
-            for i in np.flatnonzero(terminated):
-                failure[i] = FAILURES[int(out[i, OUT_FAIL])]
-            info["failure"], info["_failure"] = failure, terminated.copy()
+        if failure is not None:
+            info["failure"], info["_failure"] = failure, info["terminated"].copy()
         return info
 
     def _merge_reset(self, info: dict[str, Any], rows: np.ndarray, mask: np.ndarray) -> dict[str, Any]:

@@ -40,11 +40,19 @@ _NVEC = len(VECTORS)
 _V_C, _V_MINV_C, _V_GAMMA, _V_TIP, _V_SLOPE, _V_STATIC = range(len(VECTORS))
 _M_MINV, _M_MC, _M_K, _M_C, _M_M = range(len(MATRICES))
 
+# The public face for kernels above the physics (the task): the vectors a task reads, by name.
+#: index of ψ(L) (tip deflection = ψ(L)·q), ψ'(L) (tip slope) and q_s (static coordinates at θ = 0)
+#: among VECTORS; `vector_offset(k, n)` gives its first slot in a row of n coordinates
+TIP_VECTOR, TIP_SLOPE_VECTOR, STATIC_VECTOR = _V_TIP, _V_SLOPE, _V_STATIC
+
 
 @njit(cache=True, inline="always")
 def _vec(k, n):
     """Offset of vector k (a _V_ index) in a row for n coordinates."""
     return _SCALARS + k * n
+
+
+vector_offset = _vec  # public name (njit: callable inside kernels)
 
 
 @njit(cache=True, inline="always")
@@ -159,6 +167,11 @@ def _accel(x, tau, cf, n, out, Mca, fa):
         out[n + 2 + i] = s
 
 
+#: public name of `_accel` for kernels above the physics (njit): state_derivative(x, τ, cf, n, out, Mca, fa)
+#: writes ẋ of one row (2+2n,) into out; Mca, fa are scratch (n,)
+state_derivative = _accel
+
+
 @njit(cache=True, inline="always")
 def _sincos_shifted(s0, c0, d, angle):
     """sin, cos of angle = θ + d from s0 = sin θ, c0 = cos θ. For |d| < 0.1 rad (an RK4 stage moves θ
@@ -205,26 +218,26 @@ def _rk4_pair2(X, Y, tx, ty, cx, cy, h, substeps):
     th, a1, a2, w, b1, b2 = X[0], X[1], X[2], X[3], X[4], X[5]
     TH, A1, A2, W, B1, B2 = Y[0], Y[1], Y[2], Y[3], Y[4], Y[5]
     for _ in range(substeps):
-        s0, c0 = math.sin(th), math.cos(th)
-        S0, C0 = math.sin(TH), math.cos(TH)
-        p1, q1, r1 = _accel2(s0, c0, a1, a2, w, b1, b2, tx, cx)
-        P1, Q1, R1 = _accel2(S0, C0, A1, A2, W, B1, B2, ty, cy)
+        sin_x, cos_x = math.sin(th), math.cos(th)
+        sin_y, cos_y = math.sin(TH), math.cos(TH)
+        p1, q1, r1 = _accel2(sin_x, cos_x, a1, a2, w, b1, b2, tx, cx)
+        P1, Q1, R1 = _accel2(sin_y, cos_y, A1, A2, W, B1, B2, ty, cy)
         w2, c1, c2 = w + hh * p1, b1 + hh * q1, b2 + hh * r1
         W2, C1, C2 = W + hh * P1, B1 + hh * Q1, B2 + hh * R1
-        sa, ca = _sincos_shifted(s0, c0, hh * w, th + hh * w)
-        SA, CA = _sincos_shifted(S0, C0, hh * W, TH + hh * W)
+        sa, ca = _sincos_shifted(sin_x, cos_x, hh * w, th + hh * w)
+        SA, CA = _sincos_shifted(sin_y, cos_y, hh * W, TH + hh * W)
         p2, q2, r2 = _accel2(sa, ca, a1 + hh * b1, a2 + hh * b2, w2, c1, c2, tx, cx)
         P2, Q2, R2 = _accel2(SA, CA, A1 + hh * B1, A2 + hh * B2, W2, C1, C2, ty, cy)
         w3, d1, d2 = w + hh * p2, b1 + hh * q2, b2 + hh * r2
         W3, D1, D2 = W + hh * P2, B1 + hh * Q2, B2 + hh * R2
-        sa, ca = _sincos_shifted(s0, c0, hh * w2, th + hh * w2)
-        SA, CA = _sincos_shifted(S0, C0, hh * W2, TH + hh * W2)
+        sa, ca = _sincos_shifted(sin_x, cos_x, hh * w2, th + hh * w2)
+        SA, CA = _sincos_shifted(sin_y, cos_y, hh * W2, TH + hh * W2)
         p3, q3, r3 = _accel2(sa, ca, a1 + hh * c1, a2 + hh * c2, w3, d1, d2, tx, cx)
         P3, Q3, R3 = _accel2(SA, CA, A1 + hh * C1, A2 + hh * C2, W3, D1, D2, ty, cy)
         w4, e1, e2 = w + h * p3, b1 + h * q3, b2 + h * r3
         W4, E1, E2 = W + h * P3, B1 + h * Q3, B2 + h * R3
-        sa, ca = _sincos_shifted(s0, c0, h * w3, th + h * w3)
-        SA, CA = _sincos_shifted(S0, C0, h * W3, TH + h * W3)
+        sa, ca = _sincos_shifted(sin_x, cos_x, h * w3, th + h * w3)
+        SA, CA = _sincos_shifted(sin_y, cos_y, h * W3, TH + h * W3)
         p4, q4, r4 = _accel2(sa, ca, a1 + h * d1, a2 + h * d2, w4, e1, e2, tx, cx)
         P4, Q4, R4 = _accel2(SA, CA, A1 + h * D1, A2 + h * D2, W4, E1, E2, ty, cy)
         th += s * (w + 2.0 * w2 + 2.0 * w3 + w4)

@@ -244,7 +244,7 @@ class LinkSimulator:
 
 
 class FlexibleLink(LinkSimulator):
-    """The assumed-modes model of DESIGN §4 with n clamped-free (or clamped-mass) modes.
+    """The assumed-modes model (equations in `physics.model`) with n clamped-free (or clamped-mass) modes.
 
     >>> link = FlexibleLink(LinkParams())
     >>> traj = link.simulate(lambda t: 5.4, t_final=0.1)
