@@ -30,6 +30,7 @@ import numpy as np
 from numba import njit
 
 from . import objective
+from . import sensors as sensor_model
 from .physics import core
 from .physics.link import FlexibleLink, LinkFamily
 from .defaults import CONTROL_DT, MAX_TORQUE, SIM_DT
@@ -76,6 +77,8 @@ OUT_REWARD, OUT_TERM, OUT_TRUNC, OUT_FAIL, OUT_TIP, OUT_SLOPE, OUT_STATIC, OUT_T
 OUT_TERMS = 8  # the five reward terms follow, in the order of REWARD_TERMS (FlexLinkEnv.step relies on it)
 OUT_SIZE = OUT_TERMS + len(REWARD_TERMS)
 
+#: the observation layouts of FlexLink-v0 (kwarg `observation`): the state, or what a lab rig measures
+OBSERVATIONS = ("state", "sensors")
 #: observation features after the 2+2n state entries, in order (see `ObservationLayout`)
 OBS_FEATURES = ("target", "theta0", "time", "previous_torque")
 
@@ -165,14 +168,84 @@ def _observe_rows(x, ep, cfg, noise, obs, rows):
 _stage_cost = njit(cache=True, inline="always")(objective.band_cost)
 
 
+@njit(cache=True, inline="always")
+def _score_row(x, x_prev, tau, cf, ep, cfg, out, b, S, n, hi, o_tip, o_slope, o_static):
+    """Row b after a physics step: roll back a non-finite state, failure, reward and outputs; returns
+    the time [s]. hi: first slot of the state bounds' upper half in cfg (the modal limits)."""
+    fail = 0
+    finite = True
+    for i in range(S):
+        if not math.isfinite(x[b, i]):
+            finite = False
+    if finite:
+        for i in range(S):
+            x_prev[b, i] = x[b, i]
+    else:
+        fail = 1
+        for i in range(S):
+            x[b, i] = x_prev[b, i]
+    th = x[b, 0]
+    thd = x[b, n + 1]
+    tip = 0.0
+    slope = 0.0
+    sag0 = 0.0
+    modal_out = False
+    for i in range(n):
+        a = x[b, 1 + i]
+        tip += cf[o_tip + i] * a
+        slope += cf[o_slope + i] * a
+        sag0 += cf[o_tip + i] * cf[o_static + i]
+        if abs(a) > cfg[hi + 1 + i] or abs(x[b, n + 2 + i]) > cfg[hi + n + 2 + i]:
+            modal_out = True
+    sag = math.cos(th) * sag0
+    if fail == 0:
+        if abs(tip) > cfg[_CFG_DEFLECTION_LIMIT]:
+            fail = 2
+        elif abs(th - ep[b, EP_THETA0]) > cfg[_CFG_SPIN_LIMIT]:
+            fail = 3
+        elif abs(thd) > cfg[_CFG_HUB_RATE_LIMIT]:
+            fail = 4
+        elif modal_out:
+            fail = 5
+    k = ep[b, EP_STEP] + 1.0
+    ep[b, EP_STEP] = k
+    time = k * cfg[_CFG_CONTROL_DT]
+    # the reward: objective.band_cost, one weight vector per term (their sum is the whole cost)
+    e = th - ep[b, EP_TARGET]
+    move = abs(ep[b, EP_TARGET] - ep[b, EP_THETA0])
+    tau_rel = tau[b] - ep[b, EP_HOLD]
+    dtau = tau[b] - ep[b, EP_PREV]
+    ep[b, EP_PREV] = tau[b]
+    total = 0.0
+    for j in range(_N_COST_TERMS):
+        w = cfg[_CFG_TERM_WEIGHTS + j * objective.BAND_SIZE:_CFG_TERM_WEIGHTS + (j + 1) * objective.BAND_SIZE]
+        r = -_stage_cost(e, tip - sag, thd, tip, tau_rel, dtau, move, w, objective.nb_exp)
+        out[b, OUT_TERMS + j] = r
+        total += r
+    r_fail = 0.0
+    if fail > 0:  # the worst cost of a live step, for this step and every step left: failing never pays
+        r_fail = -cfg[_CFG_FAILURE_WEIGHT] * cfg[_CFG_WORST_STEP_COST] * max(cfg[_CFG_EPISODE_STEPS] - k + 1.0, 1.0)
+    out[b, OUT_REWARD] = total + r_fail
+    out[b, OUT_TERM] = 1.0 if fail > 0 else 0.0
+    out[b, OUT_TRUNC] = 1.0 if k >= cfg[_CFG_TRUNCATION_STEPS] else 0.0
+    out[b, OUT_FAIL] = fail
+    out[b, OUT_TIP] = tip
+    out[b, OUT_SLOPE] = slope
+    out[b, OUT_STATIC] = sag
+    out[b, OUT_TIME] = time
+    out[b, OUT_TERMS + _N_COST_TERMS] = r_fail
+    return time
+
+
 @njit(cache=True)
 def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
     """Task after a physics step, for every row b: failure, reward, observation and outputs.
 
     x, x_prev: (B, S) states after and before the step (x_prev is updated to x);
     tau (B,) applied torque [N·m]; coef (1 or B, P); ep (B, EP_SIZE) [target, θ0, τ_hold, step count,
-    τ_prev] (τ_prev is updated to tau); cfg (_CFG_HEAD + 2·O,) constants, reward weights and observation bounds; noise (B, S) standard normals (read only
-    when cfg[_CFG_OBS_NOISE_STD] > 0); obs (B, O) float32 and out (B, OUT_SIZE) are written.
+    τ_prev] (τ_prev is updated to tau); cfg (_CFG_HEAD + 2·O,) constants, reward weights and state-layout
+    observation bounds; noise (B, S) standard normals (read only when cfg[_CFG_OBS_NOISE_STD] > 0);
+    obs (B, O) float32 and out (B, OUT_SIZE) are written.
     """
     B, S = x.shape
     n = (S - 2) // 2
@@ -181,72 +254,75 @@ def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
     o_tip = core.vector_offset(core.TIP_VECTOR, n)
     o_slope = core.vector_offset(core.TIP_SLOPE_VECTOR, n)
     o_static = core.vector_offset(core.STATIC_VECTOR, n)
-    hi = _CFG_HEAD + O
+    hi = _CFG_HEAD + (cfg.shape[0] - _CFG_HEAD) // 2
     for b in range(B):
         cf = coef[0] if shared else coef[b]
-        fail = 0
-        finite = True
-        for i in range(S):
-            if not math.isfinite(x[b, i]):
-                finite = False
-        if finite:
-            for i in range(S):
-                x_prev[b, i] = x[b, i]
-        else:
-            fail = 1
-            for i in range(S):
-                x[b, i] = x_prev[b, i]
-        th = x[b, 0]
-        thd = x[b, n + 1]
-        tip = 0.0
-        slope = 0.0
-        sag0 = 0.0
-        modal_out = False
-        for i in range(n):
-            a = x[b, 1 + i]
-            tip += cf[o_tip + i] * a
-            slope += cf[o_slope + i] * a
-            sag0 += cf[o_tip + i] * cf[o_static + i]
-            if abs(a) > cfg[hi + 1 + i] or abs(x[b, n + 2 + i]) > cfg[hi + n + 2 + i]:
-                modal_out = True
-        sag = math.cos(th) * sag0
-        if fail == 0:
-            if abs(tip) > cfg[_CFG_DEFLECTION_LIMIT]:
-                fail = 2
-            elif abs(th - ep[b, EP_THETA0]) > cfg[_CFG_SPIN_LIMIT]:
-                fail = 3
-            elif abs(thd) > cfg[_CFG_HUB_RATE_LIMIT]:
-                fail = 4
-            elif modal_out:
-                fail = 5
-        k = ep[b, EP_STEP] + 1.0
-        ep[b, EP_STEP] = k
-        time = k * cfg[_CFG_CONTROL_DT]
-        # the reward: objective.band_cost, one weight vector per term (their sum is the whole cost)
-        e = th - ep[b, EP_TARGET]
-        move = abs(ep[b, EP_TARGET] - ep[b, EP_THETA0])
-        tau_rel = tau[b] - ep[b, EP_HOLD]
-        dtau = tau[b] - ep[b, EP_PREV]
-        ep[b, EP_PREV] = tau[b]
-        total = 0.0
-        for j in range(_N_COST_TERMS):
-            w = cfg[_CFG_TERM_WEIGHTS + j * objective.BAND_SIZE:_CFG_TERM_WEIGHTS + (j + 1) * objective.BAND_SIZE]
-            r = -_stage_cost(e, tip - sag, thd, tip, tau_rel, dtau, move, w, objective.nb_exp)
-            out[b, OUT_TERMS + j] = r
-            total += r
-        r_fail = 0.0
-        if fail > 0:  # the worst cost of a live step, for this step and every step left: failing never pays
-            r_fail = -cfg[_CFG_FAILURE_WEIGHT] * cfg[_CFG_WORST_STEP_COST] * max(cfg[_CFG_EPISODE_STEPS] - k + 1.0, 1.0)
-        out[b, OUT_REWARD] = total + r_fail
-        out[b, OUT_TERM] = 1.0 if fail > 0 else 0.0
-        out[b, OUT_TRUNC] = 1.0 if k >= cfg[_CFG_TRUNCATION_STEPS] else 0.0
-        out[b, OUT_FAIL] = fail
-        out[b, OUT_TIP] = tip
-        out[b, OUT_SLOPE] = slope
-        out[b, OUT_STATIC] = sag
-        out[b, OUT_TIME] = time
-        out[b, OUT_TERMS + _N_COST_TERMS] = r_fail
+        time = _score_row(x, x_prev, tau, cf, ep, cfg, out, b, S, n, hi, o_tip, o_slope, o_static)
         _observe(x, ep, cfg, noise, obs, b, S, O, time)
+
+
+@njit(cache=True, inline="always")
+def _observe_sensors(x, tau, cf, gain, ep, scfg, noise, hist, obs, time, fill, readings, dx, Mca, fa):
+    """Sensor observation of one row (views): readings of x (torque tau held), through the delay
+    buffer hist (D+1, M) (fill: every slot, at a reset), then the task features; float32, clipped."""
+    sensor_model.read_row(x, tau, cf, gain, scfg, noise, False, readings, dx, Mca, fa)
+    M = readings.shape[0]
+    slots = hist.shape[0]
+    step = int(ep[EP_STEP])
+    for s in range(slots):
+        if fill or s == step % slots:
+            for i in range(M):
+                hist[s, i] = readings[i]
+    src = hist[(step + 1) % slots]
+    O = obs.shape[0]
+    lo = sensor_model.SC_HEAD
+    hi = sensor_model.SC_HEAD + O
+    for i in range(M):
+        obs[i] = min(max(src[i], scfg[lo + i]), scfg[hi + i])
+    obs[M] = ep[EP_TARGET]
+    obs[M + 1] = ep[EP_THETA0]
+    obs[M + 2] = min(time, scfg[hi + M + 2])
+    obs[M + 3] = ep[EP_PREV]
+
+
+@njit(cache=True)
+def _evaluate_sensor_rows(x, x_prev, tau, coef, ep, cfg, scfg, gains, noise, hist, obs, out):
+    """`_evaluate_rows` with the sensor observation: scfg `sensors.sensor_cfg` with the sensor-layout
+    bounds, gains (1 or B, n) strain gains, noise (1 or B, 2) standard normals, hist (B, D+1, M)
+    the delay buffers; the other arguments as in `_evaluate_rows`."""
+    B, S = x.shape
+    n = (S - 2) // 2
+    o_tip = core.vector_offset(core.TIP_VECTOR, n)
+    o_slope = core.vector_offset(core.TIP_SLOPE_VECTOR, n)
+    o_static = core.vector_offset(core.STATIC_VECTOR, n)
+    hi = _CFG_HEAD + (cfg.shape[0] - _CFG_HEAD) // 2
+    readings = np.empty(hist.shape[2])
+    dx = np.empty(S)
+    Mca = np.empty(n)
+    fa = np.empty(n)
+    for b in range(B):
+        cf = coef[0] if coef.shape[0] == 1 else coef[b]
+        time = _score_row(x, x_prev, tau, cf, ep, cfg, out, b, S, n, hi, o_tip, o_slope, o_static)
+        _observe_sensors(x[b], tau[b], cf, gains[0] if gains.shape[0] == 1 else gains[b], ep[b], scfg,
+                         noise[0] if noise.shape[0] == 1 else noise[b], hist[b], obs[b], time, False, readings, dx,
+                         Mca, fa)
+
+
+@njit(cache=True)
+def _observe_sensor_rows(x, coef, gains, ep, scfg, noise, hist, obs, rows):
+    """Sensor observation of the rows `rows` at time 0 (after a reset): the link at rest under the
+    holding torque ep[:, EP_PREV]; every delay slot holds these readings."""
+    B, S = x.shape
+    n = (S - 2) // 2
+    readings = np.empty(hist.shape[2])
+    dx = np.empty(S)
+    Mca = np.empty(n)
+    fa = np.empty(n)
+    for b in rows:
+        cf = coef[0] if coef.shape[0] == 1 else coef[b]
+        _observe_sensors(x[b], ep[b, EP_PREV], cf, gains[0] if gains.shape[0] == 1 else gains[b], ep[b], scfg,
+                         noise[0] if noise.shape[0] == 1 else noise[b], hist[b], obs[b], 0.0, True, readings, dx,
+                         Mca, fa)
 
 
 class TaskBatch:
@@ -266,6 +342,12 @@ class TaskBatch:
         self.payload_mass = np.full(size, task.params.payload_mass)  # [kg]
         self.damping_ratio = np.full(size, task.params.damping_ratios()[0])  # [-]
         self.hub_inertia = np.full(size, task.params.hub_inertia)  # [kg·m²]
+        if task.sensors is not None:
+            width = task.obs_index.size - len(sensor_model.SENSOR_TASK_FEATURES)  # sensor readings per row
+            self.noise = np.zeros((size if task.sensor_noisy else 1, 2))  # strain, accelerometer standard normals
+            self.sensor_history = np.zeros((size, task.sensors.delay_steps + 1, width))  # delay buffers
+            self.strain_gains = np.repeat(task.strain_gains, size, axis=0) if task.per_row_gains \
+                else task.strain_gains.copy()  # (1 or B, n) [1/m]
 
 
 class FlexLinkTask:
@@ -283,8 +365,16 @@ class FlexLinkTask:
                  w_band: float = REWARD_WEIGHTS["w_band"], w_guide: float = REWARD_WEIGHTS["w_guide"],
                  w_effort: float = REWARD_WEIGHTS["w_effort"], w_torque_rate: float = REWARD_WEIGHTS["w_torque_rate"],
                  w_peak: float = REWARD_WEIGHTS["w_peak"], w_peak4: float = REWARD_WEIGHTS["w_peak4"],
-                 w_failure: float = 1.0):
+                 w_failure: float = 1.0, observation: str = "state",
+                 sensors: "sensor_model.SensorSettings | Mapping[str, Any] | None" = None):
         self.params = LinkParams.coerce(params)
+        if observation not in OBSERVATIONS:
+            raise ValueError(f"observation={observation!r} is invalid: expected one of {list(OBSERVATIONS)}")
+        self.observation = observation
+        if observation == "state" and sensors is not None:
+            raise ValueError(f"sensors={sensors!r} is invalid with observation='state': sensor settings need "
+                             "observation='sensors'")
+        self.sensors = sensor_model.SensorSettings.coerce(sensors) if observation == "sensors" else None
         self.max_torque = check_real("max_torque", max_torque, 0.0, low_open=True)
         if self.max_torque > float(np.finfo(np.float32).max):
             raise ValueError(f"max_torque={max_torque!r} is invalid: the float32 action space needs <= "
@@ -324,7 +414,9 @@ class FlexLinkTask:
         self.family = LinkFamily(self.params) if self.randomised else None
         self.n = self.link.n
         self.state_size = 2 + 2 * self.n
-        self.obs_index = ObservationLayout(self.n)
+        self.state_index = ObservationLayout(self.n)
+        self.obs_index = self.state_index if self.sensors is None else sensor_model.SensorLayout(
+            self.sensors.accelerometer)
         self.obs_size = self.obs_index.size
         # RK4 stability at the stiffest link the randomisation can draw (least hub inertia and payload)
         omega = self.link.highest_frequency
@@ -338,8 +430,30 @@ class FlexLinkTask:
             raise ValueError(
                 f"sim_dt={sim_dt!r} is too large for n_modes={self.n}: the highest frequency {omega:.4g} rad/s gives "
                 f"omega*sim_dt={omega * self.sim_dt:.3g} > 2.0 (RK4 stability); use sim_dt <= {2.0 / omega:.3g} s")
-        self.obs_low, self.obs_high = self._bounds()
+        self.state_low, self.state_high = self._bounds()
         self.cfg = self._cfg(self.episode_steps)
+        if self.sensors is None:
+            self.obs_low, self.obs_high = self.state_low, self.state_high
+        else:
+            s = self.sensors
+            if self.obs_noise_std > 0:
+                raise ValueError(f"obs_noise_std={obs_noise_std!r} is invalid with observation='sensors': the "
+                                 "sensor settings carry their own noise")
+            if s.delay_steps >= self.episode_steps:
+                raise ValueError(f"sensors['delay_steps']={s.delay_steps!r} is invalid: expected an integer in "
+                                 f"0..{self.episode_steps - 1} (shorter than the episode)")
+            self.strain_gains = sensor_model.strain_gains(self.link, s.gauge_position)[None, :]  # (1, n) [1/m]
+            high = np.array([ANGLE_LIMIT + SPIN_LIMIT, s.strain_full_scale]
+                            + ([s.accelerometer_range] if s.accelerometer else [])
+                            + [ANGLE_LIMIT, ANGLE_LIMIT, self.episode_duration, self.max_torque])
+            low = -high
+            low[self.obs_index.time] = 0.0
+            self.obs_low, self.obs_high = low.astype(np.float32), high.astype(np.float32)
+            self.sensor_cfg = sensor_model.sensor_cfg(s, self.params.length, self.params.gravity, self.control_dt,
+                                                        self.obs_low, self.obs_high)
+            self.sensor_noisy = s.strain_noise_std > 0 or (s.accelerometer and s.accelerometer_noise_density > 0)
+            # clamped-mass shapes depend on the payload: with a payload range each row has its own gains
+            self.per_row_gains = self.payload_mass_range is not None and self.params.mode_shapes == "clamped-mass"
 
     # --- spaces -----------------------------------------------------------------------------
     def _bounds(self) -> tuple[np.ndarray, np.ndarray]:
@@ -350,7 +464,7 @@ class FlexLinkTask:
             [ANGLE_LIMIT, ANGLE_LIMIT, self.episode_duration, self.max_torque],
         ])
         low = -high
-        low[self.obs_index.time] = 0.0
+        low[self.state_index.time] = 0.0
         # the kernel clips to these float32 values, so a clipped observation is exactly on the bound
         return low.astype(np.float32), high.astype(np.float32)
 
@@ -386,7 +500,7 @@ class FlexLinkTask:
             w = whole.copy()
             w[[i for other in _TERM_SLOTS if other is not slots for i in other]] = 0.0  # this term's weights; scales stay
             head[_CFG_TERM_WEIGHTS + j * objective.BAND_SIZE:_CFG_TERM_WEIGHTS + (j + 1) * objective.BAND_SIZE] = w
-        return np.concatenate([head, self.obs_low.astype(np.float64), self.obs_high.astype(np.float64)])
+        return np.concatenate([head, self.state_low.astype(np.float64), self.state_high.astype(np.float64)])
 
     def truncation_cfg(self, max_episode_steps: int | None) -> np.ndarray:
         """cfg with time-limit truncation at min(max_episode_steps, episode steps)."""
@@ -462,9 +576,18 @@ class FlexLinkTask:
         batch.ep[rows, EP_HOLD] = core.holding_torque(tgt, rows_coef)
         batch.ep[rows, EP_STEP] = 0.0
         batch.ep[rows, EP_PREV] = core.holding_torque(th0, rows_coef)  # held at rest before the episode
-        if self.obs_noise_std > 0:
-            batch.noise[rows] = rng.standard_normal((k, self.state_size))
-        _observe_rows(batch.x, batch.ep, self.cfg, batch.noise, batch.obs, rows)
+        if self.sensors is None:
+            if self.obs_noise_std > 0:
+                batch.noise[rows] = rng.standard_normal((k, self.state_size))
+            _observe_rows(batch.x, batch.ep, self.cfg, batch.noise, batch.obs, rows)
+            return
+        if self.per_row_gains:
+            batch.strain_gains[rows] = [sensor_model.strain_gains(FlexibleLink(self.params.replace(
+                payload_mass=float(m))), self.sensors.gauge_position) for m in batch.payload_mass[rows]]
+        if self.sensor_noisy:
+            batch.noise[rows] = rng.standard_normal((k, 2))
+        _observe_sensor_rows(batch.x, batch.coef, batch.strain_gains, batch.ep, self.sensor_cfg, batch.noise,
+                             batch.sensor_history, batch.obs, rows)
 
     def reset_info(self, batch: TaskBatch, rows: np.ndarray | slice) -> dict[str, np.ndarray]:
         """Fields of the reset info for `rows`, each an array (len(rows), ...)."""
@@ -489,19 +612,37 @@ class FlexLinkTask:
 
         noise_rows: rows that draw observation noise (default all), in row order.
         """
-        if self.obs_noise_std > 0:
+        if self.obs_noise_std > 0 or (self.sensors is not None and self.sensor_noisy):
             if noise_rows is None:
                 rng.standard_normal(out=batch.noise)
             elif noise_rows.size:
-                batch.noise[noise_rows] = rng.standard_normal((noise_rows.size, self.state_size))
+                batch.noise[noise_rows] = rng.standard_normal((noise_rows.size, batch.noise.shape[1]))
         core.step_inplace(batch.x, batch.tau, self.control_dt, self.substeps, batch.coef)
         self.evaluate(batch, cfg)
 
     def evaluate(self, batch: TaskBatch, cfg: np.ndarray | None = None) -> None:
         """Termination, reward and observation of the states batch.x reached with torques batch.tau
         (from batch.x_prev), into batch.obs and batch.out; also counts the step."""
-        _evaluate_rows(batch.x, batch.x_prev, batch.tau, batch.coef, batch.ep, self.cfg if cfg is None else cfg,
-                       batch.noise, batch.obs, batch.out)
+        cfg = self.cfg if cfg is None else cfg
+        if self.sensors is None:  # the hot path of the state observation: no slicing
+            _evaluate_rows(batch.x, batch.x_prev, batch.tau, batch.coef, batch.ep, cfg, batch.noise, batch.obs,
+                           batch.out)
+        else:
+            self._evaluate(batch, slice(None), cfg)
+
+    def _evaluate(self, batch: TaskBatch, rows: slice, cfg: np.ndarray) -> None:
+        """The task kernel of this observation on the rows `rows` (a slice) of the batch."""
+        coef = batch.coef if not self.randomised else batch.coef[rows]
+        if self.sensors is None:
+            noise = batch.noise if batch.noise.shape[0] == 1 else batch.noise[rows]
+            _evaluate_rows(batch.x[rows], batch.x_prev[rows], batch.tau[rows], coef, batch.ep[rows], cfg, noise,
+                           batch.obs[rows], batch.out[rows])
+            return
+        noise = batch.noise if batch.noise.shape[0] == 1 else batch.noise[rows]
+        gains = batch.strain_gains if batch.strain_gains.shape[0] == 1 else batch.strain_gains[rows]
+        _evaluate_sensor_rows(batch.x[rows], batch.x_prev[rows], batch.tau[rows], coef, batch.ep[rows], cfg,
+                              self.sensor_cfg, gains, noise, batch.sensor_history[rows], batch.obs[rows],
+                              batch.out[rows])
 
     # --- scoring a state reached elsewhere ------------------------------------------------------
     def episode(self, theta0: float, target: float, seed: int = 0) -> TaskBatch:
@@ -525,8 +666,7 @@ class FlexLinkTask:
         one = slice(row, row + 1)
         batch.x[row] = x
         batch.tau[row] = torque
-        _evaluate_rows(batch.x[one], batch.x_prev[one], batch.tau[one], batch.coef if not self.randomised
-                       else batch.coef[one], batch.ep[one], self.cfg, batch.noise[:1], batch.obs[one], batch.out[one])
+        self._evaluate(batch, one, self.cfg)
         info = self.step_info(batch, row)
         return StepScore(batch.obs[row].copy(), info.pop("reward"), info.pop("terminated"), info.pop("truncated"), info)
 
