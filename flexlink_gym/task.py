@@ -628,7 +628,8 @@ class FlexLinkTask:
             _evaluate_rows(batch.x, batch.x_prev, batch.tau, batch.coef, batch.ep, cfg, batch.noise, batch.obs,
                            batch.out)
         else:
-            self._evaluate(batch, slice(None), cfg)
+            _evaluate_sensor_rows(batch.x, batch.x_prev, batch.tau, batch.coef, batch.ep, cfg, self.sensor_cfg,
+                                  batch.strain_gains, batch.noise, batch.sensor_history, batch.obs, batch.out)
 
     def _evaluate(self, batch: TaskBatch, rows: slice, cfg: np.ndarray) -> None:
         """The task kernel of this observation on the rows `rows` (a slice) of the batch."""
