@@ -82,6 +82,40 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     scale="typical")` (θ, target, θ0 by 0.5 rad, θ̇ by 5 rad/s, a_i by 0.05 m·(ω₁/ω_i)², ȧ_i by
     2 m/s·(ω₁/ω_i), time by the episode duration, τ_prev by max_torque).
 
+    ### Sensor observation (`observation="sensors"`)
+
+    What a lab rig measures instead of the state, with the settings `sensors={...}`
+    (`flexlink_gym.sensors.SensorSettings`, every one validated; the model in
+    `flexlink_gym.sensors`). Entries (`flexlink_gym.sensors.SensorLayout`, by name through
+    `env.unwrapped.task.obs_index.feature(name)`):
+
+    | Num | Observation                                              | Min             | Max            | Unit |
+    |-----|----------------------------------------------------------|-----------------|----------------|------|
+    | 0   | `encoder_angle` θ_e = q·round(θ/q), q = 2π/encoder_counts | -π/2 - 2π       | π/2 + 2π       | rad  |
+    | 1   | `root_strain` ε = (h/2)·w''(x_g) + bias + noise, ADC     | -full scale     | full scale     | -    |
+    | 2   | `tip_acceleration` (only with `accelerometer=True`)      | -range          | range          | m/s² |
+    | +0  | `target`, then `theta0`, `time`, `previous_torque`       | as above        | as above       |      |
+
+    h = sqrt(12·I/A) is the strip's thickness (3.2 mm for Table 1), w'' = Σ φ_i''(x_g)·a_i. The
+    accelerometer reads the specific force of the tip point along the link normal in the tip frame,
+    gravity included (+g at rest, link horizontal). `info["state"]` stays the true state. Noise is
+    drawn from the env's generator (`np_random`), so seeded runs repeat bit for bit, and the vector
+    env of one sub-env equals the single env.
+
+    | Setting                       | Default        | Unit     | Meaning and source                                      |
+    |-------------------------------|----------------|----------|---------------------------------------------------------|
+    | `encoder_counts`              | 8192           | 1/rev    | Quanser SRV02: 4096, 8192 high-res; 4096 moves this 0.762 m tip 1.17 mm a count (above the 1 mm band), 8192: 0.58 mm |
+    | `gauge_position`              | 0.0            | m        | x_g in [0, L): Quanser FLEXGAGE sits at the root        |
+    | `strain_noise_std`            | 1e-6           | -        | 1 µε Gaussian: assumed (no published figure)            |
+    | `strain_bias`                 | 0.0            | -        | constant offset, within ±full scale                     |
+    | `adc_bits`                    | 16             | bits     | the FLEXGAGE's 16-bit ADC                               |
+    | `strain_full_scale`           | 3e-3           | -        | ± ADC range (the 0.5·L failure bend strains the root ~3e-3) |
+    | `accelerometer`               | False          |          | add `tip_acceleration` (AutomationShield LinkShield: ADXL345) |
+    | `accelerometer_noise_density` | 400 µg/√Hz     | m/s²/√Hz | assumed, ADXL345 order; std = density·sqrt(1/(2·control_dt)) |
+    | `accelerometer_range`         | 16 g           | m/s²     | ADXL345 ±16 g                                           |
+    | `accelerometer_resolution`    | 3.9 mg         | m/s²     | ADXL345 full resolution; 0: not quantised               |
+    | `delay_steps`                 | 0              | steps    | the readings of that many control steps ago             |
+
     ## Rewards
 
     The reward is the benchmark: its optimum is the move a controls engineer wants, near the
@@ -169,6 +203,8 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     | `w_band`, `w_guide`, `w_effort` | 1, 0.0125, 0.005 | reward weights (see Rewards)          |
     | `w_torque_rate`, `w_peak`, `w_peak4` | 5, 0.125, 1 | reward weights (see Rewards)          |
     | `w_failure`           | 1.0         | scale of the failure cost (see Rewards)                           |
+    | `observation`         | `"state"`   | `"state"` (the table above) or `"sensors"` (see Sensor observation) |
+    | `sensors`             | `None`      | sensor settings (dict or `SensorSettings`), with `"sensors"` only |
     | `render_mode`         | `None`      | `"rgb_array"` (or `"human"` through `gym.make`)                   |
 
     `info` at each step: `tip_deflection` v_t [m], `tip_slope` [rad], `torque` (applied) [N·m],
@@ -182,6 +218,10 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     >>> obs, info = env.reset(seed=42, options={"theta0": 0.0, "target": 0.5})
     >>> obs.shape, float(obs[6])
     ((10,), 0.5)
+    >>> env = gym.make("FlexLink-v0", observation="sensors", sensors={"accelerometer": True})
+    >>> obs, info = env.reset(seed=42, options={"theta0": 0.0, "target": 0.5})
+    >>> obs.shape, env.unwrapped.task.obs_index.feature("target")
+    ((7,), 3)
 
     ## Vectorized environment
 
@@ -195,7 +235,8 @@ class FlexLinkEnv(BatchRendering, gym.Env):
 
     ## Version History
 
-    * v0: the reward is the settling-band objective above (it was a sum of saturated squares of
+    * v0: the optional sensor observation (`observation="sensors"`; the state observation is the
+      default and unchanged); the reward is the settling-band objective above (it was a sum of saturated squares of
       the angle error, vibration, hub rate and torque, whose optimum let large deflections and
       torque chatter cost almost nothing); the observation gained τ_prev (2n+6 entries).
 

@@ -10,13 +10,16 @@ Per step, for each row b (a sub-env) of the batch, with the torque already clipp
 2. one numba kernel (`_evaluate_rows`) rolls a non-finite state back to the last finite one,
    checks the failure conditions, computes the reward terms and writes the observation
    (float32, noise added and clipped to the bounds) and the outputs (reward, flags, info fields).
+   With `observation="sensors"` the kernel is `_evaluate_sensor_rows`: the same scoring
+   (`_score_row`), then the readings of `sensors.read_row` through the delay buffer.
 
 A plant other than the core (the FE model of the evaluation) is scored by `FlexLinkTask.score`:
 the same kernel, on a state reached elsewhere (`LinkSimulator.rollout`), gives the env's
-observation, reward and termination. `FlexLinkTask.step_info` names the output row.
+observation, reward and termination. `decode_outputs` names the output row (for both envs).
 
 Conventions (units SI): the state row is x = [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n]; the observation is
-[x, target, θ0, time] (indices by name: `ObservationLayout`, `FlexLinkTask.obs_index`); the tip deflection is v_t = ψ(L)·a; the static sag at hub angle θ is
+[x, target, θ0, time, τ_prev] (indices by name: `ObservationLayout`, `FlexLinkTask.obs_index`; the sensor
+observation: `sensors.SensorLayout`); the tip deflection is v_t = ψ(L)·a; the static sag at hub angle θ is
 v_s(θ) = cos θ · ψ(L)·q_s (q_s the static coordinates at θ = 0).
 """
 
