@@ -132,6 +132,69 @@ class LQRPolicy(_Policy):
         return out
 
 
+class LQGPolicy:
+    """`lqg`: the LQR of `LQRPolicy` on the estimate of `flexlink_gym.estimation.SensorKalmanFilter`,
+    from the sensor observation (`flexlink_gym.sensors.SensorLayout`) of FlexLink-v0 made with
+    `observation="sensors", sensors=sensors`; one filter and gain per target.
+
+    The recurrent state (SB3's protocol) is the filter state, an array (N, 2+2n+delay_steps); rows
+    with `episode_start` (or every row when `state` is None) start at rest at the θ0 of their
+    observation, the others are corrected with the readings and τ_prev of theirs.
+    """
+
+    def __init__(self, params: LinkParams | dict | None = None, sensors=None, max_torque: float = MAX_TORQUE,
+                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise=None,
+                 weights: LQRWeights = LQRWeights()):
+        from flexlink_gym.estimation import KalmanNoise
+        from flexlink_gym.sensors import SensorLayout, SensorSettings
+
+        self.params, self.sensors = LinkParams.coerce(params), SensorSettings.coerce(sensors)
+        self.layout = SensorLayout(self.sensors.accelerometer)
+        self.lqr = LQRPolicy(self.params, max_torque, weights)
+        self.max_torque, self.control_dt, self.sim_dt = self.lqr.max_torque, control_dt, sim_dt
+        self.noise = KalmanNoise() if noise is None else noise
+        self._filters: dict = {}
+
+    def kalman_filter(self, target: float):
+        from flexlink_gym.estimation import SensorKalmanFilter
+
+        key = float(target)
+        if key not in self._filters:
+            self._filters[key] = SensorKalmanFilter(self.params, key, self.sensors, self.control_dt, self.sim_dt,
+                                                    self.noise)
+        return self._filters[key]
+
+    def predict(self, obs, state=None, episode_start=None, deterministic: bool = True):
+        obs = np.asarray(obs, dtype=np.float64)
+        single = obs.ndim == 1
+        obs2 = obs[None, :] if single else obs
+        lay = self.layout
+        if obs2.ndim != 2 or obs2.shape[1] != lay.size:
+            raise ValueError(f"obs has shape {obs.shape}: expected ({lay.size},) or (N, {lay.size}) {list(lay.names)}")
+        if not np.all(np.isfinite(obs2)):
+            raise ValueError("obs has non-finite entries: expected finite observations")
+        N = obs2.shape[0]
+        starts = np.ones(N, bool) if state is None or episode_start is None else np.asarray(episode_start, bool).ravel()
+        readings = obs2[:, :len(lay.sensors)]
+        target, theta0 = obs2[:, lay.target], obs2[:, lay.theta0]
+        new_state, u = None, np.empty(N)
+        targets, inverse = np.unique(target, return_inverse=True)
+        for k, tf in enumerate(targets):
+            rows = np.flatnonzero(inverse.ravel() == k)
+            kf = self.kalman_filter(tf)
+            if new_state is None:
+                new_state = np.empty((N, kf.state_size + kf.delay))
+            fresh, going = rows[starts[rows]], rows[~starts[rows]]
+            if fresh.size:
+                new_state[fresh] = kf.initial_state(theta0[fresh])
+            if going.size:
+                new_state[going] = kf.update(np.asarray(state)[going], obs2[going, lay.previous_torque],
+                                             readings[going])
+            u[rows] = self.lqr.controller(tf)(kf.estimate(new_state[rows]))
+        u = np.clip(u, -self.max_torque, self.max_torque).astype(np.float32)[:, None]
+        return (u[0] if single else u), new_state
+
+
 class PlanPolicy(_Policy):
     """Plays `plan_factory(theta0, target)` (torques [N·m], one per control step from t = 0) open
     loop, then `hold` (a feedback policy) once the plan's steps are used up."""

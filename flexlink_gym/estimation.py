@@ -1,0 +1,131 @@
+"""State estimation from the sensor observation: the Kalman filter of the `lqg` baseline.
+
+`SensorKalmanFilter` estimates the state x = [θ, a, θ̇, ȧ] of FlexLink-v0 from the readings of
+`flexlink_gym.sensors` (encoder, root strain, optional tip accelerometer, optional delay):
+
+- gain: the steady-state Kalman gain of the link linearised about rest at the target
+  (`FlexibleLink.linearize`), discretised with the torque held over control_dt (zero-order hold),
+  with the measurement matrix the Jacobian of the exact sensor model there;
+- prediction: the nonlinear model itself (`core.step`, the env's own RK4 substeps) with the
+  applied torque, so gravity at other angles and the large move cost the filter no model error;
+- correction: the innovation against the exact sensor model (`sensors.measure`: no noise, no
+  quantisation) at the prediction. Quantisation enters as noise of variance step²/12.
+
+With a delay of d steps the readings are of x_{k−d}: the filter corrects its estimate of x_{k−d}
+and predicts it d steps forward with the torques applied since (kept in the filter state).
+
+Noise covariances (`KalmanNoise`): R = diag(q²/12, σ_ε² + lsb²/12, σ_a² + res²/12) from the
+sensor settings; Q = σ_τ²·B_d B_dᵀ + σ_x²·I, process noise entering as a torque disturbance plus a
+small floor on every state.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+from scipy.linalg import expm, solve_discrete_are
+
+from . import sensors as sensor_model
+from .defaults import CONTROL_DT, SIM_DT
+from .physics import core
+from .physics.checks import check_real
+from .physics.link import FlexibleLink
+from .physics.params import LinkParams
+
+
+@dataclass(frozen=True)
+class KalmanNoise:
+    """Process noise of the filter (the measurement noise comes from the sensor settings)."""
+
+    torque_std: float = 0.1  # σ_τ [N·m]: unmodelled torque per control step (0.1: the best of 0.1, 1, 10 on the evaluation manoeuvres)
+    state_std: float = 1e-5  # σ_x [SI units of each state]: a floor that keeps Q positive definite
+
+    def __post_init__(self):
+        check_real("torque_std", self.torque_std, 0.0, unit="N·m")
+        check_real("state_std", self.state_std, 0.0, low_open=True)
+
+
+class SensorKalmanFilter:
+    """Fixed-gain extended Kalman filter about rest at `target` [rad]; see the module docstring.
+
+    The filter state of B rows is an array (B, S + d) after the observation of step k: the estimate
+    of x_{k−d} (S = 2+2n), then the d torques τ_{k−d}..τ_{k−1} applied since, oldest first (before
+    the episode, at rest: the holding torque).
+    """
+
+    def __init__(self, params: LinkParams | dict | None, target: float,
+                 sensors: sensor_model.SensorSettings | dict | None = None, control_dt: float = CONTROL_DT,
+                 sim_dt: float = SIM_DT, noise: KalmanNoise = KalmanNoise()):
+        self.params = LinkParams.coerce(params)
+        self.sensors = sensor_model.SensorSettings.coerce(sensors)
+        self.target = check_real("target", target, unit="rad")
+        self.control_dt = check_real("control_dt", control_dt, 0.0, low_open=True, unit="s")
+        self.substeps = max(1, int(round(self.control_dt / check_real("sim_dt", sim_dt, 0.0, low_open=True,
+                                                                       unit="s"))))
+        self.noise = noise
+        self.link = link = FlexibleLink(self.params)
+        self.coef = link.coef
+        self.state_size = S = 2 + 2 * link.n
+        self.delay = self.sensors.delay_steps
+        self.gains = sensor_model.strain_gains(link, self.sensors.gauge_position)[None, :]
+        self.scfg = sensor_model.sensor_cfg(self.sensors, self.params.length, self.params.gravity, self.control_dt)
+        lin = link.linearize(self.target)
+        E = expm(np.block([[lin.A, lin.B], [np.zeros((1, S + 1))]]) * self.control_dt)
+        self.Ad, self.Bd = E[:S, :S], E[:S, S:]
+        self.C = self._jacobian(lin.x_eq, lin.torque_eq)
+        s = self.sensors
+        r = [s.encoder_step**2 / 12, s.strain_noise_std**2 + s.strain_step**2 / 12]
+        if s.accelerometer:
+            r.append(s.accelerometer_noise_std(self.control_dt) ** 2 + s.accelerometer_resolution**2 / 12)
+        self.R = np.diag(r)
+        self.Q = noise.torque_std**2 * (self.Bd @ self.Bd.T) + noise.state_std**2 * np.eye(S)
+        P = solve_discrete_are(self.Ad.T, self.C.T, self.Q, self.R)  # a-priori steady-state covariance
+        self.P = P
+        self.K = P @ self.C.T @ np.linalg.inv(self.C @ P @ self.C.T + self.R)  # (S, M) Kalman gain
+
+    def _jacobian(self, x_eq: np.ndarray, torque_eq: float) -> np.ndarray:
+        """∂h/∂x (M, S) of the exact sensor model at x_eq, by central differences (step 1e-6 of each scale)."""
+        S = self.state_size
+        scale = np.maximum(np.abs(x_eq), 1e-2)
+        steps = 1e-6 * scale
+        plus = x_eq[None, :] + np.diag(steps)
+        minus = x_eq[None, :] - np.diag(steps)
+        hp = self.measure(plus, np.full(S, torque_eq))
+        hm = self.measure(minus, np.full(S, torque_eq))
+        return ((hp - hm) / (2 * steps[:, None])).T
+
+    def measure(self, x: np.ndarray, torque) -> np.ndarray:
+        """Noiseless readings (B, M) of states x (B, S) with the torque held over the step that reached them."""
+        return sensor_model.measure(x, torque, self.coef, self.gains, self.scfg)
+
+    def initial_state(self, theta0) -> np.ndarray:
+        """Filter states (B, S + d) at rest in static equilibrium at θ0 (B,) [rad], held."""
+        theta0 = np.atleast_1d(np.asarray(theta0, np.float64))
+        out = np.empty((theta0.size, self.state_size + self.delay))
+        for b, th in enumerate(theta0):
+            out[b, :self.state_size] = self.link.static_state(float(th))
+        out[:, self.state_size:] = self.link.holding_torque(theta0)[:, None]
+        return out
+
+    def estimate(self, state: np.ndarray) -> np.ndarray:
+        """x̂_k (B, S) of filter states: x̂_{k−d} predicted through the torques applied since."""
+        S, d = self.state_size, self.delay
+        x = np.array(state[:, :S], dtype=np.float64, order="C")  # a copy: the filter state stays as it is
+        for j in range(d):
+            core.step_inplace(x, np.ascontiguousarray(state[:, S + j]), self.control_dt, self.substeps, self.coef)
+        return x
+
+    def update(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> np.ndarray:
+        """New filter states after a step: `torque` (B,) [N·m] was applied since the last update and
+        `readings` (B, M) are the sensor entries of the observation that followed."""
+        S = self.state_size
+        state = np.array(state, dtype=np.float64)
+        history = np.concatenate([state[:, S:], np.asarray(torque, np.float64).reshape(-1, 1)], axis=1)
+        tau_then = np.ascontiguousarray(history[:, 0])  # the torque of the step that reached x_{k−d}
+        x = np.ascontiguousarray(state[:, :S])
+        core.step_inplace(x, tau_then, self.control_dt, self.substeps, self.coef)
+        x += (np.asarray(readings, np.float64) - self.measure(x, tau_then)) @ self.K.T
+        state[:, :S] = x
+        state[:, S:] = history[:, 1:]
+        return state
