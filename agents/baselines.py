@@ -23,6 +23,10 @@ treat them exactly like a PPO model.
   LQR holds the target) and `optimal` (the `min_cost` plan: the open-loop optimum of the env's
   own return over one episode). Plans are cached per (θ0, target).
 
+- `LQGPolicy` (`lqg`, in SENSOR_BASELINES) reads the sensor observation instead: the LQR on the
+  estimate of a Kalman filter (`flexlink_gym.estimation`), its filter state threaded as SB3's
+  recurrent state.
+
 `make_baselines(params)` builds the baselines of the evaluation by name (BASELINE_NAMES).
 """
 
@@ -227,6 +231,10 @@ class PlanPolicy(_Policy):
                 rest = rows[~playing]
                 out[rest] = self.hold._torques(obs2[rest], lay)
         return out
+
+
+#: baselines that read the sensor observation (FlexLink-v0 with observation="sensors"), by name
+SENSOR_BASELINES = {"lqg": LQGPolicy}
 
 
 def make_baselines(params: LinkParams | dict | None = None, max_torque: float = MAX_TORQUE,

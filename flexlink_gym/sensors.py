@@ -239,7 +239,8 @@ def read_row(x, tau, cf, gain, scfg, noise, exact, readings, dx, Mca, fa):
         g = scfg[SC_GRAVITY]
         f_x = -thd * thd * L - 2.0 * thd * wd - thdd * w + g * math.sin(th)  # specific force, hub frame [m/s²]
         f_y = wdd + thdd * L - thd * thd * w + g * math.cos(th)
-        acc = -math.sin(slope) * f_x + math.cos(slope) * f_y  # along the tip normal
+        sin_slope, cos_slope = core.shifted_sincos(0.0, 1.0, slope, slope)  # series for a small slope
+        acc = -sin_slope * f_x + cos_slope * f_y  # along the tip normal
         if not exact:
             acc += scfg[SC_ACCEL_NOISE] * noise[1]
             if scfg[SC_ACCEL_STEP] > 0.0:

@@ -24,6 +24,8 @@ from .model import LinkModel
 
 # Fixed scalar slots of a coefficient row; vectors and matrices follow (see `layout`).
 _J0, _S0, _G, _GRAV = 0, 1, 2, 3
+#: the scalar slots by public name: J0 [kg·m²], S0 = J0 − cᵀM⁻¹c [kg·m²], G [N·m], g [m/s²]
+J0_SLOT, S0_SLOT, GRAVITY_MOMENT_SLOT, GRAVITY_SLOT = _J0, _S0, _G, _GRAV
 
 # Batches of fewer rows always run the serial kernel; from this size on, `DISPATCH` times the serial
 # and the multi-threaded kernel on the live batch and runs the faster (see `dispatch`).
@@ -183,6 +185,10 @@ def _sincos_shifted(s0, c0, d, angle):
         cd = 1.0 - d2 / 2.0 * (1.0 - d2 / 12.0 * (1.0 - d2 / 30.0 * (1.0 - d2 / 56.0 * (1.0 - d2 / 90.0))))
         return s0 * cd + c0 * sd, c0 * cd - s0 * sd
     return math.sin(angle), math.cos(angle)
+
+
+#: public name of `_sincos_shifted` for kernels above the physics (njit): sin, cos of θ + d from sin θ, cos θ
+shifted_sincos = _sincos_shifted
 
 
 @njit(cache=True, inline="always")
