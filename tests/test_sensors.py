@@ -270,3 +270,20 @@ def test_settings_defaults_and_derived_steps():
     assert s.encoder_step == pytest.approx(7.67e-4, rel=1e-3)
     assert s.strain_step == pytest.approx(6e-3 / 65536)
     assert s.accelerometer_noise_std(0.005) == pytest.approx(400e-6 * STANDARD_GRAVITY * 10.0)
+
+
+@pytest.mark.parametrize("shapes", ["clamped-free", "clamped-mass"])
+def test_randomised_payload_strain_matches_the_drawn_link(shapes):
+    """With a payload range each episode's strain at rest is that of the link with the drawn payload
+    (clamped-mass shapes change with the payload, so each row gets its own gauge gains)."""
+    from flexlink_gym.sensors import strain_gains
+
+    p = LinkParams(mode_shapes=shapes)
+    venv = gym.make_vec("FlexLink-v0", num_envs=3, vectorization_mode="vector_entry_point", params=p,
+                        payload_mass_range=(0.0, 0.6), observation="sensors", sensors=EXACT_STRAIN)
+    obs, info = venv.reset(seed=1, options={"theta0": 0.2, "target": 0.0})
+    for row in range(3):
+        link = FlexibleLink(p.replace(payload_mass=float(info["payload_mass"][row])))
+        expected = strain_gains(link, 0.0) @ (math.cos(0.2) * link.model.static_coordinates)
+        assert obs[row, 1] == pytest.approx(expected, rel=1e-6)
+    assert np.ptp(obs[:, 1]) > 1e-5  # the payloads differ, and so do the strains
