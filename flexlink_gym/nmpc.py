@@ -40,8 +40,14 @@ against `optimal.min_cost` and the LQR. The policy with SB3's `predict()` is
 from __future__ import annotations
 
 import argparse
-import math
+import hashlib
+import json
+import os
+import shutil
+import subprocess
+import tempfile
 import time
+from pathlib import Path
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
@@ -79,7 +85,8 @@ class NMPCController:
     (>= 2); disturbance_observer: estimate a constant input torque disturbance (offset-free);
     observer_gain: its update gain in (0, 1]; qp_solver: one of QP_SOLVERS; initial_iterations:
     Gauss-Newton steps of the first solve of an episode (>= 1); regularisation: added to the QP
-    Hessian's diagonal [1/(N·m)²].
+    Hessian's diagonal [1/(N·m)²]; compile: the step and its Jacobians as C (`compiled`, ~8× faster
+    than CasADi's SX virtual machine; None: when a C compiler is found).
 
     Call `controller(x, target, theta0, previous_torque)` once per control step with the measured
     state x (2+2n,) [θ, a, θ̇, ȧ]; it returns the torque [N·m] to hold over the step. `reset()`
@@ -88,7 +95,7 @@ class NMPCController:
 
     def __init__(self, env_kwargs: Mapping[str, Any] | None = None, horizon: int = 60,
                  disturbance_observer: bool = False, observer_gain: float = 0.5, qp_solver: str = "daqp",
-                 initial_iterations: int = 30, regularisation: float = 1e-9):
+                 initial_iterations: int = 30, regularisation: float = 1e-9, compile: bool | None = None):
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 2:
             raise ValueError(f"horizon={horizon!r} is invalid: expected a whole number of control steps >= 2")
         if not isinstance(disturbance_observer, (bool, np.bool_)):
@@ -100,6 +107,11 @@ class NMPCController:
                 or initial_iterations < 1:
             raise ValueError(f"initial_iterations={initial_iterations!r} is invalid: expected a whole number >= 1")
         check_real("regularisation", regularisation, 0.0)
+        if compile not in (None, True, False):
+            raise ValueError(f"compile={compile!r} is invalid: expected None (when a C compiler is found), True or False")
+        self.compile = (compiler() is not None) if compile is None else bool(compile)
+        if self.compile and compiler() is None:
+            raise ValueError("compile=True is invalid: no C compiler (cc, gcc or clang) on the PATH")
         cost, w, task = optimal.env_stage_cost(env_kwargs)
         self.task, self.stage_cost, self.weights = task, cost, w
         self.params: LinkParams = task.params
@@ -129,6 +141,8 @@ class NMPCController:
         x, u = ca.SX.sym("x", S), ca.SX.sym("u")
         xn = step(x, u)
         lin = ca.Function("lin", [x, u], [xn, ca.jacobian(xn, x), ca.jacobian(xn, u)])
+        if self.compile:
+            lin = compiled(lin, [self.link.coef[0].tolist(), self.task.control_dt, self.task.sim_dt])
         #: (x0, U (1, H)) -> (X (S, H) = x_1..x_H, A (S, S·H), B (S, H))
         self._roll = lin.mapaccum("roll", self.H)
         self._lin = lin
@@ -226,13 +240,13 @@ class NMPCController:
             G[k] = A[k] @ G[k - 1]
             G[k, :, k] = B[:, k]
         Jz = Jz.reshape(6, H, S + 2).transpose(1, 0, 2)  # (H, 6, S+2)
-        Z = np.einsum("kzs,ksh->kzh", Jz[:, :, :S], G)  # ∂z_k/∂U
+        Z = Jz[:, :, :S] @ G  # (H, 6, H): ∂z_k/∂U
         idx = np.arange(H)
         Z[idx, :, idx] += Jz[:, :, S]
         Z[idx[1:], :, idx[1:] - 1] += Jz[1:, :, S + 1]
         R = (np.sqrt(hz.T)[:, :, None] * Z).reshape(6 * H, H)
         Hqp = R.T @ R
-        g = np.einsum("kzh,kz->h", Z, gz.T)
+        g = gz.T.ravel() @ Z.reshape(6 * H, H)
         # terminal cost on ξ_H = [x_H, τ_{H-1}]
         P = self.terminal_matrix(target, move)
         Gt = np.vstack([G[-1], np.eye(H)[-1][None, :]])  # (S+1, H)
@@ -241,7 +255,7 @@ class NMPCController:
         g += Gt.T @ (P @ xi)
         Hqp[idx, idx] += self.regularisation
         # linearised failure limits on x_1..x_H: tip deflection and hub rate
-        Arows = np.vstack([np.einsum("s,ksh->kh", self.tip_vec, G[:, 1:n + 1, :]), G[:, n + 1, :]])
+        Arows = np.vstack([self.tip_vec @ G[:, 1:n + 1, :], G[:, n + 1, :]])
         now = np.concatenate([X[:, 1:n + 1] @ self.tip_vec, X[:, n + 1]])
         lim = np.concatenate([np.full(H, self.tip_limit), np.full(H, self.rate_limit)])
         sol = self._qp(h=Hqp, g=g, a=Arows, lba=-lim - now, uba=lim - now, lbx=-self.max_torque - U,
@@ -295,6 +309,37 @@ class NMPCController:
         if self.U is None:
             raise ValueError("predicted_states needs a plan: call the controller first")
         return self._rollout(np.asarray(x, dtype=float), self.U)[0]
+
+
+def compiler() -> str | None:
+    """The C compiler `compiled` uses (cc, gcc or clang on the PATH), or None."""
+    for name in ("cc", "gcc", "clang"):
+        path = shutil.which(name)
+        if path:
+            return path
+    return None
+
+
+def compiled(f: "ca.Function", key: Sequence[Any]) -> "ca.Function":
+    """`f` as compiled C, loaded with `casadi.external`; the shared library is cached under
+    `optimal.cache_dir()`/nmpc by a hash of `key` (what f was built from), the CasADi version and
+    f's name, and written atomically (concurrent processes share it). Compiling takes ~5 s once."""
+    digest = hashlib.sha256(json.dumps([list(key), ca.__version__, f.name(), f.n_instructions()],
+                                       default=str).encode()).hexdigest()[:24]
+    root = optimal.cache_dir() / "nmpc"
+    lib = root / f"{f.name()}_{digest}.so"
+    if not lib.exists():
+        root.mkdir(parents=True, exist_ok=True)
+        with tempfile.TemporaryDirectory(dir=root) as tmp:
+            gen = ca.CodeGenerator(f"{f.name()}.c", {"with_header": False})
+            gen.add(f)
+            gen.generate(tmp + os.sep)
+            src = Path(tmp) / f"{f.name()}.c"
+            out = Path(tmp) / lib.name
+            subprocess.run([compiler(), "-O1", "-fPIC", "-shared", str(src), "-o", str(out), "-lm"], check=True,
+                           capture_output=True)
+            os.replace(out, lib)
+    return ca.external(f.name(), str(lib))
 
 
 _QP_OPTIONS = {
