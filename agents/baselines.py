@@ -23,6 +23,10 @@ treat them exactly like a PPO model.
   LQR holds the target) and `optimal` (the `min_cost` plan: the open-loop optimum of the env's
   own return over one episode). Plans are cached per (θ0, target).
 
+- `NMPCPolicy` runs `flexlink_gym.nmpc.NMPCController` (receding-horizon control on the nominal
+  model, warm-started from its previous solution; `disturbance_observer=True` for offset-free
+  tracking of an unknown load), one controller per row of the batch, reset at `episode_start`.
+
 `make_baselines(params)` builds the baselines of the evaluation by name (BASELINE_NAMES).
 """
 
@@ -41,7 +45,7 @@ from flexlink_gym.profiles import OPEN_LOOP, TorqueProfile, make_profile
 from flexlink_gym.task import ObservationLayout
 
 PLAN_NAMES = ("time_optimal", "optimal")
-BASELINE_NAMES = OPEN_LOOP + ("lqr",) + PLAN_NAMES
+BASELINE_NAMES = OPEN_LOOP + ("lqr",) + PLAN_NAMES + ("nmpc",)
 
 
 def _batch(obs, n_modes: int | None) -> tuple[np.ndarray, bool, ObservationLayout]:
@@ -166,6 +170,48 @@ class PlanPolicy(_Policy):
         return out
 
 
+class NMPCPolicy(_Policy):
+    """τ from `flexlink_gym.nmpc.NMPCController` (built from `env_kwargs`, the nominal link, and
+    `controller_kwargs`: horizon, disturbance_observer, ...), reading θ, a, θ̇, ȧ, target, theta0 and
+    previous_torque through `ObservationLayout`. It has memory (the warm start, the disturbance
+    estimate), one controller per batch row: `predict(obs, state, episode_start)` resets a row's
+    controller where episode_start is True (and on a row's first call); `reset()` resets all. The
+    SB3 `state` is passed through unchanged."""
+
+    def __init__(self, env_kwargs: dict | None = None, **controller_kwargs):
+        from flexlink_gym.nmpc import NMPCController
+
+        self.env_kwargs, self.controller_kwargs = dict(env_kwargs or {}), controller_kwargs
+        self._controllers: list[NMPCController] = [NMPCController(self.env_kwargs, **controller_kwargs)]
+        self.max_torque, self.n_modes = self._controllers[0].max_torque, self._controllers[0].n
+        self._episode_start: np.ndarray | None = None
+
+    def reset(self) -> None:
+        for c in self._controllers:
+            c.reset()
+
+    def predict(self, obs, state=None, episode_start=None, deterministic: bool = True):
+        self._episode_start = None if episode_start is None else np.asarray(episode_start, dtype=bool).ravel()
+        return super().predict(obs, state, episode_start, deterministic)
+
+    def _torques(self, obs2: np.ndarray, lay: ObservationLayout) -> np.ndarray:
+        from flexlink_gym.nmpc import NMPCController
+
+        N = obs2.shape[0]
+        start = self._episode_start
+        if start is not None and start.size not in (1, N):
+            raise ValueError(f"episode_start has {start.size} entries: expected {N}, one per observation")
+        while len(self._controllers) < N:
+            self._controllers.append(NMPCController(self.env_kwargs, **self.controller_kwargs))
+        out = np.empty(N)
+        for i in range(N):
+            c = self._controllers[i]
+            if start is not None and bool(start[i if start.size == N else 0]):
+                c.reset()
+            out[i] = c(obs2[i, lay.state], obs2[i, lay.target], obs2[i, lay.theta0], obs2[i, lay.previous_torque])
+        return out
+
+
 def make_baselines(params: LinkParams | dict | None = None, max_torque: float = MAX_TORQUE,
                    duration: float = 0.2, control_dt: float = CONTROL_DT,
                    env_kwargs: dict | None = None) -> dict[str, _Policy]:
@@ -202,4 +248,5 @@ def make_baselines(params: LinkParams | dict | None = None, max_torque: float = 
 
     for name, factory in (("time_optimal", time_optimal_plan), ("optimal", min_cost_plan)):
         out[name] = PlanPolicy(factory, out["lqr"], control_dt, max_torque, params.n_modes)
+    out["nmpc"] = NMPCPolicy(plan_kwargs)
     return out

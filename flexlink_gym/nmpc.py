@@ -94,7 +94,7 @@ class NMPCController:
     """
 
     def __init__(self, env_kwargs: Mapping[str, Any] | None = None, horizon: int = 60,
-                 disturbance_observer: bool = False, observer_gain: float = 0.5, qp_solver: str = "daqp",
+                 disturbance_observer: bool = False, observer_gain: float = 0.05, qp_solver: str = "daqp",
                  initial_iterations: int = 30, regularisation: float = 1e-9, compile: bool | None = None):
         if isinstance(horizon, bool) or not isinstance(horizon, (int, np.integer)) or horizon < 2:
             raise ValueError(f"horizon={horizon!r} is invalid: expected a whole number of control steps >= 2")
@@ -123,6 +123,8 @@ class NMPCController:
         self.regularisation = float(regularisation)
         self.tip_vec = np.asarray(self.link.model.tip, dtype=float)
         self.sag0 = float(self.tip_vec @ self.link.model.static_coordinates)  # v_s(0) [m]
+        # state scales of the observer's least squares: the failure limits [rad, -, rad/s, 1/s]
+        self._state_scale = np.asarray(task.obs_high[:self.S], dtype=float)
         self.tip_limit = DEFLECTION_LIMIT * self.params.length * (1 - _LIMIT_MARGIN)  # [m]
         self.rate_limit = HUB_RATE_LIMIT * (1 - _LIMIT_MARGIN)  # [rad/s]
         self._build_model()
@@ -196,20 +198,33 @@ class NMPCController:
         self.U: np.ndarray | None = None  # (H,) the current torque plan [N·m]
         self.X: np.ndarray | None = None  # (H, S) its predicted states x_1..x_H
         self.disturbance = 0.0  # d̂ [N·m]
+        self.offset = np.zeros(self.n)  # δa: elastic coordinates of the plant minus the model's [-]
         self._last: tuple[np.ndarray, float] | None = None  # (x, τ) of the previous step
 
     def predict_next(self, x: np.ndarray, torque: float) -> np.ndarray:
         """The model's state after one control step from x (S,) with `torque` [N·m] (+ d̂) held."""
         return np.asarray(self._lin(np.asarray(x, dtype=float), float(torque) + self.disturbance)[0]).ravel()
 
+    def _shift(self) -> np.ndarray:
+        """δ (S,): the plant's state minus the model's (the elastic offset δa in the a entries)."""
+        d = np.zeros(self.S)
+        d[1:self.n + 1] = self.offset
+        return d
+
     def _observe(self, x: np.ndarray) -> None:
-        if self.disturbance_observer and self._last is not None:
-            x_prev, tau_prev = self._last
-            xn, _, B = self._lin(x_prev, tau_prev + self.disturbance)
-            i = self.n + 1  # θ̇
-            sensitivity = float(B[i])
-            if sensitivity != 0.0:
-                self.disturbance += self.observer_gain * (x[i] - float(xn[i])) / sensitivity
+        """Update (d̂, δa) by a damped Gauss-Newton step on the one-step prediction error
+        e = x − (F(x_prev − δ, τ_prev + d̂) + δ), in state units scaled by the failure limits."""
+        if not (self.disturbance_observer and self._last is not None):
+            return
+        x_prev, tau_prev = self._last
+        delta = self._shift()
+        xn, A, B = (np.asarray(v) for v in self._lin(x_prev - delta, tau_prev + self.disturbance))
+        err = x - (xn.ravel() + delta)
+        J = np.hstack([B, (np.eye(self.S) - A)[:, 1:self.n + 1]])  # ∂prediction/∂(d̂, δa)
+        scale = self._state_scale[:, None]
+        step = np.linalg.lstsq(J / scale, err / scale[:, 0], rcond=None)[0]
+        self.disturbance += self.observer_gain * float(step[0])
+        self.offset = self.offset + self.observer_gain * step[1:]
 
     # --- one QP --------------------------------------------------------------------------------
     def _rollout(self, x0, U):
@@ -220,11 +235,11 @@ class NMPCController:
         _, mapped = self._stage(move)
         c = float(np.sum(np.asarray(mapped(X.T, U[None, :], np.concatenate([[tau_prev], U[:-1]])[None, :],
                                            target, hold)[0])))
-        xi = np.concatenate([X[-1], [U[-1]]]) - self._xi_eq(target)
+        xi = np.concatenate([X[-1], [U[-1]]]) - self._xi_eq(target, hold)
         return c + 0.5 * float(xi @ self.terminal_matrix(target, move) @ xi)
 
-    def _xi_eq(self, target):
-        return np.concatenate([self.link.static_state(target), [self.link.holding_torque(target) - self.disturbance]])
+    def _xi_eq(self, target, hold):
+        return np.concatenate([self.link.static_state(target), [hold]])
 
     def _qp_step(self, x0, U, tau_prev, target, move, hold):
         """(Δu (H,), X (H, S), cost, status, qp iterations) of the condensed Gauss-Newton QP at U."""
@@ -250,13 +265,13 @@ class NMPCController:
         # terminal cost on ξ_H = [x_H, τ_{H-1}]
         P = self.terminal_matrix(target, move)
         Gt = np.vstack([G[-1], np.eye(H)[-1][None, :]])  # (S+1, H)
-        xi = np.concatenate([X[-1], [U[-1]]]) - self._xi_eq(target)
+        xi = np.concatenate([X[-1], [U[-1]]]) - self._xi_eq(target, hold)
         Hqp += Gt.T @ P @ Gt
         g += Gt.T @ (P @ xi)
         Hqp[idx, idx] += self.regularisation
         # linearised failure limits on x_1..x_H: tip deflection and hub rate
         Arows = np.vstack([self.tip_vec @ G[:, 1:n + 1, :], G[:, n + 1, :]])
-        now = np.concatenate([X[:, 1:n + 1] @ self.tip_vec, X[:, n + 1]])
+        now = np.concatenate([(X[:, 1:n + 1] + self.offset) @ self.tip_vec, X[:, n + 1]])
         lim = np.concatenate([np.full(H, self.tip_limit), np.full(H, self.rate_limit)])
         sol = self._qp(h=Hqp, g=g, a=Arows, lba=-lim - now, uba=lim - now, lbx=-self.max_torque - U,
                        ubx=self.max_torque - U)
@@ -275,10 +290,11 @@ class NMPCController:
         theta0 = check_real("theta0", theta0, unit="rad")
         tau_prev = check_real("previous_torque", previous_torque, unit="N·m")
         move = abs(target - theta0)
-        hold = self.link.holding_torque(target)
         self._observe(x)
+        hold = self.link.holding_torque(target) - self.disturbance  # the plant's holding torque, as estimated
+        measured, x = x, x - self._shift()
         if self.U is None:
-            U = np.full(self.H, np.clip(hold - self.disturbance, -self.max_torque, self.max_torque))
+            U = np.full(self.H, np.clip(hold, -self.max_torque, self.max_torque))
             iterations, status = 0, ""
             cost = self._cost(self._rollout(x, U)[0], U, tau_prev, target, move, hold)
             for _ in range(self.initial_iterations):
@@ -300,7 +316,7 @@ class NMPCController:
             U = np.clip(U + du, -self.max_torque, self.max_torque)
         self.U = U
         tau = float(U[0])
-        self._last = (x, tau)
+        self._last = (measured, tau)
         self.records.append(SolveRecord(time.perf_counter() - t0, status, iterations))
         return tau
 

@@ -46,7 +46,7 @@ def baselines():
 
 def test_make_baselines_names(baselines):
     assert tuple(baselines) == BASELINE_NAMES == ("bang_bang", "triangular", "trapezoidal", "zv", "zvd", "lqr",
-                                                  "time_optimal", "optimal")
+                                                  "time_optimal", "optimal", "nmpc")
 
 
 @pytest.mark.parametrize("name", ["bang_bang", "triangular", "trapezoidal", "zv", "zvd"])
