@@ -211,6 +211,15 @@ class NMPCController:
         d[1:self.n + 1] = self.offset
         return d
 
+    def _initial_estimate(self, x: np.ndarray, theta0: float, tau_prev: float) -> None:
+        """(d̂, δa) from the first state of an episode, which starts at rest in static equilibrium at
+        θ0 held by τ_prev (FlexLink-v0's reset): δa = a − the model's static a at θ0, d̂ = the model's
+        holding torque − τ_prev. A state that is not at rest (|θ̇| or |ȧ| above 1e-9) leaves them at 0."""
+        if np.max(np.abs(x[self.n + 1:])) > 1e-9 or abs(x[0] - theta0) > 1e-6:
+            return
+        self.offset = x[1:self.n + 1] - self.link.static_state(x[0])[1:self.n + 1]
+        self.disturbance = self.link.holding_torque(float(x[0])) - tau_prev
+
     def _observe(self, x: np.ndarray) -> None:
         """Update (d̂, δa) by a damped Gauss-Newton step on the one-step prediction error
         e = x − (F(x_prev − δ, τ_prev + d̂) + δ), in state units scaled by the failure limits."""
@@ -290,6 +299,8 @@ class NMPCController:
         theta0 = check_real("theta0", theta0, unit="rad")
         tau_prev = check_real("previous_torque", previous_torque, unit="N·m")
         move = abs(target - theta0)
+        if self.disturbance_observer and self.U is None and self._last is None:
+            self._initial_estimate(x, theta0, tau_prev)
         self._observe(x)
         hold = self.link.holding_torque(target) - self.disturbance  # the plant's holding torque, as estimated
         measured, x = x, x - self._shift()

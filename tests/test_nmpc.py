@@ -100,6 +100,20 @@ def test_observer_recovers_an_injected_torque_offset():
     assert err_obs < 1e-4 and err_plain > 1e-3  # offset-free only with the observer
 
 
+def test_observer_holds_an_unknown_payload_still_from_its_first_step():
+    # FlexLink-v0 starts at rest in static equilibrium: the observer reads the payload's torque and
+    # sag off the first observation, so the nominal model holds the heavier link exactly
+    kw = {"episode_duration": 0.4}
+    plant = {**kw, "params": {"payload_mass": 0.3 * 1.445}}
+    worst = {}
+    for observer in (False, True):
+        c = NMPCController(kw, horizon=20, disturbance_observer=observer)
+        m = rollout(c, 0.4, 0.4, plant, reset=c.reset)
+        worst[observer] = float(np.max(np.abs(m["theta"] - 0.4)))
+    assert worst[True] < 1e-5  # float32 observations
+    assert worst[False] > 1e-3  # the plain NMPC reads the extra sag as vibration and moves the hub (2.8 mrad)
+
+
 @pytest.mark.parametrize("kwargs, field", [({"horizon": 1}, "horizon"), ({"horizon": 2.5}, "horizon"),
                                            ({"qp_solver": "cplex"}, "qp_solver"), ({"observer_gain": 0.0}, "observer_gain"),
                                            ({"observer_gain": 1.5}, "observer_gain"),
