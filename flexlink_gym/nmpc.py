@@ -26,10 +26,21 @@ How it is solved (a real-time iteration, RTI):
   Gauss-Newton steps with a backtracking line search on the true cost, from holding torques,
   solve the first problem to convergence; the first step is therefore slower (reported apart).
 - Offset-free variant (`disturbance_observer=True`): the model's input is τ + d̂, with d̂ a constant
-  torque disturbance [N·m] estimated from the model's one-step prediction error of the hub rate,
-  d̂ ← d̂ + gain·(θ̇_measured − θ̇_predicted)/(∂θ̇_next/∂τ). A payload the model does not know shows
-  as such a torque (its weight at the tip), and the controller then holds the target without the
-  plain NMPC's offset.
+  input torque disturbance [N·m], and the model's elastic coordinates are the measured ones minus
+  an offset δa (a payload's extra static sag, which the plain NMPC reads as vibration). Both start
+  from the first observation of the episode (FlexLink-v0 starts at rest in static equilibrium,
+  held by the observed previous_torque: d̂ = the model's holding torque − it, δa = a − the model's
+  static a) and then follow the model's one-step prediction error e = x − (F(x_prev − δ, τ + d̂) + δ)
+  by a damped Gauss-Newton step, (d̂, δa) += gain · argmin ‖(e − J·Δ)/scale‖ (J = ∂prediction/∂(d̂,
+  δa), scales: the observation bounds). It holds an unknown payload at rest exactly, and removes a
+  constant actuator torque offset (tests/test_nmpc.py).
+
+Limits (measured by `--report`): on the nominal link it settles at 1.21-1.23× the frontier, within
+1 % of `min_cost`'s return. On payload plants the nominal model's frequency is wrong (the payload
+lowers it) and this high-gain controller on the env's narrow band cost (1 mm, 1 % of the move) does
+not settle within the 1 s episode with or without the observer; the LQR is more robust there. A
+larger `regularisation` (a Levenberg-Marquardt term on each RTI step) trades nominal speed for
+robustness (see the report).
 
 `rollout(...)` drives `gym.make("FlexLink-v0")` with any torque policy and returns the metrics of
 `flexlink_gym.metrics`; `python -m flexlink_gym.nmpc --report` prints the timings and the quality
@@ -423,6 +434,9 @@ def rollout(controller: Callable[[np.ndarray, float, float, float], float], thet
 REPORT_MANOEUVRES = {"paper_manoeuvre": (0.0, 0.5), "reverse": (0.5, 0.0), "large_up": (-0.3, 0.5)}
 #: payloads of the offset-free report, as fractions of the link's mass
 REPORT_PAYLOAD_RATIOS = (0.15, 0.3, 0.45)
+#: the NMPC variants of the payload report: NMPCController kwargs by name
+PAYLOAD_VARIANTS = {"nmpc": {}, "nmpc_observer": {"disturbance_observer": True},
+                    "nmpc_observer_reg1": {"disturbance_observer": True, "regularisation": 1.0}}
 
 
 def _percentiles(times: Sequence[float]) -> dict[str, float]:
@@ -466,24 +480,33 @@ def report(horizon: int = 60, qp_solver: str = "daqp", manoeuvres: Mapping[str, 
         results["manoeuvres"][name] = {c: _plain(m) for c, m in rows.items()}
     th0, tf = manoeuvres.get("paper_manoeuvre", (0.0, 0.5))
     mass = LinkParams().density * LinkParams().area * LinkParams().length
-    out(f"\nUnknown payload (nominal model), {th0:g} -> {tf:g} rad: final angle error [mrad] / residual [mm] / "
-        "return (d̂ [N·m])")
+    out(f"\nUnknown payload (nominal model), {th0:g} -> {tf:g} rad")
     for ratio in payload_ratios:
         plant = {"params": {"payload_mass": ratio * mass}}
         row = {}
-        for ctrl in ("nmpc", "nmpc_observer", "lqr"):
-            if ctrl == "lqr":
+        for ctrl, kwargs in (*PAYLOAD_VARIANTS.items(), ("lqr", None)):
+            if kwargs is None:
                 lqr = LQRController(None, tf)
                 m = rollout(lambda x, *_: float(lqr(x)), th0, tf, plant)
             else:
-                c = NMPCController(horizon=horizon, qp_solver=qp_solver, disturbance_observer=ctrl != "nmpc")
+                c = NMPCController(horizon=horizon, qp_solver=qp_solver, **kwargs)
                 m = rollout(c, th0, tf, plant, reset=c.reset)
                 m["disturbance"] = c.disturbance
             row[ctrl] = _plain(m)
+            out(f"m_p = {ratio:.2f}·m ({ratio * mass:.3f} kg) {ctrl:20s} err {m['final_angle_error'] * 1e3:8.3f} mrad  "
+                f"residual {m['residual_tip_amplitude'] * 1e3:7.3f} mm  settle {_fmt(m['settling_time'], 5, 3)} s  "
+                f"return {m['return']:8.2f}" + (f"  d̂ {m['disturbance']:.3f} N·m" if "disturbance" in m else ""))
         results["payload"][ratio] = row
-        out(f"m_p = {ratio:.2f}·m ({ratio * mass:.3f} kg): " + "; ".join(
-            f"{c} {m['final_angle_error'] * 1e3:.3f} / {m['residual_tip_amplitude'] * 1e3:.3f} / {m['return']:.2f}"
-            + (f" (d̂ {m['disturbance']:.3f})" if "disturbance" in m else "") for c, m in row.items()))
+    out(f"\nOptions on {th0:g} -> {tf:g} rad (per-step solve time of the RTI steps; first step apart)")
+    for label, kwargs in (*((f"QP {q}", {"qp_solver": q}) for q in QP_SOLVERS),
+                          ("SX virtual machine (no C)", {"compile": False}),
+                          ("regularisation 1", {"regularisation": 1.0})):
+        c = NMPCController(horizon=horizon, **{"qp_solver": qp_solver, **kwargs})
+        m = rollout(c, th0, tf, reset=c.reset)
+        t = _percentiles([r.time for r in c.records[1:]])
+        results.setdefault("options", {})[label] = {**_plain(m), **t, "first_ms": c.records[0].time * 1e3}
+        out(f"{label:28s} median {t['median_ms']:6.2f} ms  p99 {t['p99_ms']:6.2f} ms  first "
+            f"{c.records[0].time * 1e3:7.1f} ms  return {m['return']:8.3f}  settle {_fmt(m['settling_time'], 5, 3)} s")
     return results
 
 
