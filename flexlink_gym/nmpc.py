@@ -35,12 +35,14 @@ How it is solved (a real-time iteration, RTI):
   δa), scales: the observation bounds). It holds an unknown payload at rest exactly, and removes a
   constant actuator torque offset (tests/test_nmpc.py).
 
-Limits (measured by `--report`): on the nominal link it settles at 1.21-1.23× the frontier, within
-1 % of `min_cost`'s return. On payload plants the nominal model's frequency is wrong (the payload
-lowers it) and this high-gain controller on the env's narrow band cost (1 mm, 1 % of the move) does
-not settle within the 1 s episode with or without the observer; the LQR is more robust there. A
-larger `regularisation` (a Levenberg-Marquardt term on each RTI step) trades nominal speed for
-robustness (see the report).
+Limits (measured by `--report`, horizon 60): on the nominal link it settles at 1.21-1.23× the
+frontier at its own peak with < 0.01 mm residual, its return 0.6-2.4 % below `min_cost`'s (0 → 0.5,
+0.5 → 0, −0.3 → 0.5 rad). On payload plants (0.15-0.45 × the link's mass) the nominal model's
+frequency is wrong (the payload lowers it), and this high-gain controller of the env's narrow band
+cost (1 mm, 1 % of the move) leaves 8-87 mm of residual vibration; the observer removes the angle
+offset (to 1-2 mrad) only with `regularisation=1` (a Levenberg-Marquardt term on each RTI step,
+which slows the nominal move to 0.34 s), and 12-52 mm of vibration remain. The LQR leaves 2-11 mm
+there, with a 43-138 mrad offset.
 
 `rollout(...)` drives `gym.make("FlexLink-v0")` with any torque policy and returns the metrics of
 `flexlink_gym.metrics`; `python -m flexlink_gym.nmpc --report` prints the timings and the quality
