@@ -23,6 +23,13 @@ treat them exactly like a PPO model.
   LQR holds the target) and `optimal` (the `min_cost` plan: the open-loop optimum of the env's
   own return over one episode). Plans are cached per (θ0, target).
 
+- `LQIPolicy`, `AdaptiveLQRPolicy` (policies with memory) and `OracleLQRPolicy` apply the laws of
+  `flexlink_gym.payload_control` for an unknown payload: `lqi` (nominal design with an integral
+  of the angle error), `adaptive_lqr` (payload estimated from the observations, gain scheduled
+  on it) and `oracle_lqr` (the LQR of the true plant: it knows the payload; a reference, never
+  the row to beat). Their `state` is the per-row memory (N, memory_size), started on the rows
+  with `episode_start` (or when `state` is None) and returned for the caller to thread back.
+
 `make_baselines(params)` builds the baselines of the evaluation by name (BASELINE_NAMES).
 """
 
@@ -35,6 +42,8 @@ import numpy as np
 
 from flexlink_gym.defaults import CONTROL_DT, MAX_TORQUE, SIM_DT
 from flexlink_gym.lqr import LQRController, LQRWeights
+from flexlink_gym.payload_control import (PAYLOAD_LQR_WEIGHTS, AdaptiveLQRController, LQIController, LQISettings,
+                                          PayloadEstimator, RLSSettings)
 from flexlink_gym.physics.checks import check_real
 from flexlink_gym.physics.params import LinkParams
 from flexlink_gym.profiles import OPEN_LOOP, TorqueProfile, make_profile
@@ -164,6 +173,89 @@ class PlanPolicy(_Policy):
                 rest = rows[~playing]
                 out[rest] = self.hold._torques(obs2[rest], lay)
         return out
+
+
+class OracleLQRPolicy(LQRPolicy):
+    """`oracle_lqr`: the LQR designed at control_dt on the TRUE plant `true_params` (it knows the payload)."""
+
+    def __init__(self, true_params: LinkParams | dict | None, max_torque: float = MAX_TORQUE,
+                 weights: LQRWeights = PAYLOAD_LQR_WEIGHTS, control_dt: float = CONTROL_DT):
+        super().__init__(true_params, max_torque, weights)
+        self.control_dt = check_real("control_dt", control_dt, 0.0, low_open=True, unit="s")
+
+    def controller(self, target: float) -> LQRController:
+        key = float(target)
+        if key not in self._cache:
+            self._cache[key] = LQRController(self.params, key, self.weights, self.max_torque, self.control_dt)
+        return self._cache[key]
+
+
+class _MemoryPolicy(_Policy):
+    """`predict` for a `torque(x, memory)` law of `flexlink_gym.payload_control`, one law per target."""
+
+    def predict(self, obs, state=None, episode_start=None, deterministic: bool = True):
+        obs2, single, lay = _batch(obs, self.n_modes)
+        rows = obs2.shape[0]
+        fresh = np.ones(rows, dtype=bool) if state is None else np.asarray(
+            np.broadcast_to(False if episode_start is None else episode_start, (rows,)), dtype=bool)
+        memory = np.zeros((rows, self.memory_size)) if state is None else np.array(state, dtype=np.float64)
+        if memory.shape != (rows, self.memory_size):
+            raise ValueError(f"state has shape {memory.shape}: expected ({rows}, {self.memory_size}) or None")
+        x, target = obs2[:, lay.state], obs2[:, lay.target]
+        u = np.empty(rows)
+        targets, inverse = np.unique(target, return_inverse=True)
+        for k, tf in enumerate(targets):
+            sel = np.flatnonzero(inverse.ravel() == k)
+            law = self.controller(tf)
+            start = sel[fresh[sel]]
+            memory[start] = law.initial_memory(start.size)
+            u[sel], memory[sel] = law.torque(x[sel], memory[sel])
+        u = np.clip(u, -self.max_torque, self.max_torque).astype(np.float32)[:, None]
+        return (u[0] if single else u), memory
+
+    def _torques(self, obs2: np.ndarray, lay: ObservationLayout) -> np.ndarray:
+        raise TypeError(f"{type(self).__name__} has memory: call predict(obs, state, episode_start)")
+
+
+class LQIPolicy(_MemoryPolicy):
+    """`lqi`: `LQIController` on the nominal link `params`, about the target in the observation."""
+
+    def __init__(self, params: LinkParams | dict | None = None, max_torque: float = MAX_TORQUE,
+                 weights: LQRWeights = PAYLOAD_LQR_WEIGHTS, settings: LQISettings = LQISettings(),
+                 control_dt: float = CONTROL_DT):
+        self.params = LinkParams.coerce(params)
+        self.max_torque = check_real("max_torque", max_torque, 0.0, low_open=True, unit="N·m")
+        self.weights, self.settings, self.control_dt, self.n_modes = weights, settings, control_dt, self.params.n_modes
+        self.memory_size = LQIController.memory_size
+        self._cache: dict[float, LQIController] = {}
+
+    def controller(self, target: float) -> LQIController:
+        key = float(target)
+        if key not in self._cache:
+            self._cache[key] = LQIController(self.params, key, self.weights, self.settings, self.max_torque,
+                                             self.control_dt)
+        return self._cache[key]
+
+
+class AdaptiveLQRPolicy(_MemoryPolicy):
+    """`adaptive_lqr`: `AdaptiveLQRController` on the nominal link `params`; m̂ is `state[:, 0]` [kg]."""
+
+    def __init__(self, params: LinkParams | dict | None = None, max_torque: float = MAX_TORQUE,
+                 weights: LQRWeights = PAYLOAD_LQR_WEIGHTS, settings: RLSSettings = RLSSettings(),
+                 control_dt: float = CONTROL_DT):
+        self.params = LinkParams.coerce(params)
+        self.max_torque = check_real("max_torque", max_torque, 0.0, low_open=True, unit="N·m")
+        self.weights, self.settings, self.n_modes = weights, settings, self.params.n_modes
+        self.estimator = PayloadEstimator(self.params, settings, control_dt)
+        self.memory_size = self.estimator.memory_size
+        self._cache: dict[float, AdaptiveLQRController] = {}
+
+    def controller(self, target: float) -> AdaptiveLQRController:
+        key = float(target)
+        if key not in self._cache:
+            self._cache[key] = AdaptiveLQRController(self.params, key, self.weights, self.settings, self.max_torque,
+                                                     self.estimator.control_dt, self.estimator)
+        return self._cache[key]
 
 
 def make_baselines(params: LinkParams | dict | None = None, max_torque: float = MAX_TORQUE,
