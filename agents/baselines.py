@@ -42,8 +42,8 @@ import numpy as np
 
 from flexlink_gym.defaults import CONTROL_DT, MAX_TORQUE, SIM_DT
 from flexlink_gym.lqr import LQRController, LQRWeights
-from flexlink_gym.payload_control import (PAYLOAD_LQR_WEIGHTS, AdaptiveLQRController, LQIController, LQISettings,
-                                          PayloadEstimator, RLSSettings)
+from flexlink_gym.payload_control import (LQI_WEIGHTS, PAYLOAD_LQR_WEIGHTS, AdaptiveLQRController, LQIController,
+                                          LQISettings, PayloadEstimator, RLSSettings)
 from flexlink_gym.physics.checks import check_real
 from flexlink_gym.physics.params import LinkParams
 from flexlink_gym.profiles import OPEN_LOOP, TorqueProfile, make_profile
@@ -193,6 +193,24 @@ class OracleLQRPolicy(LQRPolicy):
 class _MemoryPolicy(_Policy):
     """`predict` for a `torque(x, memory)` law of `flexlink_gym.payload_control`, one law per target."""
 
+    memory_size: int
+
+    def __init__(self, params: LinkParams | dict | None, max_torque: float, weights: LQRWeights):
+        self.params = LinkParams.coerce(params)
+        self.max_torque = check_real("max_torque", max_torque, 0.0, low_open=True, unit="N·m")
+        self.weights, self.n_modes = weights, self.params.n_modes
+        self._cache: dict = {}
+
+    @abstractmethod
+    def _design(self, target: float):
+        """The law about `target` [rad]."""
+
+    def controller(self, target: float):
+        key = float(target)
+        if key not in self._cache:
+            self._cache[key] = self._design(key)
+        return self._cache[key]
+
     def predict(self, obs, state=None, episode_start=None, deterministic: bool = True):
         obs2, single, lay = _batch(obs, self.n_modes)
         rows = obs2.shape[0]
@@ -220,21 +238,16 @@ class _MemoryPolicy(_Policy):
 class LQIPolicy(_MemoryPolicy):
     """`lqi`: `LQIController` on the nominal link `params`, about the target in the observation."""
 
-    def __init__(self, params: LinkParams | dict | None = None, max_torque: float = MAX_TORQUE,
-                 weights: LQRWeights = PAYLOAD_LQR_WEIGHTS, settings: LQISettings = LQISettings(),
-                 control_dt: float = CONTROL_DT):
-        self.params = LinkParams.coerce(params)
-        self.max_torque = check_real("max_torque", max_torque, 0.0, low_open=True, unit="N·m")
-        self.weights, self.settings, self.control_dt, self.n_modes = weights, settings, control_dt, self.params.n_modes
-        self.memory_size = LQIController.memory_size
-        self._cache: dict[float, LQIController] = {}
+    memory_size = LQIController.memory_size
 
-    def controller(self, target: float) -> LQIController:
-        key = float(target)
-        if key not in self._cache:
-            self._cache[key] = LQIController(self.params, key, self.weights, self.settings, self.max_torque,
-                                             self.control_dt)
-        return self._cache[key]
+    def __init__(self, params: LinkParams | dict | None = None, max_torque: float = MAX_TORQUE,
+                 weights: LQRWeights = LQI_WEIGHTS, settings: LQISettings = LQISettings(),
+                 control_dt: float = CONTROL_DT):
+        super().__init__(params, max_torque, weights)
+        self.settings, self.control_dt = settings, control_dt
+
+    def _design(self, target: float) -> LQIController:
+        return LQIController(self.params, target, self.weights, self.settings, self.max_torque, self.control_dt)
 
 
 class AdaptiveLQRPolicy(_MemoryPolicy):
@@ -243,19 +256,14 @@ class AdaptiveLQRPolicy(_MemoryPolicy):
     def __init__(self, params: LinkParams | dict | None = None, max_torque: float = MAX_TORQUE,
                  weights: LQRWeights = PAYLOAD_LQR_WEIGHTS, settings: RLSSettings = RLSSettings(),
                  control_dt: float = CONTROL_DT):
-        self.params = LinkParams.coerce(params)
-        self.max_torque = check_real("max_torque", max_torque, 0.0, low_open=True, unit="N·m")
-        self.weights, self.settings, self.n_modes = weights, settings, self.params.n_modes
+        super().__init__(params, max_torque, weights)
+        self.settings = settings
         self.estimator = PayloadEstimator(self.params, settings, control_dt)
         self.memory_size = self.estimator.memory_size
-        self._cache: dict[float, AdaptiveLQRController] = {}
 
-    def controller(self, target: float) -> AdaptiveLQRController:
-        key = float(target)
-        if key not in self._cache:
-            self._cache[key] = AdaptiveLQRController(self.params, key, self.weights, self.settings, self.max_torque,
-                                                     self.estimator.control_dt, self.estimator)
-        return self._cache[key]
+    def _design(self, target: float) -> AdaptiveLQRController:
+        return AdaptiveLQRController(self.params, target, self.weights, self.settings, self.max_torque,
+                                     self.estimator.control_dt, self.estimator)
 
 
 def make_baselines(params: LinkParams | dict | None = None, max_torque: float = MAX_TORQUE,

@@ -2,7 +2,9 @@
 
 u = τ_eq − K (x − x_eq), clipped to ±max_torque, about rest in static equilibrium at the target
 with the holding torque τ_eq; K from the continuous Riccati equation of the link linearised
-there (`FlexibleLink.linearize`), with the Bryson-style weights of `LQRWeights`.
+there (`FlexibleLink.linearize`), with the Bryson-style weights of `LQRWeights`; or, with
+`sample_time`, from the discrete Riccati equation of its zero-order-hold discretisation
+(`zero_order_hold`, `discrete_lqr_gain`), the design the payload controllers use.
 """
 
 from __future__ import annotations

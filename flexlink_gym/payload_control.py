@@ -51,16 +51,19 @@ from .physics.params import LinkParams
 #: LQR weights of lqi, adaptive_lqr and oracle_lqr (designed at control_dt), from the tuning of
 #: `agents.payload_report --tune`: the lowest mean settling time over the tuning set (payload
 #: ratios 0.1, 0.25, 0.4 × ξ 0, 0.02 × the paper and large_up moves, oracle design) among the
-#: stable grid points with torque variation ≤ 300 N·m. Heavier than `LQRWeights()`: a design at the
+#: stable grid points with torque variation ≤ 300 N·m, ties within 5 ms to the smoother. Heavier than `LQRWeights()`: a design at the
 #: 5 ms sample time may be (the continuous one is unstable through the hold there).
-PAYLOAD_LQR_WEIGHTS = LQRWeights(angle_scale=0.2, tip_scale=0.05, rate_scale=1.5, tip_rate_scale=3.0)
+PAYLOAD_LQR_WEIGHTS = LQRWeights(angle_scale=0.2, tip_scale=0.05, rate_scale=1.5, tip_rate_scale=1.0)
+#: LQR weights of lqi, tuned with its integral (same grid, nominal design, same score): a softer
+#: angle weight than the oracle's, so that the loop tolerates the payload it does not know.
+LQI_WEIGHTS = LQRWeights(angle_scale=0.3, tip_scale=0.05, rate_scale=1.5, tip_rate_scale=3.0)
 
 
 @dataclass(frozen=True)
 class LQISettings:
     """The integral action of `LQIController` (defaults: `agents.payload_report --tune`)."""
 
-    integral_scale: float = 0.03  # [rad·s] Bryson scale of z = ∫(θ − θf) dt: weight 1/integral_scale²
+    integral_scale: float = 0.05  # [rad·s] Bryson scale of z = ∫(θ − θf) dt: weight 1/integral_scale²
     integral_band: float = 0.1  # [rad] z integrates only while |θ − θf| < integral_band
 
     def __post_init__(self):
@@ -72,7 +75,7 @@ class LQISettings:
 class RLSSettings:
     """The payload estimator and gain schedule of `AdaptiveLQRController` (defaults: `--tune`)."""
 
-    forgetting: float = 0.98  # λ of the recursive least squares, in (0, 1]: memory ≈ dt/(1 − λ)
+    forgetting: float = 0.98  # λ of the recursive least squares, in (0, 1]: memory ≈ control_dt/(1 − λ) = 0.25 s
     initial_std: float = 0.5  # [kg] prior standard deviation of m̂ about the nominal payload
     max_payload_ratio: float = 0.6  # m̂ is kept in [0, max_payload_ratio · link mass]: the grid's span
     grid_points: int = 13  # LQR designs on an even grid of payload masses over that span
@@ -112,7 +115,7 @@ class LQIController:
 
     memory_size = 1
 
-    def __init__(self, params: LinkParams | dict | None, target: float, weights: LQRWeights = PAYLOAD_LQR_WEIGHTS,
+    def __init__(self, params: LinkParams | dict | None, target: float, weights: LQRWeights = LQI_WEIGHTS,
                  settings: LQISettings = LQISettings(), max_torque: float = MAX_TORQUE,
                  control_dt: float = CONTROL_DT):
         self.control_dt = check_real("control_dt", control_dt, 0.0, low_open=True, unit="s")
@@ -309,5 +312,5 @@ def convergence_time(estimates, true_mass: float, link_mass: float, control_dt: 
     return None if k is None else k * control_dt
 
 
-__all__ = ["PAYLOAD_LQR_WEIGHTS", "LQISettings", "RLSSettings", "LQIController", "PayloadEstimator", "AdaptiveLQRController", "feedback",
-           "convergence_time", "settling_index"]
+__all__ = ["PAYLOAD_LQR_WEIGHTS", "LQI_WEIGHTS", "LQISettings", "RLSSettings", "LQIController", "PayloadEstimator",
+           "AdaptiveLQRController", "feedback", "convergence_time", "settling_index"]

@@ -207,3 +207,11 @@ def test_oracle_policy_is_the_true_plants_sampled_lqr():
     u, state = OracleLQRPolicy(true).predict(observation(x))
     ref = LQRController(true, 0.5, PAYLOAD_LQR_WEIGHTS, sample_time=DT)(x.astype(np.float32).astype(np.float64))
     assert state is None and u[0] == pytest.approx(float(ref), rel=1e-6)
+
+
+def test_convergence_time_is_the_first_step_after_which_the_estimate_stays_within_ten_percent():
+    estimates = [0.0, 0.5, 0.95, 1.2, 1.05, 0.97, 1.0]  # leaves the 10 % band at index 3, back for good at 4
+    assert convergence_time(estimates, 1.0, LINK_MASS, control_dt=DT) == pytest.approx(4 * DT)
+    assert convergence_time([0.0, 0.5], 1.0, LINK_MASS) is None
+    # no payload: 10 % of 1.5 % of the link mass (2.2 g) is the band
+    assert convergence_time([0.01, 0.001, 0.0], 0.0, LINK_MASS, control_dt=DT) == pytest.approx(DT)

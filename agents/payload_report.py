@@ -1,0 +1,266 @@
+"""The classical payload baselines (lqi, adaptive_lqr, oracle_lqr) against the nominal LQR: tuning and table.
+
+    python -m agents.payload_report            # the table (about 10 s on one core)
+    python -m agents.payload_report --tune     # redo the tuning that chose the defaults (about 3 min)
+    python -m agents.payload_report --json out/payload.json
+
+**Report.** Each controller runs one deterministic 1 s episode of FlexLink-v0 per point through
+`agents.evaluate.rollout` (the evaluation's own loop: `gym.make("FlexLink-v0", params=...)`,
+`reset(options={"theta0", "target"})`, metrics by `flexlink_gym.metrics` with the holding torque
+at θ0), on the robustness grid (paper manoeuvre, payload_ratio ∈ {0, 0.15, 0.3, 0.45} ×
+damping ∈ {0, 0.01, 0.03}, payload = ratio × 1.445 kg) and on held-out points the tuning never
+saw (payload ratios 0.2 and 0.5 at ξ = 0.02, on the paper manoeuvre and the two
+HELDOUT_MANOEUVRES). `adaptive_lqr` also reports `estimate_time`: the time [s] after which its
+payload estimate stays within 10 % of the true payload (`payload_control.convergence_time`).
+
+**Tuning** (`tune`): on its own set, payload ratios {0.1, 0.25, 0.4} × ξ ∈ {0, 0.02} × the paper
+and `large_up` manoeuvres (none of them a report point), stepped by `LinkSimulator.rollout`.
+Score: the mean settling time (2 s for a run that never settles) subject to a torque variation
+≤ 300 N·m and a closed loop stable through the 5 ms hold; ties (within the 5 ms control step)
+go to the smoother law (lower max torque variation, to 10 N·m). In turn:
+
+1. the LQR weights of the payload designs (on the oracle design, so that the weights are judged
+   without estimation error): angle_scale × tip_scale × rate_scale × tip_rate_scale;
+2. the LQI on the nominal link: its own LQR weights (every stable point of the same grid) ×
+   integral_scale × integral_band (its best weights are not the oracle's: the integral needs a
+   loop that tolerates the payload it does not know);
+3. the estimator: forgetting ∈ {0.9, 0.95, 0.98} (below 1, so that a payload change within an
+   episode is tracked) × initial_std; ties (to the 5 ms control step) go to the shorter mean
+   estimate_time, then to the longer memory (the less noise-sensitive estimate).
+"""
+
+from __future__ import annotations
+
+import argparse
+import itertools
+import json
+import sys
+from dataclasses import asdict
+from pathlib import Path
+
+import numpy as np
+
+from flexlink_gym import FlexibleLink, LinkParams
+from flexlink_gym.defaults import CONTROL_DT
+from flexlink_gym.lqr import LQRController, LQRWeights
+from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES, HELDOUT_MANOEUVRES, PAPER_MANOEUVRE, Manoeuvre
+from flexlink_gym.metrics import trajectory_metrics
+from flexlink_gym.payload_control import (LQI_WEIGHTS, PAYLOAD_LQR_WEIGHTS, AdaptiveLQRController, LQIController,
+                                          LQISettings, RLSSettings, convergence_time, feedback)
+
+from .baselines import AdaptiveLQRPolicy, LQIPolicy, LQRPolicy, OracleLQRPolicy
+from .evaluate import rollout
+
+CONTROLLERS = ("lqr", "lqi", "adaptive_lqr", "oracle_lqr")
+GRID_PAYLOAD_RATIOS = (0.0, 0.15, 0.3, 0.45)
+GRID_DAMPING_RATIOS = (0.0, 0.01, 0.03)
+HELDOUT_PAYLOAD_RATIOS = (0.2, 0.5)
+HELDOUT_DAMPING = 0.02
+TUNING_PAYLOAD_RATIOS = (0.1, 0.25, 0.4)
+TUNING_DAMPING_RATIOS = (0.0, 0.02)
+TUNING_MANOEUVRES = (PAPER_MANOEUVRE, EVALUATION_MANOEUVRES["large_up"])
+TABLE_METRICS = ("final_angle_error", "residual_tip_amplitude", "settling_time", "max_tip_deflection",
+                 "torque_variation")
+NEVER = 2.0  # [s] the settling time scored for a run that never settles
+MAX_TORQUE_VARIATION = 300.0  # [N·m] the tuning's constraint (the issue's target)
+
+
+def plant(ratio: float, damping: float, nominal: LinkParams = LinkParams()) -> LinkParams:
+    return nominal.replace(payload_mass=ratio * nominal.link_mass, damping_ratio=damping)
+
+
+class _EstimateRecorder:
+    """Passes predict() through and records the payload estimate (state[:, 0]) of each step."""
+
+    def __init__(self, policy):
+        self.policy, self.estimates = policy, []
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        action, state = self.policy.predict(obs, state, episode_start, deterministic)
+        self.estimates.append(float(np.asarray(state)[0, 0]))
+        return action, state
+
+
+def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict) -> dict:
+    """{controller: metrics} of one plant and manoeuvre; `policies` holds the nominal lqr, lqi, adaptive_lqr."""
+    out = {}
+    for name in CONTROLLERS:
+        policy = OracleLQRPolicy(params) if name == "oracle_lqr" else policies[name]
+        if name == "adaptive_lqr":
+            policy = _EstimateRecorder(policy)
+        metrics = dict(rollout(policy, manoeuvre, {}, params).metrics)
+        if name == "adaptive_lqr":
+            metrics["estimate_time"] = convergence_time(policy.estimates, params.payload_mass, params.link_mass)
+            metrics["final_estimate"] = policy.estimates[-1]
+        out[name] = metrics
+    return out
+
+
+def report() -> dict:
+    """The grid and the held-out points: {"grid": [...], "heldout": [...], "settings": {...}}."""
+    nominal = LinkParams()
+    policies = {"lqr": LQRPolicy(nominal), "lqi": LQIPolicy(nominal), "adaptive_lqr": AdaptiveLQRPolicy(nominal)}
+    grid = [{"payload_ratio": r, "damping_ratio": xi, "manoeuvre": "paper_manoeuvre",
+             "controllers": evaluate_point(plant(r, xi), PAPER_MANOEUVRE, policies)}
+            for r in GRID_PAYLOAD_RATIOS for xi in GRID_DAMPING_RATIOS]
+    heldout_moves = {"paper_manoeuvre": PAPER_MANOEUVRE, **HELDOUT_MANOEUVRES}
+    heldout = [{"payload_ratio": r, "damping_ratio": HELDOUT_DAMPING, "manoeuvre": name,
+                "controllers": evaluate_point(plant(r, HELDOUT_DAMPING), man, policies)}
+               for r in HELDOUT_PAYLOAD_RATIOS for name, man in heldout_moves.items()]
+    settings = {"weights": asdict(PAYLOAD_LQR_WEIGHTS), "lqi_weights": asdict(LQI_WEIGHTS), "lqi": asdict(LQISettings()),
+                "rls": asdict(RLSSettings())}
+    return {"grid": grid, "heldout": heldout, "settings": settings}
+
+
+def _fmt(value, scale: float = 1.0, digits: int = 2) -> str:
+    return "never" if value is None else f"{value * scale:.{digits}f}"
+
+
+def table(points: list[dict]) -> str:
+    lines = ["| manoeuvre | m_p/m | ξ | controller | final error [mrad] | residual [mm] | settling [s] | "
+             "max tip [mm] | torque variation [N·m] | estimate within 10 % [s] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for p in points:
+        for name, m in p["controllers"].items():
+            est = _fmt(m["estimate_time"], 1, 3) if "estimate_time" in m else ""
+            lines.append(f"| {p['manoeuvre']} | {p['payload_ratio']} | {p['damping_ratio']} | {name} | "
+                         f"{_fmt(m['final_angle_error'], 1e3)} | {_fmt(m['residual_tip_amplitude'], 1e3)} | "
+                         f"{_fmt(m['settling_time'], 1, 3)} | {_fmt(m['max_tip_deflection'], 1e3, 1)} | "
+                         f"{_fmt(m['torque_variation'], 1, 0)} | {est} |")
+    return "\n".join(lines)
+
+
+def summary(points: list[dict]) -> str:
+    """Per controller: points settled, and those meeting final error ≤ 2 mrad and residual ≤ 1 mm."""
+    lines = ["| controller | settled | final ≤ 2 mrad | residual ≤ 1 mm | all three |", "|---|---|---|---|---|"]
+    for name in CONTROLLERS:
+        ms = [p["controllers"][name] for p in points]
+        settled = [m["settling_time"] is not None for m in ms]
+        final = [m["final_angle_error"] <= 2e-3 for m in ms]
+        resid = [m["residual_tip_amplitude"] <= 1e-3 for m in ms]
+        both = [a and b and c for a, b, c in zip(settled, final, resid)]
+        lines.append(f"| {name} | {sum(settled)}/{len(ms)} | {sum(final)}/{len(ms)} | {sum(resid)}/{len(ms)} | "
+                     f"{sum(both)}/{len(ms)} |")
+    return "\n".join(lines)
+
+
+# ---------------------------------------------------------------------------------------------
+# tuning
+
+
+def _tuning_cases():
+    for r, xi, man in itertools.product(TUNING_PAYLOAD_RATIOS, TUNING_DAMPING_RATIOS, TUNING_MANOEUVRES):
+        params = plant(r, xi)
+        yield params, FlexibleLink(params), man
+
+
+def _score(make_law, cases) -> tuple[float, float, float]:
+    """(mean settling time [s] with NEVER for unsettled runs, max torque variation [N·m], mean estimate time [s])."""
+    settle, variation, estimate = [], [], []
+    for params, link, man in cases:
+        trace: list = []
+        law = make_law(params, man.target, trace)
+        traj = link.rollout(law, man.horizon, CONTROL_DT, 0.001, theta0=man.theta0)
+        m = trajectory_metrics(traj, man.target, man.theta0, residual_window=man.residual_window,
+                               initial_torque=link.holding_torque(man.theta0))
+        settle.append(NEVER if m["settling_time"] is None else m["settling_time"])
+        variation.append(m["torque_variation"])
+        if trace:
+            t = convergence_time([row[0] for row in trace], params.payload_mass, params.link_mass)
+            estimate.append(NEVER if t is None else t)
+    return float(np.mean(settle)), float(np.max(variation)), float(np.mean(estimate)) if estimate else 0.0
+
+
+def _best(candidates: dict, cases, log, name: str, tie=lambda key: 0.0):
+    """The candidate key of the lowest score: mean settling, then estimate time (both to the control
+    step, so that differences below 5 ms count as ties), then max torque variation (to 10 N·m: the
+    smoother law), then tie(key)."""
+    scored = []
+    for key, make_law in candidates.items():
+        if make_law is None:
+            log(f"  {name} {key}: unstable through the hold")
+            continue
+        s, tv, est = _score(make_law, cases)
+        log(f"  {name} {key}: mean settling {s:.3f} s, max torque variation {tv:.0f} N·m"
+            + (f", mean estimate time {est:.3f} s" if name == "rls" else ""))
+        if tv <= MAX_TORQUE_VARIATION:
+            scored.append((round(s / CONTROL_DT), round(est / CONTROL_DT), round(tv / 10.0), tie(key), key))
+    if not scored:
+        raise RuntimeError(f"no {name} candidate meets torque variation <= {MAX_TORQUE_VARIATION} N·m")
+    return min(scored)[-1]
+
+
+def tune(log=print) -> dict:
+    """Redo the tuning of the module docstring; returns the chosen weights and settings."""
+    cases = list(_tuning_cases())
+    nominal = LinkParams()
+
+    def oracle(weights):
+        def make(params, target, trace):
+            ctrl = LQRController(params, target, weights, sample_time=CONTROL_DT)
+            return lambda k, x: float(ctrl(x))
+        return make
+
+    weight_keys = [key for key in itertools.product((0.1, 0.2, 0.3), (0.02, 0.05), (1.5, 3.0), (1.0, 3.0))
+                   if LQRController(nominal, 0.5, LQRWeights(*key), sample_time=CONTROL_DT)
+                   .discrete_spectral_radius(CONTROL_DT) < 1]
+    log("1. LQR weights (angle_scale, tip_scale, rate_scale, tip_rate_scale), oracle design:")
+    best_w = _best({key: oracle(LQRWeights(*key)) for key in weight_keys}, cases, log, "weights")
+    weights = LQRWeights(*best_w)
+
+    def lqi(lqi_weights, settings):
+        return lambda params, target, trace: feedback(LQIController(nominal, target, lqi_weights, settings))
+
+    log("2. LQI (weights, integral_scale [rad·s], integral_band [rad]), nominal design:")
+    lqi_grid = {(w, s, b): lqi(LQRWeights(*w), LQISettings(s, b))
+                for w, s, b in itertools.product(weight_keys, (0.03, 0.05, 0.1), (0.1, 0.5))}
+    best_i = _best(lqi_grid, cases, log, "lqi")
+
+    controllers: dict = {}
+
+    def adaptive(settings):
+        def make(params, target, trace):
+            key = (settings, target)
+            if key not in controllers:
+                controllers[key] = AdaptiveLQRController(nominal, target, weights, settings)
+            return feedback(controllers[key], trace)
+        return make
+
+    log("3. estimator (forgetting, initial_std [kg]):")
+    rls_grid = {(f, s): adaptive(RLSSettings(forgetting=f, initial_std=s))
+                for f, s in itertools.product((0.9, 0.95, 0.98), (0.1, 0.5))}
+    best_r = _best(rls_grid, cases, log, "rls", tie=lambda key: -key[0])  # on a tie the longer memory (less noise)
+    chosen = {"weights": dict(zip(("angle_scale", "tip_scale", "rate_scale", "tip_rate_scale"), best_w)),
+              "lqi": {"weights": dict(zip(("angle_scale", "tip_scale", "rate_scale", "tip_rate_scale"), best_i[0])),
+                      "integral_scale": best_i[1], "integral_band": best_i[2]},
+              "rls": {"forgetting": best_r[0], "initial_std": best_r[1]}}
+    log(f"chosen: {json.dumps(chosen)}")
+    return chosen
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m agents.payload_report", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--tune", action="store_true", help="redo the tuning that chose the defaults")
+    parser.add_argument("--json", type=Path, default=None, help="also write the report as JSON to this file")
+    args = parser.parse_args(argv)
+    if args.json is not None and not (args.json.parent.is_dir() or not args.json.parent.exists()):
+        parser.error(f"--json {args.json}: its folder is not a directory")
+    if args.tune:
+        tune()
+        return 0
+    result = report()
+    print(f"settings: {json.dumps(result['settings'])}\n")
+    print("Robustness grid (paper manoeuvre, 1 s episodes):\n")
+    print(table(result["grid"]))
+    print("\n" + summary(result["grid"]) + "\n")
+    print("Held-out points (never seen by the tuning):\n")
+    print(table(result["heldout"]))
+    print("\n" + summary(result["heldout"]))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
