@@ -147,3 +147,8 @@ def test_single_equals_vector_of_one_across_autoresets():
             done = term or trunc
         hv = vector.step(np.array([[a]]))[0]
         np.testing.assert_array_equal(hv[0], hs)
+
+
+def test_history_passes_sb3_check_env():
+    sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
+    sb3_checker.check_env(HistoryObservation(gym.make("FlexLink-v0"), k=2), warn=False)

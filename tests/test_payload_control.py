@@ -215,3 +215,22 @@ def test_convergence_time_is_the_first_step_after_which_the_estimate_stays_withi
     assert convergence_time([0.0, 0.5], 1.0, LINK_MASS) is None
     # no payload: 10 % of 1.5 % of the link mass (2.2 g) is the band
     assert convergence_time([0.01, 0.001, 0.0], 0.0, LINK_MASS, control_dt=DT) == pytest.approx(DT)
+
+
+def test_report_point_through_the_env_gives_the_estimate_and_the_oracle_settles():
+    """agents.payload_report on one grid point, through FlexLink-v0 (float32 observations): the
+    estimate is within 10 % after two control steps, and the scheduled and oracle LQRs end within
+    2 mrad of the target and settle inside the 1 s episode; the nominal LQR misses by ≈ 90 mrad."""
+    from agents.payload_report import evaluate_point, plant as report_plant
+    from agents.baselines import LQRPolicy
+    from flexlink_gym.manoeuvres import PAPER_MANOEUVRE
+
+    policies = {"lqr": LQRPolicy(NOMINAL), "lqi": LQIPolicy(NOMINAL), "adaptive_lqr": AdaptiveLQRPolicy(NOMINAL)}
+    true = report_plant(0.3, 0.01)
+    out = evaluate_point(true, PAPER_MANOEUVRE, policies)
+    assert set(out) == {"lqr", "lqi", "adaptive_lqr", "oracle_lqr"}
+    assert out["adaptive_lqr"]["estimate_time"] <= 2 * DT
+    assert out["adaptive_lqr"]["final_estimate"] == pytest.approx(true.payload_mass, rel=0.01)
+    for name in ("adaptive_lqr", "oracle_lqr"):
+        assert out[name]["final_angle_error"] < 2e-3 and out[name]["settling_time"] < 1.0
+    assert out["lqr"]["final_angle_error"] > 0.05 and out["lqr"]["settling_time"] is None
