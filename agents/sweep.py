@@ -36,7 +36,6 @@ from __future__ import annotations
 
 import argparse
 import contextlib
-import importlib.util
 import json
 import math
 import os
@@ -52,6 +51,8 @@ from typing import Any, Mapping, Sequence
 
 import numpy as np
 import yaml
+
+from . import cli
 
 SWEEP_ARGS_FILE = "sweep_args.json"
 TUNE_NAME = "ray"  # Tune's experiment directory: DIR/ray
@@ -80,22 +81,6 @@ _COLUMNS = {
 
 # ---------------------------------------------------------------------------------------------
 # command line
-
-
-def _train_module():
-    """train.py (the top-level CLI beside the agents package), for its parser."""
-    path = Path(__file__).resolve().parent.parent / "train.py"
-    if "train" in sys.modules and Path(getattr(sys.modules["train"], "__file__", "") or "").resolve() == path:
-        return sys.modules["train"]
-    if path.is_file():
-        spec = importlib.util.spec_from_file_location("train", path)
-        module = importlib.util.module_from_spec(spec)
-        sys.modules["train"] = module
-        spec.loader.exec_module(module)
-        return module
-    import train  # an installed train module
-
-    return train
 
 
 def _int_at_least(flag: str, low: int):
@@ -156,7 +141,7 @@ SWEEP_DESTS = ("seeds", "out", "resume", "overwrite", "address", "cpus_per_trial
 
 def build_parser() -> argparse.ArgumentParser:
     """train.py's parser with the sweep's options (which own --seed(s), --out, --resume, --overwrite)."""
-    parent = _train_module().build_parser()
+    parent = cli.build_parser()
     p = argparse.ArgumentParser(prog="python -m agents.sweep", description=__doc__.split("\n\n")[0],
                                 epilog="\n\n".join(__doc__.split("\n\n")[1:]), parents=[parent],
                                 conflict_handler="resolve", formatter_class=argparse.RawDescriptionHelpFormatter)
@@ -692,7 +677,6 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser = build_parser()
     parser.parse_args(argv)  # every option checked, train.py's included (--help shows them all)
     ns, train_argv = split_argv(argv)
-    train_mod = _train_module()
 
     # the sweep directory and its request
     out = ns.out
@@ -741,7 +725,7 @@ def main(argv: Sequence[str] | None = None) -> int:
     search = request["search"]
 
     # train.py's arguments for every trial, checked now (bad input fails before Ray starts)
-    base = train_mod.parse_args(request["train_argv"] + ["--seed", str(seeds[0])])
+    base = cli.parse_args(request["train_argv"] + ["--seed", str(seeds[0])])
     if not base.evaluate:
         parser.error("--no-eval is invalid in a sweep: its statistics come from every run's final evaluation")
     if base.config is not None:

@@ -290,7 +290,7 @@ def test_load_policy_keeps_a_run_trained_on_the_observation_before_previous_torq
     (["--resume", "no/such/run"], "--resume"),
 ])
 def test_bad_arguments_fail_fast(tmp_path, capsys, args, names):
-    import train
+    from agents import cli as train
 
     with pytest.raises(SystemExit) as exc:
         train.main([*args, "--out", str(tmp_path / "run")])

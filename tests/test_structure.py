@@ -118,3 +118,78 @@ def test_observation_layout_names_the_env_observation(n):
         ObservationLayout.from_size(9)
     with pytest.raises(ValueError, match="obs has 6 entries"):
         ObservationLayout.from_size(6)
+
+
+# --- the agent side -----------------------------------------------------------------------------
+
+ROOT = pathlib.Path(__file__).resolve().parent.parent
+AGENTS = ROOT / "agents"
+
+
+def _agent_modules() -> dict[str, set[str]]:
+    """{agents module: the agents modules it imports} (relative and absolute forms, read with ast)."""
+    out = {}
+    for f in sorted(AGENTS.rglob("*.py")):
+        name = ".".join(f.relative_to(ROOT).with_suffix("").parts).removesuffix(".__init__")
+        package = name if f.name == "__init__.py" else name.rpartition(".")[0]
+        deps = set()
+        for module, level in _imports(f):
+            if level:
+                base = package.rsplit(".", level - 1)[0] if level > 1 else package
+                module = f"{base}.{module}" if module else base
+            if module.split(".")[0] in ("agents", "train"):
+                deps.add(module)
+        out[name] = deps
+    return out
+
+
+def test_no_agents_module_imports_the_train_script_or_reads_it_by_path():
+    for name, deps in _agent_modules().items():
+        assert "train" not in deps, f"{name} imports train.py"
+    for f in AGENTS.rglob("*.py"):
+        assert "spec_from_file_location" not in f.read_text(), f"{f.name} loads a module by file path"
+
+
+def test_agents_modules_import_no_cycle():
+    graph = _agent_modules()
+    known = set(graph)
+
+    def reach(start):
+        seen, todo = set(), [start]
+        while todo:
+            for dep in graph.get(todo.pop(), ()):
+                dep = dep if dep in known else dep.rpartition(".")[0]  # from .x import name
+                if dep in known and dep not in seen:
+                    seen.add(dep)
+                    todo.append(dep)
+        return seen
+
+    for name in graph:
+        assert name not in reach(name), f"{name} imports itself through {sorted(reach(name))}"
+
+
+def test_a_non_editable_install_runs_the_sweep_and_evaluation_clis_from_elsewhere(tmp_path):
+    """pip install . (no deps, no isolation: nothing downloaded) into a folder, then run from another cwd."""
+    import subprocess
+    import sys
+
+    target, cwd = tmp_path / "site", tmp_path / "elsewhere"
+    cwd.mkdir()
+    build = subprocess.run([sys.executable, "-m", "pip", "install", "--no-deps", "--no-build-isolation", "--no-compile",
+                            "-q", "--target", str(target), str(ROOT)], capture_output=True, text=True, timeout=300)
+    assert build.returncode == 0, build.stderr
+    env = {k: v for k, v in __import__("os").environ.items() if k != "PYTHONPATH"}
+    env["PYTHONPATH"] = str(target)
+    where = subprocess.run([sys.executable, "-c", "import agents, flexlink_gym; from agents.config import DEFAULT_HYPERPARAMS;"
+                            "print(agents.__file__, flexlink_gym.__file__, DEFAULT_HYPERPARAMS.is_file())"],
+                           cwd=cwd, env=env, capture_output=True, text=True, timeout=300)
+    assert where.returncode == 0, where.stderr
+    agents_file, gym_file, has_yml = where.stdout.split()
+    assert agents_file.startswith(str(target)) and gym_file.startswith(str(target)) and has_yml == "True"
+    for module, usage in (("agents.sweep", "python -m agents.sweep"), ("agents.evaluate", "python -m agents.evaluate"),
+                          ("agents.cli", "train.py")):
+        run = subprocess.run([sys.executable, "-m", module, "--help"], cwd=cwd, env=env, capture_output=True, text=True,
+                             timeout=300)
+        assert run.returncode == 0, (module, run.stderr)
+        assert run.stdout.startswith(f"usage: {usage}"), run.stdout[:200]
+    assert "--timesteps" in run.stdout

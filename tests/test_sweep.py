@@ -89,7 +89,7 @@ def test_sweep_markdown_and_curves(sweep_dir):
 def test_sweep_trial_trains_what_train_py_trains(sweep_dir, tmp_path):
     import torch
 
-    train = sw._train_module()
+    from agents import cli as train
 
     ref = tmp_path / "ref"
     assert train.main([*TINY, "--no-progress-bar", "--seed", "1", "--out", str(ref)]) == 0
