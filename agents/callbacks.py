@@ -96,7 +96,7 @@ class ManoeuvreEvalCallback(BaseCallback):
         return self.evaluate_now()
 
     def evaluate_now(self) -> bool:
-        from .evaluate import rollout
+        from .rollout import rollout
         from .policy import FlexLinkPolicy
 
         vecnorm = find_wrapper(self.training_env, VecNormalize)

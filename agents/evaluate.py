@@ -40,20 +40,20 @@ import json
 import math
 import sys
 import time
-from dataclasses import dataclass
 from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
 
-from flexlink_gym import FiniteElementLink, FlexibleLink, LinkParams
+from flexlink_gym import FlexibleLink, LinkParams
 from flexlink_gym.defaults import CONTROL_DT, MAX_TORQUE
 from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES, HELDOUT_MANOEUVRES, PAPER_MANOEUVRE, Manoeuvre
-from flexlink_gym.metrics import EXTRA_METRIC_NAMES, METRIC_NAMES, episode_metrics, time_optimal_ratio
+from flexlink_gym.metrics import EXTRA_METRIC_NAMES, METRIC_NAMES, time_optimal_ratio
 from flexlink_gym.profiles import OPEN_LOOP, PAPER_PROFILES
 from flexlink_gym.task import FlexLinkTask
 
 from .baselines import BASELINE_NAMES
+from .rollout import FE_ELEMENTS, Rollout, eval_env_kwargs, fe_rollout, nominal_params, rollout
 
 CONTROLLERS = BASELINE_NAMES + ("ppo",)
 #: controllers that keep the nominal link's design on a perturbed plant (the others are re-sized to it)
@@ -62,163 +62,6 @@ NOMINAL_CONTROLLERS = ("lqr", "time_optimal", "optimal")
 OTHER_MANOEUVRES = {**{k: m for k, m in EVALUATION_MANOEUVRES.items() if m != PAPER_MANOEUVRE}, **HELDOUT_MANOEUVRES}
 PAYLOAD_RATIOS = (0.0, 0.15, 0.3)  # m_p / m of the robustness grid
 DAMPING_RATIOS = (0.0, 0.01, 0.03)  # ξ of the robustness grid
-FE_ELEMENTS = 10
-
-#: env kwargs that draw a random plant or add noise: switched off for evaluation
-_RANDOMISATION_OFF = {"payload_mass_range": None, "damping_ratio_range": None, "hub_inertia_range": None,
-                      "obs_noise_std": 0.0}
-
-
-@dataclass
-class Rollout:
-    """One evaluated episode: samples (K+1,) and per-step torque and reward (K,)."""
-
-    t: np.ndarray  # [s]
-    theta: np.ndarray  # [rad]
-    tip_deflection: np.ndarray  # v_t [m]
-    static_tip_deflection: np.ndarray  # v_s(θ) [m]
-    torque: np.ndarray  # applied (after clipping) [N·m]
-    reward: np.ndarray
-    theta0: float
-    target: float
-    failure: bool
-    metrics: dict[str, Any]
-
-
-def nominal_params(env_kwargs: Mapping[str, Any]) -> LinkParams:
-    return LinkParams.coerce(env_kwargs.get("params"))
-
-
-def eval_env_kwargs(env_kwargs: Mapping[str, Any], manoeuvre: Manoeuvre, params: LinkParams | None = None) -> dict:
-    """The training env kwargs with randomisation and noise off, the manoeuvre's horizon and `params`."""
-    out = dict(env_kwargs)
-    out.update(_RANDOMISATION_OFF)
-    out["episode_duration"] = float(manoeuvre.horizon)
-    out.pop("render_mode", None)
-    if params is not None:
-        out["params"] = params
-    return out
-
-
-def _reset_policy(policy) -> None:
-    reset = getattr(policy, "reset", None)
-    if callable(reset):
-        reset()
-
-
-def rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], params: LinkParams | None = None,
-            seed: int = 0) -> Rollout:
-    """Run `policy` (SB3-style predict on raw observations, torque out) for one manoeuvre in FlexLink-v0."""
-    import gymnasium as gym
-
-    import flexlink_gym  # noqa: F401
-
-    env = gym.make("FlexLink-v0", **eval_env_kwargs(env_kwargs, manoeuvre, params))
-    try:
-        obs, info = env.reset(seed=seed, options={"theta0": manoeuvre.theta0, "target": manoeuvre.target})
-        _reset_policy(policy)
-        t, theta, vt, vs = [0.0], [float(obs[0])], [float(info["tip_deflection"])], [float(info["static_tip_deflection"])]
-        tau, rew = [], []
-        failure, done, state, start = False, False, None, True
-        while not done:
-            action, state = policy.predict(obs, state=state, episode_start=np.array([start]), deterministic=True)
-            start = False
-            obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32).reshape(env.action_space.shape))
-            t.append(float(info["time"]))
-            theta.append(float(obs[0]))
-            vt.append(float(info["tip_deflection"]))
-            vs.append(float(info["static_tip_deflection"]))
-            tau.append(float(info["torque"]))
-            rew.append(float(reward))
-            failure = bool(info.get("failure", False))
-            done = terminated or truncated
-        hold0 = env.unwrapped.task.link.holding_torque(manoeuvre.theta0)
-    finally:
-        env.close()
-    arrays = [np.asarray(v) for v in (t, theta, vt, vs, tau, rew)]
-    return _finish(arrays, manoeuvre, failure, hold0)
-
-
-def _finish(arrays, manoeuvre: Manoeuvre, failure: bool, initial_torque: float) -> Rollout:
-    t, theta, vt, vs, tau, rew = arrays
-    metrics = episode_metrics(t, theta, vt, vs, tau, manoeuvre.target, manoeuvre.theta0, rew,
-                              residual_window=manoeuvre.residual_window, initial_torque=initial_torque)
-    if failure:
-        metrics["failure"] = True
-    return Rollout(t, theta, vt, vs, tau, rew, manoeuvre.theta0, manoeuvre.target, failure, metrics)
-
-
-# ---------------------------------------------------------------------------------------------
-# the FE plant
-
-
-class ModalProjection:
-    """Assumed-mode coordinates of an FE deflection: the mass-weighted least-squares fit.
-
-    a = argmin ∫ ρA (w_FE − Σ φ_i a_i)² dx + m_p (w_FE(L) − Σ φ_i(L) a_i)²
-      = M⁻¹ M_x q,   M = ρA∫φφᵀ + m_p φ(L)φ(L)ᵀ,   M_x = ρA∫φ ψᵀ + m_p φ(L)ψ(L)ᵀ
-
-    with φ the assumed modes of `FlexibleLink(params)` and ψ the FE shape functions (nodal
-    deflections and slopes q). It is the kinetic-energy-weighted projection of the elastic
-    deflection, exact when w_FE lies in the span of the modes; ȧ = P q̇ likewise.
-    """
-
-    def __init__(self, modal: FlexibleLink, fe: FiniteElementLink):
-        from flexlink_gym.physics.modes import gauss_points
-
-        p = modal.params
-        xq, wq = gauss_points(0.0, p.length, panels=max(fe.n_elements, 8), order=8)
-        phi = modal.model.basis(xq)[0]
-        psi = fe.model.basis(xq)[0]
-        phiL = modal.model.basis(np.array([p.length]))[0][0]
-        psiL = fe.model.basis(np.array([p.length]))[0][0]
-        rhoA, mp = p.mass_per_length, p.payload_mass
-        M = rhoA * (phi.T * wq) @ phi + mp * np.outer(phiL, phiL)
-        Mx = rhoA * (phi.T * wq) @ psi + mp * np.outer(phiL, psiL)
-        self.matrix = np.linalg.solve(M, Mx)  # (n_modes, n_fe)
-        self.n_modes, self.n_fe = modal.n, fe.n
-
-    def state(self, x_fe: np.ndarray) -> np.ndarray:
-        """FE state [θ, q, θ̇, q̇] (2+2N,) -> modal state [θ, a, θ̇, ȧ] (2+2n,)."""
-        N = self.n_fe
-        return np.concatenate([[x_fe[0]], self.matrix @ x_fe[1 : N + 1], [x_fe[N + 1]], self.matrix @ x_fe[N + 2 :]])
-
-
-def fe_rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], n_elements: int = FE_ELEMENTS) -> Rollout:
-    """`policy` in closed loop with the FE plant; observations through `ModalProjection`.
-
-    The physics is `LinkSimulator.rollout` on the FE link; FlexLink-v0's task scores each reached
-    (projected) state, so the observation, reward and termination are the env's own.
-    """
-    params = nominal_params(env_kwargs)
-    fe = FiniteElementLink(params, n_elements=n_elements)
-    projection = ModalProjection(FlexibleLink(params), fe)
-    task = FlexLinkTask(**eval_env_kwargs(env_kwargs, manoeuvre))
-    batch = task.episode(manoeuvre.theta0, manoeuvre.target)
-    obs = [batch.obs[0].copy()]
-    rew: list[float] = []
-    failure = [False]  # the task terminated the episode
-    _reset_policy(policy)
-    state = [None]
-
-    def controller(k: int, x: np.ndarray) -> float:
-        action, state[0] = policy.predict(obs[-1], state=state[0], episode_start=np.array([k == 0]),
-                                          deterministic=True)
-        return float(np.clip(np.asarray(action, dtype=np.float64).ravel()[0], -task.max_torque, task.max_torque))
-
-    def stop(k: int, x: np.ndarray, torque: float) -> bool:
-        score = task.score(batch, projection.state(x), torque)
-        obs.append(score.observation)
-        rew.append(score.reward)
-        failure[0] = score.terminated
-        return score.terminated
-
-    traj = fe.rollout(controller, manoeuvre.horizon, task.control_dt, theta0=manoeuvre.theta0,
-                      substeps=fe.substeps_for(task.control_dt), stop=stop)
-    arrays = [traj.t, traj.theta, traj.tip_deflection, traj.static_tip_deflection, traj.torque, np.asarray(rew)]
-    # a run cut short without a task failure met a non-finite FE state
-    return _finish(arrays, manoeuvre, failure[0] or traj.torque.size < task.episode_steps,
-                   fe.holding_torque(manoeuvre.theta0))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -32,10 +32,11 @@ from typing import Any, Mapping
 import numpy as np
 
 from flexlink_gym import FlexibleLink, LinkParams
+from flexlink_gym.defaults import CONTROL_DT, MAX_TORQUE
 from flexlink_gym.manoeuvres import PAPER_MANOEUVRE, Manoeuvre
+from flexlink_gym.profiles import PAPER_PROFILES  # the video shows the one with the least residual vibration
 
-#: the paper's open-loop profiles; the video shows the one with the least residual vibration
-PAPER_PROFILES = ("bang_bang", "triangular", "trapezoidal")
+from .rollout import rollout
 _COLOURS = {"ppo": "tab:red", "lqr": "tab:blue"}
 _POINTS = 41  # points along the link
 
@@ -188,39 +189,15 @@ def write_video(rollouts: Mapping[str, Motion | Mapping[str, Any]], path: str | 
 
 def run_motion(controller, env_kwargs: Mapping[str, Any], manoeuvre: Manoeuvre = PAPER_MANOEUVRE,
                seed: int = 0) -> tuple[Motion, float]:
-    """One deterministic episode of `controller` (predict() on raw observations, torque out) in FlexLink-v0.
+    """One deterministic episode of `controller` (predict() on raw observations, torque out) in
+    FlexLink-v0, run by `agents.rollout.rollout`.
 
-    Returns the Motion (from info["state"]) and the residual vibration max |v_t − v_s(θ)| [m]
-    over the manoeuvre's residual window.
+    Returns the Motion (from info["state"]) and the run's `residual_tip_amplitude` [m].
     """
-    import gymnasium as gym
-
-    import flexlink_gym  # noqa: F401
-
-    from .evaluate import eval_env_kwargs
-
-    env = gym.make("FlexLink-v0", **eval_env_kwargs(env_kwargs, manoeuvre))
-    try:
-        obs, info = env.reset(seed=seed, options={"theta0": manoeuvre.theta0, "target": manoeuvre.target})
-        if callable(getattr(controller, "reset", None)):
-            controller.reset()
-        t, states, vt, dev = [0.0], [info["state"]], [info["tip_deflection"]], [0.0]
-        done = False
-        while not done:
-            action, _ = controller.predict(obs, deterministic=True)
-            obs, _, terminated, truncated, info = env.step(np.asarray(action, np.float32).reshape(env.action_space.shape))
-            t.append(float(info["time"]))
-            states.append(info["state"])
-            vt.append(float(info["tip_deflection"]))
-            dev.append(abs(float(info["tip_deflection"]) - float(info["static_tip_deflection"])))
-            done = terminated or truncated
-    finally:
-        env.close()
-    motion = Motion.from_states(t, states, manoeuvre.target)
-    motion.tip_deflection = np.asarray(vt)
-    t_arr = np.asarray(t)
-    window = t_arr >= t_arr[-1] - manoeuvre.residual_window - 1e-9
-    return motion, float(np.max(np.asarray(dev)[window]))
+    run = rollout(controller, manoeuvre, env_kwargs, seed=seed)
+    motion = Motion.from_states(run.t, run.state, manoeuvre.target)
+    motion.tip_deflection = run.tip_deflection
+    return motion, run.metrics["residual_tip_amplitude"]
 
 
 def paper_manoeuvre_motions(policy, env_kwargs: Mapping[str, Any], seed: int = 0) -> dict[str, Motion]:
@@ -228,8 +205,8 @@ def paper_manoeuvre_motions(policy, env_kwargs: Mapping[str, Any], seed: int = 0
     from .baselines import make_baselines
 
     params = LinkParams.coerce(env_kwargs.get("params"))
-    baselines = make_baselines(params, max_torque=float(env_kwargs.get("max_torque", 50.0)),
-                               duration=PAPER_MANOEUVRE.duration, control_dt=float(env_kwargs.get("control_dt", 0.005)))
+    baselines = make_baselines(params, max_torque=float(env_kwargs.get("max_torque", MAX_TORQUE)),
+                               duration=PAPER_MANOEUVRE.duration, control_dt=float(env_kwargs.get("control_dt", CONTROL_DT)))
     profiles = {name: run_motion(baselines[name], env_kwargs, seed=seed) for name in PAPER_PROFILES}
     best = min(profiles, key=lambda name: profiles[name][1])
     return {"ppo": run_motion(policy, env_kwargs, seed=seed)[0], best: profiles[best][0],

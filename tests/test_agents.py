@@ -27,7 +27,8 @@ from stable_baselines3.common.utils import check_for_correct_spaces  # noqa: E40
 from stable_baselines3.common.vec_env import VecCheckNan  # noqa: E402
 
 from agents import config as cfg  # noqa: E402
-from agents.evaluate import CONTROLLERS, ModalProjection  # noqa: E402
+from agents.evaluate import CONTROLLERS  # noqa: E402
+from flexlink_gym.fe_plant import ModalProjection  # noqa: E402
 from agents.vec_env import GymnasiumVecEnv, make_native_vec_env, make_training_env  # noqa: E402
 from flexlink_gym.wrappers import VectorGravityFeedforwardAction, VectorPrecisionReward  # noqa: E402
 

@@ -75,3 +75,39 @@ def test_a_non_finite_state_ends_the_run_unrecorded():
 def test_bad_rollout_arguments_raise(link, kwargs, match):
     with pytest.raises(ValueError, match=match):
         link.rollout(lambda k, x: 0.0, 0.1, **kwargs)
+
+
+# --- the agent side's episode loop (agents.rollout) ---------------------------------------------
+
+
+class _RecordingPolicy:
+    """Holds the link at the target's holding torque; records SB3's recurrent protocol as it is called."""
+
+    def __init__(self, torque: float):
+        self.torque, self.calls, self.resets = torque, [], 0
+
+    def reset(self):
+        self.resets += 1
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        self.calls.append((state, bool(np.asarray(episode_start).item()), deterministic))
+        return np.array([self.torque], dtype=np.float32), len(self.calls)  # the state: the calls so far
+
+
+@pytest.mark.parametrize("plant", ["env", "fe"])
+def test_agent_rollout_threads_the_recurrent_state_and_episode_start(plant):
+    """SB3's protocol: state returned by one call is passed to the next, episode_start only on step 0."""
+    from agents.rollout import fe_rollout, rollout
+    from flexlink_gym.manoeuvres import Manoeuvre
+
+    man = Manoeuvre(theta0=0.0, target=0.1, duration=0.05, horizon=0.1)  # 20 control steps of 5 ms
+    policy = _RecordingPolicy(torque=0.0)
+    run = (rollout if plant == "env" else fe_rollout)(policy, man, {})
+    steps = len(run.torque)
+    assert steps == 20 and len(run.t) == 21 and policy.resets == 1
+    assert [c[0] for c in policy.calls] == [None] + list(range(1, steps))
+    assert [c[1] for c in policy.calls] == [True] + [False] * (steps - 1)
+    assert all(c[2] for c in policy.calls)
+    if plant == "env":  # the video draws the states
+        assert run.state.shape == (21, 2 + 2 * FlexibleLink().n)
+        np.testing.assert_allclose(run.state[:, 0], run.theta, rtol=1e-6, atol=1e-7)  # θ of the float32 observation
