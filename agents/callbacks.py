@@ -15,6 +15,7 @@ import numpy as np
 from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
 from stable_baselines3.common.vec_env import VecNormalize
 
+from .run_dir import CHECKPOINT_PREFIX, RunDir
 from .vec_env import find_wrapper
 
 if TYPE_CHECKING:
@@ -59,14 +60,14 @@ class ManoeuvreEvalCallback(BaseCallback):
 
     The policy is the deterministic one, with the training VecNormalize's current observation
     statistics (frozen for the evaluation). Logs `eval/<metric>` (the mean over manoeuvres) and
-    `eval/<manoeuvre>/<metric>`, appends to `evaluations.json`, and keeps `best_model.zip` (+ its
-    `best_vecnormalize.pkl`) by the mean return. With `stop_on_target` ({metric: threshold}),
+    `eval/<manoeuvre>/<metric>`, appends to the run's eval/evaluations.json, and keeps
+    eval/best_model.zip (+ its eval/best_vecnormalize.pkl) by the mean return (`RunDir`). With `stop_on_target` ({metric: threshold}),
     training stops at the first evaluation where every mean metric is at or below its threshold.
     """
 
     def __init__(
         self, env_kwargs: Mapping[str, Any], manoeuvres: Mapping[str, Any], eval_freq: int, n_envs: int,
-        log_dir: str | Path, stop_on_target: Mapping[str, float] | None = None, verbose: int = 1,
+        run_dir: str | Path, stop_on_target: Mapping[str, float] | None = None, verbose: int = 1,
         agent: "AgentSettings | None" = None,
     ):
         super().__init__(verbose)
@@ -74,15 +75,15 @@ class ManoeuvreEvalCallback(BaseCallback):
         self.env_kwargs = dict(env_kwargs)
         self.manoeuvres = dict(manoeuvres)
         self.eval_freq_calls = calls_for(eval_freq, n_envs)
-        self.log_dir = Path(log_dir)
+        self.run = RunDir(run_dir)
         self.stop_on_target = dict(stop_on_target or {})
         self.best_return = -math.inf
         self.history: list[dict[str, Any]] = []
         self.target_reached = False
 
     def _init_callback(self) -> None:
-        self.log_dir.mkdir(parents=True, exist_ok=True)
-        path = self.log_dir / "evaluations.json"
+        self.run.eval.mkdir(parents=True, exist_ok=True)
+        path = self.run.evaluations
         if path.is_file():  # resumed run: keep the earlier evaluations
             try:
                 self.history = json.loads(path.read_text())
@@ -119,12 +120,12 @@ class ManoeuvreEvalCallback(BaseCallback):
                 if m.get(k) is not None:
                     self.logger.record(f"eval/{name}/{k}", m[k])
         self.history.append({"timesteps": int(self.num_timesteps), "mean": mean, "manoeuvres": per})
-        (self.log_dir / "evaluations.json").write_text(json.dumps(self.history, indent=1))
+        self.run.evaluations.write_text(json.dumps(self.history, indent=1))
         if mean["return"] is not None and mean["return"] > self.best_return:
             self.best_return = mean["return"]
-            self.model.save(self.log_dir / "best_model.zip")
+            self.model.save(self.run.best_model)
             if vecnorm is not None:
-                vecnorm.save(str(self.log_dir / "best_vecnormalize.pkl"))
+                vecnorm.save(str(self.run.best_vecnormalize))
         if self.verbose:
             print(
                 f"eval @ {self.num_timesteps}: return {mean['return']:.2f}  residual "
@@ -141,9 +142,9 @@ class ManoeuvreEvalCallback(BaseCallback):
         return True
 
 
-def checkpoint_callback(checkpoint_freq: int, n_envs: int, save_path: str | Path) -> CheckpointCallback:
-    """SB3's CheckpointCallback with VecNormalize stats: checkpoints/rl_model_{steps}_steps.zip (+ .pkl)."""
+def checkpoint_callback(checkpoint_freq: int, n_envs: int, run_dir: str | Path) -> CheckpointCallback:
+    """SB3's CheckpointCallback with VecNormalize stats: the run's `RunDir.checkpoint(steps)` files."""
     return CheckpointCallback(
-        save_freq=calls_for(checkpoint_freq, n_envs), save_path=str(save_path), name_prefix="rl_model",
+        save_freq=calls_for(checkpoint_freq, n_envs), save_path=str(RunDir(run_dir).checkpoints), name_prefix=CHECKPOINT_PREFIX,
         save_vecnormalize=True, verbose=0,
     )

@@ -53,6 +53,7 @@ from flexlink_gym.profiles import OPEN_LOOP, PAPER_PROFILES
 from flexlink_gym.task import FlexLinkTask
 
 from .baselines import BASELINE_NAMES
+from .run_dir import RunDir
 from .rollout import FE_ELEMENTS, Rollout, eval_env_kwargs, fe_rollout, nominal_params, rollout
 
 CONTROLLERS = BASELINE_NAMES + ("ppo",)
@@ -171,11 +172,11 @@ def evaluate_run(run_dir: str | Path, out_dir: str | Path, seed: int = 0, quick:
             add_time_optimal_ratios(results["manoeuvres"][name], man, env_kwargs)
     results["summary"] = summarise(results, env_kwargs)
     results["meta"] = {
-        "run_dir": str(run_dir), "model_file": model_file or "model.zip", "seed": int(seed), "quick": bool(quick),
+        "run_dir": str(run_dir), "model_file": model_file or RunDir.MODEL, "seed": int(seed), "quick": bool(quick),
         "env_kwargs": _plain(env_kwargs), "metrics": list(METRIC_NAMES + EXTRA_METRIC_NAMES), "controllers": list(CONTROLLERS),
         "wall_time_s": round(time.time() - start, 2),
     }
-    (out_dir / "evaluation.json").write_text(json.dumps(_plain(results), indent=1, allow_nan=False))
+    (out_dir / RunDir.EVALUATION).write_text(json.dumps(_plain(results), indent=1, allow_nan=False))
     (out_dir / "evaluation.md").write_text(markdown_report(results))
     plot_paper_manoeuvre(paper_runs, out_dir / "paper_manoeuvre.png")
     if video:

@@ -53,11 +53,10 @@ import numpy as np
 import yaml
 
 from . import cli
+from .run_dir import RunDir
 
 SWEEP_ARGS_FILE = "sweep_args.json"
 TUNE_NAME = "ray"  # Tune's experiment directory: DIR/ray
-EVALUATION_FILE = Path("evaluation") / "evaluation.json"
-CURVES_FILE = Path("eval") / "evaluations.json"
 CONTROLLER = "ppo"
 DEFAULT_SEARCH_SPACE = Path(__file__).resolve().parent / "hyperparams" / "search.yml"
 DEFAULT_CPUS_PER_TRIAL = 2
@@ -245,18 +244,18 @@ def run_state(run_dir: Path, config: Mapping[str, Any], quick: bool) -> str:
     """'new', 'mismatch' (another config), 'partial' (training unfinished), 'trained' or 'evaluated'."""
     from .config import to_plain
 
-    config_file = run_dir / "config.yml"
+    config_file = RunDir(run_dir).config
     if not config_file.is_file():
         return "new" if not run_dir.exists() or not any(run_dir.iterdir()) else "partial"
     with open(config_file) as f:
         stored = yaml.safe_load(f)
     if stored != yaml.safe_load(yaml.safe_dump(to_plain(dict(config)), sort_keys=False)):
         return "mismatch"
-    state_file = run_dir / "state.json"
+    state_file = RunDir(run_dir).state
     state = json.loads(state_file.read_text()) if state_file.is_file() else {}
     if not state.get("finished") or int(state.get("num_timesteps", 0)) < int(config["hyperparams"]["n_timesteps"]):
         return "partial"
-    evaluation_file = run_dir / EVALUATION_FILE
+    evaluation_file = RunDir(run_dir).evaluation_json
     if not evaluation_file.is_file():
         return "trained"
     meta = json.loads(evaluation_file.read_text()).get("meta", {})
@@ -320,13 +319,13 @@ def run_trial(config: Mapping[str, Any], plan: Mapping[str, Any]) -> None:
     if state == "trained":
         from .evaluate import evaluate_run  # what train() runs after training
 
-        evaluate_run(run_dir, run_dir / "evaluation", seed=seed, quick=args.quick_eval, verbose=args.verbose)
+        evaluate_run(run_dir, RunDir(run_dir).evaluation, seed=seed, quick=args.quick_eval, verbose=args.verbose)
     elif not skipped:
         if run_dir.exists():
             shutil.rmtree(run_dir)  # an interrupted or replaced run restarts from scratch (reproducible)
         with _as_train_process(argv):
             _train_reporting_evaluations(lambda: train(args, resolve(args)), run_dir, plan, seed)
-    evaluation = json.loads((run_dir / EVALUATION_FILE).read_text())
+    evaluation = json.loads(RunDir(run_dir).evaluation_json.read_text())
     metrics = _with_objective({k: v for k, v in flat_metrics(evaluation).items() if v is not None}, plan)
     tune.report({**metrics, "seed": seed, "run_dir": str(run_dir), "skipped": skipped, "phase": "final",
                  "trial_time_s": round(time.time() - start, 2)})
@@ -474,7 +473,7 @@ def aggregate(seed_entries: Mapping[str, Mapping[str, Any]], reps: int) -> dict[
 
 def seed_entry(run_dir: Path) -> dict[str, Any]:
     """One seed's PPO metrics from its run directory's evaluation.json, plus its timings."""
-    evaluation = json.loads((run_dir / EVALUATION_FILE).read_text())
+    evaluation = json.loads(RunDir(run_dir).evaluation_json.read_text())
     entry: dict[str, Any] = {"run_dir": str(run_dir), "paper_manoeuvre": evaluation["paper_manoeuvre"][CONTROLLER]}
     if evaluation.get("manoeuvres"):
         entry["manoeuvres"] = {name: per[CONTROLLER] for name, per in evaluation["manoeuvres"].items()}
@@ -487,7 +486,7 @@ def seed_entry(run_dir: Path) -> dict[str, Any]:
     fe = (evaluation.get("fe_plant") or {}).get("controllers", {}).get(CONTROLLER)
     if fe is not None:
         entry["fe_plant"] = fe
-    state_file = run_dir / "state.json"
+    state_file = RunDir(run_dir).state
     state = json.loads(state_file.read_text()) if state_file.is_file() else {}
     entry["timing"] = {"train_s": state.get("wall_time_s"), "evaluation_s": evaluation.get("meta", {}).get("wall_time_s"),
                        "num_timesteps": state.get("num_timesteps")}
@@ -559,7 +558,7 @@ def markdown_report(sweep: Mapping[str, Any]) -> str:
 
 
 def load_curves(run_dir: Path) -> list[dict[str, Any]]:
-    path = run_dir / CURVES_FILE
+    path = RunDir(run_dir).evaluations
     return json.loads(path.read_text()) if path.is_file() else []
 
 
@@ -612,7 +611,7 @@ def write_sweep_reports(out: Path, seeds: Sequence[int], reps: int, meta: Mappin
     missing = []
     for seed in seeds:
         run_dir = out / f"seed_{seed}"
-        if (run_dir / EVALUATION_FILE).is_file():
+        if RunDir(run_dir).evaluation_json.is_file():
             entries[str(seed)] = seed_entry(run_dir)
             entries[str(seed)]["run_dir"] = str(Path(shown_as if shown_as is not None else out) / f"seed_{seed}")
             if trial_times and seed in trial_times:
@@ -822,7 +821,7 @@ def main(argv: Sequence[str] | None = None) -> int:
         for r in rows:
             if r["run_dir"] is None:
                 continue
-            cfg_file = Path(r["run_dir"]) / "config.yml"
+            cfg_file = RunDir(r["run_dir"]).config
             hp = yaml.safe_load(cfg_file.read_text())["hyperparams"] if cfg_file.is_file() else {}
             value = r["metrics"].get(metric)
             found.append({"trial_id": r["trial_id"], "run_dir": r["run_dir"], "seed": r["seed"],

@@ -1,18 +1,7 @@
 """PPO training on FlexLink-v0: run directory, resume, Ctrl-C safety, callbacks, final evaluation.
 
-A run directory holds everything needed to reproduce, resume and evaluate the run:
-
-    config.yml          resolved hyperparameters, env kwargs, seed (what `--resume` reads back)
-    args.yml            the parsed command-line arguments
-    command.txt         the command line
-    model.zip           the final (or interrupted) model
-    vecnormalize.pkl    its VecNormalize statistics
-    state.json          num_timesteps of model.zip and whether training finished
-    warm_start.json     with a warm start: its demonstrations, the expert's returns, the fit's losses
-    checkpoints/        rl_model_{steps}_steps.zip + rl_model_vecnormalize_{steps}_steps.pkl
-    eval/               evaluations.json over training, best_model.zip + best_vecnormalize.pkl
-    logs/<session>/     progress.csv and TensorBoard events (one folder per training session)
-    evaluation/         evaluation.json, evaluation.md and plots of the final evaluation
+A run directory holds everything needed to reproduce, resume and evaluate the run; its files are
+named once, in `agents.run_dir.RunDir` (whose docstring lists them).
 """
 
 from __future__ import annotations
@@ -34,12 +23,8 @@ import yaml
 
 from . import config as cfg
 from .callbacks import EpisodeMetricsCallback, ManoeuvreEvalCallback, checkpoint_callback
-from .policy import CONFIG_FILE, MODEL_FILE, VECNORMALIZE_FILE
+from .run_dir import RunDir
 from .vec_env import make_training_env
-
-STATE_FILE = "state.json"
-WARM_START_FILE = "warm_start.json"  # the report of the behaviour-cloning warm start (agents.demonstrations)
-LAST_MODEL_FILE, LAST_VECNORMALIZE_FILE = "last_model.zip", "last_vecnormalize.pkl"  # with final_model: best
 
 
 @dataclass
@@ -75,23 +60,19 @@ def default_run_dir(root: str | Path = "runs", env_id: str = cfg.ENV_ID) -> Path
 
 def latest_model(run_dir: Path) -> tuple[Path, Path | None, int]:
     """(model, vecnormalize stats or None, num_timesteps) of the most advanced save of a run."""
+    run = RunDir(run_dir)
     candidates: list[tuple[int, Path, Path | None]] = []
-    state_path = run_dir / STATE_FILE
-    last = ((LAST_MODEL_FILE, LAST_VECNORMALIZE_FILE) if (run_dir / LAST_MODEL_FILE).is_file()
-            else (MODEL_FILE, VECNORMALIZE_FILE))
-    if (run_dir / last[0]).is_file():  # the end of training (model.zip is the best evaluation with final_model: best)
-        steps = json.loads(state_path.read_text()).get("num_timesteps", 0) if state_path.is_file() else 0
-        stats = run_dir / last[1]
-        candidates.append((int(steps), run_dir / last[0], stats if stats.is_file() else None))
-    for path in (run_dir / "checkpoints").glob("rl_model_*_steps.zip"):
-        m = re.fullmatch(r"rl_model_(\d+)_steps\.zip", path.name)
-        if m:
-            stats = path.with_name(f"rl_model_vecnormalize_{m.group(1)}_steps.pkl")
-            candidates.append((int(m.group(1)), path, stats if stats.is_file() else None))
+    # the end of training (model.zip is the best evaluation with final_model: best)
+    last = run.last_model if run.last_model.is_file() else run.model
+    if last.is_file():
+        steps = json.loads(run.state.read_text()).get("num_timesteps", 0) if run.state.is_file() else 0
+        candidates.append((int(steps), last, run.stats_for(last)))
+    for steps, path in run.saved_checkpoints():
+        candidates.append((steps, path, run.stats_for(path)))
     if not candidates:
-        raise ValueError(f"--resume={str(run_dir)!r} is invalid: no model.zip or checkpoints/rl_model_*_steps.zip in it")
+        raise ValueError(f"--resume={str(run_dir)!r} is invalid: no {run.MODEL} or checkpoints/rl_model_*_steps.zip in it")
     steps, model, stats = max(candidates, key=lambda c: c[0])
-    return model, stats, steps
+    return model, (stats if stats.is_file() else None), steps
 
 
 def check_env_kwargs(env_kwargs: Mapping[str, Any]) -> None:
@@ -120,9 +101,9 @@ def resolve(args: TrainArgs) -> tuple[Path, dict[str, Any]]:
     """(run_dir, resolved config) for a new run or for --resume; fails fast on bad input."""
     if args.resume is not None:
         run_dir = Path(args.resume)
-        if not (run_dir / CONFIG_FILE).is_file():
-            raise ValueError(f"--resume={args.resume!r} is invalid: no {CONFIG_FILE} in it")
-        with open(run_dir / CONFIG_FILE) as f:
+        if not RunDir(run_dir).config.is_file():
+            raise ValueError(f"--resume={args.resume!r} is invalid: no {RunDir.CONFIG} in it")
+        with open(RunDir(run_dir).config) as f:
             config = yaml.safe_load(f)
         hp = config["hyperparams"]
         if args.env_kwargs:
@@ -140,7 +121,7 @@ def resolve(args: TrainArgs) -> tuple[Path, dict[str, Any]]:
         hp["env_kwargs"] = env_kwargs
         config = {"env_id": cfg.ENV_ID, "algo": "ppo", "seed": args.seed, "hyperparams": hp, "env_kwargs": env_kwargs}
         run_dir = Path(args.out) if args.out is not None else default_run_dir()
-        if (run_dir / CONFIG_FILE).exists() and not args.overwrite:
+        if RunDir(run_dir).config.exists() and not args.overwrite:
             raise ValueError(
                 f"--out={str(run_dir)!r} is invalid: it already holds a run; use --resume {run_dir} or --overwrite"
             )
@@ -193,10 +174,11 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
     env_kwargs = config["env_kwargs"]
     resuming = args.resume is not None
     run_dir.mkdir(parents=True, exist_ok=True)
-    session = len(list((run_dir / "logs").glob("*"))) if (run_dir / "logs").is_dir() else 0
-    _write_yaml(run_dir / CONFIG_FILE, config)
-    _write_yaml(run_dir / ("args.yml" if session == 0 else f"args_{session}.yml"), asdict(args))
-    with open(run_dir / "command.txt", "a" if resuming else "w") as f:
+    run = RunDir(run_dir)
+    session = len(list(run.logs.glob("*"))) if run.logs.is_dir() else 0
+    _write_yaml(run.config, config)
+    _write_yaml(run.args(session), asdict(args))
+    with open(run.command, "a" if resuming else "w") as f:
         f.write(" ".join(shlex.quote(a) for a in sys.argv) + "\n")
 
     torch.set_num_threads(int(hp.get("torch_threads", 1)))
@@ -224,22 +206,22 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
             from .demonstrations import warm_start
 
             report = warm_start(model, venv, agent, env_kwargs, warm, seed, verbose=args.verbose)
-            (run_dir / WARM_START_FILE).write_text(json.dumps(report, indent=1))
+            run.warm_start.write_text(json.dumps(report, indent=1))
     if warm is not None and warm.freeze_log_std and hasattr(model.policy, "log_std"):
         model.policy.log_std.requires_grad_(False)  # no gradient: Adam leaves the exploration noise as it is
-    model.set_logger(configure(str(run_dir / "logs" / str(session)), ["csv", "tensorboard"] + (["stdout"] if args.verbose > 1 else [])))
+    model.set_logger(configure(str(run.logs / str(session)), ["csv", "tensorboard"] + (["stdout"] if args.verbose > 1 else [])))
     # tensorboard events go to logs/<session>/ beside progress.csv
 
     callbacks = [EpisodeMetricsCallback()]
     eval_cb = None
     if hp.get("eval_freq"):
         eval_cb = ManoeuvreEvalCallback(
-            env_kwargs, EVALUATION_MANOEUVRES, int(hp["eval_freq"]), n_envs, run_dir / "eval",
+            env_kwargs, EVALUATION_MANOEUVRES, int(hp["eval_freq"]), n_envs, run.root,
             stop_on_target=hp.get("stop_on_target"), verbose=args.verbose, agent=agent,
         )
         callbacks.append(eval_cb)
     if hp.get("checkpoint_freq"):
-        callbacks.append(checkpoint_callback(int(hp["checkpoint_freq"]), n_envs, run_dir / "checkpoints"))
+        callbacks.append(checkpoint_callback(int(hp["checkpoint_freq"]), n_envs, run.root))
     if warm is not None and warm.critic_steps > 0:
         from .demonstrations import hold_actor_callback
 
@@ -273,7 +255,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
     if args.evaluate:
         from .evaluate import evaluate_run
 
-        evaluate_run(run_dir, run_dir / "evaluation", seed=int(config["seed"]), quick=args.quick_eval, verbose=args.verbose)
+        evaluate_run(run_dir, run.evaluation, seed=int(config["seed"]), quick=args.quick_eval, verbose=args.verbose)
     return run_dir
 
 
@@ -292,20 +274,19 @@ def _raise_keyboard_interrupt(signum, frame):  # SIGTERM is handled like Ctrl-C
 def select_best_model(run_dir: Path, history: list[dict[str, Any]]) -> None:
     """final_model: best: model.zip becomes the best evaluation of training (eval/best_model.zip, by the
     mean return over the evaluation manoeuvres); the end of training stays as last_model.zip."""
-    best = run_dir / "eval" / "best_model.zip"
-    if not best.is_file():
+    run = RunDir(run_dir)
+    if not run.best_model.is_file():
         return
-    for src, dst in ((MODEL_FILE, LAST_MODEL_FILE), (VECNORMALIZE_FILE, LAST_VECNORMALIZE_FILE)):
-        if (run_dir / src).is_file():
-            shutil.copyfile(run_dir / src, run_dir / dst)
-    shutil.copyfile(best, run_dir / MODEL_FILE)
-    if (run_dir / "eval" / "best_vecnormalize.pkl").is_file():
-        shutil.copyfile(run_dir / "eval" / "best_vecnormalize.pkl", run_dir / VECNORMALIZE_FILE)
+    for src, dst in ((run.model, run.last_model), (run.vecnormalize, run.last_vecnormalize)):
+        if src.is_file():
+            shutil.copyfile(src, dst)
+    shutil.copyfile(run.best_model, run.model)
+    if run.best_vecnormalize.is_file():
+        shutil.copyfile(run.best_vecnormalize, run.vecnormalize)
     top = max(history, key=lambda e: e["mean"]["return"] if e["mean"].get("return") is not None else -math.inf)
-    state_path = run_dir / STATE_FILE
-    state = json.loads(state_path.read_text()) if state_path.is_file() else {}
+    state = json.loads(run.state.read_text()) if run.state.is_file() else {}
     state.update(final_model="best", best_timesteps=int(top["timesteps"]), best_eval_return=float(top["mean"]["return"]))
-    state_path.write_text(json.dumps(state, indent=1))
+    run.state.write_text(json.dumps(state, indent=1))
 
 
 def save_run(model, run_dir: Path, finished: bool, wall_time: float) -> None:
@@ -316,12 +297,13 @@ def save_run(model, run_dir: Path, finished: bool, wall_time: float) -> None:
 
     # Ctrl-C is ignored while writing, so that a second one cannot leave a half-written zip.
     previous = _set_signal(signal.SIGINT, signal.SIG_IGN)
+    run = RunDir(run_dir)
     try:
-        model.save(run_dir / MODEL_FILE)
+        model.save(run.model)
         vecnorm = find_wrapper(model.get_env(), VecNormalize)
         if vecnorm is not None:
-            vecnorm.save(str(run_dir / VECNORMALIZE_FILE))
-        state_path = run_dir / STATE_FILE
+            vecnorm.save(str(run.vecnormalize))
+        state_path = run.state
         state = json.loads(state_path.read_text()) if state_path.is_file() else {}
         state.update(num_timesteps=int(model.num_timesteps), finished=bool(finished))
         state["wall_time_s"] = float(state.get("wall_time_s", 0.0)) + float(wall_time)

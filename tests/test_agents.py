@@ -189,7 +189,7 @@ def test_train_resume_load_evaluate(tmp_path):
 
     policy = load_policy(run)
     assert policy.env_kwargs["payload_mass_range"] == [0.0, 0.3]
-    assert not policy.legacy_observation and "previous_torque" not in policy.agent.drop_obs  # a current run sees τ_prev
+    assert "previous_torque" not in policy.agent.drop_obs  # a current run sees τ_prev
     env = gym.make("FlexLink-v0", **policy.env_kwargs)
     obs, _ = env.reset(seed=0, options={"theta0": 0.0, "target": 0.5})
     torque, state = policy.predict(obs)
@@ -240,43 +240,6 @@ def test_ctrl_c_saves_a_loadable_model(tmp_path):
     obs, _ = gym.make("FlexLink-v0").reset(seed=0)
     torque, _ = policy.predict(obs)
     assert np.all(np.isfinite(torque))
-
-
-def test_load_policy_keeps_a_run_trained_on_the_observation_before_previous_torque(tmp_path):
-    """A run whose network saw [θ, a, θ̇, ȧ, target, θ0, e] (the agent observation before FlexLink-v0 had τ_prev)
-    and whose config names the old reward weights: load_policy drops τ_prev for it and leaves those weights out."""
-    import yaml
-    from stable_baselines3 import PPO
-
-    from agents.policy import load_policy
-    from flexlink_gym.wrappers import AgentObservation, GravityFeedforwardAction
-
-    old = AgentObservation(GravityFeedforwardAction(gym.make("FlexLink-v0")), drop=["time", "previous_torque"],
-                           angle_error=True)
-    assert old.observation_space.shape == (9,)
-    model = PPO("MlpPolicy", old, n_steps=64, batch_size=64, policy_kwargs={"net_arch": [8]}, seed=0, device="cpu")
-    model.save(tmp_path / "model.zip")
-    env_kwargs = {"move_range": [-0.9, 0.9], "w_angle": 10.0, "w_vib": 1.0}
-    config = {"env_id": "FlexLink-v0", "hyperparams": {"normalize": False, "gravity_feedforward": True,
-                                                       "drop_obs": ["time"], "angle_error_obs": True,
-                                                       "env_kwargs": env_kwargs}, "env_kwargs": env_kwargs}
-    (tmp_path / "config.yml").write_text(yaml.safe_dump(config))
-    policy = load_policy(tmp_path)
-    assert policy.legacy_observation and policy.agent.drop_obs == ("time", "previous_torque")
-    assert policy.env_kwargs == {"move_range": [-0.9, 0.9]}
-    assert policy.obsolete_env_kwargs == {"w_angle": 10.0, "w_vib": 1.0}
-    env = gym.make("FlexLink-v0", **policy.env_kwargs)
-    obs, _ = env.reset(seed=0, options={"theta0": 0.0, "target": 0.5})
-    for _ in range(3):
-        obs, *_ = env.step(np.array([20.0], np.float32))
-    assert obs.shape == (10,) and obs[9] == np.float32(20.0)
-    seen = policy.normalize(obs)  # the 9 entries the network was trained on, τ_prev left out
-    np.testing.assert_array_equal(seen, np.r_[obs[:8], obs[0] - obs[6]].astype(np.float32))
-    torque, _ = policy.predict(obs)
-    action, _ = model.predict(seen, deterministic=True)
-    hold = FlexibleLink(LinkParams()).holding_torque(float(obs[0]))
-    expected = np.clip(hold + 50.0 * np.clip(action, -1.0, 1.0), -50.0, 50.0)
-    np.testing.assert_allclose(torque, expected, rtol=1e-5)
 
 
 @pytest.mark.parametrize("args, names", [
@@ -330,8 +293,8 @@ def test_final_model_best_ships_the_best_evaluation_and_resumes_from_the_last(tm
     from agents.training import latest_model
 
     run = tmp_path / "best"
-    res = run_train("--timesteps", "1024", "--out", str(run), "--eval-freq", "256", "--no-eval", *TINY[:-1],
-                    "final_model=best", "--no-progress-bar")
+    res = run_train("--timesteps", "1024", "--out", str(run), "--eval-freq", "256", "--checkpoint-freq", "512",
+                    "--no-eval", *TINY[:-1], "final_model=best", "--no-progress-bar")
     assert res.returncode == 0, res.stderr[-2000:]
     assert (run / "model.zip").read_bytes() == (run / "eval" / "best_model.zip").read_bytes()
     assert (run / "vecnormalize.pkl").read_bytes() == (run / "eval" / "best_vecnormalize.pkl").read_bytes()
@@ -341,3 +304,39 @@ def test_final_model_best_ships_the_best_evaluation_and_resumes_from_the_last(tm
     assert state["final_model"] == "best" and state["best_timesteps"] == best["timesteps"] and state["num_timesteps"] >= 1024
     model, stats, steps = latest_model(run)
     assert model.name == "last_model.zip" and stats.name == "last_vecnormalize.pkl" and steps == state["num_timesteps"]
+
+    # load_policy takes every model the run holds, each with the statistics saved beside it
+    import pickle
+
+    from stable_baselines3 import PPO
+
+    from agents.policy import load_policy
+    from agents.run_dir import RunDir
+
+    layout = RunDir(run)
+    pairs = {"model.zip": layout.vecnormalize, "last_model.zip": layout.last_vecnormalize,
+             "best_model.zip": layout.best_vecnormalize, "eval/best_model.zip": layout.best_vecnormalize,
+             "checkpoints/rl_model_512_steps.zip": layout.checkpoint(512)[1],
+             "rl_model_1024_steps.zip": layout.checkpoint(1024)[1]}
+    assert {p.relative_to(run).as_posix() for p in layout.models()} == {
+        "model.zip", "last_model.zip", "eval/best_model.zip", "checkpoints/rl_model_512_steps.zip",
+        "checkpoints/rl_model_1024_steps.zip"}
+    obs, _ = gym.make("FlexLink-v0").reset(seed=0, options={"theta0": 0.0, "target": 0.5})
+    seen = {}
+    for model_file, stats in pairs.items():
+        policy = load_policy(run, model_file=model_file)
+        with open(stats, "rb") as f:
+            saved = pickle.load(f)
+        np.testing.assert_array_equal(policy.vecnormalize.obs_rms.mean, saved.obs_rms.mean)
+        np.testing.assert_array_equal(policy.vecnormalize.obs_rms.var, saved.obs_rms.var)
+        assert policy.vecnormalize.training is False
+        path = layout.model_path(model_file)
+        reference = PPO.load(path, device="cpu")
+        for a, b in zip(policy.model.policy.parameters(), reference.policy.parameters()):
+            assert np.array_equal(a.detach().numpy(), b.detach().numpy()), model_file
+        seen[model_file] = policy.normalize(obs)
+    # the end of training and the 1024-step checkpoint are the same save; the 512-step one is an earlier one
+    np.testing.assert_array_equal(seen["last_model.zip"], seen["rl_model_1024_steps.zip"])
+    assert not np.array_equal(seen["checkpoints/rl_model_512_steps.zip"], seen["last_model.zip"])
+    with pytest.raises(ValueError, match=r"model_file='no_such_model.zip' is invalid.*eval/best_model.zip"):
+        load_policy(run, model_file="no_such_model.zip")

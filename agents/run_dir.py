@@ -1,0 +1,169 @@
+"""The layout of a training run directory, named once for training, callbacks, `load_policy`,
+evaluation and the sweep.
+
+    RUN/config.yml          resolved hyperparameters, env kwargs, seed (what `--resume` reads back)
+    RUN/args.yml            the parsed command-line arguments (args_<k>.yml for the k-th resumed session)
+    RUN/command.txt         the command line (one line per session)
+    RUN/model.zip           the final (or interrupted) model; with final_model: best, the best evaluation
+    RUN/vecnormalize.pkl    its VecNormalize statistics
+    RUN/last_model.zip      with final_model: best, the end of training (+ last_vecnormalize.pkl)
+    RUN/state.json          num_timesteps of model.zip and whether training finished
+    RUN/warm_start.json     with a warm start: its demonstrations, the expert's returns, the fit's losses
+    RUN/checkpoints/        rl_model_{steps}_steps.zip + rl_model_vecnormalize_{steps}_steps.pkl
+    RUN/eval/               evaluations.json over training, best_model.zip + best_vecnormalize.pkl
+    RUN/logs/<session>/     progress.csv and TensorBoard events (one folder per training session)
+    RUN/evaluation/         evaluation.json, evaluation.md and plots of the final evaluation
+
+Every model has its normaliser statistics beside it (`RunDir.stats_for`), so any of them loads
+with `load_policy(run, model_file=...)`.
+"""
+
+from __future__ import annotations
+
+import re
+from dataclasses import dataclass
+from pathlib import Path
+
+_CHECKPOINT = re.compile(r"rl_model_(\d+)_steps\.zip")
+CHECKPOINT_PREFIX = "rl_model"  # SB3 CheckpointCallback's name_prefix
+
+
+@dataclass(frozen=True, init=False)
+class RunDir:
+    """The files of one run directory (paths; nothing is created or read)."""
+
+    root: Path
+
+    MODEL = "model.zip"
+    VECNORMALIZE = "vecnormalize.pkl"
+    LAST_MODEL = "last_model.zip"
+    LAST_VECNORMALIZE = "last_vecnormalize.pkl"
+    BEST_MODEL = "best_model.zip"
+    BEST_VECNORMALIZE = "best_vecnormalize.pkl"
+    CONFIG = "config.yml"
+    COMMAND = "command.txt"
+    STATE = "state.json"
+    WARM_START = "warm_start.json"
+    EVALUATIONS = "evaluations.json"
+    EVALUATION = "evaluation.json"
+
+    def __init__(self, root: str | Path):
+        object.__setattr__(self, "root", Path(root))
+
+    # the models and their statistics
+    @property
+    def model(self) -> Path:
+        return self.root / self.MODEL
+
+    @property
+    def vecnormalize(self) -> Path:
+        return self.root / self.VECNORMALIZE
+
+    @property
+    def last_model(self) -> Path:
+        return self.root / self.LAST_MODEL
+
+    @property
+    def last_vecnormalize(self) -> Path:
+        return self.root / self.LAST_VECNORMALIZE
+
+    @property
+    def best_model(self) -> Path:
+        return self.eval / self.BEST_MODEL
+
+    @property
+    def best_vecnormalize(self) -> Path:
+        return self.eval / self.BEST_VECNORMALIZE
+
+    def checkpoint(self, steps: int) -> tuple[Path, Path]:
+        """(model, VecNormalize statistics) of the checkpoint at `steps` env steps."""
+        return (self.checkpoints / f"{CHECKPOINT_PREFIX}_{int(steps)}_steps.zip",
+                self.checkpoints / f"{CHECKPOINT_PREFIX}_vecnormalize_{int(steps)}_steps.pkl")
+
+    def saved_checkpoints(self) -> list[tuple[int, Path]]:
+        """[(steps, model)] of the checkpoints on disk, by steps."""
+        found = [(int(m.group(1)), p) for p in self.checkpoints.glob(f"{CHECKPOINT_PREFIX}_*_steps.zip")
+                 if (m := _CHECKPOINT.fullmatch(p.name))]
+        return sorted(found)
+
+    def stats_for(self, model: Path) -> Path:
+        """The VecNormalize statistics saved with `model`: vecnormalize.pkl for model.zip, the
+        checkpoint's own for a checkpoint, <prefix>vecnormalize.pkl for <prefix>model.zip, X.pkl for X.zip."""
+        model = Path(model)
+        if model.parent == self.checkpoints and (m := _CHECKPOINT.fullmatch(model.name)):
+            return self.checkpoint(int(m.group(1)))[1]
+        pairs = {self.model: self.vecnormalize, self.last_model: self.last_vecnormalize,
+                 self.best_model: self.best_vecnormalize}
+        if model in pairs:
+            return pairs[model]
+        if model.stem.endswith("model"):  # <prefix>model.zip -> <prefix>vecnormalize.pkl beside it
+            return model.with_name(model.stem.removesuffix("model") + "vecnormalize.pkl")
+        return model.with_suffix(".pkl")
+
+    def model_path(self, model_file: str | None = None) -> Path:
+        """The model file `model_file` names: a path relative to the run ("eval/best_model.zip",
+        "checkpoints/rl_model_512_steps.zip") or a bare name found in the run, eval/ or checkpoints/
+        ("best_model.zip"); default model.zip. Raises ValueError naming what the run holds."""
+        if model_file is None:
+            return self.model
+        name = Path(model_file)
+        candidates = [self.root / name]
+        if len(name.parts) == 1:
+            candidates += [self.eval / name, self.checkpoints / name]
+        for path in candidates:
+            if path.is_file():
+                return path
+        held = [str(p.relative_to(self.root)) for p in self.models()]
+        raise ValueError(f"model_file={model_file!r} is invalid: no such model in {str(self.root)!r}; it holds {held}")
+
+    def models(self) -> list[Path]:
+        """Every model file of the run on disk."""
+        fixed = [p for p in (self.model, self.last_model, self.best_model) if p.is_file()]
+        return fixed + [p for _, p in self.saved_checkpoints()]
+
+    # the record of the run
+    @property
+    def config(self) -> Path:
+        return self.root / self.CONFIG
+
+    def args(self, session: int = 0) -> Path:
+        """The parsed arguments of training session `session` (0: the first)."""
+        return self.root / ("args.yml" if session == 0 else f"args_{session}.yml")
+
+    @property
+    def command(self) -> Path:
+        return self.root / self.COMMAND
+
+    @property
+    def state(self) -> Path:
+        return self.root / self.STATE
+
+    @property
+    def warm_start(self) -> Path:
+        return self.root / self.WARM_START
+
+    @property
+    def checkpoints(self) -> Path:
+        return self.root / "checkpoints"
+
+    @property
+    def eval(self) -> Path:
+        """The evaluations during training (evaluations.json, best_model.zip)."""
+        return self.root / "eval"
+
+    @property
+    def evaluations(self) -> Path:
+        return self.eval / self.EVALUATIONS
+
+    @property
+    def logs(self) -> Path:
+        return self.root / "logs"
+
+    @property
+    def evaluation(self) -> Path:
+        """The final evaluation's folder (evaluation.json, evaluation.md, plots)."""
+        return self.root / "evaluation"
+
+    @property
+    def evaluation_json(self) -> Path:
+        return self.evaluation / self.EVALUATION
