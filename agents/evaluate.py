@@ -1,4 +1,4 @@
-"""Evaluation of a trained PPO run against every baseline, with the metrics of DESIGN §3.
+"""Evaluation of a trained PPO run against every baseline, with the episode metrics of `flexlink_gym.metrics`.
 
     python -m agents.evaluate agents/pretrained --out out/eval [--seed 0] [--quick] [--video]
 
@@ -18,7 +18,8 @@ frontier of each EVALUATION_MANOEUVRES entry with every controller's (max |v_t|,
 
 Controllers: `bang_bang`, `triangular`, `trapezoidal`, `zv`, `zvd`, `lqr`, `time_optimal` (the
 unconstrained time-optimal plan, then the LQR holds the target), `optimal` (the `min_cost` plan:
-the open-loop optimum of the env's return) (agents.baselines) and `ppo`. Metrics: DESIGN §3, with
+the open-loop optimum of the env's return) (agents.baselines) and `ppo`. Metrics: `METRIC_NAMES`
+(the table of `flexlink_gym.metrics`' docstring), with
 `torque_variation` and `time_optimal_ratio` (settling time over the time-optimal duration at the
 run's own peak |v_t|; on the nominal manoeuvres and the FE plant, null on the robustness grid). Every run is one deterministic episode of the manoeuvre's horizon from rest in static
 equilibrium, with no domain randomisation and no observation noise, so the evaluation is
@@ -28,8 +29,8 @@ deterministic given the seed (the seed only reaches env.reset).
   profiles (and ZV/ZVD) are re-sized for each payload and re-tuned to each plant, as the paper
   does; PPO, the LQR and the two plans are unchanged (nominal gain, nominal plans).
 - **FE plant** (paper manoeuvre): the plant is `FiniteElementLink(params, n_elements=10)`. The
-  controllers see [θ, a, θ̇, ȧ, target, θ0, t] with a the assumed-mode coordinates of the FE
-  deflection (see `ModalProjection`); the metrics use the FE tip deflection, and FlexLink-v0's
+  controllers see FlexLink-v0's observation with a the assumed-mode coordinates of the FE
+  deflection (`flexlink_gym.fe_plant.ModalProjection`; the loop is `agents.rollout.fe_rollout`); the metrics use the FE tip deflection, and FlexLink-v0's
   task scores each reached state (`FlexLinkTask.score`): the return and the failure rules are the env's.
 """
 

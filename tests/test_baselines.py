@@ -44,9 +44,17 @@ def baselines():
     return make_baselines(LinkParams())
 
 
-def test_make_baselines_names(baselines):
-    assert tuple(baselines) == BASELINE_NAMES == ("bang_bang", "triangular", "trapezoidal", "zv", "zvd", "lqr",
-                                                  "time_optimal", "optimal")
+def test_make_baselines_builds_every_named_controller_with_predict(baselines):
+    """Every name maps to a controller that takes a FlexLink-v0 observation and returns a torque within ±max_torque."""
+    assert tuple(baselines) == BASELINE_NAMES and len(set(BASELINE_NAMES)) == len(BASELINE_NAMES)
+    x = FlexibleLink(LinkParams()).static_state(0.0)
+    obs = observation(x, 0.5, 0.0, 0.0)
+    hold = FlexibleLink(LinkParams()).holding_torque(0.0)
+    for name, policy in baselines.items():
+        torque, state = policy.predict(obs)
+        assert torque.shape == (1,) and torque.dtype == np.float32 and state is None, name
+        assert abs(float(torque[0])) <= 50.0, name
+        assert abs(float(torque[0]) - hold) > 1.0, name  # at rest 0.5 rad short of the target, every controller pushes
 
 
 @pytest.mark.parametrize("name", ["bang_bang", "triangular", "trapezoidal", "zv", "zvd"])

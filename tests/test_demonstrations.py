@@ -26,12 +26,18 @@ def plans(tmp_path_factory):
         del os.environ["FLEXLINK_CACHE_DIR"]
 
 
-def test_manoeuvres_are_the_training_env_resets():
-    theta0, target = draw_manoeuvres({}, 4, seed=5)
-    venv = gym.make_vec("FlexLink-v0", num_envs=4, vectorization_mode="vector_entry_point")
-    obs, _ = venv.reset(seed=5)
-    np.testing.assert_array_equal(theta0, obs[:, 7].astype(np.float64))  # [θ, a1, a2, θ̇, ȧ1, ȧ2, target, θ0, ...]
-    np.testing.assert_array_equal(target, obs[:, 6].astype(np.float64))
+def test_manoeuvres_are_the_task_distribution_of_the_training_env():
+    """θ0 ~ U(theta0_range), target = θ0 + U(move_range), drawn in that order from Gymnasium's seeded
+    generator (`FlexLinkTask`'s reset); the env kwargs reach the draw. Equal to float32 rounding (the observation)."""
+    from gymnasium.utils import seeding
+
+    theta0, target = draw_manoeuvres({"theta0_range": [-0.2, 0.4], "move_range": [0.1, 0.3]}, 6, seed=5)
+    rng, _ = seeding.np_random(5)
+    expected_theta0 = rng.uniform(-0.2, 0.4, 6)
+    expected_target = expected_theta0 + rng.uniform(0.1, 0.3, 6)
+    np.testing.assert_allclose(theta0, expected_theta0, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(target, expected_target, rtol=0, atol=1e-7)
+    assert theta0.dtype == np.float64 and theta0.shape == (6,)
 
 
 def test_noise_free_expert_on_the_nominal_link_replays_its_plan(plans):

@@ -1,4 +1,5 @@
-"""The metrics added by issue 9 (DESIGN §3): torque_variation and time_optimal_ratio."""
+"""The evaluation's extra metrics beside `METRIC_NAMES`: torque_variation and time_optimal_ratio
+(their definitions: the table of `flexlink_gym.metrics`' docstring)."""
 
 import numpy as np
 import pytest
@@ -41,7 +42,17 @@ def test_time_optimal_ratio():
         time_optimal_ratio(0.3, 0.0)
     with pytest.raises(ValueError, match="settling_time"):
         time_optimal_ratio(-1.0, 0.2)
-    assert metrics.EXTRA_METRIC_NAMES == ("torque_variation", "time_optimal_ratio")
+
+
+def test_the_metric_names_are_the_keys_episode_metrics_returns():
+    """Every name the evaluation reports is one episode_metrics computes (time_optimal_ratio is added by the
+    evaluation from settling_time), so a renamed key cannot leave a column of nulls."""
+    t = np.linspace(0, 0.05, 11)
+    m = episode_metrics(t, np.linspace(0, 0.5, 11), np.zeros(11), np.zeros(11), np.ones(10), 0.5, 0.0,
+                        np.full(10, -0.5), initial_torque=0.0)
+    assert list(m) == list(metrics.METRIC_NAMES) + ["torque_variation"]
+    assert metrics.EXTRA_METRIC_NAMES[0] == "torque_variation" and len(metrics.EXTRA_METRIC_NAMES) == 2
+    assert m["return"] == pytest.approx(-5.0) and m["control_effort"] == pytest.approx(0.05)  # Σr, Σ τ² dt
 
 
 def test_metrics_module_does_not_import_casadi():

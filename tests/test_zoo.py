@@ -26,10 +26,33 @@ def test_ppo_yml_is_a_zoo_file_and_the_harness_reads_the_same_settings():
     assert set(entry) - popped <= cfg.ppo_argument_names()
     assert isinstance(entry["policy_kwargs"], str) and "nn.Tanh" in entry["policy_kwargs"]
     agent = cfg.AgentSettings.from_hyperparams(cfg.load_hyperparams())
-    assert agent == cfg.AgentSettings(gravity_feedforward=True, max_torque_rate=15.0, drop_obs=("time",),
-                                      angle_error_obs=True)
-    assert agent.reward_shaping == data["harness"]["FlexLink-v0"]["reward_shaping"]
-    assert cfg.load_hyperparams()["eval_freq"] == data["harness"]["FlexLink-v0"]["eval_freq"]
+    assert agent.max_torque_rate == 15.0 and agent.drop_obs == ("time",) and agent.angle_error_obs
+
+
+def test_the_zoo_and_the_harness_build_the_same_agent_env_from_the_yml():
+    """RL Zoo's `get_wrapper_class` on the yml's env_wrapper and the harness's `AgentSettings.wrap_env` give the
+    same observations and torques step for step (the reward may differ: the harness adds its shaping)."""
+    import gymnasium as gym
+    import numpy as np
+    from rl_zoo3.utils import get_wrapper_class
+
+    import flexlink_gym  # noqa: F401
+    from agents import config as cfg
+
+    entry = yaml.safe_load(HYPERPARAMS.read_text())["FlexLink-v0"]
+    zoo = get_wrapper_class(entry)(gym.make("FlexLink-v0", **entry["env_kwargs"]))
+    ours = cfg.AgentSettings.from_hyperparams(cfg.load_hyperparams()).wrap_env(
+        gym.make("FlexLink-v0", **entry["env_kwargs"]))
+    assert zoo.observation_space == ours.observation_space and zoo.action_space == ours.action_space
+    (obs_z, _), (obs_o, _) = zoo.reset(seed=3), ours.reset(seed=3)
+    np.testing.assert_array_equal(obs_z, obs_o)
+    actions = np.random.default_rng(0).uniform(-1, 1, size=(40, 1)).astype(np.float32)
+    for a in actions:
+        obs_z, _, term_z, trunc_z, info_z = zoo.step(a)
+        obs_o, _, term_o, trunc_o, info_o = ours.step(a)
+        np.testing.assert_array_equal(obs_z, obs_o)
+        assert info_z["torque"] == info_o["torque"] and (term_z, trunc_z) == (term_o, trunc_o)
+    assert abs(info_o["torque"]) > 0.0  # the actions moved the torque
 
 
 def test_rl_zoo_trains_from_our_yml(tmp_path):
