@@ -15,15 +15,10 @@ SHORT = {"episode_duration": 0.4}  # 80 control steps: a move and its settling
 
 
 @pytest.fixture(scope="module")
-def plans(tmp_path_factory):
-    import os
-
-    os.environ["FLEXLINK_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
-    try:
-        theta0, target = draw_manoeuvres(SHORT, 2, seed=3)
-        return expert_plans(SHORT, theta0, target)
-    finally:
-        del os.environ["FLEXLINK_CACHE_DIR"]
+def plans():
+    """Two min_cost plans, solved in the run's private cache (tests/conftest.py)."""
+    theta0, target = draw_manoeuvres(SHORT, 2, seed=3)
+    return expert_plans(SHORT, theta0, target)
 
 
 def test_manoeuvres_are_the_task_distribution_of_the_training_env():
@@ -113,7 +108,6 @@ def test_warm_start_settings_reject_bad_values(value, field):
 def test_train_py_warm_starts_and_keeps_the_exploration_noise(tmp_path):
     """train.py with a warm start: its report in the run, and log_std still log_std_init after PPO (frozen)."""
     import json
-    import os
     import subprocess
     import sys
     from pathlib import Path
@@ -127,8 +121,7 @@ def test_train_py_warm_starts_and_keeps_the_exploration_noise(tmp_path):
          "--no-progress-bar", "--env-kwargs", "episode_duration=0.4", "--hyperparams", "n_steps=128", "batch_size=128",
          "n_epochs=2", "policy_kwargs={net_arch: [16], log_std_init: -2.0}",
          "warm_start={manoeuvres: 2, rollouts: 2, epochs: 2}"],
-        cwd=root, capture_output=True, text=True, timeout=300,
-        env={**os.environ, "FLEXLINK_CACHE_DIR": str(tmp_path / "cache")})
+        cwd=root, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     report = json.loads((run / "warm_start.json").read_text())
     assert report["plans"] == 2 and report["samples"] > 0 and len(report["history"]) == 2

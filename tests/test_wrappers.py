@@ -190,3 +190,62 @@ def test_vector_precision_reward_keeps_the_env_reward():
     _, rew, _, _, info = shaped.step(np.zeros((2, 1), np.float32))
     # |e| = 0.5 rad ≥ angle_scale: the angle term is saturated at w_angle = 1
     np.testing.assert_allclose(info["env_reward"] - rew, 1.0, rtol=1e-6)
+
+
+def _potential(info, target, w_progress, w_calm):
+    """The shaping potential in closed form from the env's own info (float64):
+    Φ = −w_progress·|θ − target|/0.5 rad − w_calm·|v_t − v_s(θ)|/0.01 m."""
+    e = float(info["state"][0]) - float(target)
+    dv = float(info["tip_deflection"]) - float(info["static_tip_deflection"])
+    return -w_progress * abs(e) / 0.5 - w_calm * abs(dv) / 0.01
+
+
+@pytest.mark.parametrize("gamma", [None, 0.99])  # None: the shipped config's own discount (1)
+def test_the_shipped_shaping_sums_to_the_discounted_potential_difference(gamma):
+    """Ng, Harada & Russell (1999): with F = γΦ(s') − Φ(s), Σ_k γ^k F_k = γ^K Φ(s_K) − Φ(s_0) for any policy.
+    The weights are the shipped yml's (agents/hyperparams/ppo.yml: w_progress, w_calm); the actions random."""
+    from agents import config as cfg
+
+    shaping = dict(cfg.load_hyperparams()["reward_shaping"])
+    assert shaping["w_progress"] > 0 and shaping["w_calm"] > 0  # the terms this test holds to a closed form
+    if gamma is not None:
+        shaping["gamma"] = gamma
+    g = float(shaping["gamma"])
+    env = PrecisionReward(gym.make("FlexLink-v0", episode_duration=0.3), **shaping)
+    _, info = env.reset(seed=2, options={"theta0": 0.1, "target": 0.6})
+    phi0 = _potential(info, 0.6, shaping["w_progress"], shaping["w_calm"])
+    rng = np.random.default_rng(0)
+    total, k, done = 0.0, 0, False
+    while not done:
+        _, reward, terminated, truncated, info = env.step(rng.uniform(-30, 30, size=1).astype(np.float32))
+        total += g**k * (reward - info["env_reward"])
+        k, done = k + 1, terminated or truncated
+    assert k == 60
+    phi_end = _potential(info, 0.6, shaping["w_progress"], shaping["w_calm"])
+    expected = g**k * phi_end - phi0
+    assert abs(g**k * phi_end) > 1.0  # the end state's potential matters
+    assert total == pytest.approx(expected, abs=2e-3)
+
+
+def test_the_vector_shaping_of_training_sums_to_the_potential_difference_per_row():
+    """The vector form the harness trains with: per row, an episode's shaping sums to Φ(end) − Φ(start) (γ = 1)."""
+    from agents import config as cfg
+
+    shaping = dict(cfg.load_hyperparams()["reward_shaping"])
+    assert shaping["gamma"] == 1.0
+    venv = VectorPrecisionReward(gym.make_vec("FlexLink-v0", num_envs=3, vectorization_mode="vector_entry_point",
+                                              autoreset_mode=AutoresetMode.SAME_STEP, episode_duration=0.2), **shaping)
+    _, info = venv.reset(seed=4)
+    rows = range(3)
+    keys = ("state", "tip_deflection", "static_tip_deflection")
+    targets = info["target"]
+    start = [_potential({k: info[k][i] for k in keys}, targets[i], shaping["w_progress"], shaping["w_calm"]) for i in rows]
+    rng = np.random.default_rng(1)
+    total = np.zeros(3)
+    for _ in range(40):  # 0.2 s: every row truncates on the 40th step
+        _, reward, terminated, truncated, info = venv.step(rng.uniform(-20, 20, size=(3, 1)).astype(np.float32))
+        total += reward - info["env_reward"]
+    assert np.all(truncated | terminated)
+    last = info["final_info"]
+    end = [_potential({k: last[k][i] for k in keys}, targets[i], shaping["w_progress"], shaping["w_calm"]) for i in rows]
+    np.testing.assert_allclose(total, np.subtract(end, start), atol=2e-3)
