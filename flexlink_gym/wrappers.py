@@ -44,7 +44,7 @@ from gymnasium.vector.utils import batch_space
 
 from .physics.link import FlexibleLink
 from .physics.params import LinkParams
-from .task import BAND_ANGLE, BAND_ANGLE_MIN, BAND_VIBRATION, OBS_FEATURES
+from .task import BAND_ANGLE, BAND_ANGLE_MIN, BAND_VIBRATION, OBS_FEATURES, ObservationLayout
 
 #: names of the task features after the physical state [θ, a, θ̇, ȧ] in FlexLink-v0 observations
 TASK_FEATURES = OBS_FEATURES
@@ -74,17 +74,20 @@ def _unwrapped_task(env):
     return getattr(getattr(env, "unwrapped", None), "task", None)
 
 
-def _state_size(space: spaces.Space, task, wrapper: str) -> int:
-    """2 + 2n of a raw FlexLink-v0 observation space; ValueError if the space is not one."""
+def _layout(space: spaces.Space, task, wrapper: str) -> ObservationLayout:
+    """The `ObservationLayout` of a raw FlexLink-v0 observation space; ValueError if the space is not one."""
     if not isinstance(space, spaces.Box) or len(space.shape) != 1:
         raise ValueError(f"{wrapper}: observation_space={space!r} is invalid: expected the raw FlexLink-v0 Box (2n+6,)")
     dim = int(space.shape[0])
-    n = (dim - 2 - len(TASK_FEATURES)) // 2
-    if n < 1 or 2 + 2 * n + len(TASK_FEATURES) != dim or (task is not None and int(task.n) != n):
+    try:
+        layout = ObservationLayout.from_size(dim, "observation_space")
+    except ValueError:
+        layout = None
+    if layout is None or (task is not None and int(task.n) != layout.n):
         raise ValueError(f"{wrapper}: observation_space has {dim} entries: expected the raw FlexLink-v0 observation "
                          "[θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time, previous_torque] "
                          "(apply it below AgentObservation)")
-    return 2 + 2 * n
+    return layout
 
 
 def _nominal_params(params, task) -> LinkParams:
@@ -144,8 +147,7 @@ class _Feedforward:
         self.link = FlexibleLink(_nominal_params(params, task)) if self.feedforward and self.max_rate is None else None
         self.prev_index = None
         if self.max_rate is not None:  # τ_prev is read from the raw observation
-            S = _state_size(observation_space, task, wrapper)
-            self.prev_index = S + TASK_FEATURES.index("previous_torque")
+            self.prev_index = _layout(observation_space, task, wrapper).previous_torque
 
     def holding_torque(self, theta: np.ndarray) -> np.ndarray:
         """τ_hold(θ) [N·m] of the nominal link, θ (B,) [rad]."""
@@ -179,7 +181,7 @@ class _Feedforward:
         """(θ, τ_prev) of raw observations (D,) or (B, D), as float64 arrays (B,)."""
         obs2 = np.asarray(obs, dtype=np.float64).reshape(-1, np.shape(obs)[-1])
         prev = obs2[:, self.prev_index].copy() if self.prev_index is not None else None
-        return obs2[:, 0].copy(), prev
+        return obs2[:, ObservationLayout.theta].copy(), prev
 
 
 _FEEDFORWARD_DOC = """
@@ -303,22 +305,21 @@ class _Observation:
         self.angle_error = _check_bool("angle_error", angle_error)
         if scale is not None and scale not in OBS_SCALES:
             raise ValueError(f"scale={scale!r} is invalid: expected null or one of {list(OBS_SCALES)}")
-        state = _state_size(space, task, wrapper)
-        dim = int(space.shape[0])
-        gone = {state + TASK_FEATURES.index(name) for name in drop}
-        self.columns = np.array([i for i in range(dim) if i not in gone], dtype=np.int64)
-        self.target_index = state
+        layout = _layout(space, task, wrapper)
+        gone = {layout.feature(name) for name in drop}
+        self.columns = np.array([i for i in range(layout.size) if i not in gone], dtype=np.int64)
+        self.theta_index, self.target_index = layout.theta, layout.target
         self.identity = not gone and not self.angle_error and scale is None
         low, high = space.low[self.columns], space.high[self.columns]
         if self.angle_error:
-            span = np.float32(space.high[0] + space.high[self.target_index])
+            span = np.float32(space.high[self.theta_index] + space.high[self.target_index])
             low, high = np.append(low, -span), np.append(high, span)
         self.divisor = None
         if scale is not None:
             full = typical_scales(space, task) if scale == "typical" else np.maximum(np.abs(space.low), np.abs(space.high))
             div = full[self.columns]
             if self.angle_error:
-                div = np.append(div, full[0] if scale == "typical" else float(span))
+                div = np.append(div, full[self.theta_index] if scale == "typical" else float(span))
             self.divisor = div.astype(np.float32)
             low, high = low / self.divisor, high / self.divisor
         self.space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
@@ -329,7 +330,7 @@ class _Observation:
             return obs
         out = obs[..., self.columns]
         if self.angle_error:
-            err = obs[..., 0:1] - obs[..., self.target_index:self.target_index + 1]
+            err = obs[..., self.theta_index:self.theta_index + 1] - obs[..., self.target_index:self.target_index + 1]
             out = np.concatenate([out, err], axis=-1)
         if self.divisor is not None:
             out = out / self.divisor
@@ -346,18 +347,18 @@ def typical_scales(space: spaces.Box, task=None) -> np.ndarray:
     clamped natural frequencies.
     """
     high = np.asarray(space.high, dtype=np.float64)
-    state = _state_size(space, task, "typical_scales")
-    n = (state - 2) // 2
+    lay = _layout(space, task, "typical_scales")
+    n = lay.n
     link = task.link if task is not None and getattr(task, "link", None) is not None else FlexibleLink(LinkParams(n_modes=n))
     ratio = float(link.natural_frequencies[0]) / np.asarray(link.natural_frequencies, dtype=np.float64)
     out = np.empty_like(high)
-    out[0] = 0.5
-    out[1:n + 1] = 0.05 * ratio**2
-    out[n + 1] = 5.0
-    out[n + 2:state] = 2.0 * ratio
-    out[state:state + 2] = 0.5
-    out[state + 2] = high[state + 2]  # time: the episode duration
-    out[state + 3] = high[state + 3]  # previous torque: max_torque
+    out[lay.theta] = 0.5
+    out[lay.a] = 0.05 * ratio**2
+    out[lay.theta_dot] = 5.0
+    out[lay.a_dot] = 2.0 * ratio
+    out[lay.target] = out[lay.theta0] = 0.5
+    out[lay.time] = high[lay.time]  # the episode duration
+    out[lay.previous_torque] = high[lay.previous_torque]  # max_torque
     return out
 
 
@@ -442,7 +443,8 @@ class _Metrics:
     """Per-row accumulators of the residual vibration and the peak torque."""
 
     def __init__(self, space: spaces.Box, task, size: int, residual_window: float, wrapper: str):
-        self.target_index = _state_size(space, task, wrapper)
+        layout = _layout(space, task, wrapper)
+        self.theta_index, self.target_index = layout.theta, layout.target
         duration = float(task.episode_duration) if task is not None else 1.0
         window = _check_weight("residual_window", residual_window, positive=True)
         self.window_start = duration - window
@@ -466,7 +468,7 @@ class _Metrics:
         last = np.asarray(last_obs, dtype=np.float32)
         return {
             "residual_vibration": self.resid[rows].copy(),
-            "final_angle_error": np.abs(last[..., 0] - last[..., self.target_index]).astype(np.float64),
+            "final_angle_error": np.abs(last[..., self.theta_index] - last[..., self.target_index]).astype(np.float64),
             "peak_torque": self.peak[rows].copy(),
             "env_return": self.ret[rows].copy(),
             "failure": np.asarray(failure, dtype=bool),
@@ -573,9 +575,8 @@ class VectorEpisodeMetrics(VectorWrapper):
 class _Shaping:
     def __init__(self, space, task, w_angle, angle_scale, w_vib, vib_scale, wrapper, w_progress=0.0, gamma=0.995,
                  w_calm=0.0, w_settle=0.0):
-        self.target_index = _state_size(space, task, wrapper)
+        self.layout = _layout(space, task, wrapper)
         self.w_settle = _check_weight("w_settle", w_settle)
-        self.n = (self.target_index - 2) // 2
         self.w_calm = _check_weight("w_calm", w_calm)
         link = FlexibleLink(_nominal_params(None, task))
         self.tip = np.asarray(link.model.tip, dtype=np.float64)  # v_t = tip·a [m]
@@ -592,22 +593,23 @@ class _Shaping:
     def potential(self, obs: np.ndarray) -> np.ndarray:
         """Φ(s) of raw observations (D,) or (B, D): the progress, calm and settle potentials (see the doc)."""
         o = np.asarray(obs, dtype=np.float64)
-        target = o[..., self.target_index]
-        e = o[..., 0] - target
+        lay = self.layout
+        theta, target = o[..., lay.theta], o[..., lay.target]
+        e = theta - target
         phi = -self.w_progress * np.abs(e) / PROGRESS_SCALE
         if self.w_calm > 0 or self.w_settle > 0:  # the nominal link's tip vibration about its static sag
-            vib = o[..., 1:self.n + 1] @ self.tip - np.cos(o[..., 0]) * self.sag0
+            vib = o[..., lay.a] @ self.tip - np.cos(theta) * self.sag0
             if self.w_calm > 0:
                 phi = phi - self.w_calm * np.abs(vib) / CALM_SCALE
             if self.w_settle > 0:  # log distances to the settling band (1 % of the move, 1 mm)
-                theta0 = o[..., self.target_index + OBS_FEATURES.index("theta0") - OBS_FEATURES.index("target")]
+                theta0 = o[..., lay.theta0]
                 eps = np.maximum(BAND_ANGLE * np.abs(target - theta0), BAND_ANGLE_MIN)
                 phi = phi - self.w_settle * (np.log1p(np.abs(e) / eps) + np.log1p(np.abs(vib) / BAND_VIBRATION))
         return phi
 
     def cost(self, last_obs: np.ndarray, tip, sag) -> np.ndarray:
         last = np.asarray(last_obs, dtype=np.float64)
-        e = np.abs(last[..., 0] - last[..., self.target_index])
+        e = np.abs(last[..., self.layout.theta] - last[..., self.layout.target])
         dv = np.abs(np.asarray(tip, dtype=np.float64) - np.asarray(sag, dtype=np.float64))
         return self.w_angle * np.minimum(e / self.angle_scale, 1.0) + self.w_vib * np.minimum(dv / self.vib_scale, 1.0)
 
