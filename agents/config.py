@@ -13,16 +13,16 @@ key `harness` (the zoo reads only the env id's entry):
       policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-1.0)"
       env_kwargs: {payload_mass_range: [0.0, 0.5]}
       env_wrapper:                     # the agent-side transforms (flexlink_gym.wrappers)
-        - flexlink_gym.wrappers.GravityFeedforwardAction: {}
+        - flexlink_gym.wrappers.TorqueRateAction: {max_torque_rate: 15.0}
         - flexlink_gym.wrappers.AgentObservation: {drop: [time], angle_error: true}
     harness:
       FlexLink-v0: {eval_freq: 250000, checkpoint_freq: 500000, torch_threads: 1}
 
-`load_hyperparams` merges the two into one flat mapping. The agent-side settings (gravity
-feedforward, dropped features, angle error) are carried by one frozen `AgentSettings`, built from
-that mapping by `AgentSettings.from_hyperparams`: from `env_wrapper`, or from the flat keys
-`gravity_feedforward`, `drop_obs`, `angle_error_obs` of older run configs. Everything here is
-plain data so that the resolved config can be written to `config.yml` and read back.
+`load_hyperparams` merges the two into one flat mapping. The agent-side settings (the action's
+form, dropped features, angle error) are carried by one frozen `AgentSettings`, built from that
+mapping's `env_wrapper` by `AgentSettings.from_hyperparams`; its fields are spelled as the
+wrappers' kwargs are. Everything here is plain data so that the resolved config can be written
+to `config.yml` and read back.
 """
 
 from __future__ import annotations
@@ -56,10 +56,6 @@ HARNESS_KEYS = {
     "warm_start": "behaviour-cloning warm start from the optimum (agents.demonstrations.WarmStart fields) or null",
     "final_model": "last (the end of training) or best (the best evaluation of training) as model.zip",
     "env_wrapper": "RL Zoo's list of flexlink_gym.wrappers with their kwargs (the agent-side transforms)",
-    # older run configs (agents/pretrained/config.yml) carry the agent-side settings as flat keys
-    "gravity_feedforward": "(older configs) add the nominal link's gravity holding torque at θ to the action",
-    "drop_obs": "(older configs) task features hidden from the agent: any of target, theta0, time, previous_torque",
-    "angle_error_obs": "(older configs) append θ − target to what the agent sees",
 }
 #: the keys of HARNESS_KEYS that RL Zoo reads too (they stay in the env id's entry)
 ZOO_KEYS = ("n_envs", "n_timesteps", "policy", "normalize", "env_kwargs", "env_wrapper")
@@ -276,73 +272,76 @@ def to_plain(value: Any) -> Any:
 
 _WRAPPERS = "flexlink_gym.wrappers."
 _FEEDFORWARD = _WRAPPERS + "GravityFeedforwardAction"
+_RATE = _WRAPPERS + "TorqueRateAction"
 _OBSERVATION = _WRAPPERS + "AgentObservation"
 _SHAPING = _WRAPPERS + "PrecisionReward"
+_METRICS = _WRAPPERS + "EpisodeMetrics"
 
 
 @dataclass(frozen=True)
 class AgentSettings:
     """How the agent sees and acts on FlexLink-v0: one object for training, callbacks and the policy.
 
-    The agent acts in [-1, 1] (`GravityFeedforwardAction`, always applied by the harness) and
-    sees `AgentObservation(drop=drop_obs, angle_error=angle_error_obs, scale=obs_scale)`.
+    The agent acts in [-1, 1]: a torque change through `TorqueRateAction(max_torque_rate)` when
+    `max_torque_rate` is set, else a torque through `GravityFeedforwardAction(feedforward=
+    gravity_feedforward, params=feedforward_params)` (one of the two is always applied by the
+    harness). It sees `AgentObservation(drop=drop, angle_error=angle_error, scale=scale)`.
     """
 
     gravity_feedforward: bool = False  # add the nominal link's holding torque τ_hold(θ) to the action
     feedforward_params: Mapping[str, Any] | None = None  # the nominal link of the feedforward (None: the env's)
     max_torque_rate: float | None = None  # the action as a torque rate [N·m per control step] (None: a torque)
-    drop_obs: tuple[str, ...] = ()  # task features hidden from the agent: any of target, theta0, time, previous_torque
-    angle_error_obs: bool = False  # append θ − target [rad] to what the agent sees
-    obs_scale: str | None = None  # AgentObservation's scale: None, "bounds" or "typical"
+    drop: tuple[str, ...] = ()  # task features hidden from the agent: any of target, theta0, time, previous_torque
+    angle_error: bool = False  # append θ − target [rad] to what the agent sees
+    scale: str | None = None  # AgentObservation's scale: None, "bounds" or "typical"
     reward_shaping: Mapping[str, float] | None = field(default=None, compare=False)  # training only
+
+    def __post_init__(self):
+        if isinstance(self.drop, str) or not isinstance(self.drop, (list, tuple)):
+            raise ValueError(f"drop={self.drop!r} is invalid: expected a list among "
+                             "['target', 'theta0', 'time', 'previous_torque']")
+        object.__setattr__(self, "drop", tuple(self.drop))
+        for key in ("gravity_feedforward", "angle_error"):
+            if not isinstance(getattr(self, key), bool):
+                raise ValueError(f"{key}={getattr(self, key)!r} is invalid: expected true or false")
+        if self.max_torque_rate is not None and (self.gravity_feedforward or self.feedforward_params is not None):
+            raise ValueError(f"gravity_feedforward={self.gravity_feedforward!r} is invalid with max_torque_rate="
+                             f"{self.max_torque_rate!r}: the torque-rate action adds no holding torque (expected false)")
 
     @classmethod
     def from_hyperparams(cls, hp: Mapping[str, Any]) -> "AgentSettings":
-        """From `env_wrapper` (RL Zoo syntax), then the flat keys of older configs, then `reward_shaping`."""
+        """From `env_wrapper` (RL Zoo syntax), then `reward_shaping`."""
         kw: dict[str, Any] = {}
         for name, kwargs in _wrapper_entries(hp.get("env_wrapper")):
             kwargs = dict(kwargs or {})
             if name == _FEEDFORWARD:
-                _only(name, kwargs, ("feedforward", "params", "max_rate"))
+                _only(name, kwargs, ("feedforward", "params"))
                 kw["gravity_feedforward"] = kwargs.get("feedforward", True)
                 kw["feedforward_params"] = kwargs.get("params")
-                kw["max_torque_rate"] = kwargs.get("max_rate")
+            elif name == _RATE:
+                _only(name, kwargs, ("max_torque_rate",))
+                if "max_torque_rate" not in kwargs:
+                    raise ValueError(f"env_wrapper {name}: max_torque_rate is required (> 0, N·m per control step)")
+                kw["max_torque_rate"] = kwargs["max_torque_rate"]
             elif name == _OBSERVATION:
                 _only(name, kwargs, ("drop", "angle_error", "scale"))
-                kw["drop_obs"] = kwargs.get("drop", ())
-                kw["angle_error_obs"] = kwargs.get("angle_error", False)
-                kw["obs_scale"] = kwargs.get("scale")
+                kw.update({k: kwargs[k] for k in ("drop", "angle_error", "scale") if k in kwargs})
             elif name == _SHAPING:
                 kw["reward_shaping"] = kwargs
-            elif name == _WRAPPERS + "EpisodeMetrics":
+            elif name == _METRICS:
                 pass  # the harness always records the episode metrics
             else:
                 raise ValueError(f"env_wrapper entry {name!r} is invalid: the harness applies the vector forms of "
-                                 f"{[_FEEDFORWARD, _OBSERVATION, _SHAPING]} only")
-        for key in ("gravity_feedforward", "drop_obs", "angle_error_obs"):
-            if key in hp:
-                kw[key] = hp[key]
+                                 f"{[_FEEDFORWARD, _RATE, _OBSERVATION, _SHAPING]} only")
         if hp.get("reward_shaping"):
             kw["reward_shaping"] = dict(hp["reward_shaping"])
-        drop = kw.get("drop_obs") or ()
-        if isinstance(drop, str) or not isinstance(drop, (list, tuple)):
-            raise ValueError(f"drop_obs={drop!r} is invalid: expected a list among "
-                             "['target', 'theta0', 'time', 'previous_torque']")
-        kw["drop_obs"] = tuple(drop)
-        for key in ("gravity_feedforward", "angle_error_obs"):
-            if key in kw and not isinstance(kw[key], bool):
-                raise ValueError(f"{key}={kw[key]!r} is invalid: expected true or false")
         return cls(**kw)
 
     # --- as RL Zoo names them -------------------------------------------------------------
     def env_wrapper(self) -> list[dict[str, dict[str, Any]]]:
         """The `env_wrapper` list of an RL Zoo yml for these settings (agent-side transforms)."""
-        ff: dict[str, Any] = {} if self.gravity_feedforward else {"feedforward": False}
-        if self.feedforward_params is not None:
-            ff["params"] = to_plain(self.feedforward_params)
-        if self.max_torque_rate is not None:
-            ff["max_rate"] = float(self.max_torque_rate)
-        out = [{_FEEDFORWARD: ff}]
+        name, action = self.action_wrapper()
+        out = [{_WRAPPERS + name: {k: to_plain(v) for k, v in action.items()}}]
         if self.reward_shaping:
             out.append({_SHAPING: dict(self.reward_shaping)})
         obs = self.observation_kwargs()
@@ -350,41 +349,46 @@ class AgentSettings:
             out.append({_OBSERVATION: {k: (list(v) if isinstance(v, tuple) else v) for k, v in obs.items()}})
         return out
 
-    def feedforward_kwargs(self) -> dict[str, Any]:
-        return {"feedforward": self.gravity_feedforward, "params": self.feedforward_params,
-                "max_rate": self.max_torque_rate}
+    def action_wrapper(self) -> tuple[str, dict[str, Any]]:
+        """(name in flexlink_gym.wrappers, kwargs) of the action wrapper; only non-default kwargs."""
+        if self.max_torque_rate is not None:
+            return "TorqueRateAction", {"max_torque_rate": float(self.max_torque_rate)}
+        kw: dict[str, Any] = {} if self.gravity_feedforward else {"feedforward": False}
+        if self.feedforward_params is not None:
+            kw["params"] = self.feedforward_params
+        return "GravityFeedforwardAction", kw
 
     def observation_kwargs(self) -> dict[str, Any]:
         out: dict[str, Any] = {}
-        if self.drop_obs:
-            out["drop"] = tuple(self.drop_obs)
-        if self.angle_error_obs:
+        if self.drop:
+            out["drop"] = tuple(self.drop)
+        if self.angle_error:
             out["angle_error"] = True
-        if self.obs_scale is not None:
-            out["scale"] = self.obs_scale
+        if self.scale is not None:
+            out["scale"] = self.scale
         return out
 
     # --- applied to envs ------------------------------------------------------------------
     def wrap_env(self, env):
         """A single FlexLink-v0 env as the agent sees it (action in [-1, 1], the agent's observation)."""
-        from flexlink_gym.wrappers import AgentObservation, GravityFeedforwardAction
+        from flexlink_gym import wrappers
 
-        env = GravityFeedforwardAction(env, **self.feedforward_kwargs())
+        name, action = self.action_wrapper()
+        env = getattr(wrappers, name)(env, **action)
         obs = self.observation_kwargs()
-        return AgentObservation(env, **obs) if obs else env
+        return wrappers.AgentObservation(env, **obs) if obs else env
 
     def wrap_vector_env(self, venv, training: bool = True, residual_window: float = 0.5):
         """The native vector env as the agent sees it, with the episode metrics and (training) the shaping."""
-        from flexlink_gym.wrappers import (
-            VectorAgentObservation, VectorEpisodeMetrics, VectorGravityFeedforwardAction, VectorPrecisionReward,
-        )
+        from flexlink_gym import wrappers
 
-        venv = VectorGravityFeedforwardAction(venv, **self.feedforward_kwargs())
-        venv = VectorEpisodeMetrics(venv, residual_window=residual_window)
+        name, action = self.action_wrapper()
+        venv = wrappers.VECTOR_FORMS[getattr(wrappers, name)](venv, **action)
+        venv = wrappers.VectorEpisodeMetrics(venv, residual_window=residual_window)
         if training and self.reward_shaping:
-            venv = VectorPrecisionReward(venv, **dict(self.reward_shaping))
+            venv = wrappers.VectorPrecisionReward(venv, **dict(self.reward_shaping))
         obs = self.observation_kwargs()
-        return VectorAgentObservation(venv, **obs) if obs else venv
+        return wrappers.VectorAgentObservation(venv, **obs) if obs else venv
 
 
 def _wrapper_entries(spec: Any) -> list[tuple[str, Mapping[str, Any] | None]]:

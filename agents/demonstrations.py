@@ -128,7 +128,7 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
                    seed: int) -> Demonstrations:
     """`rollouts` noisy rollouts of each plan's tracking expert through the agent's training stack."""
     from flexlink_gym.lqr import LQRController
-    from flexlink_gym.wrappers import VectorAgentObservation, VectorGravityFeedforwardAction
+    from flexlink_gym.wrappers import VectorAgentObservation, VectorGravityFeedforwardAction, VectorTorqueRateAction
 
     from .vec_env import make_native_vec_env
 
@@ -140,7 +140,7 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
     observe = stack.observation if isinstance(stack, VectorAgentObservation) else (lambda o: o)
     inner = stack.env if isinstance(stack, VectorAgentObservation) else stack
     act = inner
-    while not isinstance(act, VectorGravityFeedforwardAction):
+    while not isinstance(act, (VectorGravityFeedforwardAction, VectorTorqueRateAction)):
         act = act.env
     plan_of = np.repeat(np.arange(M), rollouts)
     K = plans[0].torques.size

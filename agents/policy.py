@@ -8,7 +8,8 @@
 
 The VecNormalize observation normalisation of training is applied inside, with the saved
 statistics and no updates; the [-1, 1] action of the network becomes a torque through the run's
-`flexlink_gym.wrappers.GravityFeedforwardAction` (the run's `AgentSettings`, from config.yml).
+`flexlink_gym.wrappers` action wrapper of the run's `AgentSettings` (from config.yml):
+`TorqueRateAction` or `GravityFeedforwardAction`.
 
 Any model a run writes loads with its own statistics: `load_policy(run, model_file=...)` takes
 model.zip (default), last_model.zip, eval/best_model.zip (or "best_model.zip") and
@@ -34,7 +35,7 @@ class FlexLinkPolicy:
     """SB3-style `predict` over a PPO model, its observation normaliser and the agent-side wrappers.
 
     The raw observation goes through the run's `AgentObservation` (then VecNormalize); the
-    network's [-1, 1] action goes through its `GravityFeedforwardAction` to a torque [N·m]: the
+    network's [-1, 1] action goes through its action wrapper to a torque [N·m]: the
     very wrappers of training (`flexlink_gym.wrappers`), built on the env of `env_kwargs`.
     """
 

@@ -151,11 +151,8 @@ def resolve(args: TrainArgs) -> tuple[Path, dict[str, Any]]:
 
 
 def canonical_agent_settings(hp: dict[str, Any]) -> None:
-    """hp's agent-side settings written once, as RL Zoo's `env_wrapper` list (older flat keys folded in)."""
-    agent = cfg.AgentSettings.from_hyperparams(hp)
-    for key in ("gravity_feedforward", "drop_obs", "angle_error_obs"):
-        hp.pop(key, None)
-    hp["env_wrapper"] = agent.env_wrapper()
+    """hp's agent-side settings written once, as RL Zoo's `env_wrapper` list (checked by `AgentSettings`)."""
+    hp["env_wrapper"] = cfg.AgentSettings.from_hyperparams(hp).env_wrapper()
 
 
 def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) -> Path:

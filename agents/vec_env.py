@@ -16,7 +16,8 @@ wrappers of `flexlink_gym.wrappers` (the same ones an RL Zoo yml or a CleanRL sc
 applied to the native vector env before it is adapted (`AgentSettings.wrap_vector_env`):
 
     native make_vec (SAME_STEP) -> VectorGravityFeedforwardAction ([-1, 1] -> N·m, optionally
-        around the nominal link's gravity holding torque) -> VectorEpisodeMetrics (residual
+        around the nominal link's gravity holding torque) or VectorTorqueRateAction ([-1, 1] -> the
+        torque's change) -> VectorEpisodeMetrics (residual
         vibration, final angle error: infos[i]["flexlink"]) -> VectorPrecisionReward (optional
         training-only shaping) -> VectorAgentObservation (optional)
         -> GymnasiumVecEnv -> VecMonitor -> VecNormalize

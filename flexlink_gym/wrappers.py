@@ -6,7 +6,7 @@ share one implementation of the transform. Their kwargs are plain data, so an RL
 CleanRL `make_env` or an RLlib config can name them:
 
     env_wrapper:                                          # RL Zoo (agents/hyperparams/ppo.yml)
-      - flexlink_gym.wrappers.GravityFeedforwardAction: {}
+      - flexlink_gym.wrappers.TorqueRateAction: {max_torque_rate: 15.0}
       - flexlink_gym.wrappers.AgentObservation: {drop: [time], angle_error: true}
 
     env = AgentObservation(GravityFeedforwardAction(gym.make("FlexLink-v0")), drop=["time"], angle_error=True)
@@ -19,6 +19,7 @@ through every wrapper.
 | wrapper                    | what it does                                                        |
 |----------------------------|---------------------------------------------------------------------|
 | `GravityFeedforwardAction` | action in [-1, 1] → torque [N·m], plus the gravity holding torque   |
+| `TorqueRateAction`         | action in [-1, 1] → torque change from the previous torque [N·m]    |
 | `EpisodeMetrics`           | `info["flexlink"]` at each episode's end: residual vibration, ...   |
 | `PrecisionReward`          | training-only linear pull to rest at the target (reward shaping)    |
 | `AgentObservation`         | the agent's observation: task features dropped, θ − target, scaling |
@@ -134,7 +135,8 @@ def _last_step(obs: np.ndarray, info: Mapping[str, Any], done: np.ndarray, mode:
 
 
 class _Feedforward:
-    """The agent's [-1, 1] action as a hub torque (float32 out); see `_FEEDFORWARD_DOC`."""
+    """The agent's [-1, 1] action as a hub torque (float32 out): around the holding torque
+    (`_FEEDFORWARD_DOC`) or, with max_rate, as a torque rate (`_RATE_DOC`)."""
 
     def __init__(self, action_space: spaces.Box, params, feedforward: bool, task, wrapper: str,
                  max_rate: float | None = None, observation_space: spaces.Space | None = None):
@@ -206,23 +208,38 @@ _FEEDFORWARD_DOC = """
             fields); None: the wrapped env's nominal `params` (its randomised episodes are not
             known to the agent, so the nominal link is what a controller would compensate).
         feedforward: False gives the plain rescale τ = max_torque·a (no holding torque).
-        max_rate: None (the above), or a torque rate [N·m per control step]: the action is then the
-            change of torque, τ = clip(τ_prev + max_rate·a, −max_torque, max_torque), τ_prev the
-            previous applied torque of the raw observation (at reset the holding torque at θ0, so
-            a = 0 holds the link still). Torque chatter is then impossible by construction, and the
-            exploration noise of a Gaussian policy perturbs the torque rate, not the torque.
+"""
+
+_RATE_DOC = """
+    The agent acts in [-1, 1] on the torque's change; the env gets the hub torque
+
+        τ = clip(τ_prev + max_torque_rate·a, −max_torque, max_torque)      [N·m]
+
+    with a clipped to [-1, 1] first and τ_prev the previous applied torque of the raw observation
+    (`previous_torque`; at reset the holding torque at θ0, so a = 0 holds the link still). No
+    gravity feedforward is added: the previous torque already holds the link. Torque chatter is
+    impossible by construction, and the exploration noise of a Gaussian policy perturbs the
+    torque rate, not the torque.
+
+    | Num | Action                             | Min | Max | Unit            |
+    |-----|------------------------------------|-----|-----|-----------------|
+    | 0   | change of the hub torque           | -1  | 1   | max_torque_rate |
+
+    The observation space is the wrapped env's.
+
+    Args:
+        max_torque_rate: the torque change of a = 1 [N·m per control step] (> 0).
 """
 
 
-class GravityFeedforwardAction(gym.ActionWrapper, RecordConstructorArgs):
-    __doc__ = "Torque rescaled to [-1, 1] around the gravity holding torque (single env).\n" + _FEEDFORWARD_DOC
+class _TorqueActionWrapper(gym.ActionWrapper):
+    """The single-env plumbing of both torque actions: keeps the last (θ, τ_prev) the env showed."""
 
-    def __init__(self, env: gym.Env, params: LinkParams | Mapping[str, Any] | None = None, feedforward: bool = True,
-                 max_rate: float | None = None):
-        RecordConstructorArgs.__init__(self, params=params, feedforward=feedforward, max_rate=max_rate)
+    _ff: _Feedforward
+
+    def _init_action(self, env: gym.Env, ff: _Feedforward) -> None:
         gym.ActionWrapper.__init__(self, env)
-        self._ff = _Feedforward(env.action_space, params, feedforward, _unwrapped_task(env), type(self).__name__,
-                                max_rate, env.observation_space)
+        self._ff = ff
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self._theta, self._prev = np.zeros(1), np.zeros(1)
 
@@ -241,7 +258,7 @@ class GravityFeedforwardAction(gym.ActionWrapper, RecordConstructorArgs):
 
     def torque(self, actions: np.ndarray, theta: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
         """actions (1,) or (B, 1) in [-1, 1] at hub angles θ (B,) [rad] (and previous torques (B,) [N·m]
-        with max_rate) -> torques [N·m] (float32)."""
+        for the rate action) -> torques [N·m] (float32)."""
         return self._ff.torque(actions, theta, previous)
 
     def torque_for(self, actions: np.ndarray, observation: np.ndarray) -> np.ndarray:
@@ -253,15 +270,14 @@ class GravityFeedforwardAction(gym.ActionWrapper, RecordConstructorArgs):
         return self._ff.action(torques, *self._ff.remember(observation))
 
 
-class VectorGravityFeedforwardAction(VectorWrapper):
-    __doc__ = ("Torque rescaled to [-1, 1] around the gravity holding torque (vector env; actions (N, 1)).\n"
-               + _FEEDFORWARD_DOC)
+class _VectorTorqueActionWrapper(VectorWrapper):
+    """The vector plumbing of both torque actions (actions (N, 1)); autoreset rows start from their new episode."""
 
-    def __init__(self, env: gym.vector.VectorEnv, params: LinkParams | Mapping[str, Any] | None = None,
-                 feedforward: bool = True, max_rate: float | None = None):
-        super().__init__(env)
-        self._ff = _Feedforward(env.single_action_space, params, feedforward, _unwrapped_task(env), type(self).__name__,
-                                max_rate, env.single_observation_space)
+    _ff: _Feedforward
+
+    def _init_action(self, env: gym.vector.VectorEnv, ff: _Feedforward) -> None:
+        VectorWrapper.__init__(self, env)
+        self._ff = ff
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._theta, self._prev = np.zeros(self.num_envs), np.zeros(self.num_envs)
@@ -286,6 +302,45 @@ class VectorGravityFeedforwardAction(VectorWrapper):
     def action_for(self, torques: np.ndarray, observation: np.ndarray) -> np.ndarray:
         """The actions (B, 1) in [-1, 1] closest to giving `torques` (B,) [N·m] at raw observations (B, D)."""
         return self._ff.action(torques, *self._ff.remember(observation))
+
+
+class GravityFeedforwardAction(_TorqueActionWrapper, RecordConstructorArgs):
+    __doc__ = "Torque rescaled to [-1, 1] around the gravity holding torque (single env).\n" + _FEEDFORWARD_DOC
+
+    def __init__(self, env: gym.Env, params: LinkParams | Mapping[str, Any] | None = None, feedforward: bool = True):
+        RecordConstructorArgs.__init__(self, params=params, feedforward=feedforward)
+        self._init_action(env, _Feedforward(env.action_space, params, feedforward, _unwrapped_task(env),
+                                            type(self).__name__))
+
+
+class VectorGravityFeedforwardAction(_VectorTorqueActionWrapper):
+    __doc__ = ("Torque rescaled to [-1, 1] around the gravity holding torque (vector env; actions (N, 1)).\n"
+               + _FEEDFORWARD_DOC)
+
+    def __init__(self, env: gym.vector.VectorEnv, params: LinkParams | Mapping[str, Any] | None = None,
+                 feedforward: bool = True):
+        self._init_action(env, _Feedforward(env.single_action_space, params, feedforward, _unwrapped_task(env),
+                                            type(self).__name__))
+
+
+class TorqueRateAction(_TorqueActionWrapper, RecordConstructorArgs):
+    __doc__ = "The action as a torque rate: τ = τ_prev + max_torque_rate·a (single env).\n" + _RATE_DOC
+
+    def __init__(self, env: gym.Env, max_torque_rate: float):
+        RecordConstructorArgs.__init__(self, max_torque_rate=max_torque_rate)
+        self._init_action(env, _Feedforward(env.action_space, None, False, _unwrapped_task(env), type(self).__name__,
+                                            _check_weight("max_torque_rate", max_torque_rate, positive=True),
+                                            env.observation_space))
+
+
+class VectorTorqueRateAction(_VectorTorqueActionWrapper):
+    __doc__ = "The action as a torque rate: τ = τ_prev + max_torque_rate·a (vector env; actions (N, 1)).\n" + _RATE_DOC
+
+    def __init__(self, env: gym.vector.VectorEnv, max_torque_rate: float):
+        self._init_action(env, _Feedforward(env.single_action_space, None, False, _unwrapped_task(env),
+                                            type(self).__name__,
+                                            _check_weight("max_torque_rate", max_torque_rate, positive=True),
+                                            env.single_observation_space))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -708,11 +763,12 @@ class VectorPrecisionReward(VectorWrapper):
 #: the vector form of each single-env wrapper (what the harness applies to the native vector env)
 VECTOR_FORMS: dict[type, type] = {
     GravityFeedforwardAction: VectorGravityFeedforwardAction,
+    TorqueRateAction: VectorTorqueRateAction,
     EpisodeMetrics: VectorEpisodeMetrics,
     PrecisionReward: VectorPrecisionReward,
     AgentObservation: VectorAgentObservation,
 }
 
 __all__ = ["AgentObservation", "EpisodeMetrics", "GravityFeedforwardAction", "PrecisionReward", "TASK_FEATURES",
-           "VECTOR_FORMS", "VectorAgentObservation", "VectorEpisodeMetrics", "VectorGravityFeedforwardAction",
-           "VectorPrecisionReward", "typical_scales"]
+           "TorqueRateAction", "VECTOR_FORMS", "VectorAgentObservation", "VectorEpisodeMetrics",
+           "VectorGravityFeedforwardAction", "VectorPrecisionReward", "VectorTorqueRateAction", "typical_scales"]

@@ -189,7 +189,7 @@ def test_train_resume_load_evaluate(tmp_path):
 
     policy = load_policy(run)
     assert policy.env_kwargs["payload_mass_range"] == [0.0, 0.3]
-    assert "previous_torque" not in policy.agent.drop_obs  # a current run sees τ_prev
+    assert "previous_torque" not in policy.agent.drop  # a current run sees τ_prev
     env = gym.make("FlexLink-v0", **policy.env_kwargs)
     obs, _ = env.reset(seed=0, options={"theta0": 0.0, "target": 0.5})
     torque, state = policy.predict(obs)

@@ -9,7 +9,7 @@ import pytest
 import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
 from agents.config import AgentSettings
 from agents.demonstrations import WarmStart, draw_manoeuvres, expert_plans, rollout_expert, warm_start
-from flexlink_gym.wrappers import VectorGravityFeedforwardAction
+from flexlink_gym.wrappers import VectorGravityFeedforwardAction, VectorTorqueRateAction
 
 SHORT = {"episode_duration": 0.4}  # 80 control steps: a move and its settling
 
@@ -45,7 +45,7 @@ def test_noise_free_expert_on_the_nominal_link_replays_its_plan(plans):
 
 
 def test_noisy_rollouts_visit_other_states_and_the_expert_corrects_them(plans):
-    agent = AgentSettings(max_torque_rate=10.0, drop_obs=("time",), angle_error_obs=True)
+    agent = AgentSettings(max_torque_rate=10.0, drop=("time",), angle_error=True)
     demo = rollout_expert(plans, SHORT, agent, rollouts=3, noise=0.2, seed=1)
     np.testing.assert_allclose(demo.noise, [0.0, 0.1, 0.2, 0.0, 0.1, 0.2])
     assert np.all(np.abs(demo.actions) <= 1.0)
@@ -57,9 +57,9 @@ def test_noisy_rollouts_visit_other_states_and_the_expert_corrects_them(plans):
 
 
 def test_action_for_inverts_torque_for():
-    for kw in ({}, {"max_rate": 10.0}, {"feedforward": False}):
-        venv = VectorGravityFeedforwardAction(
-            gym.make_vec("FlexLink-v0", num_envs=4, vectorization_mode="vector_entry_point"), **kw)
+    for wrapper, kw in ((VectorGravityFeedforwardAction, {}), (VectorTorqueRateAction, {"max_torque_rate": 10.0}),
+                        (VectorGravityFeedforwardAction, {"feedforward": False})):
+        venv = wrapper(gym.make_vec("FlexLink-v0", num_envs=4, vectorization_mode="vector_entry_point"), **kw)
         obs, _ = venv.reset(seed=0)
         a = np.array([[0.3], [-0.5], [0.05], [0.9]], np.float32)
         np.testing.assert_allclose(venv.action_for(venv.torque_for(a, obs)[:, 0], obs), a, atol=1e-6)
@@ -73,7 +73,7 @@ def test_warm_start_fits_the_policy_and_sets_the_statistics(plans, monkeypatch):
     from agents.vec_env import make_training_env
 
     monkeypatch.setattr("agents.demonstrations.expert_plans", lambda *a, **k: plans)
-    agent = AgentSettings(max_torque_rate=10.0, drop_obs=("time",), angle_error_obs=True)
+    agent = AgentSettings(max_torque_rate=10.0, drop=("time",), angle_error=True)
     venv = make_training_env(4, SHORT, seed=0, normalize={"norm_obs": True, "norm_reward": True}, agent=agent)
     model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, seed=0, device="cpu")
     # 2 x 128 rows: a batch large enough for the multi-threaded kernel, whose OpenMP workers reset the thread

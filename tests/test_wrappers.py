@@ -10,9 +10,11 @@ from gymnasium.vector import AutoresetMode
 
 import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
 from flexlink_gym import FlexibleLink, LinkParams
+from flexlink_gym.task import ObservationLayout
 from flexlink_gym.wrappers import (
     AgentObservation, EpisodeMetrics, GravityFeedforwardAction, PrecisionReward, VectorAgentObservation,
-    VectorEpisodeMetrics, VectorGravityFeedforwardAction, VectorPrecisionReward, typical_scales,
+    TorqueRateAction, VectorEpisodeMetrics, VectorGravityFeedforwardAction, VectorPrecisionReward,
+    VectorTorqueRateAction, typical_scales,
 )
 
 PAPER = {"theta0": 0.0, "target": 0.5}
@@ -249,3 +251,23 @@ def test_the_vector_shaping_of_training_sums_to_the_potential_difference_per_row
     last = info["final_info"]
     end = [_potential({k: last[k][i] for k in keys}, targets[i], shaping["w_progress"], shaping["w_calm"]) for i in rows]
     np.testing.assert_allclose(total, np.subtract(end, start), atol=2e-3)
+
+
+def test_torque_rate_action_changes_the_previous_torque_and_adds_no_feedforward():
+    """τ_k = clip(τ_{k−1} + max_torque_rate·a_k, ±max_torque), τ_{−1} the holding torque at θ0 (the reset's τ_prev)."""
+    env = TorqueRateAction(gym.make("FlexLink-v0", max_torque=20.0), max_torque_rate=4.0)
+    obs, _ = env.reset(seed=0, options=PAPER)
+    tau = FlexibleLink(LinkParams()).holding_torque(0.0)
+    for a in (0.0, 1.0, 1.0, -0.5, 3.0, 1.0, 1.0, 1.0, 1.0):  # 3.0 is clipped to 1; the last steps hit the limit
+        obs, _, _, _, info = env.step(np.array([a], np.float32))
+        tau = min(max(tau + 4.0 * min(a, 1.0), -20.0), 20.0)
+        assert info["torque"] == pytest.approx(tau, abs=1e-4)
+    assert tau == 20.0
+    venv = VectorTorqueRateAction(gym.make_vec("FlexLink-v0", num_envs=2, vectorization_mode="vector_entry_point"),
+                                  max_torque_rate=4.0)
+    obs, _ = venv.reset(seed=0)
+    prev = obs[:, ObservationLayout(2).previous_torque][:, None]
+    np.testing.assert_allclose(venv.torque_for(np.array([[0.5], [-1.0]], np.float32), obs),
+                               prev + np.array([[2.0], [-4.0]]), atol=1e-5)
+    with pytest.raises(ValueError, match="max_torque_rate"):
+        TorqueRateAction(gym.make("FlexLink-v0"), max_torque_rate=0.0)

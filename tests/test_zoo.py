@@ -26,7 +26,7 @@ def test_ppo_yml_is_a_zoo_file_and_the_harness_reads_the_same_settings():
     assert set(entry) - popped <= cfg.ppo_argument_names()
     assert isinstance(entry["policy_kwargs"], str) and "nn.Tanh" in entry["policy_kwargs"]
     agent = cfg.AgentSettings.from_hyperparams(cfg.load_hyperparams())
-    assert agent.max_torque_rate == 15.0 and agent.drop_obs == ("time",) and agent.angle_error_obs
+    assert agent.max_torque_rate == 15.0 and agent.drop == ("time",) and agent.angle_error
 
 
 def test_the_zoo_and_the_harness_build_the_same_agent_env_from_the_yml():

@@ -35,7 +35,7 @@ FlexLink-v0:
   env_wrapper:               # the agent-side transforms; train.py applies their vector forms
     # the action is a torque rate: τ = τ_prev + 15·action [N·m per 5 ms step], so chatter is impossible;
     # 15 lets the expert follow every optimum of the demonstrations (10 made it fail on 1-2 large moves of 48)
-    - flexlink_gym.wrappers.GravityFeedforwardAction: {max_rate: 15.0}
+    - flexlink_gym.wrappers.TorqueRateAction: {max_torque_rate: 15.0}
     # a time-invariant feedback law (the time limit is bootstrapped through) that also sees θ − target
     - flexlink_gym.wrappers.AgentObservation: {drop: [time], angle_error: true}
 

@@ -29,8 +29,8 @@ hyperparams:
     - 0.03
     w_failure: 0.02
   env_wrapper:
-  - flexlink_gym.wrappers.GravityFeedforwardAction:
-      max_rate: 15.0
+  - flexlink_gym.wrappers.TorqueRateAction:
+      max_torque_rate: 15.0
   - flexlink_gym.wrappers.PrecisionReward:
       w_progress: 50.0
       w_calm: 20.0
