@@ -193,3 +193,16 @@ def test_a_non_editable_install_runs_the_sweep_and_evaluation_clis_from_elsewher
         assert run.returncode == 0, (module, run.stderr)
         assert run.stdout.startswith(f"usage: {usage}"), run.stdout[:200]
     assert "--timesteps" in run.stdout
+
+
+def test_the_readme_layout_table_names_every_module_of_the_tree():
+    """Every module of flexlink_gym/, flexlink_gym/physics/ and agents/ appears in README.md's Layout table."""
+    readme = (ROOT / "README.md").read_text()
+    table = readme.split("\n## Layout\n", 1)[1].split("\n## ", 1)[0]
+    for folder in ("flexlink_gym", "flexlink_gym/physics", "agents"):
+        for f in sorted((ROOT / folder).glob("*.py")):
+            if f.stem != "__init__":
+                assert f"`{f.stem}" in table or f"{f.stem}`" in table or f"/{f.name}" in table, \
+                    f"{folder}/{f.name} is missing from the README's layout table"
+    for path in ("flexlink_gym/physics/core.py", "flexlink_gym/core.py"):
+        assert (f"`{path}`" not in readme) or (ROOT / path).is_file(), f"README names {path}, which does not exist"
