@@ -27,12 +27,14 @@ from .config import parse_assignments
 from .training import TrainArgs, resolve, train
 
 
-def _count(flag: str, low: int):
+def integer_at_least(flag: str, low: int):
+    """An argparse type: an integer >= low (1e6 and 2.0 are accepted); the error names the flag."""
+
     def parse(text: str) -> int:
         try:
             value = float(text)
         except ValueError:
-            raise argparse.ArgumentTypeError(f"{flag}={text!r} is invalid: expected an integer >= {low}") from None
+            value = math.nan
         if not math.isfinite(value) or value != int(value) or value < low:
             raise argparse.ArgumentTypeError(f"{flag}={text!r} is invalid: expected an integer >= {low}")
         return int(value)
@@ -43,9 +45,9 @@ def _count(flag: str, low: int):
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="train.py", description=__doc__.split("\n\n")[0], formatter_class=argparse.RawDescriptionHelpFormatter,
                                 epilog=__doc__.split("\n\n", 1)[1])
-    p.add_argument("--timesteps", type=_count("--timesteps", 1), help="total env steps (default: the config's n_timesteps)")
-    p.add_argument("--seed", type=_count("--seed", 0), default=0, help="random seed (default 0)")
-    p.add_argument("--n-envs", type=_count("--n-envs", 1), help="parallel envs (default: the config's n_envs)")
+    p.add_argument("--timesteps", type=integer_at_least("--timesteps", 1), help="total env steps (default: the config's n_timesteps)")
+    p.add_argument("--seed", type=integer_at_least("--seed", 0), default=0, help="random seed (default 0)")
+    p.add_argument("--n-envs", type=integer_at_least("--n-envs", 1), help="parallel envs (default: the config's n_envs)")
     p.add_argument("--out", help="run directory (default runs/FlexLink-v0_<k>)")
     p.add_argument("--resume", metavar="RUN_DIR", help="continue this run from its latest checkpoint (to --timesteps in total)")
     p.add_argument("--config", help="zoo-style hyperparameter yml keyed by env id (default agents/hyperparams/ppo.yml)")
@@ -54,8 +56,8 @@ def build_parser() -> argparse.ArgumentParser:
     p.add_argument("--hyperparams", nargs="+", metavar="KEY=VALUE", default=[],
                    help="hyperparameter overrides, e.g. learning_rate=lin_1e-3 n_steps=128 "
                         "policy_kwargs=\"{net_arch: [16]}\"")
-    p.add_argument("--eval-freq", type=_count("--eval-freq", 1), help="env steps between evaluations during training")
-    p.add_argument("--checkpoint-freq", type=_count("--checkpoint-freq", 1), help="env steps between checkpoints")
+    p.add_argument("--eval-freq", type=integer_at_least("--eval-freq", 1), help="env steps between evaluations during training")
+    p.add_argument("--checkpoint-freq", type=integer_at_least("--checkpoint-freq", 1), help="env steps between checkpoints")
     p.add_argument("--no-progress-bar", dest="progress_bar", action="store_false", help="no progress bar")
     p.add_argument("--no-eval", dest="evaluate", action="store_false", help="skip the final evaluation")
     p.add_argument("--quick-eval", action="store_true", help="final evaluation on the paper manoeuvre only")

@@ -28,6 +28,16 @@ _CHECKPOINT = re.compile(r"rl_model_(\d+)_steps\.zip")
 CHECKPOINT_PREFIX = "rl_model"  # SB3 CheckpointCallback's name_prefix
 
 
+class _At:
+    """A path inside the run directory, as a read-only attribute of `RunDir`."""
+
+    def __init__(self, *parts: str):
+        self.parts = parts
+
+    def __get__(self, run, owner=None):
+        return self if run is None else run.root.joinpath(*self.parts)
+
+
 @dataclass(frozen=True, init=False)
 class RunDir:
     """The files of one run directory (paths; nothing is created or read)."""
@@ -51,29 +61,23 @@ class RunDir:
         object.__setattr__(self, "root", Path(root))
 
     # the models and their statistics
-    @property
-    def model(self) -> Path:
-        return self.root / self.MODEL
-
-    @property
-    def vecnormalize(self) -> Path:
-        return self.root / self.VECNORMALIZE
-
-    @property
-    def last_model(self) -> Path:
-        return self.root / self.LAST_MODEL
-
-    @property
-    def last_vecnormalize(self) -> Path:
-        return self.root / self.LAST_VECNORMALIZE
-
-    @property
-    def best_model(self) -> Path:
-        return self.eval / self.BEST_MODEL
-
-    @property
-    def best_vecnormalize(self) -> Path:
-        return self.eval / self.BEST_VECNORMALIZE
+    model = _At(MODEL)
+    vecnormalize = _At(VECNORMALIZE)
+    last_model = _At(LAST_MODEL)  # with final_model: best, the end of training
+    last_vecnormalize = _At(LAST_VECNORMALIZE)
+    best_model = _At("eval", BEST_MODEL)  # the best evaluation during training
+    best_vecnormalize = _At("eval", BEST_VECNORMALIZE)
+    # the record of the run
+    config = _At(CONFIG)
+    command = _At(COMMAND)
+    state = _At(STATE)
+    warm_start = _At(WARM_START)
+    checkpoints = _At("checkpoints")
+    eval = _At("eval")  # the evaluations during training (evaluations.json, best_model.zip)
+    evaluations = _At("eval", EVALUATIONS)
+    logs = _At("logs")
+    evaluation = _At("evaluation")  # the final evaluation (evaluation.json, evaluation.md, plots)
+    evaluation_json = _At("evaluation", EVALUATION)
 
     def checkpoint(self, steps: int) -> tuple[Path, Path]:
         """(model, VecNormalize statistics) of the checkpoint at `steps` env steps."""
@@ -121,49 +125,6 @@ class RunDir:
         fixed = [p for p in (self.model, self.last_model, self.best_model) if p.is_file()]
         return fixed + [p for _, p in self.saved_checkpoints()]
 
-    # the record of the run
-    @property
-    def config(self) -> Path:
-        return self.root / self.CONFIG
-
     def args(self, session: int = 0) -> Path:
         """The parsed arguments of training session `session` (0: the first)."""
         return self.root / ("args.yml" if session == 0 else f"args_{session}.yml")
-
-    @property
-    def command(self) -> Path:
-        return self.root / self.COMMAND
-
-    @property
-    def state(self) -> Path:
-        return self.root / self.STATE
-
-    @property
-    def warm_start(self) -> Path:
-        return self.root / self.WARM_START
-
-    @property
-    def checkpoints(self) -> Path:
-        return self.root / "checkpoints"
-
-    @property
-    def eval(self) -> Path:
-        """The evaluations during training (evaluations.json, best_model.zip)."""
-        return self.root / "eval"
-
-    @property
-    def evaluations(self) -> Path:
-        return self.eval / self.EVALUATIONS
-
-    @property
-    def logs(self) -> Path:
-        return self.root / "logs"
-
-    @property
-    def evaluation(self) -> Path:
-        """The final evaluation's folder (evaluation.json, evaluation.md, plots)."""
-        return self.root / "evaluation"
-
-    @property
-    def evaluation_json(self) -> Path:
-        return self.evaluation / self.EVALUATION

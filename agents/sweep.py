@@ -82,19 +82,6 @@ _COLUMNS = {
 # command line
 
 
-def _int_at_least(flag: str, low: int):
-    def parse(text: str) -> int:
-        try:
-            value = float(text)
-        except ValueError:
-            value = math.nan
-        if not math.isfinite(value) or value != int(value) or value < low:
-            raise argparse.ArgumentTypeError(f"{flag}={text!r} is invalid: expected an integer >= {low}")
-        return int(value)
-
-    return parse
-
-
 def _positive_float(flag: str):
     def parse(text: str) -> float:
         try:
@@ -110,7 +97,7 @@ def _positive_float(flag: str):
 
 def _add_sweep_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("sweep")
-    g.add_argument("--seeds", "--seed", nargs="+", type=_int_at_least("--seeds", 0), metavar="S",
+    g.add_argument("--seeds", "--seed", nargs="+", type=cli.integer_at_least("--seeds", 0), metavar="S",
                    help="one trial per seed (required unless --resume; with --search: the one seed of every trial, default 0)")
     g.add_argument("--out", help="sweep directory: DIR/seed_<S>/ run directories, DIR/ray/ Tune state, DIR/sweep.json")
     g.add_argument("--resume", nargs="?", const=True, default=None, metavar="DIR",
@@ -120,14 +107,14 @@ def _add_sweep_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--address", help="Ray cluster address, e.g. ray://head:10001 or auto (default: $RAY_ADDRESS, else a local Ray)")
     g.add_argument("--cpus-per-trial", type=_positive_float("--cpus-per-trial"),
                    help=f"CPUs Ray reserves per trial (default {DEFAULT_CPUS_PER_TRIAL}, at most the local machine's)")
-    g.add_argument("--max-concurrent", type=_int_at_least("--max-concurrent", 1),
+    g.add_argument("--max-concurrent", type=cli.integer_at_least("--max-concurrent", 1),
                    help="at most this many trials at once (default: as many as the CPUs allow)")
     g.add_argument("--progress-bar", action="store_true", help="show train.py's progress bar in every trial (default off)")
-    g.add_argument("--bootstrap-reps", type=_int_at_least("--bootstrap-reps", 1), default=10000,
+    g.add_argument("--bootstrap-reps", type=cli.integer_at_least("--bootstrap-reps", 1), default=10000,
                    help="bootstrap replications of the 95 %% intervals (default 10000)")
     s = p.add_argument_group("hyperparameter search")
     s.add_argument("--search", choices=("optuna",), help="run a hyperparameter search instead of a seed sweep")
-    s.add_argument("--trials", type=_int_at_least("--trials", 1), help="number of search trials (required with --search)")
+    s.add_argument("--trials", type=cli.integer_at_least("--trials", 1), help="number of search trials (required with --search)")
     s.add_argument("--search-space", default=str(DEFAULT_SEARCH_SPACE), metavar="YML",
                    help="search space and objective (default agents/hyperparams/search.yml)")
     s.add_argument("--metric", help="objective <manoeuvre>/<metric> (default: the yml's objective.metric)")

@@ -232,7 +232,24 @@ _RATE_DOC = """
 """
 
 
-class _TorqueActionWrapper(gym.ActionWrapper):
+class _TorqueMethods:
+    """torque / torque_for / action_for of both torque actions, single and vector (over `self._ff`)."""
+
+    def torque(self, actions: np.ndarray, theta: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
+        """actions (1,) or (B, 1) in [-1, 1] at hub angles θ (B,) [rad] (and previous torques (B,) [N·m]
+        for the rate action) -> torques [N·m] (float32)."""
+        return self._ff.torque(actions, theta, previous)
+
+    def torque_for(self, actions: np.ndarray, observation: np.ndarray) -> np.ndarray:
+        """The torques [N·m] of actions (1,) or (B, 1) taken at raw observations (D,) or (B, D)."""
+        return self._ff.torque(actions, *self._ff.remember(observation))
+
+    def action_for(self, torques: np.ndarray, observation: np.ndarray) -> np.ndarray:
+        """The actions (B, 1) in [-1, 1] closest to giving `torques` (B,) [N·m] at raw observations (B, D)."""
+        return self._ff.action(torques, *self._ff.remember(observation))
+
+
+class _TorqueActionWrapper(_TorqueMethods, gym.ActionWrapper):
     """The single-env plumbing of both torque actions: keeps the last (θ, τ_prev) the env showed."""
 
     _ff: _Feedforward
@@ -256,21 +273,8 @@ class _TorqueActionWrapper(gym.ActionWrapper):
     def action(self, action):
         return self._ff.torque(np.asarray(action).reshape(1), self._theta, self._prev)
 
-    def torque(self, actions: np.ndarray, theta: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
-        """actions (1,) or (B, 1) in [-1, 1] at hub angles θ (B,) [rad] (and previous torques (B,) [N·m]
-        for the rate action) -> torques [N·m] (float32)."""
-        return self._ff.torque(actions, theta, previous)
 
-    def torque_for(self, actions: np.ndarray, observation: np.ndarray) -> np.ndarray:
-        """The torques [N·m] of actions (1,) or (B, 1) taken at raw observations (D,) or (B, D)."""
-        return self._ff.torque(actions, *self._ff.remember(observation))
-
-    def action_for(self, torques: np.ndarray, observation: np.ndarray) -> np.ndarray:
-        """The actions (B, 1) in [-1, 1] closest to giving `torques` (B,) [N·m] at raw observations (B, D)."""
-        return self._ff.action(torques, *self._ff.remember(observation))
-
-
-class _VectorTorqueActionWrapper(VectorWrapper):
+class _VectorTorqueActionWrapper(_TorqueMethods, VectorWrapper):
     """The vector plumbing of both torque actions (actions (N, 1)); autoreset rows start from their new episode."""
 
     _ff: _Feedforward
@@ -292,16 +296,6 @@ class _VectorTorqueActionWrapper(VectorWrapper):
         obs, rewards, terminated, truncated, info = self.env.step(self._ff.torque(a, self._theta, self._prev))
         self._theta, self._prev = self._ff.remember(obs)  # autoreset rows: θ0 and τ_hold(θ0) of the new episode
         return obs, rewards, terminated, truncated, info
-
-    def torque(self, actions: np.ndarray, theta: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
-        return self._ff.torque(actions, theta, previous)
-
-    def torque_for(self, actions: np.ndarray, observation: np.ndarray) -> np.ndarray:
-        return self._ff.torque(actions, *self._ff.remember(observation))
-
-    def action_for(self, torques: np.ndarray, observation: np.ndarray) -> np.ndarray:
-        """The actions (B, 1) in [-1, 1] closest to giving `torques` (B,) [N·m] at raw observations (B, D)."""
-        return self._ff.action(torques, *self._ff.remember(observation))
 
 
 class GravityFeedforwardAction(_TorqueActionWrapper, RecordConstructorArgs):
