@@ -199,7 +199,7 @@ def test_the_readme_layout_table_names_every_module_of_the_tree():
     """Every module of flexlink_gym/, flexlink_gym/physics/ and agents/ appears in README.md's Layout table."""
     readme = (ROOT / "README.md").read_text()
     table = readme.split("\n## Layout\n", 1)[1].split("\n## ", 1)[0]
-    for folder in ("flexlink_gym", "flexlink_gym/physics", "agents", "agents/evaluate"):
+    for folder in ("flexlink_gym", "flexlink_gym/physics", "agents", "agents/evaluate", "agents/sweep"):
         for f in sorted((ROOT / folder).glob("*.py")):
             if f.stem not in ("__init__", "__main__"):
                 assert f"`{f.stem}" in table or f"{f.stem}`" in table or f"/{f.name}" in table, \
