@@ -136,19 +136,20 @@ def _last_step(obs: np.ndarray, info: Mapping[str, Any], done: np.ndarray, mode:
 
 class _Feedforward:
     """The agent's [-1, 1] action as a hub torque (float32 out): around the holding torque
-    (`_FEEDFORWARD_DOC`) or, with max_rate, as a torque rate (`_RATE_DOC`)."""
+    (`_FEEDFORWARD_DOC`) or, with max_torque_rate, as a torque rate (`_RATE_DOC`)."""
 
     def __init__(self, action_space: spaces.Box, params, feedforward: bool, task, wrapper: str,
-                 max_rate: float | None = None, observation_space: spaces.Space | None = None):
+                 max_torque_rate: float | None = None, observation_space: spaces.Space | None = None):
         if not isinstance(action_space, spaces.Box) or action_space.shape != (1,):
             raise ValueError(f"{wrapper}: action_space={action_space!r} is invalid: expected the FlexLink-v0 torque Box (1,)")
         self.low = action_space.low.astype(np.float64)
         self.high = action_space.high.astype(np.float64)
         self.feedforward = _check_bool("feedforward", feedforward)
-        self.max_rate = None if max_rate is None else _check_weight("max_rate", max_rate, positive=True)
-        self.link = FlexibleLink(_nominal_params(params, task)) if self.feedforward and self.max_rate is None else None
+        self.max_torque_rate = (None if max_torque_rate is None
+                                else _check_weight("max_torque_rate", max_torque_rate, positive=True))
+        self.link = FlexibleLink(_nominal_params(params, task)) if self.feedforward and self.max_torque_rate is None else None
         self.prev_index = None
-        if self.max_rate is not None:  # τ_prev is read from the raw observation
+        if self.max_torque_rate is not None:  # τ_prev is read from the raw observation
             self.prev_index = _layout(observation_space, task, wrapper).previous_torque
 
     def holding_torque(self, theta: np.ndarray) -> np.ndarray:
@@ -158,9 +159,9 @@ class _Feedforward:
     def torque(self, actions: np.ndarray, theta: np.ndarray | None, previous: np.ndarray | None = None) -> np.ndarray:
         """actions (1,) or (B, 1) in [-1, 1], θ (B,) [rad], τ_prev (B,) [N·m] -> torques of the actions' shape."""
         a = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
-        if self.max_rate is not None:
+        if self.max_torque_rate is not None:
             prev = np.asarray(previous, dtype=np.float64).reshape(-1)
-            out = (prev[:, None] if a.ndim == 2 else prev.reshape(a.shape)) + self.max_rate * a
+            out = (prev[:, None] if a.ndim == 2 else prev.reshape(a.shape)) + self.max_torque_rate * a
             return np.clip(out, self.low, self.high).astype(np.float32)
         out = self.low + 0.5 * (a + 1.0) * (self.high - self.low)
         if self.link is not None:
@@ -171,8 +172,8 @@ class _Feedforward:
     def action(self, torques: np.ndarray, theta: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
         """The inverse of `torque`: torques (B,) [N·m] -> the actions (B, 1) in [-1, 1] closest to giving them."""
         tau = np.asarray(torques, dtype=np.float64).reshape(-1, 1)
-        if self.max_rate is not None:
-            a = (tau - np.asarray(previous, dtype=np.float64).reshape(-1, 1)) / self.max_rate
+        if self.max_torque_rate is not None:
+            a = (tau - np.asarray(previous, dtype=np.float64).reshape(-1, 1)) / self.max_torque_rate
         else:
             if self.link is not None:
                 tau = tau - self.holding_torque(np.asarray(theta, dtype=np.float64).reshape(-1))[:, None]
@@ -322,19 +323,18 @@ class TorqueRateAction(_TorqueActionWrapper, RecordConstructorArgs):
 
     def __init__(self, env: gym.Env, max_torque_rate: float):
         RecordConstructorArgs.__init__(self, max_torque_rate=max_torque_rate)
+        rate = _check_weight("max_torque_rate", max_torque_rate, positive=True)  # required: None is refused
         self._init_action(env, _Feedforward(env.action_space, None, False, _unwrapped_task(env), type(self).__name__,
-                                            _check_weight("max_torque_rate", max_torque_rate, positive=True),
-                                            env.observation_space))
+                                            rate, env.observation_space))
 
 
 class VectorTorqueRateAction(_VectorTorqueActionWrapper):
     __doc__ = "The action as a torque rate: τ = τ_prev + max_torque_rate·a (vector env; actions (N, 1)).\n" + _RATE_DOC
 
     def __init__(self, env: gym.vector.VectorEnv, max_torque_rate: float):
+        rate = _check_weight("max_torque_rate", max_torque_rate, positive=True)  # required: None is refused
         self._init_action(env, _Feedforward(env.single_action_space, None, False, _unwrapped_task(env),
-                                            type(self).__name__,
-                                            _check_weight("max_torque_rate", max_torque_rate, positive=True),
-                                            env.single_observation_space))
+                                            type(self).__name__, rate, env.single_observation_space))
 
 
 # ---------------------------------------------------------------------------------------------

@@ -269,5 +269,6 @@ def test_torque_rate_action_changes_the_previous_torque_and_adds_no_feedforward(
     prev = obs[:, ObservationLayout(2).previous_torque][:, None]
     np.testing.assert_allclose(venv.torque_for(np.array([[0.5], [-1.0]], np.float32), obs),
                                prev + np.array([[2.0], [-4.0]]), atol=1e-5)
-    with pytest.raises(ValueError, match="max_torque_rate"):
-        TorqueRateAction(gym.make("FlexLink-v0"), max_torque_rate=0.0)
+    for bad in (0.0, None, float("nan")):
+        with pytest.raises(ValueError, match="max_torque_rate"):
+            TorqueRateAction(gym.make("FlexLink-v0"), max_torque_rate=bad)
