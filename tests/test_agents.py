@@ -145,6 +145,38 @@ def test_zoo_config_values():
         cfg.validate_hyperparams({"n_stepz": 3})
 
 
+@pytest.mark.parametrize("settings", [
+    cfg.AgentSettings(max_torque_rate=15.0, drop=("time",), angle_error=True),
+    cfg.AgentSettings(gravity_feedforward=True, scale="typical"),
+    cfg.AgentSettings(feedforward_params={"payload_mass": 0.1}, drop=("time", "theta0")),
+])
+def test_agent_settings_round_trip_through_the_zoo_env_wrapper(settings):
+    """The env_wrapper list written to config.yml reads back as the same settings, with the wrappers' spelling."""
+    spec = settings.env_wrapper()
+    assert cfg.AgentSettings.from_hyperparams({"env_wrapper": spec}) == settings
+    action = next(iter(spec[0]))
+    assert action.endswith("TorqueRateAction" if settings.max_torque_rate else "GravityFeedforwardAction")
+    if settings.drop:
+        assert spec[-1]["flexlink_gym.wrappers.AgentObservation"]["drop"] == list(settings.drop)
+
+
+@pytest.mark.parametrize("env_wrapper, field", [
+    ([{"flexlink_gym.wrappers.TorqueRateAction": {"max_rate": 15.0}}], "max_rate"),  # the old spelling
+    ([{"flexlink_gym.wrappers.TorqueRateAction": {}}], "max_torque_rate"),
+    ([{"flexlink_gym.wrappers.AgentObservation": {"drop_obs": ["time"]}}], "drop_obs"),
+    ([{"flexlink_gym.wrappers.AgentObservation": {"drop": "time"}}], "drop='time'"),
+    ([{"flexlink_gym.wrappers.NoSuchWrapper": {}}], "NoSuchWrapper"),
+])
+def test_agent_settings_name_the_bad_entry(env_wrapper, field):
+    with pytest.raises(ValueError, match=field):
+        cfg.AgentSettings.from_hyperparams({"env_wrapper": env_wrapper})
+
+
+def test_a_torque_rate_adds_no_gravity_feedforward():
+    with pytest.raises(ValueError, match="gravity_feedforward=True is invalid with max_torque_rate=15.0"):
+        cfg.AgentSettings(gravity_feedforward=True, max_torque_rate=15.0)
+
+
 # --- the FE plant's modal observation -------------------------------------------------------------
 
 
