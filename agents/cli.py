@@ -27,19 +27,27 @@ from .config import parse_assignments
 from .training import TrainArgs, resolve, train
 
 
-def integer_at_least(flag: str, low: int):
-    """An argparse type: an integer >= low (1e6 and 2.0 are accepted); the error names the flag."""
+def number_flag(flag: str, low: float, integer: bool = True, strict: bool = False):
+    """An argparse type: an integer (1e6 and 2.0 are accepted) or a number, >= low (> low with
+    `strict`); the error names the flag, the value and the range."""
+    kind, op = ("an integer" if integer else "a number"), (">" if strict else ">=")
 
-    def parse(text: str) -> int:
+    def parse(text: str):
         try:
             value = float(text)
         except ValueError:
             value = math.nan
-        if not math.isfinite(value) or value != int(value) or value < low:
-            raise argparse.ArgumentTypeError(f"{flag}={text!r} is invalid: expected an integer >= {low}")
-        return int(value)
+        if (not math.isfinite(value) or (integer and value != int(value))
+                or (value <= low if strict else value < low)):
+            raise argparse.ArgumentTypeError(f"{flag}={text!r} is invalid: expected {kind} {op} {low:g}")
+        return int(value) if integer else value
 
     return parse
+
+
+def integer_at_least(flag: str, low: int):
+    """An argparse type: an integer >= low; the error names the flag."""
+    return number_flag(flag, low)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -66,19 +66,6 @@ DEFAULT_SEARCH_SPACE = Path(__file__).resolve().parent.parent / "hyperparams" / 
 DEFAULT_CPUS_PER_TRIAL = 2
 
 
-def _positive_float(flag: str):
-    def parse(text: str) -> float:
-        try:
-            value = float(text)
-        except ValueError:
-            value = math.nan
-        if not math.isfinite(value) or value <= 0:
-            raise argparse.ArgumentTypeError(f"{flag}={text!r} is invalid: expected a number > 0")
-        return value
-
-    return parse
-
-
 def _add_sweep_options(p: argparse.ArgumentParser) -> None:
     g = p.add_argument_group("sweep")
     g.add_argument("--seeds", "--seed", nargs="+", type=train_cli.integer_at_least("--seeds", 0), metavar="S",
@@ -89,7 +76,7 @@ def _add_sweep_options(p: argparse.ArgumentParser) -> None:
     g.add_argument("--overwrite", action="store_true",
                    help="start the sweep in --out afresh, re-training seeds whose run directories exist")
     g.add_argument("--address", help="Ray cluster address, e.g. ray://head:10001 or auto (default: $RAY_ADDRESS, else a local Ray)")
-    g.add_argument("--cpus-per-trial", type=_positive_float("--cpus-per-trial"),
+    g.add_argument("--cpus-per-trial", type=train_cli.number_flag("--cpus-per-trial", 0, integer=False, strict=True),
                    help=f"CPUs Ray reserves per trial (default {DEFAULT_CPUS_PER_TRIAL}, at most the local machine's)")
     g.add_argument("--max-concurrent", type=train_cli.integer_at_least("--max-concurrent", 1),
                    help="at most this many trials at once (default: as many as the CPUs allow)")
