@@ -6,7 +6,7 @@ share one implementation of the transform. Their kwargs are plain data, so an RL
 CleanRL `make_env` or an RLlib config can name them:
 
     env_wrapper:                                          # RL Zoo (agents/hyperparams/ppo.yml)
-      - flexlink_gym.wrappers.GravityFeedforwardAction: {}
+      - flexlink_gym.wrappers.TorqueRateAction: {max_torque_rate: 15.0}
       - flexlink_gym.wrappers.AgentObservation: {drop: [time], angle_error: true}
 
     env = AgentObservation(GravityFeedforwardAction(gym.make("FlexLink-v0")), drop=["time"], angle_error=True)
@@ -19,9 +19,11 @@ through every wrapper.
 | wrapper                    | what it does                                                        |
 |----------------------------|---------------------------------------------------------------------|
 | `GravityFeedforwardAction` | action in [-1, 1] → torque [N·m], plus the gravity holding torque   |
+| `TorqueRateAction`         | action in [-1, 1] → torque change from the previous torque [N·m]    |
 | `EpisodeMetrics`           | `info["flexlink"]` at each episode's end: residual vibration, ...   |
 | `PrecisionReward`          | training-only linear pull to rest at the target (reward shaping)    |
 | `AgentObservation`         | the agent's observation: task features dropped, θ − target, scaling |
+| `HistoryObservation`       | the last k observations and actions (`flexlink_gym.history`)        |
 
 The vector forms work with both autoreset modes of the native vector env that reset by
 themselves (`NEXT_STEP`, the default, and `SAME_STEP`, where a finished sub-env's last observation is `info["final_obs"]` and
@@ -42,9 +44,10 @@ from gymnasium.utils import RecordConstructorArgs
 from gymnasium.vector import AutoresetMode, VectorWrapper
 from gymnasium.vector.utils import batch_space
 
+from .history import HistoryObservation, VectorHistoryObservation
 from .physics.link import FlexibleLink
 from .physics.params import LinkParams
-from .task import BAND_ANGLE, BAND_ANGLE_MIN, BAND_VIBRATION, OBS_FEATURES
+from .task import BAND_ANGLE, BAND_ANGLE_MIN, BAND_VIBRATION, OBS_FEATURES, ObservationLayout
 
 #: names of the task features after the physical state [θ, a, θ̇, ȧ] in FlexLink-v0 observations
 TASK_FEATURES = OBS_FEATURES
@@ -74,17 +77,20 @@ def _unwrapped_task(env):
     return getattr(getattr(env, "unwrapped", None), "task", None)
 
 
-def _state_size(space: spaces.Space, task, wrapper: str) -> int:
-    """2 + 2n of a raw FlexLink-v0 observation space; ValueError if the space is not one."""
+def _layout(space: spaces.Space, task, wrapper: str) -> ObservationLayout:
+    """The `ObservationLayout` of a raw FlexLink-v0 observation space; ValueError if the space is not one."""
     if not isinstance(space, spaces.Box) or len(space.shape) != 1:
         raise ValueError(f"{wrapper}: observation_space={space!r} is invalid: expected the raw FlexLink-v0 Box (2n+6,)")
     dim = int(space.shape[0])
-    n = (dim - 2 - len(TASK_FEATURES)) // 2
-    if n < 1 or 2 + 2 * n + len(TASK_FEATURES) != dim or (task is not None and int(task.n) != n):
+    try:
+        layout = ObservationLayout.from_size(dim, "observation_space")
+    except ValueError:
+        layout = None
+    if layout is None or (task is not None and int(task.n) != layout.n):
         raise ValueError(f"{wrapper}: observation_space has {dim} entries: expected the raw FlexLink-v0 observation "
                          "[θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time, previous_torque] "
                          "(apply it below AgentObservation)")
-    return 2 + 2 * n
+    return layout
 
 
 def _nominal_params(params, task) -> LinkParams:
@@ -131,21 +137,22 @@ def _last_step(obs: np.ndarray, info: Mapping[str, Any], done: np.ndarray, mode:
 
 
 class _Feedforward:
-    """The agent's [-1, 1] action as a hub torque (float32 out); see `_FEEDFORWARD_DOC`."""
+    """The agent's [-1, 1] action as a hub torque (float32 out): around the holding torque
+    (`_FEEDFORWARD_DOC`) or, with max_torque_rate, as a torque rate (`_RATE_DOC`)."""
 
     def __init__(self, action_space: spaces.Box, params, feedforward: bool, task, wrapper: str,
-                 max_rate: float | None = None, observation_space: spaces.Space | None = None):
+                 max_torque_rate: float | None = None, observation_space: spaces.Space | None = None):
         if not isinstance(action_space, spaces.Box) or action_space.shape != (1,):
             raise ValueError(f"{wrapper}: action_space={action_space!r} is invalid: expected the FlexLink-v0 torque Box (1,)")
         self.low = action_space.low.astype(np.float64)
         self.high = action_space.high.astype(np.float64)
         self.feedforward = _check_bool("feedforward", feedforward)
-        self.max_rate = None if max_rate is None else _check_weight("max_rate", max_rate, positive=True)
-        self.link = FlexibleLink(_nominal_params(params, task)) if self.feedforward and self.max_rate is None else None
+        self.max_torque_rate = (None if max_torque_rate is None
+                                else _check_weight("max_torque_rate", max_torque_rate, positive=True))
+        self.link = FlexibleLink(_nominal_params(params, task)) if self.feedforward and self.max_torque_rate is None else None
         self.prev_index = None
-        if self.max_rate is not None:  # τ_prev is read from the raw observation
-            S = _state_size(observation_space, task, wrapper)
-            self.prev_index = S + TASK_FEATURES.index("previous_torque")
+        if self.max_torque_rate is not None:  # τ_prev is read from the raw observation
+            self.prev_index = _layout(observation_space, task, wrapper).previous_torque
 
     def holding_torque(self, theta: np.ndarray) -> np.ndarray:
         """τ_hold(θ) [N·m] of the nominal link, θ (B,) [rad]."""
@@ -154,9 +161,9 @@ class _Feedforward:
     def torque(self, actions: np.ndarray, theta: np.ndarray | None, previous: np.ndarray | None = None) -> np.ndarray:
         """actions (1,) or (B, 1) in [-1, 1], θ (B,) [rad], τ_prev (B,) [N·m] -> torques of the actions' shape."""
         a = np.clip(np.asarray(actions, dtype=np.float64), -1.0, 1.0)
-        if self.max_rate is not None:
+        if self.max_torque_rate is not None:
             prev = np.asarray(previous, dtype=np.float64).reshape(-1)
-            out = (prev[:, None] if a.ndim == 2 else prev.reshape(a.shape)) + self.max_rate * a
+            out = (prev[:, None] if a.ndim == 2 else prev.reshape(a.shape)) + self.max_torque_rate * a
             return np.clip(out, self.low, self.high).astype(np.float32)
         out = self.low + 0.5 * (a + 1.0) * (self.high - self.low)
         if self.link is not None:
@@ -167,8 +174,8 @@ class _Feedforward:
     def action(self, torques: np.ndarray, theta: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
         """The inverse of `torque`: torques (B,) [N·m] -> the actions (B, 1) in [-1, 1] closest to giving them."""
         tau = np.asarray(torques, dtype=np.float64).reshape(-1, 1)
-        if self.max_rate is not None:
-            a = (tau - np.asarray(previous, dtype=np.float64).reshape(-1, 1)) / self.max_rate
+        if self.max_torque_rate is not None:
+            a = (tau - np.asarray(previous, dtype=np.float64).reshape(-1, 1)) / self.max_torque_rate
         else:
             if self.link is not None:
                 tau = tau - self.holding_torque(np.asarray(theta, dtype=np.float64).reshape(-1))[:, None]
@@ -179,7 +186,7 @@ class _Feedforward:
         """(θ, τ_prev) of raw observations (D,) or (B, D), as float64 arrays (B,)."""
         obs2 = np.asarray(obs, dtype=np.float64).reshape(-1, np.shape(obs)[-1])
         prev = obs2[:, self.prev_index].copy() if self.prev_index is not None else None
-        return obs2[:, 0].copy(), prev
+        return obs2[:, ObservationLayout.theta].copy(), prev
 
 
 _FEEDFORWARD_DOC = """
@@ -204,23 +211,55 @@ _FEEDFORWARD_DOC = """
             fields); None: the wrapped env's nominal `params` (its randomised episodes are not
             known to the agent, so the nominal link is what a controller would compensate).
         feedforward: False gives the plain rescale τ = max_torque·a (no holding torque).
-        max_rate: None (the above), or a torque rate [N·m per control step]: the action is then the
-            change of torque, τ = clip(τ_prev + max_rate·a, −max_torque, max_torque), τ_prev the
-            previous applied torque of the raw observation (at reset the holding torque at θ0, so
-            a = 0 holds the link still). Torque chatter is then impossible by construction, and the
-            exploration noise of a Gaussian policy perturbs the torque rate, not the torque.
+"""
+
+_RATE_DOC = """
+    The agent acts in [-1, 1] on the torque's change; the env gets the hub torque
+
+        τ = clip(τ_prev + max_torque_rate·a, −max_torque, max_torque)      [N·m]
+
+    with a clipped to [-1, 1] first and τ_prev the previous applied torque of the raw observation
+    (`previous_torque`; at reset the holding torque at θ0, so a = 0 holds the link still). No
+    gravity feedforward is added: the previous torque already holds the link. Torque chatter is
+    impossible by construction, and the exploration noise of a Gaussian policy perturbs the
+    torque rate, not the torque.
+
+    | Num | Action                             | Min | Max | Unit            |
+    |-----|------------------------------------|-----|-----|-----------------|
+    | 0   | change of the hub torque           | -1  | 1   | max_torque_rate |
+
+    The observation space is the wrapped env's.
+
+    Args:
+        max_torque_rate: the torque change of a = 1 [N·m per control step] (> 0).
 """
 
 
-class GravityFeedforwardAction(gym.ActionWrapper, RecordConstructorArgs):
-    __doc__ = "Torque rescaled to [-1, 1] around the gravity holding torque (single env).\n" + _FEEDFORWARD_DOC
+class _TorqueMethods:
+    """torque / torque_for / action_for of both torque actions, single and vector (over `self._ff`)."""
 
-    def __init__(self, env: gym.Env, params: LinkParams | Mapping[str, Any] | None = None, feedforward: bool = True,
-                 max_rate: float | None = None):
-        RecordConstructorArgs.__init__(self, params=params, feedforward=feedforward, max_rate=max_rate)
+    def torque(self, actions: np.ndarray, theta: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
+        """actions (1,) or (B, 1) in [-1, 1] at hub angles θ (B,) [rad] (and previous torques (B,) [N·m]
+        for the rate action) -> torques [N·m] (float32)."""
+        return self._ff.torque(actions, theta, previous)
+
+    def torque_for(self, actions: np.ndarray, observation: np.ndarray) -> np.ndarray:
+        """The torques [N·m] of actions (1,) or (B, 1) taken at raw observations (D,) or (B, D)."""
+        return self._ff.torque(actions, *self._ff.remember(observation))
+
+    def action_for(self, torques: np.ndarray, observation: np.ndarray) -> np.ndarray:
+        """The actions (B, 1) in [-1, 1] closest to giving `torques` (B,) [N·m] at raw observations (B, D)."""
+        return self._ff.action(torques, *self._ff.remember(observation))
+
+
+class _TorqueActionWrapper(_TorqueMethods, gym.ActionWrapper):
+    """The single-env plumbing of both torque actions: keeps the last (θ, τ_prev) the env showed."""
+
+    _ff: _Feedforward
+
+    def _init_action(self, env: gym.Env, ff: _Feedforward) -> None:
         gym.ActionWrapper.__init__(self, env)
-        self._ff = _Feedforward(env.action_space, params, feedforward, _unwrapped_task(env), type(self).__name__,
-                                max_rate, env.observation_space)
+        self._ff = ff
         self.action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self._theta, self._prev = np.zeros(1), np.zeros(1)
 
@@ -237,29 +276,15 @@ class GravityFeedforwardAction(gym.ActionWrapper, RecordConstructorArgs):
     def action(self, action):
         return self._ff.torque(np.asarray(action).reshape(1), self._theta, self._prev)
 
-    def torque(self, actions: np.ndarray, theta: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
-        """actions (1,) or (B, 1) in [-1, 1] at hub angles θ (B,) [rad] (and previous torques (B,) [N·m]
-        with max_rate) -> torques [N·m] (float32)."""
-        return self._ff.torque(actions, theta, previous)
 
-    def torque_for(self, actions: np.ndarray, observation: np.ndarray) -> np.ndarray:
-        """The torques [N·m] of actions (1,) or (B, 1) taken at raw observations (D,) or (B, D)."""
-        return self._ff.torque(actions, *self._ff.remember(observation))
+class _VectorTorqueActionWrapper(_TorqueMethods, VectorWrapper):
+    """The vector plumbing of both torque actions (actions (N, 1)); autoreset rows start from their new episode."""
 
-    def action_for(self, torques: np.ndarray, observation: np.ndarray) -> np.ndarray:
-        """The actions (B, 1) in [-1, 1] closest to giving `torques` (B,) [N·m] at raw observations (B, D)."""
-        return self._ff.action(torques, *self._ff.remember(observation))
+    _ff: _Feedforward
 
-
-class VectorGravityFeedforwardAction(VectorWrapper):
-    __doc__ = ("Torque rescaled to [-1, 1] around the gravity holding torque (vector env; actions (N, 1)).\n"
-               + _FEEDFORWARD_DOC)
-
-    def __init__(self, env: gym.vector.VectorEnv, params: LinkParams | Mapping[str, Any] | None = None,
-                 feedforward: bool = True, max_rate: float | None = None):
-        super().__init__(env)
-        self._ff = _Feedforward(env.single_action_space, params, feedforward, _unwrapped_task(env), type(self).__name__,
-                                max_rate, env.single_observation_space)
+    def _init_action(self, env: gym.vector.VectorEnv, ff: _Feedforward) -> None:
+        VectorWrapper.__init__(self, env)
+        self._ff = ff
         self.single_action_space = spaces.Box(-1.0, 1.0, shape=(1,), dtype=np.float32)
         self.action_space = batch_space(self.single_action_space, self.num_envs)
         self._theta, self._prev = np.zeros(self.num_envs), np.zeros(self.num_envs)
@@ -275,15 +300,43 @@ class VectorGravityFeedforwardAction(VectorWrapper):
         self._theta, self._prev = self._ff.remember(obs)  # autoreset rows: θ0 and τ_hold(θ0) of the new episode
         return obs, rewards, terminated, truncated, info
 
-    def torque(self, actions: np.ndarray, theta: np.ndarray, previous: np.ndarray | None = None) -> np.ndarray:
-        return self._ff.torque(actions, theta, previous)
 
-    def torque_for(self, actions: np.ndarray, observation: np.ndarray) -> np.ndarray:
-        return self._ff.torque(actions, *self._ff.remember(observation))
+class GravityFeedforwardAction(_TorqueActionWrapper, RecordConstructorArgs):
+    __doc__ = "Torque rescaled to [-1, 1] around the gravity holding torque (single env).\n" + _FEEDFORWARD_DOC
 
-    def action_for(self, torques: np.ndarray, observation: np.ndarray) -> np.ndarray:
-        """The actions (B, 1) in [-1, 1] closest to giving `torques` (B,) [N·m] at raw observations (B, D)."""
-        return self._ff.action(torques, *self._ff.remember(observation))
+    def __init__(self, env: gym.Env, params: LinkParams | Mapping[str, Any] | None = None, feedforward: bool = True):
+        RecordConstructorArgs.__init__(self, params=params, feedforward=feedforward)
+        self._init_action(env, _Feedforward(env.action_space, params, feedforward, _unwrapped_task(env),
+                                            type(self).__name__))
+
+
+class VectorGravityFeedforwardAction(_VectorTorqueActionWrapper):
+    __doc__ = ("Torque rescaled to [-1, 1] around the gravity holding torque (vector env; actions (N, 1)).\n"
+               + _FEEDFORWARD_DOC)
+
+    def __init__(self, env: gym.vector.VectorEnv, params: LinkParams | Mapping[str, Any] | None = None,
+                 feedforward: bool = True):
+        self._init_action(env, _Feedforward(env.single_action_space, params, feedforward, _unwrapped_task(env),
+                                            type(self).__name__))
+
+
+class TorqueRateAction(_TorqueActionWrapper, RecordConstructorArgs):
+    __doc__ = "The action as a torque rate: τ = τ_prev + max_torque_rate·a (single env).\n" + _RATE_DOC
+
+    def __init__(self, env: gym.Env, max_torque_rate: float):
+        RecordConstructorArgs.__init__(self, max_torque_rate=max_torque_rate)
+        rate = _check_weight("max_torque_rate", max_torque_rate, positive=True)  # required: None is refused
+        self._init_action(env, _Feedforward(env.action_space, None, False, _unwrapped_task(env), type(self).__name__,
+                                            rate, env.observation_space))
+
+
+class VectorTorqueRateAction(_VectorTorqueActionWrapper):
+    __doc__ = "The action as a torque rate: τ = τ_prev + max_torque_rate·a (vector env; actions (N, 1)).\n" + _RATE_DOC
+
+    def __init__(self, env: gym.vector.VectorEnv, max_torque_rate: float):
+        rate = _check_weight("max_torque_rate", max_torque_rate, positive=True)  # required: None is refused
+        self._init_action(env, _Feedforward(env.single_action_space, None, False, _unwrapped_task(env),
+                                            type(self).__name__, rate, env.single_observation_space))
 
 
 # ---------------------------------------------------------------------------------------------
@@ -303,22 +356,21 @@ class _Observation:
         self.angle_error = _check_bool("angle_error", angle_error)
         if scale is not None and scale not in OBS_SCALES:
             raise ValueError(f"scale={scale!r} is invalid: expected null or one of {list(OBS_SCALES)}")
-        state = _state_size(space, task, wrapper)
-        dim = int(space.shape[0])
-        gone = {state + TASK_FEATURES.index(name) for name in drop}
-        self.columns = np.array([i for i in range(dim) if i not in gone], dtype=np.int64)
-        self.target_index = state
+        layout = _layout(space, task, wrapper)
+        gone = {layout.feature(name) for name in drop}
+        self.columns = np.array([i for i in range(layout.size) if i not in gone], dtype=np.int64)
+        self.theta_index, self.target_index = layout.theta, layout.target
         self.identity = not gone and not self.angle_error and scale is None
         low, high = space.low[self.columns], space.high[self.columns]
         if self.angle_error:
-            span = np.float32(space.high[0] + space.high[self.target_index])
+            span = np.float32(space.high[self.theta_index] + space.high[self.target_index])
             low, high = np.append(low, -span), np.append(high, span)
         self.divisor = None
         if scale is not None:
             full = typical_scales(space, task) if scale == "typical" else np.maximum(np.abs(space.low), np.abs(space.high))
             div = full[self.columns]
             if self.angle_error:
-                div = np.append(div, full[0] if scale == "typical" else float(span))
+                div = np.append(div, full[self.theta_index] if scale == "typical" else float(span))
             self.divisor = div.astype(np.float32)
             low, high = low / self.divisor, high / self.divisor
         self.space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
@@ -329,7 +381,7 @@ class _Observation:
             return obs
         out = obs[..., self.columns]
         if self.angle_error:
-            err = obs[..., 0:1] - obs[..., self.target_index:self.target_index + 1]
+            err = obs[..., self.theta_index:self.theta_index + 1] - obs[..., self.target_index:self.target_index + 1]
             out = np.concatenate([out, err], axis=-1)
         if self.divisor is not None:
             out = out / self.divisor
@@ -346,18 +398,18 @@ def typical_scales(space: spaces.Box, task=None) -> np.ndarray:
     clamped natural frequencies.
     """
     high = np.asarray(space.high, dtype=np.float64)
-    state = _state_size(space, task, "typical_scales")
-    n = (state - 2) // 2
+    lay = _layout(space, task, "typical_scales")
+    n = lay.n
     link = task.link if task is not None and getattr(task, "link", None) is not None else FlexibleLink(LinkParams(n_modes=n))
     ratio = float(link.natural_frequencies[0]) / np.asarray(link.natural_frequencies, dtype=np.float64)
     out = np.empty_like(high)
-    out[0] = 0.5
-    out[1:n + 1] = 0.05 * ratio**2
-    out[n + 1] = 5.0
-    out[n + 2:state] = 2.0 * ratio
-    out[state:state + 2] = 0.5
-    out[state + 2] = high[state + 2]  # time: the episode duration
-    out[state + 3] = high[state + 3]  # previous torque: max_torque
+    out[lay.theta] = 0.5
+    out[lay.a] = 0.05 * ratio**2
+    out[lay.theta_dot] = 5.0
+    out[lay.a_dot] = 2.0 * ratio
+    out[lay.target] = out[lay.theta0] = 0.5
+    out[lay.time] = high[lay.time]  # the episode duration
+    out[lay.previous_torque] = high[lay.previous_torque]  # max_torque
     return out
 
 
@@ -442,7 +494,8 @@ class _Metrics:
     """Per-row accumulators of the residual vibration and the peak torque."""
 
     def __init__(self, space: spaces.Box, task, size: int, residual_window: float, wrapper: str):
-        self.target_index = _state_size(space, task, wrapper)
+        layout = _layout(space, task, wrapper)
+        self.theta_index, self.target_index = layout.theta, layout.target
         duration = float(task.episode_duration) if task is not None else 1.0
         window = _check_weight("residual_window", residual_window, positive=True)
         self.window_start = duration - window
@@ -466,7 +519,7 @@ class _Metrics:
         last = np.asarray(last_obs, dtype=np.float32)
         return {
             "residual_vibration": self.resid[rows].copy(),
-            "final_angle_error": np.abs(last[..., 0] - last[..., self.target_index]).astype(np.float64),
+            "final_angle_error": np.abs(last[..., self.theta_index] - last[..., self.target_index]).astype(np.float64),
             "peak_torque": self.peak[rows].copy(),
             "env_return": self.ret[rows].copy(),
             "failure": np.asarray(failure, dtype=bool),
@@ -573,9 +626,8 @@ class VectorEpisodeMetrics(VectorWrapper):
 class _Shaping:
     def __init__(self, space, task, w_angle, angle_scale, w_vib, vib_scale, wrapper, w_progress=0.0, gamma=0.995,
                  w_calm=0.0, w_settle=0.0):
-        self.target_index = _state_size(space, task, wrapper)
+        self.layout = _layout(space, task, wrapper)
         self.w_settle = _check_weight("w_settle", w_settle)
-        self.n = (self.target_index - 2) // 2
         self.w_calm = _check_weight("w_calm", w_calm)
         link = FlexibleLink(_nominal_params(None, task))
         self.tip = np.asarray(link.model.tip, dtype=np.float64)  # v_t = tip·a [m]
@@ -592,22 +644,23 @@ class _Shaping:
     def potential(self, obs: np.ndarray) -> np.ndarray:
         """Φ(s) of raw observations (D,) or (B, D): the progress, calm and settle potentials (see the doc)."""
         o = np.asarray(obs, dtype=np.float64)
-        target = o[..., self.target_index]
-        e = o[..., 0] - target
+        lay = self.layout
+        theta, target = o[..., lay.theta], o[..., lay.target]
+        e = theta - target
         phi = -self.w_progress * np.abs(e) / PROGRESS_SCALE
         if self.w_calm > 0 or self.w_settle > 0:  # the nominal link's tip vibration about its static sag
-            vib = o[..., 1:self.n + 1] @ self.tip - np.cos(o[..., 0]) * self.sag0
+            vib = o[..., lay.a] @ self.tip - np.cos(theta) * self.sag0
             if self.w_calm > 0:
                 phi = phi - self.w_calm * np.abs(vib) / CALM_SCALE
             if self.w_settle > 0:  # log distances to the settling band (1 % of the move, 1 mm)
-                theta0 = o[..., self.target_index + OBS_FEATURES.index("theta0") - OBS_FEATURES.index("target")]
+                theta0 = o[..., lay.theta0]
                 eps = np.maximum(BAND_ANGLE * np.abs(target - theta0), BAND_ANGLE_MIN)
                 phi = phi - self.w_settle * (np.log1p(np.abs(e) / eps) + np.log1p(np.abs(vib) / BAND_VIBRATION))
         return phi
 
     def cost(self, last_obs: np.ndarray, tip, sag) -> np.ndarray:
         last = np.asarray(last_obs, dtype=np.float64)
-        e = np.abs(last[..., 0] - last[..., self.target_index])
+        e = np.abs(last[..., self.layout.theta] - last[..., self.layout.target])
         dv = np.abs(np.asarray(tip, dtype=np.float64) - np.asarray(sag, dtype=np.float64))
         return self.w_angle * np.minimum(e / self.angle_scale, 1.0) + self.w_vib * np.minimum(dv / self.vib_scale, 1.0)
 
@@ -706,11 +759,13 @@ class VectorPrecisionReward(VectorWrapper):
 #: the vector form of each single-env wrapper (what the harness applies to the native vector env)
 VECTOR_FORMS: dict[type, type] = {
     GravityFeedforwardAction: VectorGravityFeedforwardAction,
+    TorqueRateAction: VectorTorqueRateAction,
     EpisodeMetrics: VectorEpisodeMetrics,
     PrecisionReward: VectorPrecisionReward,
     AgentObservation: VectorAgentObservation,
+    HistoryObservation: VectorHistoryObservation,
 }
 
-__all__ = ["AgentObservation", "EpisodeMetrics", "GravityFeedforwardAction", "PrecisionReward", "TASK_FEATURES",
-           "VECTOR_FORMS", "VectorAgentObservation", "VectorEpisodeMetrics", "VectorGravityFeedforwardAction",
-           "VectorPrecisionReward", "typical_scales"]
+__all__ = ["AgentObservation", "EpisodeMetrics", "GravityFeedforwardAction", "HistoryObservation", "PrecisionReward", "TASK_FEATURES",
+           "TorqueRateAction", "VECTOR_FORMS", "VectorAgentObservation", "VectorEpisodeMetrics",
+           "VectorGravityFeedforwardAction", "VectorHistoryObservation", "VectorPrecisionReward", "VectorTorqueRateAction", "typical_scales"]

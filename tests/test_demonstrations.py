@@ -9,29 +9,30 @@ import pytest
 import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
 from agents.config import AgentSettings
 from agents.demonstrations import WarmStart, draw_manoeuvres, expert_plans, rollout_expert, warm_start
-from flexlink_gym.wrappers import VectorGravityFeedforwardAction
+from flexlink_gym.wrappers import VectorGravityFeedforwardAction, VectorTorqueRateAction
 
 SHORT = {"episode_duration": 0.4}  # 80 control steps: a move and its settling
 
 
 @pytest.fixture(scope="module")
-def plans(tmp_path_factory):
-    import os
-
-    os.environ["FLEXLINK_CACHE_DIR"] = str(tmp_path_factory.mktemp("cache"))
-    try:
-        theta0, target = draw_manoeuvres(SHORT, 2, seed=3)
-        return expert_plans(SHORT, theta0, target)
-    finally:
-        del os.environ["FLEXLINK_CACHE_DIR"]
+def plans():
+    """Two min_cost plans, solved in the run's private cache (tests/conftest.py)."""
+    theta0, target = draw_manoeuvres(SHORT, 2, seed=3)
+    return expert_plans(SHORT, theta0, target)
 
 
-def test_manoeuvres_are_the_training_env_resets():
-    theta0, target = draw_manoeuvres({}, 4, seed=5)
-    venv = gym.make_vec("FlexLink-v0", num_envs=4, vectorization_mode="vector_entry_point")
-    obs, _ = venv.reset(seed=5)
-    np.testing.assert_array_equal(theta0, obs[:, 7].astype(np.float64))  # [θ, a1, a2, θ̇, ȧ1, ȧ2, target, θ0, ...]
-    np.testing.assert_array_equal(target, obs[:, 6].astype(np.float64))
+def test_manoeuvres_are_the_task_distribution_of_the_training_env():
+    """θ0 ~ U(theta0_range), target = θ0 + U(move_range), drawn in that order from Gymnasium's seeded
+    generator (`FlexLinkTask`'s reset); the env kwargs reach the draw. Equal to float32 rounding (the observation)."""
+    from gymnasium.utils import seeding
+
+    theta0, target = draw_manoeuvres({"theta0_range": [-0.2, 0.4], "move_range": [0.1, 0.3]}, 6, seed=5)
+    rng, _ = seeding.np_random(5)
+    expected_theta0 = rng.uniform(-0.2, 0.4, 6)
+    expected_target = expected_theta0 + rng.uniform(0.1, 0.3, 6)
+    np.testing.assert_allclose(theta0, expected_theta0, rtol=0, atol=1e-7)
+    np.testing.assert_allclose(target, expected_target, rtol=0, atol=1e-7)
+    assert theta0.dtype == np.float64 and theta0.shape == (6,)
 
 
 def test_noise_free_expert_on_the_nominal_link_replays_its_plan(plans):
@@ -44,7 +45,7 @@ def test_noise_free_expert_on_the_nominal_link_replays_its_plan(plans):
 
 
 def test_noisy_rollouts_visit_other_states_and_the_expert_corrects_them(plans):
-    agent = AgentSettings(max_torque_rate=10.0, drop_obs=("time",), angle_error_obs=True)
+    agent = AgentSettings(max_torque_rate=10.0, drop=("time",), angle_error=True)
     demo = rollout_expert(plans, SHORT, agent, rollouts=3, noise=0.2, seed=1)
     np.testing.assert_allclose(demo.noise, [0.0, 0.1, 0.2, 0.0, 0.1, 0.2])
     assert np.all(np.abs(demo.actions) <= 1.0)
@@ -56,9 +57,9 @@ def test_noisy_rollouts_visit_other_states_and_the_expert_corrects_them(plans):
 
 
 def test_action_for_inverts_torque_for():
-    for kw in ({}, {"max_rate": 10.0}, {"feedforward": False}):
-        venv = VectorGravityFeedforwardAction(
-            gym.make_vec("FlexLink-v0", num_envs=4, vectorization_mode="vector_entry_point"), **kw)
+    for wrapper, kw in ((VectorGravityFeedforwardAction, {}), (VectorTorqueRateAction, {"max_torque_rate": 10.0}),
+                        (VectorGravityFeedforwardAction, {"feedforward": False})):
+        venv = wrapper(gym.make_vec("FlexLink-v0", num_envs=4, vectorization_mode="vector_entry_point"), **kw)
         obs, _ = venv.reset(seed=0)
         a = np.array([[0.3], [-0.5], [0.05], [0.9]], np.float32)
         np.testing.assert_allclose(venv.action_for(venv.torque_for(a, obs)[:, 0], obs), a, atol=1e-6)
@@ -72,7 +73,7 @@ def test_warm_start_fits_the_policy_and_sets_the_statistics(plans, monkeypatch):
     from agents.vec_env import make_training_env
 
     monkeypatch.setattr("agents.demonstrations.expert_plans", lambda *a, **k: plans)
-    agent = AgentSettings(max_torque_rate=10.0, drop_obs=("time",), angle_error_obs=True)
+    agent = AgentSettings(max_torque_rate=10.0, drop=("time",), angle_error=True)
     venv = make_training_env(4, SHORT, seed=0, normalize={"norm_obs": True, "norm_reward": True}, agent=agent)
     model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, seed=0, device="cpu")
     # 2 x 128 rows: a batch large enough for the multi-threaded kernel, whose OpenMP workers reset the thread
@@ -107,7 +108,6 @@ def test_warm_start_settings_reject_bad_values(value, field):
 def test_train_py_warm_starts_and_keeps_the_exploration_noise(tmp_path):
     """train.py with a warm start: its report in the run, and log_std still log_std_init after PPO (frozen)."""
     import json
-    import os
     import subprocess
     import sys
     from pathlib import Path
@@ -121,8 +121,7 @@ def test_train_py_warm_starts_and_keeps_the_exploration_noise(tmp_path):
          "--no-progress-bar", "--env-kwargs", "episode_duration=0.4", "--hyperparams", "n_steps=128", "batch_size=128",
          "n_epochs=2", "policy_kwargs={net_arch: [16], log_std_init: -2.0}",
          "warm_start={manoeuvres: 2, rollouts: 2, epochs: 2}"],
-        cwd=root, capture_output=True, text=True, timeout=300,
-        env={**os.environ, "FLEXLINK_CACHE_DIR": str(tmp_path / "cache")})
+        cwd=root, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     report = json.loads((run / "warm_start.json").read_text())
     assert report["plans"] == 2 and report["samples"] > 0 and len(report["history"]) == 2
