@@ -23,13 +23,14 @@ It uses only +, −, ·, / and `exp`, so the same function is compiled by numba 
 `casadi.exp`) by `optimal.min_cost`: the env and its optimum share one definition. The module
 imports only numpy.
 
-`v0_cost` is FlexLink-v0's reward before issue 9 (saturated squares).
-`band_cost` is the proposed replacement (issue 9): the time spent outside the settling band plus
-shaping terms that never saturate; `band_weights()` gives its recommended weights, `band_worst`
-the failure cost's per-step bound. See `band_cost` for the terms, why, and the trade-off.
+`band_cost` is FlexLink-v0's reward (negated): the time spent outside the settling band plus
+shaping terms that never saturate; `band_weights(...)` packs its weights and scales (the task
+passes its own: `FlexLinkTask.reward_weights`), `band_worst` bounds the failure cost per step.
+`stage_arguments` builds the arguments (e, vib, rate, tip, τ_rel, Δτ) from a state, for floats,
+numpy arrays and CasADi symbols alike. See `band_cost` for the terms, why, and the trade-off.
 
-Check the optimum of a stage cost against the time-optimal frontier with
-`python -m flexlink_gym.optimal objective` (band_cost) or `... objective --cost v0`.
+Check the optimum of the env's reward against the time-optimal frontier with
+`python -m flexlink_gym.optimal objective`.
 """
 
 from __future__ import annotations
@@ -38,62 +39,42 @@ import math
 
 import numpy as np
 
-# --- the reward of FlexLink-v0 before issue 9 ------------------------------------------------
-#: slots of `w` for `v0_cost`
-V0_WA, V0_WV, V0_WR, V0_WT, V0_SA, V0_SV, V0_SR, V0_ST, V0_CAP = range(9)
-
-
-def v0_weights(w_angle=1.0, w_vib=0.5, w_rate=0.05, w_torque=0.01, angle_scale=0.5, vibration_scale=0.01,
-               rate_scale=5.0, max_torque=50.0, cap=4.0) -> np.ndarray:
-    """`w` of `v0_cost` (defaults: the env's)."""
-    return np.array([w_angle, w_vib, w_rate, w_torque, angle_scale, vibration_scale, rate_scale, max_torque, cap],
-                    dtype=float)
-
-
-def v0_cost(e, vib, rate, tip, tau_rel, dtau, move, w, exp):
-    """w_a·ρ(e/s_a) + w_v·ρ(vib/s_v) + w_r·ρ(θ̇/s_r) + w_t·ρ(τ_rel/τ_max), ρ(u) = u²/(1 + u²/cap).
-
-    Its open-loop optimum (1 s episode) chatters: torque variation ~1500 N·m on the paper
-    manoeuvre and 0.5 → 0 rad, where it never settles (2.9 mm residual); on −0.3 → 0.5 rad it settles
-    at 0.72 s (3.8× the frontier) with a 177 mm peak. The saturation makes large deflections cheap
-    and the 0.01 torque weight makes chatter free (`python -m flexlink_gym.optimal objective --cost v0`).
-    """
-    cap = w[V0_CAP]
-    u = e / w[V0_SA]
-    c = w[V0_WA] * (u * u / (1.0 + u * u / cap))
-    u = vib / w[V0_SV]
-    c = c + w[V0_WV] * (u * u / (1.0 + u * u / cap))
-    u = rate / w[V0_SR]
-    c = c + w[V0_WR] * (u * u / (1.0 + u * u / cap))
-    u = tau_rel / w[V0_ST]
-    c = c + w[V0_WT] * (u * u / (1.0 + u * u / cap))
-    return c
-
-
-# --- the proposed reward: band cost plus shaping -------------------------------------------
+# --- the reward: band cost plus shaping ------------------------------------------------------
 #: slots of `w` for `band_cost`
 (B_BAND_ANGLE, B_BAND_VIB, B_GUIDE, B_EFFORT, B_RATE, B_PEAK, B_EPS_ANGLE, B_EPS_VIB, B_GUIDE_SCALE,
  B_TORQUE_SCALE, B_PEAK_SCALE, B_EPS_MIN, B_BAND, B_PEAK4) = range(14)
 BAND_SIZE = 14
 
 
-def band_weights(band=1.0, guide=0.0125, effort=0.005, torque_rate=5.0, peak=0.125, peak4=1.0, eps_angle=0.01,
-                 eps_vib=1e-3, guide_scale=0.5, max_torque=50.0, peak_scale=0.1, eps_min=1e-3, band_angle=0.0,
-                 band_vib=0.0) -> np.ndarray:
-    """`w` of `band_cost` (defaults: the recommended weights).
+def band_weights(*, band, guide, effort, torque_rate, peak, peak4, eps_angle, eps_vib, guide_scale, max_torque,
+                 peak_scale, eps_min, band_angle=0.0, band_vib=0.0) -> np.ndarray:
+    """`w` of `band_cost`. Every weight and scale is required: their defaults live in
+    `flexlink_gym.task` (REWARD_WEIGHTS, BAND_ANGLE, BAND_ANGLE_MIN, BAND_VIBRATION, ...), and
+    `FlexLinkTask.reward_weights` is the call that uses them.
 
     band: weight of the joint settling-band term; guide, effort, torque_rate, peak, peak4: weights
-    of the shaping terms; eps_angle: the angle band as a fraction of the move (1 %); eps_vib: the
-    vibration band [m] (1 mm); guide_scale [rad]; max_torque [N·m] scales τ_rel and Δτ;
-    peak_scale [m]; eps_min [rad]: the angle band when the move is zero; band_angle, band_vib:
-    separate angle and vibration band terms (0: see `band_cost` for why not).
+    of the shaping terms; eps_angle: the angle band as a fraction of the move [-]; eps_vib: the
+    vibration band [m]; guide_scale [rad]; max_torque [N·m] scales τ_rel and Δτ; peak_scale [m];
+    eps_min [rad]: the angle band when the move is zero; band_angle, band_vib: separate angle and
+    vibration band terms (0: see `band_cost` for why not).
     """
     return np.array([band_angle, band_vib, guide, effort, torque_rate, peak, eps_angle, eps_vib, guide_scale,
                      max_torque, peak_scale, eps_min, band, peak4], dtype=float)
 
 
+def stage_arguments(theta, theta_dot, tip, sag0, target, tau, tau_prev, tau_hold, cos):
+    """(e, vib, rate, tip, tau_rel, dtau) of a stage cost after a control step, on any scalar type.
+
+    theta [rad], theta_dot [rad/s], tip = v_t [m] after the step; sag0 = ψ(L)·q_s, the static tip
+    sag at θ = 0 [m] (v_s(θ) = cos θ · sag0); target [rad]; tau, tau_prev [N·m]: the torque of the
+    step and of the step before (τ_hold(θ0) for the first step); tau_hold = τ_hold(target) [N·m];
+    cos: the cosine of the scalar type (math.cos, np.cos, casadi.cos).
+    """
+    return theta - target, tip - cos(theta) * sag0, theta_dot, tip, tau - tau_hold, tau - tau_prev
+
+
 def band_cost(e, vib, rate, tip, tau_rel, dtau, move, w, exp):
-    """The proposed FlexLink-v0 cost: time outside the settling band, plus shaping.
+    """FlexLink-v0's cost: time outside the settling band, plus shaping.
 
         w_b·(1 − exp(−[(e/ε_θ)² + (vib/ε_v)²]))     outside the settling band (angle OR vibration)
         + w_g·(e/s_g)²                              weak angle guide
@@ -101,7 +82,7 @@ def band_cost(e, vib, rate, tip, tau_rel, dtau, move, w, exp):
         + w_r·(Δτ/τ_max)²                           torque rate: chatter costs
         + w_p·(vib/s_p)² + w_p4·(vib/s_p)⁴          deflection about the static sag: peaks cost
 
-    Recommended (`band_weights()`): w_b = 1, w_g = 0.0125, w_e = 0.005, w_r = 5, w_p = 0.125,
+    FlexLink-v0's defaults (`flexlink_gym.task`): w_b = 1, w_g = 0.0125, w_e = 0.005, w_r = 5, w_p = 0.125,
     w_p4 = 1; ε_θ = 1 % of the move (1 mrad for a zero move), ε_v = 1 mm, s_g = 0.5 rad,
     τ_max = 50 N·m, s_p = 0.1 m. (w_ba, w_bv: separate angle and vibration bands, 0 by default.)
 
@@ -140,7 +121,7 @@ def band_cost(e, vib, rate, tip, tau_rel, dtau, move, w, exp):
     | 10   | 1.23 / 87 / 109    | 1.21 / 90 / 114    | 1.24 / 82 / 109    |
     | 20   | 1.24 / 92 / 97     | 1.25 / 84 / 82     | 1.21 / 90 / 111    |
 
-    The smoother the torque, the further from the frontier; w_r = 5 meets every bar of issue 9
+    The smoother the torque, the further from the frontier; w_r = 5 meets every bar of the objective
     (≤ 1.3×, ≤ 100 mm, ≤ 300 N·m, no residual) on all three with margin; w_r ≤ 2.5 lets the large
     move's peak pass 100 mm. Check: `python -m flexlink_gym.optimal objective`.
     """

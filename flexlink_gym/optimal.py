@@ -16,17 +16,34 @@ dynamics are written from the SAME coefficient row as the numba core (`core.pack
   and failure limits as constraints. `plan.ret` is the env's return of `plan.torques`.
 - `frontier(...)`, `time_optimal_duration(...)`: the minimum time against the peak-deflection
   bound, cached on disk (`FLEXLINK_CACHE_DIR`, default ~/.cache/flexlink) so evaluation stays fast.
+- `min_cost_many(problems)`, `frontier_many(manoeuvres)`: independent problems solved over the
+  machine's cores (a process pool), or over Ray when a Ray cluster is initialised.
 
-IPOPT (MUMPS) solves everything; nothing is printed.
+IPOPT (MUMPS) solves everything; nothing is printed, progress goes to the `flexlink_gym.optimal`
+logger (INFO). The time-optimal search has two strategies (`search=`): "descend" (the default)
+seeds the step count from the rigid bang-bang time and from neighbouring solved bounds and probes
+from the feasible side, since an infeasible probe costs IPOPT 5-10x the iterations of a feasible
+one; "bisect" is the plain bisection of earlier versions, kept as the reference the tests and
+`python -m flexlink_gym.bench --optimal` compare against. Both find the least feasible N.
+
+Every argument is validated before any solve (ValueError naming the field, the value and the
+allowed range); angles must lie in the task's [-ANGLE_LIMIT, ANGLE_LIMIT]. A time-optimal search
+that finds no move within its horizon (`max_duration`) or spends its `time_budget` raises
+`TimeOptimalError` (a RuntimeError) with every step count it tried.
 """
 
 from __future__ import annotations
 
+import contextlib
 import dataclasses
 import hashlib
+import inspect
 import json
+import logging
 import math
 import os
+import sys
+import tempfile
 import time
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -35,7 +52,10 @@ from typing import Any, Callable, Mapping, Sequence
 import numpy as np
 
 from . import objective
+from . import task as task_mod
+from .defaults import CONTROL_DT, MAX_TORQUE, SIM_DT
 from .physics import core
+from .physics.checks import check_integer, check_real
 from .physics.link import FlexibleLink
 from .physics.params import LinkParams
 
@@ -45,6 +65,23 @@ except ImportError as exc:  # pragma: no cover - casadi is the `optimal` extra
     raise ImportError("flexlink_gym.optimal needs CasADi: pip install 'flexlink-gym[optimal]'") from exc
 
 CACHE_VERSION = 1  # bump when a change alters cached results
+MAX_DURATION = 2.0  # [s] default horizon of the time-optimal search (twice the env's episode)
+TIME_BUDGET = 120.0  # [s] default wall-time budget of one time-optimal search
+SEARCHES = ("descend", "bisect")  # time-optimal search strategies (see the module docstring)
+
+log = logging.getLogger(__name__)
+
+
+class TimeOptimalError(RuntimeError):
+    """No rest-to-rest move found within the horizon, or the time budget spent first.
+
+    `tried` lists every probe as (steps, IPOPT status); `reason` is "horizon" or "budget".
+    """
+
+    def __init__(self, message: str, reason: str, tried: list):
+        super().__init__(message)
+        self.reason = reason
+        self.tried = tried
 
 # --- dynamics from a coefficient row ---------------------------------------------------------
 
@@ -100,7 +137,7 @@ def _rk4(x, tau, cf, n, h, substeps, sin, cos):
     return x
 
 
-def step_function(coef_row: np.ndarray, control_dt: float = 0.005, sim_dt: float = 0.001) -> "ca.Function":
+def step_function(coef_row: np.ndarray, control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT) -> "ca.Function":
     """CasADi Function step(x (S,), τ) -> x after control_dt: RK4 substeps of sim_dt with τ held,
     from the coefficient row `coef_row` (P,) exactly as `core.step(x, τ, control_dt, substeps, row)`."""
     row = np.asarray(coef_row, dtype=float).ravel()
@@ -212,13 +249,17 @@ class _Setup:
                     info=info or {})
 
 
+def _check_angle(name: str, value) -> float:
+    """An angle [rad] in the task's range [-ANGLE_LIMIT, ANGLE_LIMIT] (the env rejects any other)."""
+    return check_real(name, value, -task_mod.ANGLE_LIMIT, task_mod.ANGLE_LIMIT, unit="rad")
+
+
 def _setup(params, theta0, target, max_torque, control_dt, sim_dt) -> _Setup:
     p = LinkParams.coerce(params)
-    for name, v, positive in (("theta0", theta0, False), ("target", target, False), ("max_torque", max_torque, True),
-                              ("control_dt", control_dt, True), ("sim_dt", sim_dt, True)):
-        ok = isinstance(v, (int, float, np.integer, np.floating)) and not isinstance(v, (bool, np.bool_))
-        if not (ok and math.isfinite(float(v)) and (float(v) > 0 or not positive)):
-            raise ValueError(f"{name}={v!r} is invalid: expected a finite number{' > 0' if positive else ''}")
+    theta0, target = _check_angle("theta0", theta0), _check_angle("target", target)
+    max_torque = check_real("max_torque", max_torque, 0.0, low_open=True, unit="N·m")
+    control_dt = check_real("control_dt", control_dt, 0.0, low_open=True, unit="s")
+    sim_dt = check_real("sim_dt", sim_dt, 0.0, low_open=True, unit="s")
     link = FlexibleLink(p)
     substeps = _substeps(control_dt, sim_dt)
     hold0, hold_f = link.holding_torque(float(theta0)), link.holding_torque(float(target))
@@ -274,9 +315,10 @@ class _Transcription:
     def fix_final(self, xf: np.ndarray) -> None:
         self.lbz[:, -1] = self.ubz[:, -1] = xf / self.D
 
-    def solve(self, f, torques0: np.ndarray, states0: np.ndarray):
+    def solve(self, f, torques0: np.ndarray, states0: np.ndarray, max_wall_time: float | None = None):
         nlp = {"x": self.w, "f": f, "g": ca.vertcat(*self.g)}
-        solver = ca.nlpsol("solver", "ipopt", nlp, {"ipopt": dict(_IPOPT), "print_time": False, "expand": False})
+        opts = dict(_IPOPT) if max_wall_time is None else dict(_IPOPT, max_wall_time=max(1e-3, float(max_wall_time)))
+        solver = ca.nlpsol("solver", "ipopt", nlp, {"ipopt": opts, "print_time": False, "expand": False})
         z0 = (np.clip(states0, self.lbz.T * self.D, self.ubz.T * self.D) / self.D).T
         w0 = np.concatenate([z0.ravel(order="F"), np.clip(torques0 / self.s.max_torque, -1, 1)])
         lbx = np.concatenate([self.lbz.ravel(order="F"), self.lbu])
@@ -325,7 +367,8 @@ def _resample(torques: np.ndarray, N: int) -> np.ndarray:
 _TERMINAL_TOL = 1e-6  # replayed end state vs static rest at target (scaled units)
 
 
-def _feasible_move(s: _Setup, N: int, bound: float | None, warm: np.ndarray, smooth: float = 1.0):
+def _feasible_move(s: _Setup, N: int, bound: float | None, warm: np.ndarray, smooth: float = 1.0,
+                   max_wall_time: float | None = None):
     """A rest-to-rest move in N steps, or None. Returns (torques, info)."""
     states0 = s.simulate(warm)
     tr = _Transcription(s, N, _scale(s, states0))
@@ -334,7 +377,7 @@ def _feasible_move(s: _Setup, N: int, bound: float | None, warm: np.ndarray, smo
     u = tr.U
     prev = ca.horzcat(ca.DM([[s.hold0 / s.max_torque]]), u[:, :-1])
     f = smooth * (ca.sumsqr(u - prev) + (s.hold_f / s.max_torque - u[0, -1]) ** 2)
-    torques, fval, status, elapsed, iters = tr.solve(f, warm, states0)
+    torques, fval, status, elapsed, iters = tr.solve(f, warm, states0, max_wall_time)
     torques = np.clip(torques, -s.max_torque, s.max_torque)
     xs = s.simulate(torques)
     D = tr.D
@@ -356,82 +399,177 @@ def _lower_steps(s: _Setup) -> int:
     return max(0, math.ceil(T / s.control_dt) - 1)
 
 
-def _bisect(s: _Setup, bound: float | None, lo: int | None = None, hi: int | None = None,
-            hi_torques: np.ndarray | None = None, max_steps: int = 1000, log: list | None = None):
-    """Least N with a feasible move: lo is known infeasible (or None), hi known feasible (or None)."""
-    log = [] if log is None else log
+class _Search:
+    """The feasibility probes of one time-optimal search, within a horizon and a time budget."""
+
+    def __init__(self, s: _Setup, bound: float | None, max_steps: int, time_budget: float, log: list):
+        self.s, self.bound, self.max_steps, self.log = s, bound, max_steps, log
+        self.time_budget = time_budget
+        self.deadline = time.perf_counter() + time_budget
+
+    def probe(self, N: int, warm: np.ndarray):
+        remaining = self.deadline - time.perf_counter()
+        if remaining <= 0:
+            raise self.error("budget")
+        tq, info = _feasible_move(self.s, N, self.bound, warm, max_wall_time=remaining)
+        self.log.append(info)
+        log.info("time_optimal bound %s: N=%d %s (%d iterations, %.2f s)", self.bound, N, info["status"],
+                 info["iters"], info["time"])
+        if info["status"] == "Maximum_WallTime_Exceeded":
+            raise self.error("budget")
+        return tq, info
+
+    def second_chance(self, N: int, tq, info):
+        """A probe from the bracket's plan that failed without proving infeasibility gets a second
+        start from the rigid move."""
+        if tq is None and info["status"] != "Infeasible_Problem_Detected":
+            tq, info2 = _feasible_move(self.s, N, self.bound, _rigid_torques(self.s, N),
+                                       max_wall_time=max(1e-3, self.deadline - time.perf_counter()))
+            info = {**info2, "first": info}
+            self.log[-1] = info
+            if info2["status"] == "Maximum_WallTime_Exceeded":
+                raise self.error("budget")
+        return tq, info
+
+    def error(self, reason: str) -> TimeOptimalError:
+        s = self.s
+        tried = [(int(i["N"]), i["status"]) for i in self.log]
+        listed = ", ".join(f"N={n}: {st}" for n, st in tried) or "nothing"
+        what = (f"no rest-to-rest move within the horizon of {self.max_steps} steps "
+                f"({self.max_steps * s.control_dt:g} s, max_duration)" if reason == "horizon" else
+                f"the time budget of {self.time_budget:g} s (time_budget) was spent before the search ended")
+        return TimeOptimalError(f"time_optimal θ {s.theta0:g} → {s.target:g} rad, max_tip_deflection="
+                                f"{self.bound!r}: {what}; tried {listed}", reason, tried)
+
+    def grow(self, lo: int, N: int):
+        """The first feasible N from N upwards (×1.4 a probe, from the rigid move): (N, torques, lo)."""
+        while True:
+            N = min(N, self.max_steps)
+            tq, info = self.probe(N, _rigid_torques(self.s, N))
+            if tq is not None:
+                return N, tq, lo
+            lo = max(lo, N)
+            if N >= self.max_steps:
+                raise self.error("horizon")
+            N = max(N + 1, int(math.ceil(N * 1.4)))
+
+
+def _rigid_steps(s: _Setup) -> float:
+    """The rigid bang-bang time 2·sqrt(|Δθ|·J0/τ_max) in control steps (gravity aside)."""
+    return 2.0 * math.sqrt(abs(s.target - s.theta0) * s.link.model.J0 / s.max_torque) / s.control_dt
+
+
+def _bisect(search: _Search, lo: int | None = None, hi: int | None = None, hi_torques: np.ndarray | None = None,
+            guess: int | None = None):
+    """Least N with a feasible move by bisection: lo is known infeasible (or None), hi known feasible
+    (or None). `guess` is not used (the reference search of earlier versions)."""
+    s = search.s
     lo = _lower_steps(s) if lo is None else lo
-    best = (hi, hi_torques) if hi is not None and hi_torques is not None else (None, None)
-    if best[0] is None:
-        # grow from a guess until feasible
-        rigid = 2.0 * math.sqrt(abs(s.target - s.theta0) * s.link.model.J0 / s.max_torque)
-        N = max(lo + 1, math.ceil(1.25 * rigid / s.control_dt))
+    if hi is None or hi_torques is None:
+        N = max(lo + 1, math.ceil(1.25 * _rigid_steps(s)))
         if hi is not None:
             N = min(N, hi)
-        while True:
-            warm = _rigid_torques(s, N)
-            tq, info = _feasible_move(s, N, bound, warm)
-            log.append(info)
-            if tq is not None:
-                best = (N, tq)
-                break
-            lo = max(lo, N)
-            if N >= max_steps:
-                raise RuntimeError(f"no rest-to-rest move within {max_steps} steps (bound {bound!r})")
-            N = min(max_steps, max(N + 1, int(math.ceil(N * 1.4))))
-    while best[0] - lo > 1:
-        N = (lo + best[0]) // 2
-        tq, info = _feasible_move(s, N, bound, _resample(best[1], N))
-        if tq is None and info["status"] != "Infeasible_Problem_Detected":  # a second chance from the rigid move
-            tq, info2 = _feasible_move(s, N, bound, _rigid_torques(s, N))
-            info = {**info2, "first": info}
-        log.append(info)
+        hi, hi_torques, lo = search.grow(lo, N)
+    while hi - lo > 1:
+        N = (lo + hi) // 2
+        tq, info = search.second_chance(N, *search.probe(N, _resample(hi_torques, N)))
         if tq is None:
             lo = N
         else:
-            best = (N, tq)
-    return best[0], best[1], lo, log
+            hi, hi_torques = N, tq
+    return hi, hi_torques, lo
+
+
+def _descend(search: _Search, lo: int | None = None, hi: int | None = None, hi_torques: np.ndarray | None = None,
+             guess: int | None = None):
+    """Least N with a feasible move, probing from the feasible side: a first feasible N from the
+    larger of 1.25× the rigid bang-bang time and `guess` (from a looser solved bound), then steps
+    down by a quarter of the bracket (at least one), so that few probes are infeasible (those cost
+    IPOPT 5-10× the iterations of a feasible one). Same arguments and result as `_bisect`."""
+    s = search.s
+    lo = _lower_steps(s) if lo is None else lo
+    if hi is None or hi_torques is None:
+        N = max(lo + 1, math.ceil(1.25 * _rigid_steps(s)), guess or 0)
+        if hi is not None:
+            N = min(N, hi)
+        hi, hi_torques, lo = search.grow(lo, N)
+    while hi - lo > 1:
+        N = hi - max(1, (hi - lo) // 4)
+        tq, info = search.second_chance(N, *search.probe(N, _resample(hi_torques, N)))
+        if tq is None:
+            lo = N
+        else:
+            hi, hi_torques = N, tq
+    return hi, hi_torques, lo
+
+
+_SEARCH = {"descend": _descend, "bisect": _bisect}
+
+
+def _check_search_args(max_tip_deflection, max_duration, time_budget, search, control_dt):
+    bound = check_real("max_tip_deflection", max_tip_deflection, 0.0, low_open=True, unit="m", optional=True)
+    max_duration = check_real("max_duration", max_duration, 0.0, low_open=True, unit="s")
+    time_budget = check_real("time_budget", time_budget, 0.0, low_open=True, unit="s")
+    if search not in _SEARCH:
+        raise ValueError(f"search={search!r} is invalid: expected one of {', '.join(map(repr, SEARCHES))}")
+    if max_duration < control_dt:
+        raise ValueError(f"max_duration={max_duration!r} is invalid: expected at least one control step "
+                         f"(control_dt={control_dt!r} s)")
+    return bound, max_duration, time_budget
 
 
 def time_optimal(params: LinkParams | Mapping[str, Any] | None = None, theta0: float = 0.0, target: float = 0.5,
-                 max_torque: float = 50.0, max_tip_deflection: float | None = None, control_dt: float = 0.005,
-                 sim_dt: float = 0.001, cache: bool | str | os.PathLike | None = False) -> Plan:
+                 max_torque: float = MAX_TORQUE, max_tip_deflection: float | None = None,
+                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT,
+                 cache: bool | str | os.PathLike | None = False, max_duration: float = MAX_DURATION,
+                 time_budget: float = TIME_BUDGET, search: str = "descend") -> Plan:
     """The shortest rest-to-rest move θ0 → target on the env's discretisation.
 
     Ends exactly at rest in static equilibrium at the target (θ = target, θ̇ = 0, ȧ = 0,
     a = cos(target)·q_s; the torque after the move is `plan.holding_torque`), with |τ| ≤ max_torque
     and |v_t| ≤ max_tip_deflection [m] at every control step (None: no bound). plan.duration is a
-    whole number of control steps; plan.info has the bisection log and the bracket.
+    whole number of control steps; plan.info has the search log and the bracket.
+    θ0 and target must lie in the task's range [-ANGLE_LIMIT, ANGLE_LIMIT] rad.
     cache: True (the default directory), a directory, or False: reuse and store solved moves.
+    max_duration [s] (default MAX_DURATION = 2 s): the horizon; time_budget [s] (default
+    TIME_BUDGET = 120 s): the wall time of the search. TimeOptimalError (a RuntimeError) when no move
+    is found within the horizon or the budget is spent, listing every step count tried.
+    search: "descend" (default) or "bisect" (the reference), see the module docstring.
     """
-    if max_tip_deflection is not None:
-        b = float(max_tip_deflection)
-        if not (math.isfinite(b) and b > 0):
-            raise ValueError(f"max_tip_deflection={max_tip_deflection!r} is invalid: expected None or a number > 0 [m]")
-        max_tip_deflection = b
     s = _setup(params, theta0, target, max_torque, control_dt, sim_dt)
-    if max_tip_deflection is not None:
+    bound, max_duration, time_budget = _check_search_args(max_tip_deflection, max_duration, time_budget, search,
+                                                          s.control_dt)
+    if bound is not None:
         start = max(abs(s.link.tip_deflection(s.x0)), abs(s.link.tip_deflection(s.xf)))
-        if start > max_tip_deflection:
+        if start > bound:
             raise ValueError(f"max_tip_deflection={max_tip_deflection!r} is invalid: the static sag at the start or "
                              f"the target ({start:.4g} m) already exceeds it")
     store = _Cache(s, cache) if cache else None
+    return _time_optimal(s, bound, store, max_duration, time_budget, search)
+
+
+def _time_optimal(s: _Setup, bound: float | None, store: "_Cache | None", max_duration: float, time_budget: float,
+                  search: str) -> Plan:
     t0 = time.perf_counter()
+    lo, hi, hi_tq, guess = None, None, None, None
     if store is not None:
-        hit = store.get(max_tip_deflection)
+        hit = store.get(bound)
         if hit is not None:
             return s.plan(np.asarray(hit["torques"]), solve_time=0.0,
                           info={"bracket": (hit["lower"], hit["steps"]), "cached": True,
                                 "first_solve_time": hit.get("solve_time", 0.0)})
-        lo, hi, hi_tq = store.bracket(max_tip_deflection)
-    else:
-        lo, hi, hi_tq = None, None, None
-    N, tq, lo, log = _bisect(s, max_tip_deflection, lo, hi, hi_tq)
+        lo, hi, hi_tq = store.bracket(bound)
+        guess = store.guess(bound)
+    probes: list = []
+    max_steps = max(1, int(math.floor(max_duration / s.control_dt + 1e-9)))
+    N, tq, lo = _SEARCH[search](_Search(s, bound, max_steps, time_budget, probes), lo, hi, hi_tq, guess)
     elapsed = time.perf_counter() - t0
-    plan = s.plan(tq, solve_time=elapsed, info={"bracket": (lo, N), "log": log, "cached": False,
+    plan = s.plan(tq, solve_time=elapsed, info={"bracket": (lo, N), "log": probes, "cached": False,
                                                 "first_solve_time": elapsed})
+    log.info("time_optimal θ %g → %g rad, bound %s: %d steps (%.3f s) after %d probes in %.1f s", s.theta0,
+             s.target, bound, N, plan.duration, len(probes), elapsed)
     if store is not None:
-        store.put(max_tip_deflection, plan, lo)
+        store.put(bound, plan, lo)
     return plan
 
 
@@ -464,77 +602,133 @@ def _read_cached(path: Path, key: str) -> dict | None:
 
 
 def _write_cached(path: Path, record: dict) -> None:
-    """Stores `record` at `path` atomically (concurrent evaluations share the cache)."""
+    """Stores `record` at `path` atomically: a temporary file in the same directory, then
+    os.replace, so a reader never sees a partial file (concurrent evaluations share the cache)."""
     path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_suffix(f".{os.getpid()}.tmp")
-    tmp.write_text(json.dumps(record))
-    os.replace(tmp, path)
+    fd, tmp = tempfile.mkstemp(dir=path.parent, prefix=path.name + ".", suffix=".tmp")
+    try:
+        with os.fdopen(fd, "w") as f:
+            json.dump(record, f)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            os.unlink(tmp)
+        raise
+
+
+@contextlib.contextmanager
+def _locked(path: Path):
+    """An exclusive advisory lock on `path`.lock for a read-modify-write (no-op without fcntl)."""
+    try:
+        import fcntl
+    except ImportError:  # pragma: no cover - not POSIX: writes stay atomic, a concurrent merge may lose an entry
+        yield
+        return
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with open(path.with_suffix(".lock"), "a") as f:
+        fcntl.flock(f, fcntl.LOCK_EX)
+        try:
+            yield
+        finally:
+            fcntl.flock(f, fcntl.LOCK_UN)
 
 
 class _Cache:
-    """One JSON file per manoeuvre (keyed by every input): {bound: {steps, lower, peak, torques}}."""
+    """One JSON file per manoeuvre (keyed by every input): {bound: {steps, lower, peak, torques}}.
+
+    where: True (`cache_dir()`), a directory, or None (in memory only: a frontier still seeds each
+    bound from the ones it solved before). `put` merges under a file lock, so concurrent writers
+    of the same manoeuvre keep each other's bounds.
+    """
 
     def __init__(self, s: _Setup, where):
         self.key = json.dumps({"v": CACHE_VERSION, "params": dataclasses.asdict(s.params), "theta0": s.theta0,
                                "target": s.target, "max_torque": s.max_torque, "control_dt": s.control_dt,
                                "sim_dt": s.sim_dt}, sort_keys=True, default=list)
-        self.path = _cache_file(where, "time_optimal", self.key)
+        self.path = None if where is None else _cache_file(where, "time_optimal", self.key)
+        self.memory: dict = {}
 
     def _load(self) -> dict:
+        if self.path is None:
+            return self.memory
         data = _read_cached(self.path, self.key)
         return data.get("moves", {}) if data is not None else {}
 
     def get(self, bound):
         return self._load().get(_bound_key(bound))
 
+    @staticmethod
+    def _looser(b, bound) -> bool:
+        return b is None or (bound is not None and b >= bound)
+
     def bracket(self, bound):
         """(lo infeasible, hi feasible, hi torques) from cached bounds: a tighter bound is never faster."""
         lo, hi, hi_tq = None, None, None
         for k, v in self._load().items():
             b = None if k == "none" else float(k)
-            looser = b is None or (bound is not None and b >= bound)
             tighter = bound is None and b is None or (bound is not None and b is not None and b <= bound)
-            if looser:
+            if self._looser(b, bound):
                 lo = max(lo or 0, v["lower"])
             if tighter and (hi is None or v["steps"] < hi):
                 hi, hi_tq = v["steps"], np.asarray(v["torques"])
         return lo, hi, hi_tq
 
+    def guess(self, bound) -> int | None:
+        """A step count likely feasible for `bound`, from the tightest looser solved bound (N_l steps,
+        peak p_l): N_l·(p_l/bound)^0.7, which on the paper manoeuvre's frontier overestimates the
+        steps by 10-35 % (the frontier falls about as bound^-0.4..-0.6); None without one."""
+        if bound is None:
+            return None
+        best = None
+        for k, v in self._load().items():
+            b = None if k == "none" else float(k)
+            if self._looser(b, bound) and (best is None or min(v["peak"], b or math.inf) < best[1]):
+                best = (v["steps"], min(v["peak"], b or math.inf))
+        if best is None:
+            return None
+        return int(math.ceil(best[0] * max(1.0, best[1] / bound) ** 0.7))
+
     def put(self, bound, plan: Plan, lower: int) -> None:
-        moves = self._load()
-        moves[_bound_key(bound)] = {"steps": plan.steps, "lower": int(lower), "peak": plan.max_tip_deflection,
-                                    "solve_time": plan.solve_time, "torques": plan.torques.tolist()}
-        _write_cached(self.path, {"key": self.key, "moves": moves})
+        entry = {"steps": plan.steps, "lower": int(lower), "peak": plan.max_tip_deflection,
+                 "solve_time": plan.solve_time, "torques": plan.torques.tolist()}
+        if self.path is None:
+            self.memory[_bound_key(bound)] = entry
+            return
+        with _locked(self.path):
+            moves = self._load()
+            moves[_bound_key(bound)] = entry
+            _write_cached(self.path, {"key": self.key, "moves": moves})
 
 
-def time_optimal_duration(params=None, theta0: float = 0.0, target: float = 0.5, max_torque: float = 50.0,
-                          max_tip_deflection: float | None = None, control_dt: float = 0.005, sim_dt: float = 0.001,
-                          cache: bool | str | os.PathLike = True) -> float:
+def time_optimal_duration(params=None, theta0: float = 0.0, target: float = 0.5, max_torque: float = MAX_TORQUE,
+                          max_tip_deflection: float | None = None, control_dt: float = CONTROL_DT,
+                          sim_dt: float = SIM_DT, cache: bool | str | os.PathLike = True,
+                          search: str = "descend") -> float:
     """`time_optimal(...).duration` [s], using (and filling) the on-disk cache: cached bounds around
-    max_tip_deflection bracket the bisection, and a bound at or above the unconstrained peak is the
+    max_tip_deflection bracket the search, and a bound at or above the unconstrained peak is the
     unconstrained duration."""
     if cache and max_tip_deflection is not None:
-        free = time_optimal(params, theta0, target, max_torque, None, control_dt, sim_dt, cache=cache)
+        free = time_optimal(params, theta0, target, max_torque, None, control_dt, sim_dt, cache=cache, search=search)
         if max_tip_deflection >= free.max_tip_deflection:
             return free.duration
     return time_optimal(params, theta0, target, max_torque, max_tip_deflection, control_dt, sim_dt,
-                        cache=cache).duration
+                        cache=cache, search=search).duration
 
 
 def time_optimal_ratio(settling_time: float | None, max_tip_deflection: float, params=None, theta0: float = 0.0,
-                       target: float = 0.5, max_torque: float = 50.0, control_dt: float = 0.005,
-                       sim_dt: float = 0.001, cache: bool | str | os.PathLike = True) -> float | None:
-    """The `time_optimal_ratio` metric of a run (DESIGN §3): settling_time / the time-optimal
-    duration of the same manoeuvre at the run's own max |v_t| [m]; None if it never settles (no
-    solve then). A peak below the static sag (only possible for a run that never moves) is raised
-    to it."""
+                       target: float = 0.5, max_torque: float = MAX_TORQUE, control_dt: float = CONTROL_DT,
+                       sim_dt: float = SIM_DT, cache: bool | str | os.PathLike = True) -> float | None:
+    """The `time_optimal_ratio` metric of a run: settling_time / the time-optimal duration of the
+    same manoeuvre at the run's own max |v_t| [m] (1.0 is the physical limit); None if it never
+    settles (no solve then). A peak below the static sag (only possible for a run that never
+    moves) is raised to it."""
     from . import metrics
 
     if settling_time is None:
         return None
     s = _setup(params, theta0, target, max_torque, control_dt, sim_dt)
     sag = max(abs(s.link.tip_deflection(s.x0)), abs(s.link.tip_deflection(s.xf)))
-    bound = max(float(max_tip_deflection), sag * (1 + 1e-9))
+    bound = max(check_real("max_tip_deflection", max_tip_deflection, 0.0, unit="m"), sag * (1 + 1e-9))
     duration = time_optimal_duration(s.params, theta0, target, max_torque, bound, control_dt, sim_dt, cache=cache)
     return metrics.time_optimal_ratio(settling_time, duration)
 
@@ -558,21 +752,35 @@ class Frontier:
                                          self.cached or (False,) * len(self.bounds))]
 
 
-def frontier(params=None, theta0: float = 0.0, target: float = 0.5,
-             bounds: Sequence[float | None] = (None, 0.13, 0.1, 0.08, 0.065, 0.05, 0.04, 0.03),
-             max_torque: float = 50.0, control_dt: float = 0.005, sim_dt: float = 0.001,
-             cache: bool | str | os.PathLike = True) -> Frontier:
+FRONTIER_BOUNDS = (None, 0.13, 0.1, 0.08, 0.065, 0.05, 0.04, 0.03)  # [m] default bounds on peak |v_t|
+
+
+def frontier(params=None, theta0: float = 0.0, target: float = 0.5, bounds: Sequence[float | None] = FRONTIER_BOUNDS,
+             max_torque: float = MAX_TORQUE, control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT,
+             cache: bool | str | os.PathLike = True, max_duration: float = MAX_DURATION,
+             time_budget: float = TIME_BUDGET, search: str = "descend") -> Frontier:
     """Durations of `time_optimal` for each bound on peak |v_t| [m], solved loosest first so each
-    solve is bracketed by the ones before it, and cached on disk."""
-    order = sorted(bounds, key=lambda b: -math.inf if b is None else -b)
+    solve is bracketed and seeded by the ones before it (in memory when cache=False), and cached on
+    disk. time_budget [s] applies to each bound's search."""
+    s = _setup(params, theta0, target, max_torque, control_dt, sim_dt)
+    try:
+        bounds = tuple(bounds)
+    except TypeError:
+        raise ValueError(f"bounds={bounds!r} is invalid: expected a sequence of None or numbers > 0 [m]") from None
+    checked = [_check_search_args(b, max_duration, time_budget, search, s.control_dt)[0] for b in bounds]
+    sag = max(abs(s.link.tip_deflection(s.x0)), abs(s.link.tip_deflection(s.xf)))
+    for b in checked:
+        if b is not None and b < sag:
+            raise ValueError(f"bounds: {b!r} is invalid: below the static sag at the start or the target ({sag:.4g} m)")
+    store = _Cache(s, cache) if cache else (_Cache(s, None) if search == "descend" else None)
     plans = {}
-    for b in order:
-        plans[_bound_key(b)] = time_optimal(params, theta0, target, max_torque, b, control_dt, sim_dt, cache=cache)
-    got = [plans[_bound_key(b)] for b in bounds]
+    for b in sorted(checked, key=lambda b: -math.inf if b is None else -b):
+        plans[_bound_key(b)] = _time_optimal(s, b, store, max_duration, time_budget, search)
+    got = [plans[_bound_key(b)] for b in checked]
     return Frontier(bounds=tuple(bounds), durations=np.array([p.duration for p in got]),
                     peaks=np.array([p.max_tip_deflection for p in got]),
                     solve_times=np.array([p.info.get("first_solve_time", p.solve_time) for p in got]),
-                    theta0=float(theta0), target=float(target), cached=tuple(p.info.get("cached", False) for p in got))
+                    theta0=s.theta0, target=s.target, cached=tuple(p.info.get("cached", False) for p in got))
 
 
 def write_frontier_csv(front: Frontier, path, points: Mapping[str, tuple[float, float | None]] | None = None) -> None:
@@ -630,12 +838,28 @@ def plot_frontier(front: Frontier, points: Mapping[str, tuple[float, float | Non
 StageCost = Callable[..., Any]
 
 
+#: env kwargs of FlexLink-v0 that the task takes (every other name is refused, except render_mode)
+TASK_KWARGS = tuple(n for n in inspect.signature(task_mod.FlexLinkTask.__init__).parameters if n != "self")
+
+
+def _task_kwargs(env_kwargs: Mapping[str, Any] | None) -> dict:
+    """env_kwargs as the task's kwargs: a mapping of FlexLink-v0's names (render_mode dropped)."""
+    if env_kwargs is None:
+        return {}
+    if not isinstance(env_kwargs, Mapping):
+        raise ValueError(f"env_kwargs={env_kwargs!r} is invalid: expected None or a mapping of FlexLink-v0 kwargs")
+    kw = {k: v for k, v in env_kwargs.items() if k != "render_mode"}
+    unknown = sorted(str(k) for k in kw if k not in TASK_KWARGS)
+    if unknown:
+        raise ValueError(f"env_kwargs: {', '.join(map(repr, unknown))} is not a FlexLink-v0 kwarg; valid names: "
+                         f"{', '.join(TASK_KWARGS)}, render_mode")
+    return kw
+
+
 def env_stage_cost(env_kwargs: Mapping[str, Any] | None = None):
     """(stage_cost, w, task): FlexLink-v0's own reward for these env kwargs, as an `objective` stage
     cost: −objective.band_cost with the task's `reward_weights`."""
-    from . import task as task_mod
-
-    t = task_mod.FlexLinkTask(**dict(env_kwargs or {}))
+    t = task_mod.FlexLinkTask(**_task_kwargs(env_kwargs))
     return objective.band_cost, np.asarray(t.reward_weights, dtype=float), t
 
 
@@ -644,13 +868,61 @@ def stage_costs(stage_cost: StageCost, w, s_or_plan, states: np.ndarray, torques
     """Per-step costs (K,) of a run (states (K+1, S), torques (K,)) in numpy: the env's −reward."""
     n = (states.shape[1] - 2) // 2
     x = states[1:]
-    th, thd = x[:, 0], x[:, n + 1]
-    tip = x[:, 1:n + 1] @ tip_vec
-    vib = tip - np.cos(th) * sag0
     prev = np.concatenate([[hold0], torques[:-1]])
-    return np.array([float(stage_cost(th[k] - target, vib[k], thd[k], tip[k], torques[k] - hold_f,
-                                      torques[k] - prev[k], abs(target - theta0), w, exp))
-                     for k in range(len(torques))])
+    args = objective.stage_arguments(x[:, 0], x[:, n + 1], x[:, 1:n + 1] @ tip_vec, sag0, target, torques, prev,
+                                     hold_f, np.cos)
+    move = abs(target - theta0)
+    return np.array([float(stage_cost(*(a[k] for a in args), move, w, exp)) for k in range(len(torques))])
+
+
+def _min_cost_problem(params, theta0, target, env_kwargs, stage_cost, weights, warm_start, max_iter,
+                      rigid_durations):
+    """Validated inputs of `min_cost`: (setup, K, stage_cost, weights, starts, cache key)."""
+    kw = _task_kwargs(env_kwargs)
+    if params is not None:
+        kw["params"] = params
+    env_cost, env_w, t = env_stage_cost(kw)
+    if stage_cost is None:
+        stage_cost, weights = env_cost, (env_w if weights is None else weights)
+    elif weights is None:
+        if stage_cost is not env_cost:
+            raise ValueError("weights=None is invalid with a custom stage_cost: pass its w")
+        weights = env_w
+    weights = np.asarray(weights, dtype=float)
+    max_iter = check_integer("max_iter", max_iter, 1)
+    s = _setup(t.params, theta0, target, t.max_torque, t.control_dt, t.sim_dt)
+    K = t.episode_steps
+    if warm_start is None:
+        try:
+            durations = [float(check_real("rigid_durations", d, 0.0, low_open=True, unit="s"))
+                         for d in rigid_durations]
+        except TypeError:
+            raise ValueError(f"rigid_durations={rigid_durations!r} is invalid: expected a sequence of durations "
+                             f"> 0 [s]") from None
+        if not durations:
+            raise ValueError("rigid_durations=() is invalid: expected at least one duration > 0 [s]")
+        starts = []
+        for d in durations:
+            N = min(K, max(1, int(round(d / s.control_dt))))
+            starts.append(np.concatenate([_rigid_torques(s, N), np.full(K - N, s.hold_f)]))
+    else:
+        starts = np.atleast_2d(np.asarray(warm_start, dtype=float))
+        if starts.ndim != 2 or starts.shape[1] != K or not np.all(np.isfinite(starts)):
+            raise ValueError(f"warm_start of shape {np.shape(warm_start)} is invalid: expected finite torques "
+                             f"({K},) or (starts, {K}), one per episode step")
+        durations = None
+    key = None if durations is None else json.dumps(
+        {"v": CACHE_VERSION, "problem": "min_cost", "params": dataclasses.asdict(s.params), "theta0": s.theta0,
+         "target": s.target, "max_torque": s.max_torque, "control_dt": s.control_dt, "sim_dt": s.sim_dt,
+         "steps": K, "cost": getattr(stage_cost, "__qualname__", repr(stage_cost)), "weights": weights.tolist(),
+         "starts": durations, "max_iter": max_iter}, sort_keys=True, default=list)
+    return s, K, stage_cost, weights, starts, key
+
+
+def _plan_costs(s: _Setup, plan: Plan, stage_cost, weights) -> np.ndarray:
+    tip_vec = s.link.model.tip
+    return stage_costs(stage_cost, weights, s, plan.states, plan.torques, s.theta0, s.target, s.hold0, s.hold_f,
+                       tip_vec, float(tip_vec @ s.link.model.static_coordinates))
 
 
 def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float = 0.0, target: float = 0.5,
@@ -661,63 +933,50 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
     """The open-loop optimum over one episode of Σ stage costs (default: FlexLink-v0's own reward).
 
     The episode is that of FlexLink-v0 made with `env_kwargs` (params given here override its
-    `params`), from rest in static equilibrium at θ0. stage_cost: an `objective` stage cost
-    (default: the env's own reward, `env_stage_cost`); weights: its `w` (default: the env's for
-    the env's cost, `objective.band_weights(max_torque=...)` for band_cost otherwise). The torque limit and the
+    `params`; any name the env does not take is refused, listing the valid ones), from rest in
+    static equilibrium at θ0; θ0 and target must lie in [-ANGLE_LIMIT, ANGLE_LIMIT] rad.
+    stage_cost: an `objective` stage cost (default: the env's own reward, `env_stage_cost`);
+    weights: its `w` (default: the env's, `FlexLinkTask.reward_weights`). The torque limit and the
     env's failure limits (|v_t| ≤ 0.5 L, |θ̇| ≤ 20 rad/s) are constraints, so the plan never fails.
     warm_start: initial torques (episode steps,), or several as rows (starts, episode steps)
     (default: rigid bang-bang moves, with gravity feedforward, over each of `rigid_durations` [s]).
     The problem is not convex (the band costs are not): IPOPT runs from each start and the best
-    return is kept (plan.info["starts"] has each start's return).
+    return is kept (plan.info["starts"] has each start's return). expand: IPOPT on the SX
+    expansion of the whole problem (False, the default, is faster here: the expansion of 200 mapped
+    RK4 steps takes ~30 s to build and its derivatives are no cheaper).
     plan.torques (episode steps,), plan.ret = −Σ cost = the return the env gives those torques
     (with the default cost). cache: True (the default directory), a directory, or False: with the
     default starts, reuse and store the optimum's torques (keyed by every input).
+    `min_cost_many` solves many (and each one's starts) in parallel.
     """
-    kw = dict(env_kwargs or {})
-    if params is not None:
-        kw["params"] = params
-    env_cost, env_w, t = env_stage_cost(kw)
-    if stage_cost is None:
-        stage_cost, weights = env_cost, (env_w if weights is None else weights)
-    elif weights is None:
-        if stage_cost is env_cost:
-            weights = env_w
-        elif stage_cost is objective.band_cost:
-            weights = objective.band_weights(max_torque=t.max_torque)
-        else:
-            raise ValueError("weights=None is invalid with a custom stage_cost: pass its w")
-    weights = np.asarray(weights, dtype=float)
-    s = _setup(t.params, theta0, target, t.max_torque, t.control_dt, t.sim_dt)
-    K = t.episode_steps
-    if warm_start is None:
-        starts = []
-        for d in rigid_durations:
-            N = min(K, max(1, int(round(d / s.control_dt))))
-            starts.append(np.concatenate([_rigid_torques(s, N), np.full(K - N, s.hold_f)]))
-    else:
-        starts = np.atleast_2d(np.asarray(warm_start, dtype=float))
-        if starts.shape[1] != K:
-            raise ValueError(f"warm_start has {starts.shape[1]} torques: expected {K} (one per episode step)")
-    store = None
-    if cache and warm_start is None:
-        key = json.dumps({"v": CACHE_VERSION, "problem": "min_cost", "params": dataclasses.asdict(s.params),
-                          "theta0": s.theta0, "target": s.target, "max_torque": s.max_torque,
-                          "control_dt": s.control_dt, "sim_dt": s.sim_dt, "steps": K,
-                          "cost": getattr(stage_cost, "__qualname__", repr(stage_cost)), "weights": weights.tolist(),
-                          "starts": [float(d) for d in rigid_durations], "max_iter": max_iter}, sort_keys=True,
-                         default=list)
-        store = _cache_file(cache, "min_cost", key)
+    s, K, stage_cost, weights, starts, key = _min_cost_problem(params, theta0, target, env_kwargs, stage_cost,
+                                                               weights, warm_start, max_iter, rigid_durations)
+    store = _cache_file(cache, "min_cost", key) if cache and key is not None else None
+    if store is not None:
         hit = _read_cached(store, key)
         if hit is not None:
-            plan = s.plan(np.asarray(hit["torques"]))
-            costs = stage_costs(stage_cost, weights, s, plan.states, plan.torques, s.theta0, s.target, s.hold0,
-                                s.hold_f, s.link.model.tip, float(s.link.model.tip @ s.link.model.static_coordinates))
-            return dataclasses.replace(plan, ret=-float(costs.sum()), solve_time=0.0,
-                                       info={"cached": True, "costs": costs, "first_solve_time": hit.get("solve_time")})
+            return _cached_min_cost(s, hit, stage_cost, weights)
     solve = _min_cost_solver(s, K, stage_cost, weights, max_iter, expand)
-    best, tried, elapsed = None, [], 0.0
+    results = []
     for ws in starts:
-        plan, info = solve(ws)
+        results.append(solve(ws))
+        log.info("min_cost θ %g → %g rad, start %d/%d: return %.6g (%s, %s iterations, %.2f s)", s.theta0, s.target,
+                 len(results), len(starts), results[-1][0].ret, results[-1][1]["status"], results[-1][1]["iters"],
+                 results[-1][1]["time"])
+    return _best_start(results, store, key)
+
+
+def _cached_min_cost(s: _Setup, hit: dict, stage_cost, weights) -> Plan:
+    plan = s.plan(np.asarray(hit["torques"]))
+    costs = _plan_costs(s, plan, stage_cost, weights)
+    return dataclasses.replace(plan, ret=-float(costs.sum()), solve_time=0.0,
+                               info={"cached": True, "costs": costs, "first_solve_time": hit.get("solve_time")})
+
+
+def _best_start(results: list, store: Path | None, key: str | None) -> Plan:
+    """The best of (plan, info) per start (the first of equal returns), stored in the cache."""
+    best, tried, elapsed = None, [], 0.0
+    for plan, info in results:
         elapsed += info["time"]
         tried.append(plan.ret)
         if best is None or plan.ret > best[0].ret:
@@ -730,8 +989,6 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
 
 def _min_cost_solver(s: _Setup, K: int, stage_cost, weights, max_iter: int, expand: bool):
     """A function warm-start torques -> (plan, info) for the min-cost problem over K steps."""
-    from . import task as task_mod
-
     tr = _Transcription(s, K, _scale(s, s.simulate(_rigid_torques(s, min(K, 60)))))
     tr.tip_bound(task_mod.DEFLECTION_LIMIT * s.params.length * (1 - 1e-6))
     rate_lim = task_mod.HUB_RATE_LIMIT * (1 - 1e-6)
@@ -746,9 +1003,9 @@ def _min_cost_solver(s: _Setup, K: int, stage_cost, weights, max_iter: int, expa
     xs_ = ca.SX.sym("x", s.S)
     t_ = ca.SX.sym("t")
     tp_ = ca.SX.sym("tp")
-    tip_ = ca.dot(ca.DM(tip_vec), xs_[1:n + 1])
-    c_ = stage_cost(xs_[0] - s.target, tip_ - ca.cos(xs_[0]) * sag0, xs_[n + 1], tip_, t_ - s.hold_f, t_ - tp_,
-                    abs(s.target - s.theta0), weights, ca.exp)
+    args = objective.stage_arguments(xs_[0], xs_[n + 1], ca.dot(ca.DM(tip_vec), xs_[1:n + 1]), sag0, s.target, t_,
+                                     tp_, s.hold_f, ca.cos)
+    c_ = stage_cost(*args, abs(s.target - s.theta0), weights, ca.exp)
     stage = ca.Function("stage", [xs_, t_, tp_], [c_])
     f = ca.sum2(stage.map(K)(X[:, 1:], tau, prev))
     opts = dict(_IPOPT, max_iter=max_iter, tol=1e-9)
@@ -776,6 +1033,125 @@ def _min_cost_solver(s: _Setup, K: int, stage_cost, weights, max_iter: int, expa
     return solve
 
 
+# --- batches of independent problems, in parallel ------------------------------------------------
+
+
+def _ray():
+    """The ray module when a Ray cluster is initialised in this process (never imported here)."""
+    ray = sys.modules.get("ray")
+    return ray if ray is not None and ray.is_initialized() else None
+
+
+def _min_cost_start(problem: dict, start: int):
+    """(plan, info) of one start of one `min_cost` problem (a worker's task)."""
+    s, K, stage_cost, weights, starts, _ = _min_cost_problem(**_min_cost_args(problem))
+    return _min_cost_solver(s, K, stage_cost, weights, problem.get("max_iter", 400),
+                            problem.get("expand", False))(starts[start])
+
+
+_MIN_COST_ARGS = ("params", "theta0", "target", "env_kwargs", "stage_cost", "weights", "warm_start", "max_iter",
+                  "rigid_durations")
+
+
+def _min_cost_args(problem: dict) -> dict:
+    defaults = inspect.signature(min_cost).parameters
+    return {k: problem.get(k, defaults[k].default) for k in _MIN_COST_ARGS}
+
+
+def _run_parallel(fn, tasks: list, workers: int | None, what: str) -> list:
+    """fn(*task) for each task, over Ray (when initialised) or a process pool of `workers`
+    (default: the machine's cores; 1: in this process), in order; logs each completion."""
+    if not tasks:
+        return []
+    ray = _ray()
+    done = 0
+    if ray is not None:
+        remote = ray.remote(fn)
+        refs = [remote.remote(*t) for t in tasks]
+        out = ray.get(refs)
+        log.info("%s: %d tasks done on Ray", what, len(tasks))
+        return out
+    workers = (os.cpu_count() or 1) if workers is None else check_integer("workers", workers, 1)
+    if workers == 1 or len(tasks) == 1:
+        out = []
+        for t in tasks:
+            out.append(fn(*t))
+            done += 1
+            log.info("%s: %d/%d done", what, done, len(tasks))
+        return out
+    import concurrent.futures as cf
+    import multiprocessing
+
+    out = [None] * len(tasks)
+    with cf.ProcessPoolExecutor(min(workers, len(tasks)), mp_context=multiprocessing.get_context("spawn")) as pool:
+        futures = {pool.submit(fn, *t): i for i, t in enumerate(tasks)}
+        for fut in cf.as_completed(futures):
+            out[futures[fut]] = fut.result()
+            done += 1
+            log.info("%s: %d/%d done", what, done, len(tasks))
+    return out
+
+
+def min_cost_many(problems: Sequence[Mapping[str, Any]], workers: int | None = None,
+                  cache: bool | str | os.PathLike = False) -> list[Plan]:
+    """`min_cost(**problem)` for each problem (a mapping of min_cost's arguments), in parallel.
+
+    Every start of every problem is its own task, solved over Ray when a Ray cluster is initialised
+    (`ray.init` before the call) or else over a process pool of `workers` processes (default: the
+    machine's cores; 1 solves in this process). Returns the plans in order, each equal to the
+    `min_cost` of its problem (the same starts, the best return). cache as in `min_cost` (the
+    problems' own `cache` entries are ignored): cached problems are not solved again, solved
+    ones are stored. Every problem is validated before any solve.
+    """
+    problems = [dict(p) for p in problems]
+    for i, p in enumerate(problems):
+        bad = sorted(set(p) - set(_MIN_COST_ARGS) - {"expand", "cache"})
+        if bad:
+            raise ValueError(f"problems[{i}]: {', '.join(map(repr, bad))} is not a min_cost argument; valid "
+                             f"names: {', '.join(_MIN_COST_ARGS)}, expand")
+    prepared = [_min_cost_problem(**_min_cost_args(p)) for p in problems]
+    plans: list = [None] * len(problems)
+    tasks = []
+    for i, (s, K, stage_cost, weights, starts, key) in enumerate(prepared):
+        store = _cache_file(cache, "min_cost", key) if cache and key is not None else None
+        hit = _read_cached(store, key) if store is not None else None
+        if hit is not None:
+            plans[i] = _cached_min_cost(s, hit, stage_cost, weights)
+        else:
+            tasks.extend((problems[i], j) for j in range(len(starts)))
+    results = _run_parallel(_min_cost_start, tasks, workers, "min_cost_many")
+    by_problem: dict = {}
+    for (problem, j), r in zip(tasks, results):
+        by_problem.setdefault(id(problem), []).append(r)
+    for i, (s, K, stage_cost, weights, starts, key) in enumerate(prepared):
+        if plans[i] is None:
+            store = _cache_file(cache, "min_cost", key) if cache and key is not None else None
+            plans[i] = _best_start(by_problem[id(problems[i])], store, key)
+    return plans
+
+
+def _frontier_task(kwargs: dict) -> Frontier:
+    return frontier(**kwargs)
+
+
+def frontier_many(manoeuvres: Sequence[Mapping[str, Any]], workers: int | None = None) -> list[Frontier]:
+    """`frontier(**m)` for each mapping of frontier's arguments (e.g. {"theta0": 0.5, "target": 0.0,
+    "params": {...}}), one process (or Ray task) per frontier as in `min_cost_many`. Each frontier's
+    bounds are solved in order within its task (each seeds the next)."""
+    names = set(inspect.signature(frontier).parameters)
+    tasks = []
+    for i, m in enumerate(manoeuvres):
+        bad = sorted(set(m) - names)
+        if bad:
+            raise ValueError(f"manoeuvres[{i}]: {', '.join(map(repr, bad))} is not a frontier argument; valid "
+                             f"names: {', '.join(sorted(names))}")
+        m = dict(m)
+        _setup(m.get("params"), m.get("theta0", 0.0), m.get("target", 0.5), m.get("max_torque", MAX_TORQUE),
+               m.get("control_dt", CONTROL_DT), m.get("sim_dt", SIM_DT))
+        tasks.append((m,))
+    return _run_parallel(_frontier_task, tasks, workers, "frontier_many")
+
+
 # --- the objective's optimum, checked against the frontier ----------------------------------------
 
 #: manoeuvres on which the objective's optimum is checked (θ0, target) [rad]
@@ -784,22 +1160,21 @@ CHECK_MANOEUVRES = {"paper_manoeuvre": (0.0, 0.5), "reverse": (0.5, 0.0), "large
 
 def optimum_properties(stage_cost: StageCost | None = None, weights=None, manoeuvres=None,
                        env_kwargs: Mapping[str, Any] | None = None, cache: bool | str | os.PathLike = True) -> dict:
-    """For each manoeuvre {name: (θ0, target)}: the `min_cost` optimum of the stage cost and its
-    settling time, peak |v_t|, torque variation, residual vibration and time-optimal ratio (the
-    duration of `time_optimal` at its own peak, from the cached frontier), as in DESIGN §3."""
+    """For each manoeuvre {name: (θ0, target)}: the `min_cost` optimum of the stage cost (default:
+    the env's reward) and its settling time, peak |v_t|, torque variation, residual vibration and
+    time-optimal ratio (the duration of `time_optimal` at its own peak, from the cached frontier)."""
     from . import metrics
 
-    kw = dict(env_kwargs or {})
+    kw = _task_kwargs(env_kwargs)
+    t = env_stage_cost(kw)[2]
     out = {}
     for name, (theta0, target) in (manoeuvres or CHECK_MANOEUVRES).items():
         plan = min_cost(None, theta0, target, kw, stage_cost, weights)
         m = metrics.episode_metrics(plan.t, plan.states[:, 0], plan.tip_deflection, plan.static_tip_deflection,
                                     plan.torques, target, theta0, initial_torque=plan.initial_torque)
-        s = _setup(kw.get("params"), theta0, target, kw.get("max_torque", 50.0), kw.get("control_dt", 0.005),
-                   kw.get("sim_dt", 0.001))
         t0 = time.perf_counter()
-        duration = time_optimal_duration(s.params, theta0, target, s.max_torque, m["max_tip_deflection"],
-                                         s.control_dt, s.sim_dt, cache=cache)
+        duration = time_optimal_duration(t.params, theta0, target, t.max_torque, m["max_tip_deflection"],
+                                         t.control_dt, t.sim_dt, cache=cache)
         out[name] = {"return": plan.ret, "settling_time": m["settling_time"],
                      "max_tip_deflection": m["max_tip_deflection"], "torque_variation": m["torque_variation"],
                      "residual_tip_amplitude": m["residual_tip_amplitude"], "time_optimal_duration": duration,
@@ -809,16 +1184,15 @@ def optimum_properties(stage_cost: StageCost | None = None, weights=None, manoeu
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """`python -m flexlink_gym.optimal [frontier|objective [--cost band|v0|env]]`: print the paper
-    manoeuvre's time-optimal frontier, or the min-cost optimum of a stage cost (default
-    `objective.band_cost` with its recommended weights) on the check manoeuvres, against the frontier."""
+    """`python -m flexlink_gym.optimal [frontier|objective]`: print the paper manoeuvre's
+    time-optimal frontier, or the min-cost optimum of FlexLink-v0's reward on the check manoeuvres,
+    against the frontier."""
     import argparse
 
     ap = argparse.ArgumentParser(prog="python -m flexlink_gym.optimal", description=main.__doc__)
     ap.add_argument("what", choices=("frontier", "objective"), nargs="?", default="objective")
-    ap.add_argument("--cost", choices=("band", "v0", "env"), default="band",
-                    help="stage cost of `objective`: band_cost, the v0 saturated squares, or the env's own reward")
     args = ap.parse_args(argv)
+    logging.basicConfig(level=logging.WARNING, format="%(message)s")
     if args.what == "frontier":
         front = frontier()
         for r in front.rows():
@@ -826,9 +1200,7 @@ def main(argv: Sequence[str] | None = None) -> int:
             print(f"bound {b:>7}: {r['duration_s']:.3f} s (peak {1e3 * r['peak_tip_deflection_m']:.1f} mm, "
                   f"solve {r['solve_time_s']:.1f} s{', cached' if r['cached'] else ''})")
         return 0
-    cost, w = {"band": (objective.band_cost, None), "v0": (objective.v0_cost, objective.v0_weights()),
-               "env": (None, None)}[args.cost]
-    for name, r in optimum_properties(cost, w).items():
+    for name, r in optimum_properties().items():
         st = "never" if r["settling_time"] is None else f"{r['settling_time']:.3f} s"
         ratio = "-" if r["time_optimal_ratio"] is None else f"{r['time_optimal_ratio']:.3f}"
         print(f"{name:>16}: settles {st}, ratio {ratio} (frontier {r['time_optimal_duration']:.3f} s at its peak), "

@@ -1,5 +1,6 @@
 """flexlink_gym.optimal: the CasADi transcription against the numba core, the time-optimal move
-against the rigid bang-bang closed form and DESIGN §4b's frontier, and min_cost against the env."""
+against the rigid bang-bang closed form and the paper manoeuvre's frontier (0.155 s unconstrained,
+about 227 mm peak), and min_cost against the env."""
 
 import math
 
@@ -13,6 +14,16 @@ import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
 from flexlink_gym import objective, optimal
 from flexlink_gym.physics import core
 from flexlink_gym.physics.link import FlexibleLink
+from flexlink_gym.task import FlexLinkTask
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _private_cache(tmp_path_factory):
+    """A private optimal-control cache for this module (never the user's home)."""
+    mp = pytest.MonkeyPatch()
+    mp.setenv("FLEXLINK_CACHE_DIR", str(tmp_path_factory.mktemp("optimal-cache")))
+    yield
+    mp.undo()
 
 
 @pytest.mark.parametrize("n, sim_dt", [(2, 0.001), (3, 0.0005)])
@@ -68,7 +79,7 @@ def paper_plan():
 
 
 def test_paper_time_optimal_matches_design(paper_plan):
-    # DESIGN §4b: 0.155 s at an unconstrained peak of about 227 mm
+    # the paper manoeuvre's frontier: 0.155 s at an unconstrained peak of about 227 mm
     assert paper_plan.duration == pytest.approx(0.155, abs=1e-9)
     assert 0.20 < paper_plan.max_tip_deflection < 0.26
     assert np.max(np.abs(paper_plan.torques)) <= 50.0
@@ -157,20 +168,18 @@ def test_stage_costs_compile_in_numba_and_agree():
     from numba import njit
 
     band = njit(objective.band_cost)
-    v0 = njit(objective.v0_cost)
-    w_b = objective.band_weights()
-    w_0 = objective.v0_weights()
+    w_b = FlexLinkTask().reward_weights
     args = (0.02, 0.003, 1.5, -0.05, 12.0, -4.0, 0.5)
     assert band(*args, w_b, objective.nb_exp) == pytest.approx(objective.band_cost(*args, w_b, math.exp), rel=1e-14)
-    assert v0(*args, w_0, objective.nb_exp) == pytest.approx(objective.v0_cost(*args, w_0, math.exp), rel=1e-14)
     # at rest on target with the holding torque, every term vanishes
     assert objective.band_cost(0.0, 0.0, 0.0, -0.017, 0.0, 0.0, 0.5, w_b, math.exp) == 0.0
 
 
-def test_band_cost_optimum_meets_issue_9_bars():
-    # the recommended objective's open-loop optimum on the paper manoeuvre (a 0.4 s episode keeps it
-    # small): issue 9's bars. The frontier at any peak <= 100 mm is >= 0.185 s (time_optimal at
-    # 100 mm), so settling by 0.24 s is within 1.3x of it at the optimum's own peak.
+def test_band_cost_optimum_meets_the_objective_bars():
+    # the env's objective's open-loop optimum on the paper manoeuvre (a 0.4 s episode keeps it small):
+    # within 1.3x of the frontier, peak <= 100 mm, torque variation <= 300 N·m, no residual. The
+    # frontier at any peak <= 100 mm is >= 0.185 s (time_optimal at 100 mm), so settling by 0.24 s is
+    # within 1.3x of it at the optimum's own peak.
     plan = optimal.min_cost(theta0=0.0, target=0.5, env_kwargs={"episode_duration": 0.4},
                             stage_cost=objective.band_cost, rigid_durations=(0.25,))
     from flexlink_gym import metrics
@@ -184,7 +193,7 @@ def test_band_cost_optimum_meets_issue_9_bars():
 
 
 def test_band_worst_bounds_every_live_step():
-    w = objective.band_weights()
+    w = FlexLinkTask().reward_weights
     worst = objective.band_worst(w, 3 * math.pi, 0.4)
     assert worst == pytest.approx(1 + 0.0125 * (6 * math.pi) ** 2 + 0.02 + 20 + 0.125 * 16 + 256, rel=1e-12)
     rng = np.random.default_rng(1)

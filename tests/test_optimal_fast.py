@@ -1,0 +1,179 @@
+"""flexlink_gym.optimal's fast paths against their references, its batches, its cache under
+concurrent writers, and its validation. The reference of each fast path is computed in the test:
+the descending time-optimal search against plain bisection (the search of earlier versions), the
+parallel min_cost_many against min_cost solved in this process."""
+
+import json
+import math
+import multiprocessing
+import threading
+
+import numpy as np
+import pytest
+
+ca = pytest.importorskip("casadi")
+
+from flexlink_gym import objective, optimal
+from flexlink_gym.task import ANGLE_LIMIT
+
+COARSE = dict(control_dt=0.01, sim_dt=0.002)  # 10 ms steps keep the solves small
+
+
+@pytest.fixture(autouse=True)
+def _private_cache(tmp_path, monkeypatch):
+    monkeypatch.setenv("FLEXLINK_CACHE_DIR", str(tmp_path / "cache"))
+
+
+@pytest.mark.parametrize("bound", [None, 0.05])
+def test_descending_search_finds_the_bisection_step_count(bound):
+    # both searches return the least N whose feasibility problem IPOPT solves, with N - 1 proved
+    # infeasible (the bracket); the descending one only probes in another order
+    new = optimal.time_optimal(max_tip_deflection=bound, search="descend", **COARSE)
+    ref = optimal.time_optimal(max_tip_deflection=bound, search="bisect", **COARSE)
+    assert new.steps == ref.steps
+    assert new.info["bracket"] == (new.steps - 1, new.steps) == ref.info["bracket"]
+    assert bound is None or new.max_tip_deflection <= bound + 1e-7
+
+
+def test_frontier_seeded_by_its_neighbours_equals_independent_solves():
+    front = optimal.frontier(bounds=(None, 0.1, 0.05), cache=False, **COARSE)
+    alone = [optimal.time_optimal(max_tip_deflection=b, search="bisect", **COARSE).duration for b in (None, 0.1, 0.05)]
+    assert np.array_equal(front.durations, alone)
+
+
+def _min_cost_problems():
+    kw = {"episode_duration": 0.2, **COARSE}
+    return [{"theta0": 0.0, "target": 0.5, "env_kwargs": kw, "rigid_durations": (0.15, 0.2)},
+            {"theta0": 0.5, "target": 0.0, "env_kwargs": kw, "rigid_durations": (0.2,)}]
+
+
+def test_min_cost_many_in_processes_equals_min_cost(tmp_path):
+    problems = _min_cost_problems()
+    ref = [optimal.min_cost(**p) for p in problems]
+    got = optimal.min_cost_many(problems, workers=2, cache=tmp_path)
+    for a, b in zip(got, ref):
+        assert np.allclose(a.torques, b.torques, rtol=0, atol=1e-12)
+        assert a.ret == pytest.approx(b.ret, rel=1e-12)
+        assert a.info["starts"] == pytest.approx(b.info["starts"], rel=1e-12)
+    again = optimal.min_cost_many(problems, workers=2, cache=tmp_path)  # all from the cache: no solve
+    assert all(p.info["cached"] for p in again)
+    assert [p.ret for p in again] == pytest.approx([p.ret for p in ref], rel=1e-12)
+
+
+def _put_many(where, bounds, repeats):
+    s = optimal._setup(None, 0.0, 0.5, 50.0, 0.01, 0.002)
+    store = optimal._Cache(s, where)
+    plan = s.plan(optimal._rigid_torques(s, 20))
+    for _ in range(repeats):
+        for b in bounds:
+            store.put(b, plan, 10)
+
+
+def test_cache_keeps_every_bound_of_concurrent_writers(tmp_path):
+    ctx = multiprocessing.get_context("fork")
+    groups = [(0.3 + 0.01 * i, 0.2 + 0.01 * i) for i in range(4)]
+    procs = [ctx.Process(target=_put_many, args=(tmp_path, g, 10)) for g in groups]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+        assert p.exitcode == 0
+    s = optimal._setup(None, 0.0, 0.5, 50.0, 0.01, 0.002)
+    store = optimal._Cache(s, tmp_path)
+    data = json.loads(store.path.read_text())  # one valid JSON file, no temporary file left
+    assert sorted(data["moves"]) == sorted(repr(b) for g in groups for b in g)
+    assert [p.name for p in store.path.parent.iterdir() if p.suffix == ".tmp"] == []
+
+
+def test_cache_writes_are_atomic_under_concurrent_threads(tmp_path):
+    path = tmp_path / "x" / "record.json"
+    records = [{"key": "k", "torques": [float(i)] * 2000} for i in range(8)]
+    seen, stop = [], threading.Event()
+
+    def read():
+        while not stop.is_set():
+            got = optimal._read_cached(path, "k")
+            if got is not None:
+                seen.append(got["torques"][0] == got["torques"][-1])
+
+    reader = threading.Thread(target=read)
+    reader.start()
+    writers = [threading.Thread(target=lambda r=r: [optimal._write_cached(path, r) for _ in range(20)])
+               for r in records]
+    for w in writers:
+        w.start()
+    for w in writers:
+        w.join()
+    stop.set()
+    reader.join()
+    assert optimal._read_cached(path, "k") is not None
+    assert seen and all(seen)  # every read saw a whole record
+
+
+def test_stage_arguments_agree_for_floats_numpy_and_casadi():
+    vals = (0.41, 2.3, -0.07, -0.0165, 0.5, 31.0, 29.5, 12.2)  # θ, θ̇, v_t, sag0, target, τ, τ_prev, τ_hold
+    f = objective.stage_arguments(*vals, math.cos)
+    a = objective.stage_arguments(*(np.full(3, v) for v in vals), np.cos)
+    x = ca.SX.sym("x", 8)
+    c = ca.Function("c", [x], [ca.vertcat(*objective.stage_arguments(*(x[i] for i in range(8)), ca.cos))])
+    got = np.asarray(c(vals)).ravel()
+    expected = (0.41 - 0.5, -0.07 - math.cos(0.41) * -0.0165, 2.3, -0.07, 31.0 - 12.2, 31.0 - 29.5)
+    assert np.allclose(f, expected, rtol=1e-15, atol=0)
+    assert np.allclose(got, expected, rtol=1e-15, atol=0)
+    assert all(np.allclose(ai, ei) for ai, ei in zip(a, expected))
+
+
+@pytest.mark.parametrize("call, field", [
+    (lambda: optimal.time_optimal(target=10.0), "target=10.0"),
+    (lambda: optimal.time_optimal(theta0=-2.0), "theta0=-2.0"),
+    (lambda: optimal.min_cost(target=3.0), "target=3.0"),
+    (lambda: optimal.time_optimal(max_torque=-1.0), "max_torque=-1.0"),
+    (lambda: optimal.time_optimal(control_dt=0.0), "control_dt=0.0"),
+    (lambda: optimal.time_optimal(sim_dt=0.003), "sim_dt=0.003"),
+    (lambda: optimal.time_optimal(max_tip_deflection=-0.1), "max_tip_deflection=-0.1"),
+    (lambda: optimal.time_optimal(max_duration=0.0), "max_duration=0.0"),
+    (lambda: optimal.time_optimal(time_budget=float("nan")), "time_budget=nan"),
+    (lambda: optimal.time_optimal(search="golden"), "search='golden'"),
+    (lambda: optimal.frontier(bounds=(None, 0.001)), "0.001"),
+    (lambda: optimal.min_cost(max_iter=0), "max_iter=0"),
+    (lambda: optimal.min_cost(rigid_durations=(0.2, -1.0)), "rigid_durations=-1.0"),
+    (lambda: optimal.min_cost_many([{"target": 0.5, "traget": 0.4}]), "'traget'"),
+    (lambda: optimal.min_cost_many([{}], workers=0), "workers=0"),
+])
+def test_bad_arguments_are_refused_before_any_solve(call, field):
+    with pytest.raises(ValueError, match="is invalid|is not a"):
+        try:
+            call()
+        except ValueError as e:
+            assert field in str(e)
+            raise
+
+
+def test_angles_outside_the_task_range_name_the_range():
+    with pytest.raises(ValueError) as e:
+        optimal.time_optimal(target=10.0)
+    assert f"{-ANGLE_LIMIT:g}, {ANGLE_LIMIT:g}" in str(e.value)
+
+
+def test_unknown_env_kwarg_lists_the_valid_names():
+    with pytest.raises(ValueError) as e:
+        optimal.min_cost(env_kwargs={"w_bandd": 1.0})
+    msg = str(e.value)
+    assert "'w_bandd'" in msg and "w_band" in msg and "episode_duration" in msg
+
+
+def test_time_optimal_reports_infeasibility_within_the_horizon():
+    # a bound just above the static sag needs a very slow move; a 0.3 s horizon holds none
+    with pytest.raises(optimal.TimeOptimalError) as e:
+        optimal.time_optimal(max_tip_deflection=0.0192, max_duration=0.3, **COARSE)
+    assert e.value.reason == "horizon" and isinstance(e.value, RuntimeError)
+    steps = [n for n, _ in e.value.tried]
+    assert steps[-1] == 30 and all(st != "Solve_Succeeded" for _, st in e.value.tried)
+    assert "max_duration" in str(e.value) and "N=30" in str(e.value)
+
+
+def test_time_optimal_answers_within_its_budget():
+    # the same bound on the env's own grid bisects for minutes; a 1 s budget stops it with what it tried
+    with pytest.raises(optimal.TimeOptimalError) as e:
+        optimal.time_optimal(max_tip_deflection=0.0192, time_budget=1.0)
+    assert e.value.reason == "budget" and "time_budget" in str(e.value)
