@@ -1,6 +1,7 @@
 """Step-rate benchmark of FlexLink-v0 against Gymnasium's own envs, measured in the same run.
 
     python -m flexlink_gym.bench [--seconds 0.5] [--repeats 5] [--no-threads]
+    python -m flexlink_gym.bench --optimal [--workers N]
 
 Rows:
 
@@ -17,8 +18,15 @@ Rows:
 
 Every env is driven by pre-drawn uniform random actions (a random policy, as in early
 training), cycled, and resets when an episode ends. Each figure is the best of `--repeats`
-timed windows of about `--seconds` each (the machine is shared and noisy). Targets (DESIGN §5):
+timed windows of about `--seconds` each (the machine is shared and noisy). Targets:
 single ≥ 0.5 × CartPole-v1; vector at N = 1024 ≥ 0.25 × CartPoleVectorEnv.
+
+`--optimal` times `flexlink_gym.optimal` instead, the reference and the fast solve side by side in
+one run, every solve cold (a fresh cache directory each): `min_cost` on the three check
+manoeuvres (serial starts, as before, against `min_cost_many` with the starts in parallel), one
+time-optimal bound and a whole frontier (search="bisect", the search of earlier versions, against
+the default "descend"), and the warm start's 48-plan batch estimated from the measured start
+times. It prints the returns and durations beside the timings, so that a reader sees they match.
 """
 
 from __future__ import annotations
@@ -30,6 +38,7 @@ import sys
 import time
 
 import gymnasium as gym
+import numpy as np
 
 import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
 from flexlink_gym.physics import core
@@ -218,13 +227,66 @@ def table(result: dict) -> str:
     return "\n".join(lines)
 
 
+def _timed(fn):
+    t0 = time.perf_counter()
+    out = fn()
+    return out, time.perf_counter() - t0
+
+
+def optimal_rows(workers: int | None = None, bound: float = 0.065) -> list[str]:
+    """The reference and the fast optimal-control solves side by side (markdown lines)."""
+    import os
+    import tempfile
+
+    from flexlink_gym import optimal
+
+    workers = workers or os.cpu_count() or 1
+    lines = [f"optimal control, cold, {workers} worker process(es) for the parallel rows", "",
+             "| problem | reference | ref. time [s] | fast | fast time [s] | speed-up | match |",
+             "|---|---|---:|---|---:|---:|---|"]
+    start_times = []
+    for name, (theta0, target) in optimal.CHECK_MANOEUVRES.items():
+        ref, t_ref = _timed(lambda: optimal.min_cost(None, theta0, target))
+        [new], t_new = _timed(lambda: optimal.min_cost_many([{"theta0": theta0, "target": target}], workers=workers))
+        start_times.append(t_ref)
+        rel = abs(new.ret - ref.ret) / abs(ref.ret)
+        lines.append(f"| min_cost {name} | serial starts: return {ref.ret:.6f} | {t_ref:.1f} | parallel starts: "
+                     f"return {new.ret:.6f} | {t_new:.1f} | {t_ref / t_new:.2f} | rel. {rel:.1e} |")
+    with tempfile.TemporaryDirectory() as d:
+        ref, t_ref = _timed(lambda: optimal.time_optimal(max_tip_deflection=bound, search="bisect"))
+        new, t_new = _timed(lambda: optimal.time_optimal(max_tip_deflection=bound, search="descend"))
+        lines.append(f"| time_optimal {1e3 * bound:g} mm | bisect: {ref.steps} steps, {len(ref.info['log'])} probes | "
+                     f"{t_ref:.1f} | descend: {new.steps} steps, {len(new.info['log'])} probes | {t_new:.1f} | "
+                     f"{t_ref / t_new:.2f} | {'equal' if ref.steps == new.steps else 'DIFFERENT'} |")
+        ref, t_ref = _timed(lambda: optimal.frontier(search="bisect", cache=os.path.join(d, "bisect")))
+        new, t_new = _timed(lambda: optimal.frontier(search="descend", cache=os.path.join(d, "descend")))
+        steps = lambda f: "/".join(str(round(x / 0.005)) for x in f.durations)  # noqa: E731
+        lines.append(f"| frontier ({len(ref.bounds)} bounds) | bisect: {steps(ref)} steps | {t_ref:.1f} | "
+                     f"descend: {steps(new)} steps | {t_new:.1f} | {t_ref / t_new:.2f} | "
+                     f"{'equal' if np.array_equal(ref.durations, new.durations) else 'DIFFERENT'} |")
+    mean = sum(start_times) / len(start_times)
+    lines += ["", f"48-plan batch (estimate from the min_cost rows above; the warm start uses one start a plan): "
+              f"serial {48 * mean / 3:.0f} s, over {workers} processes ~{48 * mean / 3 / workers:.0f} s "
+              f"(plus ~2 s to start each process)"]
+    return lines
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m flexlink_gym.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=0.5, help="length of one timed window [s] (> 0)")
     parser.add_argument("--repeats", type=int, default=5, help="timed windows per figure; the best is kept (>= 1)")
     parser.add_argument("--no-threads", action="store_true",
                         help="skip the threads section (kernel choice, idle and under a busy process)")
+    parser.add_argument("--optimal", action="store_true",
+                        help="time the optimal-control solves instead (reference and fast, side by side)")
+    parser.add_argument("--workers", type=int, default=None,
+                        help="processes of the parallel optimal-control rows (default: the machine's cores)")
     args = parser.parse_args(argv)
+    if args.workers is not None and args.workers < 1:
+        parser.error(f"--workers={args.workers!r} is invalid: expected an integer >= 1")
+    if args.optimal:
+        print("\n".join(optimal_rows(args.workers)))
+        return
     if not args.seconds > 0:
         parser.error(f"--seconds={args.seconds!r} is invalid: expected a number > 0")
     if args.repeats < 1:

@@ -315,9 +315,14 @@ class _Transcription:
     def fix_final(self, xf: np.ndarray) -> None:
         self.lbz[:, -1] = self.ubz[:, -1] = xf / self.D
 
-    def solve(self, f, torques0: np.ndarray, states0: np.ndarray, max_wall_time: float | None = None):
+    def solve(self, f, torques0: np.ndarray, states0: np.ndarray, max_wall_time: float | None = None,
+              max_iter: int | None = None):
         nlp = {"x": self.w, "f": f, "g": ca.vertcat(*self.g)}
-        opts = dict(_IPOPT) if max_wall_time is None else dict(_IPOPT, max_wall_time=max(1e-3, float(max_wall_time)))
+        opts = dict(_IPOPT)
+        if max_wall_time is not None:
+            opts["max_wall_time"] = max(1e-3, float(max_wall_time))
+        if max_iter is not None:
+            opts["max_iter"] = int(max_iter)
         solver = ca.nlpsol("solver", "ipopt", nlp, {"ipopt": opts, "print_time": False, "expand": False})
         z0 = (np.clip(states0, self.lbz.T * self.D, self.ubz.T * self.D) / self.D).T
         w0 = np.concatenate([z0.ravel(order="F"), np.clip(torques0 / self.s.max_torque, -1, 1)])
@@ -368,7 +373,7 @@ _TERMINAL_TOL = 1e-6  # replayed end state vs static rest at target (scaled unit
 
 
 def _feasible_move(s: _Setup, N: int, bound: float | None, warm: np.ndarray, smooth: float = 1.0,
-                   max_wall_time: float | None = None):
+                   max_wall_time: float | None = None, max_iter: int | None = None):
     """A rest-to-rest move in N steps, or None. Returns (torques, info)."""
     states0 = s.simulate(warm)
     tr = _Transcription(s, N, _scale(s, states0))
@@ -377,7 +382,7 @@ def _feasible_move(s: _Setup, N: int, bound: float | None, warm: np.ndarray, smo
     u = tr.U
     prev = ca.horzcat(ca.DM([[s.hold0 / s.max_torque]]), u[:, :-1])
     f = smooth * (ca.sumsqr(u - prev) + (s.hold_f / s.max_torque - u[0, -1]) ** 2)
-    torques, fval, status, elapsed, iters = tr.solve(f, warm, states0, max_wall_time)
+    torques, fval, status, elapsed, iters = tr.solve(f, warm, states0, max_wall_time, max_iter)
     torques = np.clip(torques, -s.max_torque, s.max_torque)
     xs = s.simulate(torques)
     D = tr.D
@@ -402,8 +407,9 @@ def _lower_steps(s: _Setup) -> int:
 class _Search:
     """The feasibility probes of one time-optimal search, within a horizon and a time budget."""
 
-    def __init__(self, s: _Setup, bound: float | None, max_steps: int, time_budget: float, log: list):
-        self.s, self.bound, self.max_steps, self.log = s, bound, max_steps, log
+    def __init__(self, s: _Setup, bound: float | None, max_steps: int, time_budget: float, log: list,
+                 max_iter: int | None = None):
+        self.s, self.bound, self.max_steps, self.log, self.max_iter = s, bound, max_steps, log, max_iter
         self.time_budget = time_budget
         self.deadline = time.perf_counter() + time_budget
 
@@ -411,7 +417,7 @@ class _Search:
         remaining = self.deadline - time.perf_counter()
         if remaining <= 0:
             raise self.error("budget")
-        tq, info = _feasible_move(self.s, N, self.bound, warm, max_wall_time=remaining)
+        tq, info = _feasible_move(self.s, N, self.bound, warm, max_wall_time=remaining, max_iter=self.max_iter)
         self.log.append(info)
         log.info("time_optimal bound %s: N=%d %s (%d iterations, %.2f s)", self.bound, N, info["status"],
                  info["iters"], info["time"])
@@ -424,7 +430,8 @@ class _Search:
         start from the rigid move."""
         if tq is None and info["status"] != "Infeasible_Problem_Detected":
             tq, info2 = _feasible_move(self.s, N, self.bound, _rigid_torques(self.s, N),
-                                       max_wall_time=max(1e-3, self.deadline - time.perf_counter()))
+                                       max_wall_time=max(1e-3, self.deadline - time.perf_counter()),
+                                       max_iter=self.max_iter)
             info = {**info2, "first": info}
             self.log[-1] = info
             if info2["status"] == "Maximum_WallTime_Exceeded":
@@ -459,19 +466,24 @@ def _rigid_steps(s: _Setup) -> float:
     return 2.0 * math.sqrt(abs(s.target - s.theta0) * s.link.model.J0 / s.max_torque) / s.control_dt
 
 
-def _bisect(search: _Search, lo: int | None = None, hi: int | None = None, hi_torques: np.ndarray | None = None,
-            guess: int | None = None):
-    """Least N with a feasible move by bisection: lo is known infeasible (or None), hi known feasible
-    (or None). `guess` is not used (the reference search of earlier versions)."""
+def _least_steps(search: _Search, lo: int | None, hi: int | None, hi_torques: np.ndarray | None,
+                 first: int, next_probe: Callable[[int, int], int]):
+    """Least N with a feasible move: lo is known infeasible (or None), hi known feasible (or None).
+    Without hi, grows from `first` until feasible; then probes next_probe(lo, hi) until hi − lo = 1,
+    each from the bracket's plan resampled; bisects when the growth itself proved lo infeasible
+    (then the least N may lie anywhere in the ×1.4 step). Returns (N, torques, lo)."""
     s = search.s
     lo = _lower_steps(s) if lo is None else lo
     if hi is None or hi_torques is None:
-        N = max(lo + 1, math.ceil(1.25 * _rigid_steps(s)))
+        N = max(lo + 1, first)
         if hi is not None:
             N = min(N, hi)
+        grown_from = len(search.log)
         hi, hi_torques, lo = search.grow(lo, N)
+        if len(search.log) - grown_from > 1:
+            next_probe = _halve
     while hi - lo > 1:
-        N = (lo + hi) // 2
+        N = next_probe(lo, hi)
         tq, info = search.second_chance(N, *search.probe(N, _resample(hi_torques, N)))
         if tq is None:
             lo = N
@@ -480,30 +492,31 @@ def _bisect(search: _Search, lo: int | None = None, hi: int | None = None, hi_to
     return hi, hi_torques, lo
 
 
-def _descend(search: _Search, lo: int | None = None, hi: int | None = None, hi_torques: np.ndarray | None = None,
-             guess: int | None = None):
-    """Least N with a feasible move, probing from the feasible side: a first feasible N from the
-    larger of 1.25× the rigid bang-bang time and `guess` (from a looser solved bound), then steps
-    down by a quarter of the bracket (at least one), so that few probes are infeasible (those cost
-    IPOPT 5-10× the iterations of a feasible one). Same arguments and result as `_bisect`."""
-    s = search.s
-    lo = _lower_steps(s) if lo is None else lo
-    if hi is None or hi_torques is None:
-        N = max(lo + 1, math.ceil(1.25 * _rigid_steps(s)), guess or 0)
-        if hi is not None:
-            N = min(N, hi)
-        hi, hi_torques, lo = search.grow(lo, N)
-    while hi - lo > 1:
-        N = hi - max(1, (hi - lo) // 4)
-        tq, info = search.second_chance(N, *search.probe(N, _resample(hi_torques, N)))
-        if tq is None:
-            lo = N
-        else:
-            hi, hi_torques = N, tq
-    return hi, hi_torques, lo
+def _halve(lo: int, hi: int) -> int:
+    return (lo + hi) // 2
+
+
+def _bisect(search: _Search, lo=None, hi=None, hi_torques=None, guess: int | None = None):
+    """Plain bisection from 1.25× the rigid bang-bang time (the search of earlier versions; `guess`
+    is not used)."""
+    return _least_steps(search, lo, hi, hi_torques, math.ceil(1.25 * _rigid_steps(search.s)), _halve)
+
+
+def _descend(search: _Search, lo=None, hi=None, hi_torques=None, guess: int | None = None):
+    """Probes from the feasible side: a first N from the larger of 1.25× the rigid bang-bang time
+    and `guess` (from a looser solved bound); when that one is feasible, steps down by a quarter of
+    the bracket (at least one), so that few probes are infeasible (those cost IPOPT 5-10× the
+    iterations of a feasible one); when it is not, grows and bisects as `_bisect` does. Same
+    result as `_bisect`."""
+    return _least_steps(search, lo, hi, hi_torques, max(math.ceil(1.25 * _rigid_steps(search.s)), guess or 0),
+                        lambda lo, hi: hi - max(1, (hi - lo) // 4))
 
 
 _SEARCH = {"descend": _descend, "bisect": _bisect}
+#: IPOPT iterations of one feasibility probe per search: a feasible probe takes 7-30 on the paper
+#: manoeuvre's frontier, an infeasible one 50-150 before IPOPT proves it, and a few run to the limit
+#: (the bisection's 400 of earlier versions) without a verdict, which then counts as infeasible
+_PROBE_ITER = {"descend": 200, "bisect": None}
 
 
 def _check_search_args(max_tip_deflection, max_duration, time_budget, search, control_dt):
@@ -562,7 +575,8 @@ def _time_optimal(s: _Setup, bound: float | None, store: "_Cache | None", max_du
         guess = store.guess(bound)
     probes: list = []
     max_steps = max(1, int(math.floor(max_duration / s.control_dt + 1e-9)))
-    N, tq, lo = _SEARCH[search](_Search(s, bound, max_steps, time_budget, probes), lo, hi, hi_tq, guess)
+    N, tq, lo = _SEARCH[search](_Search(s, bound, max_steps, time_budget, probes, _PROBE_ITER[search]), lo, hi,
+                                hi_tq, guess)
     elapsed = time.perf_counter() - t0
     plan = s.plan(tq, solve_time=elapsed, info={"bracket": (lo, N), "log": probes, "cached": False,
                                                 "first_solve_time": elapsed})
@@ -675,8 +689,9 @@ class _Cache:
 
     def guess(self, bound) -> int | None:
         """A step count likely feasible for `bound`, from the tightest looser solved bound (N_l steps,
-        peak p_l): N_l·(p_l/bound)^0.7, which on the paper manoeuvre's frontier overestimates the
-        steps by 10-35 % (the frontier falls about as bound^-0.4..-0.6); None without one."""
+        peak p_l): N_l·p_l/bound. On the paper manoeuvre's frontier, which falls about as
+        bound^-0.3..-0.9, it overestimates by 5-50 %; an overestimate costs a few cheap feasible
+        probes, an underestimate an expensive infeasible one. None without a looser bound."""
         if bound is None:
             return None
         best = None
@@ -686,7 +701,7 @@ class _Cache:
                 best = (v["steps"], min(v["peak"], b or math.inf))
         if best is None:
             return None
-        return int(math.ceil(best[0] * max(1.0, best[1] / bound) ** 0.7))
+        return int(math.ceil(best[0] * max(1.0, best[1] / bound)))
 
     def put(self, bound, plan: Plan, lower: int) -> None:
         entry = {"steps": plan.steps, "lower": int(lower), "peak": plan.max_tip_deflection,
