@@ -12,6 +12,8 @@ pytest.importorskip("casadi")
 
 import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
 from flexlink_gym import objective, optimal
+from flexlink_gym.optimal import cache as optimal_cache
+from flexlink_gym.optimal import transcription
 from flexlink_gym.physics import core
 from flexlink_gym.physics.link import FlexibleLink
 from flexlink_gym.task import FlexLinkTask
@@ -155,8 +157,8 @@ def test_min_cost_return_replays_through_env(tmp_path):
     assert trunc
     assert ret == pytest.approx(plan.ret, rel=1e-6)
     # it beats its own warm start (a rigid bang-bang move over 0.3 s) by a wide margin
-    s = optimal._setup(None, 0.0, 0.5, 50.0, 0.005, 0.001)
-    warm = np.concatenate([optimal._rigid_torques(s, 60), np.full(20, s.hold_f)])
+    s = transcription._setup(None, 0.0, 0.5, 50.0, 0.005, 0.001)
+    warm = np.concatenate([transcription._rigid_torques(s, 60), np.full(20, s.hold_f)])
     cost, w, _ = optimal.env_stage_cost(env_kwargs)
     xs = s.simulate(warm)
     warm_ret = -optimal.stage_costs(cost, w, s, xs, warm, 0.0, 0.5, s.hold0, s.hold_f, s.link.model.tip,

@@ -14,6 +14,8 @@ import pytest
 ca = pytest.importorskip("casadi")
 
 from flexlink_gym import objective, optimal
+from flexlink_gym.optimal import cache as optimal_cache
+from flexlink_gym.optimal import transcription
 from flexlink_gym.task import ANGLE_LIMIT
 
 COARSE = dict(control_dt=0.01, sim_dt=0.002)  # 10 ms steps keep the solves small
@@ -61,9 +63,9 @@ def test_min_cost_many_in_processes_equals_min_cost(tmp_path):
 
 
 def _put_many(where, bounds, repeats):
-    s = optimal._setup(None, 0.0, 0.5, 50.0, 0.01, 0.002)
-    store = optimal._Cache(s, where)
-    plan = s.plan(optimal._rigid_torques(s, 20))
+    s = transcription._setup(None, 0.0, 0.5, 50.0, 0.01, 0.002)
+    store = optimal_cache._Cache(s, where)
+    plan = s.plan(transcription._rigid_torques(s, 20))
     for _ in range(repeats):
         for b in bounds:
             store.put(b, plan, 10)
@@ -78,8 +80,8 @@ def test_cache_keeps_every_bound_of_concurrent_writers(tmp_path):
     for p in procs:
         p.join()
         assert p.exitcode == 0
-    s = optimal._setup(None, 0.0, 0.5, 50.0, 0.01, 0.002)
-    store = optimal._Cache(s, tmp_path)
+    s = transcription._setup(None, 0.0, 0.5, 50.0, 0.01, 0.002)
+    store = optimal_cache._Cache(s, tmp_path)
     data = json.loads(store.path.read_text())  # one valid JSON file, no temporary file left
     assert sorted(data["moves"]) == sorted(repr(b) for g in groups for b in g)
     assert [p.name for p in store.path.parent.iterdir() if p.suffix == ".tmp"] == []
@@ -92,13 +94,13 @@ def test_cache_writes_are_atomic_under_concurrent_threads(tmp_path):
 
     def read():
         while not stop.is_set():
-            got = optimal._read_cached(path, "k")
+            got = optimal_cache._read_cached(path, "k")
             if got is not None:
                 seen.append(got["torques"][0] == got["torques"][-1])
 
     reader = threading.Thread(target=read)
     reader.start()
-    writers = [threading.Thread(target=lambda r=r: [optimal._write_cached(path, r) for _ in range(20)])
+    writers = [threading.Thread(target=lambda r=r: [optimal_cache._write_cached(path, r) for _ in range(20)])
                for r in records]
     for w in writers:
         w.start()
@@ -106,7 +108,7 @@ def test_cache_writes_are_atomic_under_concurrent_threads(tmp_path):
         w.join()
     stop.set()
     reader.join()
-    assert optimal._read_cached(path, "k") is not None
+    assert optimal_cache._read_cached(path, "k") is not None
     assert seen and all(seen)  # every read saw a whole record
 
 

@@ -1,0 +1,5 @@
+"""`python -m flexlink_gym.optimal`: see `flexlink_gym.optimal.cli.main`."""
+
+from .cli import main
+
+raise SystemExit(main())
