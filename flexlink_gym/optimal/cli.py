@@ -22,7 +22,7 @@ def optimum_properties(stage_cost: StageCost | None = None, weights=None, manoeu
     """For each manoeuvre {name: (θ0, target)}: the `min_cost` optimum of the stage cost (default:
     the env's reward) and its settling time, peak |v_t|, torque variation, residual vibration and
     time-optimal ratio (the duration of `time_optimal` at its own peak, from the cached frontier)."""
-    from . import metrics
+    from .. import metrics
 
     kw = _task_kwargs(env_kwargs)
     t = env_stage_cost(kw)[2]

@@ -280,7 +280,7 @@ def time_optimal_ratio(settling_time: float | None, max_tip_deflection: float, p
     same manoeuvre at the run's own max |v_t| [m] (1.0 is the physical limit); None if it never
     settles (no solve then). A peak below the static sag (only possible for a run that never
     moves) is raised to it."""
-    from . import metrics
+    from .. import metrics
 
     if settling_time is None:
         return None
