@@ -85,7 +85,8 @@ def min_cost_many(problems: Sequence[Mapping[str, Any]], workers: int | None = N
     machine's cores; 1 solves in this process). Returns the plans in order, each equal to the
     `min_cost` of its problem (the same starts, the best return). cache as in `min_cost` (the
     problems' own `cache` entries are ignored): cached problems are not solved again, solved
-    ones are stored. Every problem is validated before any solve.
+    ones are stored. Every problem is validated before any solve. The pool spawns fresh
+    interpreters, so a script that calls this must do so under `if __name__ == "__main__":`.
     """
     problems = [dict(p) for p in problems]
     for i, p in enumerate(problems):
