@@ -62,6 +62,17 @@ def test_min_cost_many_in_processes_equals_min_cost(tmp_path):
     assert [p.ret for p in again] == pytest.approx([p.ret for p in ref], rel=1e-12)
 
 
+def test_frontier_many_in_processes_equals_frontier():
+    manoeuvres = [{"theta0": 0.0, "target": 0.5, "bounds": (None,), "cache": False, **COARSE},
+                  {"theta0": 0.5, "target": 0.0, "bounds": (None,), "cache": False, **COARSE}]
+    got = optimal.frontier_many(manoeuvres, workers=2)
+    for m, f in zip(manoeuvres, got):
+        ref = optimal.frontier(**m)
+        assert np.array_equal(f.durations, ref.durations) and (f.theta0, f.target) == (m["theta0"], m["target"])
+    with pytest.raises(ValueError, match="'bound'"):
+        optimal.frontier_many([{"bound": 0.1}])
+
+
 def _put_many(where, bounds, repeats):
     s = transcription._setup(None, 0.0, 0.5, 50.0, 0.01, 0.002)
     store = optimal_cache._Cache(s, where)
