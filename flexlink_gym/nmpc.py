@@ -64,6 +64,7 @@ from pathlib import Path
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
+import casadi as ca
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
@@ -72,7 +73,6 @@ from .physics.checks import check_real
 from .physics.params import LinkParams
 from .task import DEFLECTION_LIMIT, HUB_RATE_LIMIT
 
-ca = optimal.ca
 
 #: dense QP solvers of CasADi's `conic` that the RTI can use (daqp is the fastest measured here)
 QP_SOLVERS = ("daqp", "qpoases", "qrqp")
