@@ -2,7 +2,7 @@
 
 Every open-loop profile is a rigid rest-to-rest reference θ_R(t) with a piecewise-linear rigid
 acceleration θ̈_R, so θ̇_R and θ_R are exact closed forms (piecewise quadratic and cubic). Its torque
-is the rigid inverse dynamics with gravity feedforward along the reference (DESIGN §4):
+is the rigid inverse dynamics with gravity feedforward along the reference (open loop under gravity):
 
     τ(t) = J0 θ̈_R(t) + G cos θ_R(t)           0 ≤ t < duration
     τ(t) = G cos θ0 (before 0),  G cos θf (holding, from `duration` on)

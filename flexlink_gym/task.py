@@ -169,6 +169,12 @@ def _observe_rows(x, ep, cfg, noise, obs, rows):
 
 
 _stage_cost = njit(cache=True, inline="always")(objective.band_cost)
+_stage_arguments = njit(cache=True, inline="always")(objective.stage_arguments)
+
+
+@njit(cache=True, inline="always")
+def _cos(x):
+    return math.cos(x)
 
 
 @njit(cache=True, inline="always")
@@ -214,15 +220,14 @@ def _score_row(x, x_prev, tau, cf, ep, cfg, out, b, S, n, hi, o_tip, o_slope, o_
     ep[b, EP_STEP] = k
     time = k * cfg[_CFG_CONTROL_DT]
     # the reward: objective.band_cost, one weight vector per term (their sum is the whole cost)
-    e = th - ep[b, EP_TARGET]
+    e, vib, rate, tip_, tau_rel, dtau = _stage_arguments(th, thd, tip, sag0, ep[b, EP_TARGET], tau[b], ep[b, EP_PREV],
+                                                         ep[b, EP_HOLD], _cos)
     move = abs(ep[b, EP_TARGET] - ep[b, EP_THETA0])
-    tau_rel = tau[b] - ep[b, EP_HOLD]
-    dtau = tau[b] - ep[b, EP_PREV]
     ep[b, EP_PREV] = tau[b]
     total = 0.0
     for j in range(_N_COST_TERMS):
         w = cfg[_CFG_TERM_WEIGHTS + j * objective.BAND_SIZE:_CFG_TERM_WEIGHTS + (j + 1) * objective.BAND_SIZE]
-        r = -_stage_cost(e, tip - sag, thd, tip, tau_rel, dtau, move, w, objective.nb_exp)
+        r = -_stage_cost(e, vib, rate, tip_, tau_rel, dtau, move, w, objective.nb_exp)
         out[b, OUT_TERMS + j] = r
         total += r
     r_fail = 0.0

@@ -45,7 +45,7 @@ def test_holding_torque_keeps_static_equilibrium():
 
 # --- derivation ----------------------------------------------------------------------------
 def test_equations_of_motion_match_the_continuum_lagrangian():
-    """Lagrange's equations derived symbolically (sympy) from the continuum T and V of DESIGN §4, with
+    """Lagrange's equations derived symbolically (sympy) from the continuum T and V (README, "The physics"), with
     the payload's rotary inertia and the foreshortening term of geometric stiffening, evaluated by
     quadrature at the mode shapes, give the same accelerations as the core at random states."""
     p = LinkParams(payload_mass=0.15, payload_inertia=2e-4, damping_ratio=0.03, geometric_stiffening=True)
