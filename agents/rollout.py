@@ -10,6 +10,8 @@ SB3's recurrent protocol: `state` is threaded from one call to the next, and `ep
 True on the first step of the episode only; a policy's `reset()`, when it has one, is called
 before the episode. Every episode is deterministic: one manoeuvre from rest in static
 equilibrium, the manoeuvre's horizon, randomisation and observation noise off (`eval_env_kwargs`).
+The metrics read the true state (`info["state"]`, `info["tip_deflection"]`), never the
+observation, so that they are the same for the state and the sensor observation.
 
 `fe_rollout` closes the same loop around the finite-element plant, whose state the policy sees
 through `flexlink_gym.fe_plant.ModalProjection`; FlexLink-v0's task scores each step, so the
@@ -99,7 +101,9 @@ def rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], params:
     try:
         obs, info = env.reset(seed=seed, options={"theta0": manoeuvre.theta0, "target": manoeuvre.target})
         stepper = PolicyStepper(policy)
-        t, theta, vt, vs = [0.0], [float(obs[0])], [float(info["tip_deflection"])], [float(info["static_tip_deflection"])]
+        # θ from the true state: obs[0] is the quantised (maybe delayed) encoder in the sensor layout
+        t, theta = [0.0], [float(info["state"][0])]
+        vt, vs = [float(info["tip_deflection"])], [float(info["static_tip_deflection"])]
         states = [np.asarray(info["state"], dtype=np.float64)]
         tau, rew = [], []
         failure, done = False, False
@@ -107,7 +111,7 @@ def rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], params:
             action = stepper.act(obs)
             obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32).reshape(env.action_space.shape))
             t.append(float(info["time"]))
-            theta.append(float(obs[0]))
+            theta.append(float(info["state"][0]))
             vt.append(float(info["tip_deflection"]))
             vs.append(float(info["static_tip_deflection"]))
             states.append(np.asarray(info["state"], dtype=np.float64))

@@ -110,4 +110,4 @@ def test_agent_rollout_threads_the_recurrent_state_and_episode_start(plant):
     assert all(c[2] for c in policy.calls)
     if plant == "env":  # the video draws the states
         assert run.state.shape == (21, 2 + 2 * FlexibleLink().n)
-        np.testing.assert_allclose(run.state[:, 0], run.theta, rtol=1e-6, atol=1e-7)  # θ of the float32 observation
+        np.testing.assert_array_equal(run.state[:, 0], run.theta)  # θ of the true state, not the float32 observation
