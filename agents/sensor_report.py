@@ -1,0 +1,252 @@
+"""The sensor baseline `lqg` against the full-state `lqr`: metrics, estimation error, figure and step rates.
+
+    python -m agents.sensor_report                          # the table (about 10 s on one core)
+    python -m agents.sensor_report --json out/sensors.json --figure agents/reports/lqg_estimate.png
+    python -m agents.sensor_report --speed                  # also the sensor env's step rate against the state env's
+
+**Table.** On every evaluation manoeuvre (`flexlink_gym.manoeuvres.EVALUATION_MANOEUVRES`), each
+controller runs one deterministic episode of the manoeuvre's horizon through `agents.rollout.rollout`
+(the project's one episode loop: randomisation off, reset seed 0, metrics of `flexlink_gym.metrics`
+on the true state): `lqr` on the state observation, and `lqg` (`agents.baselines.LQGPolicy`, default
+`KalmanNoise`) on `observation="sensors"` with each of VARIANTS, the same sensor settings for the
+env and the filter:
+
+- `lqg`: the default sensors (8192 counts/rev encoder, root strain gauge with 1 µε noise, 16-bit ADC);
+- `lqg_accelerometer`: plus the tip accelerometer;
+- `lqg_4096_counts`: the standard 4096 counts/rev encoder;
+- `lqg_delay_1`: every reading one control step late.
+
+The sensor noise is drawn from the env's generator, so each row repeats bit for bit.
+
+**Estimation error.** For `lqg`, the filter's estimate x̂_k after the observation of step k
+(`SensorKalmanFilter.estimate` of the recurrent state, predicted through the delay) against the
+true state `info["state"]` of that observation, for k = 0..K−1 (the K control steps):
+`estimate_rms_theta` [rad], `estimate_rms_tip_deflection` (v_t = φ(L)·a) [m] and
+`estimate_rms_theta_dot` [rad/s], RMS over the episode.
+
+**Figure** (`--figure PNG`): the true and the estimated tip deflection v_t of `lqg` (default
+sensors) over the paper manoeuvre, and their difference.
+
+**Step rates** (`--speed`): FlexLink-v0 with the state observation, the sensor observation and
+the sensor observation with the accelerometer, single env (`gym.make`) and native vector env at
+N = 1024, env-steps/s by `flexlink_gym.bench.single_rate`/`vector_rate` (cycled random actions);
+the windows of the three cases are interleaved and the best of `--repeats` is kept (the machine is
+shared); ratios against the state env of the same run.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Mapping
+
+import numpy as np
+
+from flexlink_gym import FlexibleLink, LinkParams
+from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES, Manoeuvre
+from flexlink_gym.task import ObservationLayout
+
+from .baselines import LQGPolicy, LQRPolicy
+from .rollout import Rollout, rollout
+
+#: lqg variants: {name: sensor settings of both the env and the filter}
+VARIANTS: dict[str, dict[str, Any]] = {
+    "lqg": {},
+    "lqg_accelerometer": {"accelerometer": True},
+    "lqg_4096_counts": {"encoder_counts": 4096},
+    "lqg_delay_1": {"delay_steps": 1},
+}
+LABELS = {"lqr": "lqr (full state)", "lqg": "lqg", "lqg_accelerometer": "lqg + accelerometer",
+          "lqg_4096_counts": "lqg, 4096 counts", "lqg_delay_1": "lqg, 1 step delay"}
+ESTIMATE_METRICS = ("estimate_rms_theta", "estimate_rms_tip_deflection", "estimate_rms_theta_dot")
+#: step-rate cases: {name: env kwargs}
+SPEED_CASES = {"state": {}, "sensors": {"observation": "sensors"},
+               "sensors+accelerometer": {"observation": "sensors", "sensors": {"accelerometer": True}}}
+SPEED_N = 1024
+
+
+class EstimateRecorder:
+    """Passes `predict()` of an `LQGPolicy` through and records the filter's estimate x̂_k (2+2n,)
+    after each observation (the first row of a batch)."""
+
+    def __init__(self, policy: LQGPolicy):
+        self.policy, self.estimates = policy, []
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        action, state = self.policy.predict(obs, state, episode_start, deterministic)
+        obs = np.asarray(obs, dtype=np.float64).reshape(-1, self.policy.layout.size)
+        kf = self.policy.kalman_filter(float(obs[0, self.policy.layout.target]))
+        self.estimates.append(kf.estimate(np.asarray(state)[:1])[0])
+        return action, state
+
+
+@dataclass
+class SensorRun:
+    """One episode of the report: the rollout and, for `lqg`, the estimates (K, 2+2n) after each observation."""
+
+    rollout: Rollout
+    estimates: np.ndarray | None = None
+
+    @property
+    def estimate_error(self) -> np.ndarray:
+        """x̂_k − x_k (K, 2+2n) against the true state of the same observation."""
+        return self.estimates - self.rollout.state[: len(self.estimates)]
+
+    def metrics(self, link: FlexibleLink) -> dict[str, Any]:
+        """The rollout's metrics, with the RMS estimation errors (ESTIMATE_METRICS) for `lqg`."""
+        out = dict(self.rollout.metrics)
+        if self.estimates is not None:
+            err, lay = self.estimate_error, ObservationLayout(link.n)
+            rms = lambda e: float(np.sqrt(np.mean(np.square(e))))  # noqa: E731
+            out["estimate_rms_theta"] = rms(err[:, lay.theta])
+            out["estimate_rms_tip_deflection"] = rms(link.tip_deflection(err))
+            out["estimate_rms_theta_dot"] = rms(err[:, lay.theta_dot])
+        return out
+
+
+def run_controller(name: str, manoeuvre: Manoeuvre, params: LinkParams | None = None) -> SensorRun:
+    """One episode of `lqr` (state observation) or an lqg variant of VARIANTS (sensor observation)."""
+    params = LinkParams.coerce(params)
+    if name == "lqr":
+        return SensorRun(rollout(LQRPolicy(params), manoeuvre, {"params": params}))
+    if name not in VARIANTS:
+        raise ValueError(f"controller={name!r} is invalid: expected 'lqr' or one of {list(VARIANTS)}")
+    sensors = VARIANTS[name]
+    recorder = EstimateRecorder(LQGPolicy(params, sensors=sensors))
+    run = rollout(recorder, manoeuvre, {"params": params, "observation": "sensors", "sensors": sensors})
+    return SensorRun(run, np.array(recorder.estimates))
+
+
+def run_all(manoeuvres: Mapping[str, Manoeuvre] = EVALUATION_MANOEUVRES,
+            controllers: tuple[str, ...] = ("lqr",) + tuple(VARIANTS)) -> dict[str, dict[str, SensorRun]]:
+    """{manoeuvre: {controller: SensorRun}} on the nominal link."""
+    return {m: {c: run_controller(c, man) for c in controllers} for m, man in manoeuvres.items()}
+
+
+def report(runs: Mapping[str, Mapping[str, SensorRun]]) -> dict[str, Any]:
+    """{"manoeuvres": {manoeuvre: {controller: metrics}}, "variants": VARIANTS} of `run_all`'s runs."""
+    link = FlexibleLink(LinkParams())
+    return {"manoeuvres": {m: {c: r.metrics(link) for c, r in rows.items()} for m, rows in runs.items()},
+            "variants": VARIANTS}
+
+
+def _fmt(value, scale: float = 1.0, digits: int = 3) -> str:
+    return "never" if value is None else f"{value * scale:.{digits}f}"
+
+
+def table(result: Mapping[str, Any]) -> str:
+    lines = ["| manoeuvre | controller | settling [s] | residual [mm] | final error [mrad] | return | "
+             "Σ\\|Δτ\\| [N·m] | RMS est. error θ [mrad] | v_t [mm] | θ̇ [mrad/s] |",
+             "|---|---|---|---|---|---|---|---|---|---|"]
+    for man, rows in result["manoeuvres"].items():
+        for name, m in rows.items():
+            est = (f"{_fmt(m['estimate_rms_theta'], 1e3, 2)} | {_fmt(m['estimate_rms_tip_deflection'], 1e3, 3)} | "
+                   f"{_fmt(m['estimate_rms_theta_dot'], 1e3, 1)}") if "estimate_rms_theta" in m else "– | – | –"
+            lines.append(f"| {man} | {LABELS.get(name, name)} | {_fmt(m['settling_time'])} | "
+                         f"{_fmt(m['residual_tip_amplitude'], 1e3)} | {_fmt(m['final_angle_error'], 1e3)} | "
+                         f"{m['return']:.2f} | {m['torque_variation']:.0f} | {est} |")
+    return "\n".join(lines)
+
+
+def plot_estimate(run: SensorRun, path: str | Path, title: str = "lqg, default sensors, paper manoeuvre") -> None:
+    """The true and estimated tip deflection v_t [mm] of one lqg run over time, and the error."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    link = FlexibleLink(LinkParams())
+    r = run.rollout
+    k = len(run.estimates)
+    true_vt, est_vt = r.tip_deflection[:k] * 1e3, link.tip_deflection(run.estimates) * 1e3
+    fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
+    axes[0].plot(r.t[:k], true_vt, color="k", lw=1.5, label="true v_t (info['state'])")
+    axes[0].plot(r.t[:k], est_vt, color="tab:orange", lw=1.0, ls="--", label="Kalman estimate")
+    axes[0].set_ylabel("tip deflection v_t [mm]")
+    axes[0].legend(fontsize=8)
+    axes[1].plot(r.t[:k], est_vt - true_vt, color="tab:red", lw=1.0)
+    axes[1].set_ylabel("estimate − true [mm]")
+    axes[1].set_xlabel("t [s]")
+    for ax in axes:
+        ax.grid(alpha=0.3)
+    fig.suptitle(title)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
+
+
+# ---------------------------------------------------------------------------------------------
+# step rates
+
+
+def speed(seconds: float = 0.5, repeats: int = 5, n: int = SPEED_N) -> dict[str, dict[str, float]]:
+    """env-steps/s of SPEED_CASES, {"single": {case: rate}, "vector": {case: rate}} (vector at N = n)."""
+    import gymnasium as gym
+
+    from flexlink_gym.bench import single_rate, vector_rate
+
+    make_single = lambda kw: gym.make("FlexLink-v0", **kw)  # noqa: E731
+    make_vector = lambda kw: gym.make_vec("FlexLink-v0", num_envs=n, **kw)  # noqa: E731
+    out: dict[str, dict[str, float]] = {}
+    for form, make, rate in (("single", make_single, single_rate), ("vector", make_vector, vector_rate)):
+        for kw in SPEED_CASES.values():  # warm-up: numba kernels load outside the timed windows
+            rate(make(kw), 0.05, 1)
+        best = dict.fromkeys(SPEED_CASES, 0.0)
+        for _ in range(repeats):  # interleaved: every case sees the same machine
+            for case, kw in SPEED_CASES.items():
+                best[case] = max(best[case], rate(make(kw), seconds, 1))
+        out[form] = best
+    return out
+
+
+def speed_table(rates: Mapping[str, Mapping[str, float]], n: int = SPEED_N) -> str:
+    lines = ["| env | " + " | ".join(f"{c} env-steps/s | / state" for c in SPEED_CASES) + " |",
+             "|---|" + "---:|---:|" * len(SPEED_CASES)]
+    for form, row in rates.items():
+        label = "single (gym.make)" if form == "single" else f"vector N={n}"
+        lines.append(f"| {label} | " + " | ".join(f"{row[c]:,.0f} | {row[c] / row['state']:.2f}" for c in SPEED_CASES)
+                     + " |")
+    return "\n".join(lines)
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="python -m agents.sensor_report", description=__doc__.split("\n\n")[0])
+    parser.add_argument("--json", type=Path, default=None, help="also write the report as JSON to this file")
+    parser.add_argument("--figure", type=Path, default=None,
+                        help="write the figure of the true and estimated v_t of lqg on the paper manoeuvre (PNG)")
+    parser.add_argument("--speed", action="store_true", help="also measure the sensor env's step rate against the state env's")
+    parser.add_argument("--seconds", type=float, default=0.5, help="--speed: length of one timed window [s] (> 0)")
+    parser.add_argument("--repeats", type=int, default=5, help="--speed: timed windows per figure, the best kept (>= 1)")
+    args = parser.parse_args(argv)
+    for flag, path in (("--json", args.json), ("--figure", args.figure)):
+        if path is not None and path.parent.exists() and not path.parent.is_dir():
+            parser.error(f"{flag} {path}: its folder is not a directory")
+    if args.figure is not None and args.figure.suffix.lower() != ".png":
+        parser.error(f"--figure {args.figure}: expected a .png file")
+    if not args.seconds > 0:
+        parser.error(f"--seconds={args.seconds!r} is invalid: expected a number > 0")
+    if args.repeats < 1:
+        parser.error(f"--repeats={args.repeats!r} is invalid: expected an integer >= 1")
+    runs = run_all()
+    result = report(runs)
+    print(f"variants (sensor settings): {json.dumps(VARIANTS)}\n")
+    print(table(result))
+    if args.figure is not None:
+        plot_estimate(runs["paper_manoeuvre"]["lqg"], args.figure)
+        print(f"\nfigure: {args.figure}")
+    if args.speed:
+        result["speed"] = {"n": SPEED_N, "env_steps_per_s": speed(args.seconds, args.repeats)}
+        print("\nStep rates (best of the interleaved windows):\n")
+        print(speed_table(result["speed"]["env_steps_per_s"]))
+    if args.json is not None:
+        args.json.parent.mkdir(parents=True, exist_ok=True)
+        args.json.write_text(json.dumps(result, indent=1))
+    return 0
+
+
+if __name__ == "__main__":
+    sys.exit(main())
