@@ -1,0 +1,85 @@
+"""`agents.sensor_report`: its numbers are those of a direct rollout and of a hand-stepped sensor env."""
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import flexlink_gym  # noqa: F401
+from agents import sensor_report
+from agents.baselines import LQGPolicy, LQRPolicy
+from agents.rollout import rollout
+from flexlink_gym import FlexibleLink
+from flexlink_gym.manoeuvres import Manoeuvre
+
+SHORT = Manoeuvre(theta0=0.0, target=0.2, duration=0.1, horizon=0.3, residual_window=0.1)  # 60 control steps
+
+
+def test_report_numbers_equal_a_direct_rollout(tmp_path):
+    """`lqg_delay_1` on a short move: the metrics are those of `agents.rollout.rollout` with the same
+    policy and env kwargs, the final error is that of the true θ (the delayed, quantised encoder
+    reads another), and the RMS estimation errors are those of the filter stepped by hand against
+    info["state"] of each observation."""
+    name, sensors = "lqg_delay_1", sensor_report.VARIANTS["lqg_delay_1"]
+    run = sensor_report.run_controller(name, SHORT)
+    link = FlexibleLink()
+    got = run.metrics(link)
+    direct = rollout(LQGPolicy(sensors=sensors), SHORT, {"observation": "sensors", "sensors": sensors}).metrics
+    assert {k: got[k] for k in direct} == direct
+
+    env = gym.make("FlexLink-v0", observation="sensors", sensors=sensors, episode_duration=SHORT.horizon)
+    obs, info = env.reset(seed=0, options={"theta0": SHORT.theta0, "target": SHORT.target})
+    policy, state, start, done, err = LQGPolicy(sensors=sensors), None, True, False, []
+    while not done:
+        action, state = policy.predict(obs, state=state, episode_start=np.array([start]))
+        err.append(policy.kalman_filter(SHORT.target).estimate(state)[0] - info["state"])
+        start = False
+        obs, _, terminated, truncated, info = env.step(np.asarray(action, np.float32).reshape(1))
+        done = terminated or truncated
+    err = np.array(err)
+    assert err.shape == (60, 2 + 2 * link.n)
+    assert got["final_angle_error"] == pytest.approx(abs(info["state"][0] - SHORT.target), rel=1e-12)
+    assert abs(abs(obs[0] - SHORT.target) - got["final_angle_error"]) > 1e-5  # the encoder is not θ here
+    n = link.n
+    assert got["estimate_rms_theta"] == pytest.approx(np.sqrt(np.mean(err[:, 0] ** 2)), rel=1e-12)
+    assert got["estimate_rms_theta_dot"] == pytest.approx(np.sqrt(np.mean(err[:, n + 1] ** 2)), rel=1e-12)
+    tip = err[:, 1:n + 1] @ link.model.tip
+    assert got["estimate_rms_tip_deflection"] == pytest.approx(np.sqrt(np.mean(tip**2)), rel=1e-12)
+    assert 0 < got["estimate_rms_tip_deflection"] < 1e-3  # [m]: the filter tracks v_t to under a millimetre
+
+    png = tmp_path / "estimate.png"
+    sensor_report.plot_estimate(run, png)
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_lqr_row_has_no_estimate_and_the_table_names_every_row():
+    runs = {"short": {"lqr": sensor_report.run_controller("lqr", SHORT)}}
+    result = sensor_report.report(runs)
+    m = result["manoeuvres"]["short"]["lqr"]
+    assert not set(sensor_report.ESTIMATE_METRICS) & set(m)
+    assert m == rollout(LQRPolicy(), SHORT, {}).metrics
+    rows = sensor_report.table(result).splitlines()
+    assert len(rows) == 3 and rows[2].startswith("| short | lqr (full state) |") and rows[2].endswith("– | – | – |")
+
+
+def test_speed_table_gives_ratios_to_the_state_env():
+    rates = {"single": {"state": 1000.0, "sensors": 820.0, "sensors+accelerometer": 750.0},
+             "vector": {"state": 2.0e6, "sensors": 1.7e6, "sensors+accelerometer": 1.5e6}}
+    lines = sensor_report.speed_table(rates).splitlines()
+    assert lines[2] == "| single (gym.make) | 1,000 | 1.00 | 820 | 0.82 | 750 | 0.75 |"
+    assert lines[3] == "| vector N=1024 | 2,000,000 | 1.00 | 1,700,000 | 0.85 | 1,500,000 | 0.75 |"
+
+
+@pytest.mark.parametrize("argv, match", [
+    (["--figure", "out/estimate.jpg"], "--figure out/estimate.jpg: expected a .png file"),
+    (["--speed", "--repeats", "0"], "--repeats=0 is invalid"),
+    (["--speed", "--seconds", "-1"], "--seconds=-1.0 is invalid"),
+])
+def test_bad_cli_arguments_are_refused(argv, match, capsys):
+    with pytest.raises(SystemExit):
+        sensor_report.main(argv)
+    assert match in capsys.readouterr().err
+
+
+def test_unknown_controller_is_refused():
+    with pytest.raises(ValueError, match=r"controller='lqg_fast' is invalid: expected 'lqr' or one of \['lqg'"):
+        sensor_report.run_controller("lqg_fast", SHORT)
