@@ -15,7 +15,9 @@ ca = pytest.importorskip("casadi")
 
 from flexlink_gym import objective, optimal
 from flexlink_gym.optimal import cache as optimal_cache
+from flexlink_gym.optimal import compiled as optimal_compiled
 from flexlink_gym.optimal import transcription
+from flexlink_gym.optimal.min_cost import _min_cost_problem, _min_cost_solver
 from flexlink_gym.task import ANGLE_LIMIT
 
 COARSE = dict(control_dt=0.01, sim_dt=0.002)  # 10 ms steps keep the solves small
@@ -190,3 +192,82 @@ def test_time_optimal_answers_within_its_budget():
     with pytest.raises(optimal.TimeOptimalError) as e:
         optimal.time_optimal(max_tip_deflection=0.0192, time_budget=1.0)
     assert e.value.reason == "budget" and "time_budget" in str(e.value)
+
+
+# --- compiled parametric solvers -------------------------------------------------------------------
+
+# one RK4 substep per 10 ms control step keeps the generated Hessian small (a few seconds of gcc);
+# the stiffest of 2 modes has ω·h ≈ 1.8 < 2.8, inside RK4's stability bound
+ONE_SUBSTEP = {"episode_duration": 0.2, "control_dt": 0.01, "sim_dt": 0.01}
+
+
+def _compiled_and_reference(params, theta0, target):
+    s, K, cost, w, starts, _ = _min_cost_problem(params, theta0, target, ONE_SUBSTEP, None, None, None, 400,
+                                                 (0.1, 0.15))
+    new = _min_cost_solver(s, K, cost, w, 400, False, compiled=True)
+    ref = _min_cost_solver(s, K, cost, w, 400, False, compiled=False)
+    return [(new(ws), ref(ws)) for ws in starts]
+
+
+@pytest.mark.skipif(optimal_compiled.compiler() is None, reason="no C compiler")
+def test_one_compiled_min_cost_nlp_serves_every_plant_and_manoeuvre_with_the_reference_optimum():
+    # the reference is each plant's own NLP on CasADi's virtual machine (the code before the
+    # parametric one): the same KKT point from the same start, so the same return to IPOPT's tolerance
+    cases = [(None, 0.0, 0.5), ({"payload_mass": 0.3, "damping_ratio": 0.02}, 0.4, -0.2)]
+    for params, theta0, target in cases:
+        for (new, new_info), (ref, ref_info) in _compiled_and_reference(params, theta0, target):
+            assert new_info["compiled"] and "compiled" not in ref_info
+            assert new.ret == pytest.approx(ref.ret, rel=1e-6)
+            assert np.max(np.abs(new.torques - ref.torques)) < 1e-3  # [N·m] of a 50 N·m limit
+    libraries = list((optimal.cache_dir() / "compiled").glob("min_cost_n2_k20_*.so"))
+    assert len(libraries) == 1  # both plants and manoeuvres, one library
+
+
+def _tiny_function():
+    x = ca.SX.sym("x", 2)
+    return ca.Function("tiny", [x], [ca.vertcat(ca.sin(x[0]) * x[1], x[0] ** 3)])
+
+
+def _build_tiny(where, out):
+    import os
+
+    os.environ["FLEXLINK_CACHE_DIR"] = str(where)
+    f = optimal_compiled.compiled_function(_tiny_function(), ["test"])
+    out.put(float(f([0.3, 2.0])[0]))
+
+
+@pytest.mark.skipif(optimal_compiled.compiler() is None, reason="no C compiler")
+def test_concurrent_processes_build_one_loadable_library_and_later_calls_reuse_it(tmp_path):
+    ctx = multiprocessing.get_context("fork")
+    out = ctx.Queue()
+    procs = [ctx.Process(target=_build_tiny, args=(tmp_path, out)) for _ in range(3)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+        assert p.exitcode == 0
+    assert [out.get() for _ in procs] == pytest.approx([math.sin(0.3) * 2.0] * 3, rel=1e-15)
+    libs = [p.name for p in (tmp_path / "compiled").iterdir()]
+    assert len(libs) == 1 and libs[0].endswith(".so")  # no temporary directory left
+    import os
+
+    os.environ["FLEXLINK_CACHE_DIR"] = str(tmp_path)
+
+    def must_not_generate(directory):
+        raise AssertionError("the cached library was compiled again")
+
+    f = _tiny_function()
+    lib = optimal_compiled.shared_library("tiny", ["test", "tiny", f.n_instructions()], must_not_generate)
+    assert lib is not None and lib.name == libs[0]
+
+
+def test_without_a_c_compiler_min_cost_falls_back_to_the_virtual_machine_with_a_warning(monkeypatch, caplog):
+    monkeypatch.setattr(optimal_compiled, "compiler", lambda: None)
+    monkeypatch.setattr(optimal_compiled, "_warned", False)
+    kw = {"episode_duration": 0.1, "control_dt": 0.01, "sim_dt": 0.01}
+    with caplog.at_level("WARNING", logger="flexlink_gym.optimal"):
+        plan = optimal.min_cost(env_kwargs=kw, rigid_durations=(0.1,), compiled=True)
+    assert "no C compiler" in caplog.text
+    s, K, cost, w, starts, _ = _min_cost_problem(None, 0.0, 0.5, kw, None, None, None, 400, (0.1,))
+    ref, info = _min_cost_solver(s, K, cost, w, 400, False, compiled=False)(starts[0])
+    assert "compiled" not in plan.info and plan.ret == ref.ret

@@ -19,6 +19,9 @@ dynamics are written from the SAME coefficient row as the numba core (`core.pack
 - `min_cost_many(problems)`, `frontier_many(manoeuvres)`: independent problems solved over the
   machine's cores (a process pool), or over Ray when a Ray cluster is initialised.
 
+`min_cost(..., compiled=True)` runs IPOPT on its NLP compiled to C (module `compiled`: one shared
+library per shape, the plant, manoeuvre and weights its parameters, compiled once and cached
+under `cache_dir()`/compiled; `compiled_function` is the same cache for any CasADi Function).
 IPOPT (MUMPS) solves everything; nothing is printed, progress goes to the `flexlink_gym.optimal`
 logger (INFO). The time-optimal search has two strategies (`search=`): "descend" (the default)
 seeds the step count from the rigid bang-bang time and from neighbouring solved bounds and probes
@@ -31,13 +34,14 @@ allowed range); angles must lie in the task's [-ANGLE_LIMIT, ANGLE_LIMIT]. A tim
 that finds no move within its horizon (`max_duration`) or spends its `time_budget` raises
 `TimeOptimalError` (a RuntimeError) with every step count it tried.
 
-Modules: `transcription` (the dynamics, plans and the NLP), `time_optimal` (the search and the
+Modules: `transcription` (the dynamics, plans and the NLP), `compiled` (C libraries on disk), `time_optimal` (the search and the
 frontier), `min_cost`, `cache` (the on-disk cache), `batch` (parallel solves), `figures` (the
 frontier's CSV and figure) and `cli` (`python -m flexlink_gym.optimal`).
 """
 
 from .batch import frontier_many, min_cost_many
 from .cache import CACHE_VERSION, cache_dir
+from .compiled import compiled_function, compiler, shared_library
 from .cli import CHECK_MANOEUVRES, main, optimum_properties
 from .figures import plot_frontier, write_frontier_csv
 from .min_cost import TASK_KWARGS, StageCost, env_stage_cost, min_cost, stage_costs
@@ -45,7 +49,8 @@ from .time_optimal import (FRONTIER_BOUNDS, MAX_DURATION, SEARCHES, TIME_BUDGET,
                            frontier, time_optimal, time_optimal_duration, time_optimal_ratio)
 from .transcription import Plan, row_derivative, step_function
 
-__all__ = ["CACHE_VERSION", "CHECK_MANOEUVRES", "FRONTIER_BOUNDS", "MAX_DURATION", "SEARCHES", "TASK_KWARGS",
+__all__ = ["CACHE_VERSION", "CHECK_MANOEUVRES", "compiled_function", "compiler",
+           "shared_library", "FRONTIER_BOUNDS", "MAX_DURATION", "SEARCHES", "TASK_KWARGS",
            "TIME_BUDGET", "Frontier", "Plan", "StageCost", "TimeOptimalError", "cache_dir", "env_stage_cost",
            "frontier", "frontier_many", "main", "min_cost", "min_cost_many", "optimum_properties", "plot_frontier",
            "row_derivative", "stage_costs", "step_function", "time_optimal", "time_optimal_duration",

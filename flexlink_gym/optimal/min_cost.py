@@ -18,8 +18,11 @@ from .. import objective
 from .. import task as task_mod
 from ..physics.checks import check_integer, check_real
 from ..physics.params import LinkParams
+from ..physics import core
 from .cache import CACHE_VERSION, _cache_file, _read_cached, _write_cached
-from .transcription import _IPOPT, Plan, _rigid_torques, _scale, _setup, _Setup, _Transcription, ca
+from .compiled import solver_library
+from .transcription import (_IPOPT, Plan, _rigid_torques, _scale, _setup, _Setup, _Transcription, ca,
+                            plant_step_function)
 
 log = logging.getLogger(__package__)  # progress of long solves (INFO)
 
@@ -62,7 +65,7 @@ def stage_costs(stage_cost: StageCost, w, s_or_plan, states: np.ndarray, torques
 
 
 def _min_cost_problem(params, theta0, target, env_kwargs, stage_cost, weights, warm_start, max_iter,
-                      rigid_durations):
+                      rigid_durations, compiled=False):
     """Validated inputs of `min_cost`: (setup, K, stage_cost, weights, starts, cache key)."""
     kw = _task_kwargs(env_kwargs)
     if params is not None:
@@ -101,7 +104,8 @@ def _min_cost_problem(params, theta0, target, env_kwargs, stage_cost, weights, w
         {"v": CACHE_VERSION, "problem": "min_cost", "params": dataclasses.asdict(s.params), "theta0": s.theta0,
          "target": s.target, "max_torque": s.max_torque, "control_dt": s.control_dt, "sim_dt": s.sim_dt,
          "steps": K, "cost": getattr(stage_cost, "__qualname__", repr(stage_cost)), "weights": weights.tolist(),
-         "starts": durations, "max_iter": max_iter}, sort_keys=True, default=list)
+         "starts": durations, "max_iter": max_iter, **({"compiled": True} if compiled else {})}, sort_keys=True,
+        default=list)
     return s, K, stage_cost, weights, starts, key
 
 
@@ -115,7 +119,7 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
              env_kwargs: Mapping[str, Any] | None = None, stage_cost: StageCost | None = None, weights=None,
              warm_start: np.ndarray | None = None, max_iter: int = 400, expand: bool = False,
              rigid_durations: Sequence[float] = (0.2, 0.25, 0.3),
-             cache: bool | str | os.PathLike = False) -> Plan:
+             cache: bool | str | os.PathLike = False, compiled: bool = False) -> Plan:
     """The open-loop optimum over one episode of Σ stage costs (default: FlexLink-v0's own reward).
 
     The episode is that of FlexLink-v0 made with `env_kwargs` (params given here override its
@@ -133,16 +137,27 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
     plan.torques (episode steps,), plan.ret = −Σ cost = the return the env gives those torques
     (with the default cost). cache: True (the default directory), a directory, or False: with the
     default starts, reuse and store the optimum's torques (keyed by every input).
+    compiled: True runs IPOPT on the NLP compiled to C, one shared library per (n_modes, episode
+    steps, control_dt, sim_dt) with the plant, the manoeuvre and the weights as parameters,
+    compiled once (~40 s of gcc -O1 on a loaded 2-core machine) and cached under
+    `cache_dir()`/compiled for every later process; its Hessian and Jacobian evaluate ~2.3x faster
+    than the virtual machine's. The same start reaches the same optimum to IPOPT's tolerance on
+    well-conditioned moves (the paper manoeuvre: the same return to the last digit), but the
+    problem is not convex and rounding differences grow over 200+ iterations into another local
+    optimum on some moves (−0.3 → 0.5 rad: −64.22 against −64.02, 0.3 % worse), so False (the
+    default) keeps the results of earlier versions. Without a C compiler True solves uncompiled,
+    with a warning; a custom stage_cost or expand=True is refused.
     `min_cost_many` solves many (and each one's starts) in parallel.
     """
     s, K, stage_cost, weights, starts, key = _min_cost_problem(params, theta0, target, env_kwargs, stage_cost,
-                                                               weights, warm_start, max_iter, rigid_durations)
+                                                               weights, warm_start, max_iter, rigid_durations,
+                                                               compiled)
     store = _cache_file(cache, "min_cost", key) if cache and key is not None else None
     if store is not None:
         hit = _read_cached(store, key)
         if hit is not None:
             return _cached_min_cost(s, hit, stage_cost, weights)
-    solve = _min_cost_solver(s, K, stage_cost, weights, max_iter, expand)
+    solve = _min_cost_solver(s, K, stage_cost, weights, max_iter, expand, compiled)
     results = []
     for ws in starts:
         results.append(solve(ws))
@@ -173,8 +188,20 @@ def _best_start(results: list, store: Path | None, key: str | None) -> Plan:
     return dataclasses.replace(plan, solve_time=elapsed, info={**info, "starts": tried, "cached": False})
 
 
-def _min_cost_solver(s: _Setup, K: int, stage_cost, weights, max_iter: int, expand: bool):
-    """A function warm-start torques -> (plan, info) for the min-cost problem over K steps."""
+def _min_cost_solver(s: _Setup, K: int, stage_cost, weights, max_iter: int, expand: bool,
+                     compiled: bool = False):
+    """A function warm-start torques -> (plan, info) for the min-cost problem over K steps.
+
+    compiled: the parametric NLP of `_parametric_nlp` as compiled C (the plant's own NLP on
+    CasADi's virtual machine, the reference, without a C compiler); False: the reference."""
+    if compiled not in (True, False):
+        raise ValueError(f"compiled={compiled!r} is invalid: expected True or False")
+    if compiled:
+        if stage_cost is not objective.band_cost or expand:
+            raise ValueError("compiled=True is invalid with a custom stage_cost or expand=True")
+        solve = _compiled_solver(s, K, weights, max_iter)
+        if solve is not None:
+            return solve
     tr = _Transcription(s, K, _scale(s, s.simulate(_rigid_torques(s, min(K, 60)))))
     tr.tip_bound(task_mod.DEFLECTION_LIMIT * s.params.length * (1 - 1e-6))
     rate_lim = task_mod.HUB_RATE_LIMIT * (1 - 1e-6)
@@ -217,3 +244,121 @@ def _min_cost_solver(s: _Setup, K: int, stage_cost, weights, max_iter: int, expa
         return dataclasses.replace(plan, ret=-float(costs.sum()), solve_time=elapsed), info
 
     return solve
+
+
+_PARAMETRIC_WEIGHTS = len(task_mod.FlexLinkTask().reward_weights)
+_SOLVERS: dict = {}  # (library path, max_iter) -> the loaded solver, reused within a process
+_LIMITS = ("deflection", task_mod.DEFLECTION_LIMIT, "hub_rate", task_mod.HUB_RATE_LIMIT)
+
+
+def _parametric_nlp(n: int, K: int, control_dt: float, sim_dt: float) -> dict:
+    """The min-cost NLP over K steps with FlexLink-v0's cost, for every plant with n coordinates.
+
+    x = [z (S·(K+1)), u (K)] as `_Transcription` scales them; p = [row (P) of `core.pack`, D (S)
+    the state scales, τ_max, τ_hold(θ0), τ_hold(target), target, sag0, ε_θ the angle band, w
+    (the `objective.band_cost` weights)]; g = [defects (S·K), v_t at steps 0..K]. The band
+    ε_θ = max(w_ε·|move|, w_εmin) is data: band_cost gets w_ε = ε_θ and move = 1, so every term
+    is the plant's own NLP's to the last bit, one NLP for every move.
+    """
+    S, P, nw = 2 + 2 * n, core.row_size(n), _PARAMETRIC_WEIGHTS
+    F = plant_step_function(n, control_dt, sim_dt)
+    p = ca.MX.sym("p", P + S + 6 + nw)
+    row, D = p[:P], p[P:P + S]
+    tau_max, hold0 = p[P + S], p[P + S + 1]
+    Z = ca.MX.sym("z", S, K + 1)
+    U = ca.MX.sym("u", 1, K)
+    X = Z * ca.repmat(D, 1, K + 1)
+    tau = U * tau_max
+    defects = (F.map(K)(X[:, :-1], tau, ca.repmat(row, 1, K)) - X[:, 1:]) / ca.repmat(D, 1, K)
+    lay = core.layout(n)
+    tip = row[lay["tip"]].T @ X[1:n + 1, :]
+    prev = ca.horzcat(hold0, tau[:, :-1])
+    # one symbolic stage, mapped over the episode; q = [τ_hold(target), target, sag0, ε_θ, w]
+    xs_, t_, tp_, q_ = ca.SX.sym("x", S), ca.SX.sym("t"), ca.SX.sym("tp"), ca.SX.sym("q", 4 + nw)
+    row_ = ca.SX.sym("row", P)
+    hold_f, target, sag0, eps = q_[0], q_[1], q_[2], q_[3]
+    w = [q_[4 + i] for i in range(nw)]
+    w[objective.B_EPS_ANGLE], w[objective.B_EPS_MIN] = eps, _NoFloor()
+    args = objective.stage_arguments(xs_[0], xs_[n + 1], ca.dot(row_[lay["tip"]], xs_[1:n + 1]), sag0, target, t_,
+                                     tp_, hold_f, ca.cos)
+    c_ = objective.band_cost(*args, 1.0, w, ca.exp)
+    stage = ca.Function("stage", [xs_, t_, tp_, q_, row_], [c_])
+    q = p[P + S + 2:]
+    f = ca.sum2(stage.map(K)(X[:, 1:], tau, prev, ca.repmat(q, 1, K), ca.repmat(row, 1, K)))
+    return {"x": ca.vertcat(ca.vec(Z), ca.vec(U)), "p": p, "f": f, "g": ca.vertcat(ca.vec(defects), ca.vec(tip))}
+
+
+class _NoFloor:
+    """band_cost's floor w_εmin when ε_θ is a symbol: `ε < _NoFloor()` is False (the floor is
+    applied to the parameter ε_θ in `_parametric_parameters`)."""
+
+    def __gt__(self, other):
+        return False
+
+    __lt__ = __gt__
+
+
+def _parametric_parameters(s: _Setup, D: np.ndarray, weights: np.ndarray) -> np.ndarray:
+    """p of `_parametric_nlp` for this plant, manoeuvre and weights."""
+    w = np.asarray(weights, dtype=float)
+    eps = max(w[objective.B_EPS_ANGLE] * abs(s.target - s.theta0), w[objective.B_EPS_MIN])
+    sag0 = float(s.link.model.tip @ s.link.model.static_coordinates)
+    return np.concatenate([s.coef, D, [s.max_torque, s.hold0, s.hold_f, s.target, sag0, eps], w])
+
+
+def _compiled_solver(s: _Setup, K: int, weights, max_iter: int):
+    """`_min_cost_solver` on the compiled parametric NLP (None without a C compiler)."""
+    weights = np.asarray(weights, dtype=float)
+    if weights.size != _PARAMETRIC_WEIGHTS:
+        return None
+    opts = {"ipopt": dict(_IPOPT, max_iter=max_iter, tol=1e-9), "print_time": False}
+    name = f"min_cost_n{s.n}_k{K}"
+    key = ["min_cost", s.n, K, s.control_dt, s.sim_dt, _formulation_digest()]
+    lib = solver_library(name, key, lambda: ca.nlpsol(name, "ipopt", _parametric_nlp(s.n, K, s.control_dt, s.sim_dt),
+                                                       {**opts, "expand": False}))
+    if lib is None:
+        return None
+    solver = _SOLVERS.get((lib, max_iter))
+    if solver is None:
+        solver = _SOLVERS[(lib, max_iter)] = ca.nlpsol(name, "ipopt", str(lib), opts)
+    D = _scale(s, s.simulate(_rigid_torques(s, min(K, 60))))
+    S = s.S
+    lbz, ubz = np.full((S, K + 1), -np.inf), np.full((S, K + 1), np.inf)
+    lbz[:, 0] = ubz[:, 0] = s.x0 / D
+    rate_lim = task_mod.HUB_RATE_LIMIT * (1 - 1e-6)
+    lbz[s.n + 1, 1:], ubz[s.n + 1, 1:] = -rate_lim / D[s.n + 1], rate_lim / D[s.n + 1]
+    lbx = np.concatenate([lbz.ravel(order="F"), np.full(K, -1.0)])
+    ubx = np.concatenate([ubz.ravel(order="F"), np.full(K, 1.0)])
+    tip_lim = task_mod.DEFLECTION_LIMIT * s.params.length * (1 - 1e-6)
+    lbg = np.concatenate([np.zeros(S * K), np.full(K + 1, -tip_lim)])
+    ubg = np.concatenate([np.zeros(S * K), np.full(K + 1, tip_lim)])
+    p = _parametric_parameters(s, D, weights)
+    tip_vec = s.link.model.tip
+    sag0 = float(tip_vec @ s.link.model.static_coordinates)
+
+    def solve(warm: np.ndarray):
+        warm = np.clip(np.asarray(warm, dtype=float), -s.max_torque, s.max_torque)
+        z0 = (s.simulate(warm) / D).T
+        w0 = np.concatenate([z0.ravel(order="F"), warm / s.max_torque])
+        t0 = time.perf_counter()
+        sol = solver(x0=np.clip(w0, lbx, ubx), p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
+        elapsed = time.perf_counter() - t0
+        stats = solver.stats()
+        plan = s.plan(np.asarray(sol["x"]).ravel()[S * (K + 1):] * s.max_torque)
+        costs = stage_costs(objective.band_cost, weights, s, plan.states, plan.torques, s.theta0, s.target, s.hold0,
+                            s.hold_f, tip_vec, sag0)
+        info = {"status": stats.get("return_status", ""), "iters": stats.get("iter_count", -1),
+                "objective": float(sol["f"]), "costs": costs, "time": elapsed, "compiled": True}
+        return dataclasses.replace(plan, ret=-float(costs.sum()), solve_time=elapsed), info
+
+    return solve
+
+
+def _formulation_digest() -> str:
+    """A hash of the Python source that shapes the generated code (this NLP, the dynamics, the cost)."""
+    import hashlib
+
+    from . import transcription
+
+    text = "".join(inspect.getsource(m) for m in (objective, transcription, core)) + inspect.getsource(_parametric_nlp)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]

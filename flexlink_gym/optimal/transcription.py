@@ -30,39 +30,44 @@ except ImportError as exc:  # pragma: no cover - casadi is the `optimal` extra
 def row_derivative(x, tau, cf, n: int, sin=math.sin, cos=math.cos) -> list:
     """ẋ of one state from a coefficient row: the equations of `core._accel`, on any scalar type.
 
-    x: a sequence of 2+2n scalars [θ, a, θ̇, ȧ] (floats or CasADi SX); cf: a numeric row of
-    `core.pack` (read through `core.layout`); returns a list of 2+2n scalars.
+    x: a sequence of 2+2n scalars [θ, a, θ̇, ȧ] (floats or CasADi SX); cf: a row of `core.pack`
+    (read through `core.layout`), numeric (its zero entries are skipped) or a CasADi SX vector (P,)
+    (a parametric plant: one function serves every link with n coordinates); returns 2+2n scalars.
     """
     lay = core.layout(n)
-    c_mc = cf[lay["M_c"]]
-    c_k = cf[lay["K"]]
-    c_c = cf[lay["C"]]
-    c_minv = cf[lay["Minv"]]
-    c_gam = cf[lay["gamma"]]
-    c_mic = cf[lay["Minv_c"]]
+    numeric = isinstance(cf, np.ndarray)
+
+    def entries(sl):
+        return [float(v) for v in cf[sl]] if numeric else [cf[i] for i in range(sl.start, sl.stop)]
+
+    def scalar(i):
+        return float(cf[i]) if numeric else cf[i]
+
+    c_mc, c_k, c_c = entries(lay["M_c"]), entries(lay["K"]), entries(lay["C"])
+    c_minv, c_gam, c_mic = entries(lay["Minv"]), entries(lay["gamma"]), entries(lay["Minv_c"])
     th, thd = x[0], x[n + 1]
     a = [x[1 + i] for i in range(n)]
     ad = [x[n + 2 + i] for i in range(n)]
     cth, sth = cos(th), sin(th)
-    g = float(cf[core._GRAV])
+    g = scalar(core._GRAV)
 
     def dot(row, v):
         s = 0.0
         for j in range(n):
-            if row[j] != 0.0:
-                s = s + float(row[j]) * v[j]
+            if not numeric or row[j] != 0.0:
+                s = s + row[j] * v[j]
         return s
 
     Mca = [dot(c_mc[i * n:(i + 1) * n], a) for i in range(n)]
     aMca = sum((a[i] * Mca[i] for i in range(1, n)), a[0] * Mca[0])
     aMcad = sum((ad[i] * Mca[i] for i in range(1, n)), ad[0] * Mca[0])
     gta = dot(c_gam, a)
-    f_th = tau - 2.0 * thd * aMcad - float(cf[core._G]) * cth + g * sth * gta
+    f_th = tau - 2.0 * thd * aMcad - scalar(core._G) * cth + g * sth * gta
     thd2 = thd * thd
-    fa = [thd2 * Mca[i] - g * cth * float(c_gam[i]) - dot(c_k[i * n:(i + 1) * n], a)
+    fa = [thd2 * Mca[i] - g * cth * c_gam[i] - dot(c_k[i * n:(i + 1) * n], a)
           - dot(c_c[i * n:(i + 1) * n], ad) for i in range(n)]
-    thdd = (f_th - dot(c_mic, fa)) / (float(cf[core._S0]) + aMca)
-    out = [thd] + ad + [thdd] + [dot(c_minv[i * n:(i + 1) * n], fa) - float(c_mic[i]) * thdd for i in range(n)]
+    thdd = (f_th - dot(c_mic, fa)) / (scalar(core._S0) + aMca)
+    out = [thd] + ad + [thdd] + [dot(c_minv[i * n:(i + 1) * n], fa) - c_mic[i] * thdd for i in range(n)]
     return out
 
 
@@ -89,6 +94,18 @@ def step_function(coef_row: np.ndarray, control_dt: float = CONTROL_DT, sim_dt: 
     tau = ca.SX.sym("tau")
     xn = _rk4([x[i] for i in range(S)], tau, row, n, control_dt / substeps, substeps, ca.sin, ca.cos)
     return ca.Function("step", [x, tau], [ca.vertcat(*xn)], ["x", "tau"], ["x_next"])
+
+
+def plant_step_function(n: int, control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT) -> "ca.Function":
+    """CasADi Function step(x (S,), τ, row (P,)) -> x after control_dt, the plant's coefficient row an
+    input: `step_function(row)` for every link with n elastic coordinates (no zero entry skipped)."""
+    substeps = _substeps(control_dt, sim_dt)
+    S = 2 + 2 * n
+    x = ca.SX.sym("x", S)
+    tau = ca.SX.sym("tau")
+    row = ca.SX.sym("row", core.row_size(n))
+    xn = _rk4([x[i] for i in range(S)], tau, row, n, control_dt / substeps, substeps, ca.sin, ca.cos)
+    return ca.Function("plant_step", [x, tau, row], [ca.vertcat(*xn)], ["x", "tau", "row"], ["x_next"])
 
 
 def _substeps(control_dt: float, sim_dt: float) -> int:
