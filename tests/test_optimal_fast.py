@@ -196,6 +196,26 @@ def test_time_optimal_answers_within_its_budget():
 
 # --- compiled parametric solvers -------------------------------------------------------------------
 
+@pytest.mark.parametrize("n", [2, 3])
+def test_plant_step_function_of_any_row_equals_the_core_step(n):
+    # one function for every plant with n coordinates, held to the numba core (`core.step`) on
+    # two plants that exercise every coefficient block (payload, damping, clamped-mass shapes)
+    from flexlink_gym import FlexibleLink
+    from flexlink_gym.physics import core
+
+    F = transcription.plant_step_function(n, 0.005, 0.001)
+    rng = np.random.default_rng(n)
+    for params in ({"n_modes": n}, {"n_modes": n, "damping_ratio": 0.03, "payload_mass": 0.4,
+                                    "mode_shapes": "clamped-mass"}):
+        link = FlexibleLink(params)
+        x = link.static_state(-0.4)
+        for _ in range(30):
+            tau = rng.uniform(-50, 50)
+            x_next = core.step(x, tau, 0.005, 5, link.coef)
+            assert np.max(np.abs(np.asarray(F(x, tau, link.coef[0])).ravel() - x_next)) < 1e-10
+            x = x_next
+        assert np.max(np.abs(x[n + 1:])) > 1.0  # the trajectory really moves (rates of order rad/s)
+
 # one RK4 substep per 10 ms control step keeps the generated Hessian small (a few seconds of gcc);
 # the stiffest of 2 modes has ω·h ≈ 1.8 < 2.8, inside RK4's stability bound
 ONE_SUBSTEP = {"episode_duration": 0.2, "control_dt": 0.01, "sim_dt": 0.01}

@@ -32,8 +32,8 @@ from .transcription import ca
 
 log = logging.getLogger(__package__)
 
-#: gcc flags of every library: -O1 compiles the ~35k-instruction Hessians 2-3x faster than -O2/-O3
-#: for evaluation times within a few per cent (measured by `python -m flexlink_gym.bench --optimal`)
+#: gcc flags of every library (-O1 as the NMPC's step library; -O2/-O3 not measured here: each
+#: build of the 200-step min_cost library takes ~40 s on the loaded 2-core machine)
 CFLAGS = ("-O1", "-fPIC", "-shared")
 _warned = False
 

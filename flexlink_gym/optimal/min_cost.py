@@ -257,8 +257,11 @@ def _parametric_nlp(n: int, K: int, control_dt: float, sim_dt: float) -> dict:
     x = [z (S·(K+1)), u (K)] as `_Transcription` scales them; p = [row (P) of `core.pack`, D (S)
     the state scales, τ_max, τ_hold(θ0), τ_hold(target), target, sag0, ε_θ the angle band, w
     (the `objective.band_cost` weights)]; g = [defects (S·K), v_t at steps 0..K]. The band
-    ε_θ = max(w_ε·|move|, w_εmin) is data: band_cost gets w_ε = ε_θ and move = 1, so every term
-    is the plant's own NLP's to the last bit, one NLP for every move.
+    ε_θ = max(w_ε·|move|, w_εmin) is data: band_cost gets w_ε = ε_θ and move = 1, one NLP for
+    every move. Against the plant's own NLP (numbers as constants), f and g agree to the last bit
+    with a numeric row and to ~3e-17 with this symbolic one; the gradient and Hessian of the band
+    term differ by ~1e-15 relative, because CasADi folds the derivative of e/ε_θ differently when
+    ε_θ is a constant (measured on −0.3 → 0.5 rad). IPOPT is then the same to rounding, not to the bit.
     """
     S, P, nw = 2 + 2 * n, core.row_size(n), _PARAMETRIC_WEIGHTS
     F = plant_step_function(n, control_dt, sim_dt)
