@@ -1,7 +1,7 @@
 """Step-rate benchmark of FlexLink-v0 against Gymnasium's own envs, measured in the same run.
 
     python -m flexlink_gym.bench [--seconds 0.5] [--repeats 5] [--no-threads]
-    python -m flexlink_gym.bench --optimal [--workers N]
+    python -m flexlink_gym.bench --optimal [--workers N] [--compiled-only]
 
 Rows:
 
@@ -27,6 +27,10 @@ manoeuvres (serial starts, as before, against `min_cost_many` with the starts in
 time-optimal bound and a whole frontier (search="bisect", the search of earlier versions, against
 the default "descend"), and the warm start's 48-plan batch estimated from the measured start
 times. It prints the returns and durations beside the timings, so that a reader sees they match.
+Then (alone with `--compiled-only`) `min_cost` uncompiled (the reference) against
+`min_cost(compiled=True)` on the check manoeuvres and two payload plants, all served by ONE
+compiled library, whose one-time compile is timed on its own row; each row lists every start's
+return, so that it shows which start wins and by how much.
 """
 
 from __future__ import annotations
@@ -271,6 +275,46 @@ def optimal_rows(workers: int | None = None, bound: float = 0.065) -> list[str]:
     return lines
 
 
+#: the payload plants of the compiled rows (payload_mass [kg], damping_ratio) on the paper manoeuvre
+COMPILED_PLANTS = ({"payload_mass": 0.2167}, {"payload_mass": 0.4335, "damping_ratio": 0.01})
+
+
+def compiled_rows() -> list[str]:
+    """`min_cost` uncompiled against compiled, every start in this process (markdown lines); the
+    compiled library is built first, in a fresh cache directory, and timed on its own."""
+    import os
+    import tempfile
+
+    from flexlink_gym import optimal
+
+    cases = [(name, None, theta0, target) for name, (theta0, target) in optimal.CHECK_MANOEUVRES.items()]
+    cases += [(f"paper, {', '.join(f'{k} {v:g}' for k, v in p.items())}", p, 0.0, 0.5) for p in COMPILED_PLANTS]
+    lines = ["", "min_cost: uncompiled (reference) against compiled (one library for every row), 3 starts each", "",
+             "| problem | reference return (per start) | ref. time [s] | compiled return (per start) | "
+             "compiled time [s] | speed-up | rel. difference |", "|---|---|---:|---|---:|---:|---:|"]
+    previous = os.environ.get("FLEXLINK_CACHE_DIR")
+    with tempfile.TemporaryDirectory() as d:
+        os.environ["FLEXLINK_CACHE_DIR"] = d
+        try:
+            _, t_build = _timed(lambda: optimal.min_cost(env_kwargs=None, rigid_durations=(0.25,), max_iter=1,
+                                                         compiled=True))
+            lines.insert(1, f"one-time compile of the 200-step library (gcc -O1, then one 1-iteration solve): "
+                            f"{t_build:.1f} s")
+            for name, params, theta0, target in cases:
+                ref, t_ref = _timed(lambda: optimal.min_cost(params, theta0, target))
+                new, t_new = _timed(lambda: optimal.min_cost(params, theta0, target, compiled=True))
+                per = lambda p: ", ".join(f"{r:.4f}" for r in p.info["starts"])  # noqa: E731
+                rel = (new.ret - ref.ret) / abs(ref.ret)
+                lines.append(f"| {name} | {ref.ret:.6f} ({per(ref)}) | {t_ref:.1f} | {new.ret:.6f} ({per(new)}) | "
+                             f"{t_new:.1f} | {t_ref / t_new:.2f} | {rel:+.1e} |")
+        finally:
+            if previous is None:
+                os.environ.pop("FLEXLINK_CACHE_DIR", None)
+            else:
+                os.environ["FLEXLINK_CACHE_DIR"] = previous
+    return lines
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m flexlink_gym.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=0.5, help="length of one timed window [s] (> 0)")
@@ -281,11 +325,15 @@ def main(argv: list[str] | None = None) -> None:
                         help="time the optimal-control solves instead (reference and fast, side by side)")
     parser.add_argument("--workers", type=int, default=None,
                         help="processes of the parallel optimal-control rows (default: the machine's cores)")
+    parser.add_argument("--compiled-only", action="store_true",
+                        help="with --optimal: only the uncompiled-against-compiled min_cost rows")
     args = parser.parse_args(argv)
     if args.workers is not None and args.workers < 1:
         parser.error(f"--workers={args.workers!r} is invalid: expected an integer >= 1")
+    if args.compiled_only and not args.optimal:
+        parser.error("--compiled-only is invalid without --optimal")
     if args.optimal:
-        print("\n".join(optimal_rows(args.workers)))
+        print("\n".join(([] if args.compiled_only else optimal_rows(args.workers)) + compiled_rows()), flush=True)
         return
     if not args.seconds > 0:
         parser.error(f"--seconds={args.seconds!r} is invalid: expected a number > 0")

@@ -139,14 +139,17 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
     default starts, reuse and store the optimum's torques (keyed by every input).
     compiled: True runs IPOPT on the NLP compiled to C, one shared library per (n_modes, episode
     steps, control_dt, sim_dt) with the plant, the manoeuvre and the weights as parameters,
-    compiled once (~40 s of gcc -O1 on a loaded 2-core machine) and cached under
+    compiled once (40-70 s of gcc -O1 on the loaded 2-core machine) and cached under
     `cache_dir()`/compiled for every later process; its Hessian and Jacobian evaluate ~2.3x faster
-    than the virtual machine's. The same start reaches the same optimum to IPOPT's tolerance on
-    well-conditioned moves (the paper manoeuvre: the same return to the last digit), but the
-    problem is not convex and rounding differences grow over 200+ iterations into another local
-    optimum on some moves (−0.3 → 0.5 rad: −64.22 against −64.02, 0.3 % worse), so False (the
-    default) keeps the results of earlier versions. Without a C compiler True solves uncompiled,
-    with a warning; a custom stage_cost or expand=True is refused.
+    than the virtual machine's (a 54-iteration solve: 1.0 s + 0.43 s against 2.3 s + 1.15 s), and a
+    whole min_cost runs 2-2.8x faster. The problem is not convex and the parametric NLP rounds its
+    derivatives differently (~1e-15), which over 200+ iterations sends some starts to another local
+    optimum: on the five reference moves the best return is equal on two (paper manoeuvre; payload
+    0.4335 kg, damping 0.01), higher (lower cost) on two (0.5 → 0 rad +0.6 %, payload 0.2167 kg
+    +0.3 %) and lower on one (−0.3 → 0.5 rad: −64.22 against −64.02, 0.3 %), so False (the
+    default) keeps the results of earlier versions (`python -m flexlink_gym.bench --optimal
+    --compiled-only` prints this comparison). Without a C compiler True solves uncompiled, with a
+    warning; a custom stage_cost or expand=True is refused. The cache key records compiled=True.
     `min_cost_many` solves many (and each one's starts) in parallel.
     """
     s, K, stage_cost, weights, starts, key = _min_cost_problem(params, theta0, target, env_kwargs, stage_cost,
