@@ -216,8 +216,8 @@ def test_plant_step_function_of_any_row_equals_the_core_step(n):
             x = x_next
         assert np.max(np.abs(x[n + 1:])) > 1.0  # the trajectory really moves (rates of order rad/s)
 
-# one RK4 substep per 10 ms control step keeps the generated Hessian small (a few seconds of gcc);
-# the stiffest of 2 modes has ω·h ≈ 1.8 < 2.8, inside RK4's stability bound
+# one mode and one RK4 substep per 10 ms control step keep the generated Hessian small (seconds of
+# gcc); ω·h ≈ 0.3 < 2.8, inside RK4's stability bound (tests above hold the n-mode dynamics)
 ONE_SUBSTEP = {"episode_duration": 0.2, "control_dt": 0.01, "sim_dt": 0.01}
 
 
@@ -233,14 +233,22 @@ def _compiled_and_reference(params, theta0, target):
 def test_one_compiled_min_cost_nlp_serves_every_plant_and_manoeuvre_with_the_reference_optimum():
     # the reference is each plant's own NLP on CasADi's virtual machine (the code before the
     # parametric one): the same KKT point from the same start, so the same return to IPOPT's tolerance
-    cases = [(None, 0.0, 0.5), ({"payload_mass": 0.3, "damping_ratio": 0.02}, 0.4, -0.2)]
+    cases = [({"n_modes": 1}, 0.0, 0.5), ({"n_modes": 1, "payload_mass": 0.3, "damping_ratio": 0.02}, 0.4, -0.2)]
     for params, theta0, target in cases:
         for (new, new_info), (ref, ref_info) in _compiled_and_reference(params, theta0, target):
             assert new_info["compiled"] and "compiled" not in ref_info
             assert new.ret == pytest.approx(ref.ret, rel=1e-6)
             assert np.max(np.abs(new.torques - ref.torques)) < 1e-3  # [N·m] of a 50 N·m limit
-    libraries = list((optimal.cache_dir() / "compiled").glob("min_cost_n2_k20_*.so"))
+    libraries = list((optimal.cache_dir() / "compiled").glob("min_cost_n1_k20_*.so"))
     assert len(libraries) == 1  # both plants and manoeuvres, one library
+    # two worker processes load that library (no compile) and return what this process does
+    problems = [{"params": params, "theta0": theta0, "target": target, "env_kwargs": ONE_SUBSTEP,
+                 "rigid_durations": (0.1, 0.15), "compiled": True} for params, theta0, target in cases]
+    here = [optimal.min_cost(**p) for p in problems]
+    there = optimal.min_cost_many(problems, workers=2)
+    for a, b in zip(there, here):
+        assert a.info["compiled"] and a.ret == b.ret and np.array_equal(a.torques, b.torques)
+    assert list((optimal.cache_dir() / "compiled").glob("min_cost_n1_k20_*.so")) == libraries
 
 
 def _tiny_function():

@@ -13,7 +13,7 @@ from typing import Any, Mapping, Sequence
 from ..defaults import CONTROL_DT, MAX_TORQUE, SIM_DT
 from ..physics.checks import check_integer
 from .cache import _cache_file, _read_cached
-from .min_cost import _best_start, _cached_min_cost, _min_cost_problem, _min_cost_solver, min_cost
+from .min_cost import _best_start, _cached_min_cost, _min_cost_problem, _min_cost_solver, compiled_library, min_cost
 from .time_optimal import Frontier, frontier
 from .transcription import Plan, _setup
 
@@ -104,6 +104,9 @@ def min_cost_many(problems: Sequence[Mapping[str, Any]], workers: int | None = N
             plans[i] = _cached_min_cost(s, hit, stage_cost, weights)
         else:
             tasks.extend((problems[i], j) for j in range(len(starts)))
+    for i, (s, K, *_rest) in enumerate(prepared):  # each library compiled once, here, not by every worker
+        if problems[i].get("compiled", False) and any(problem is problems[i] for problem, _ in tasks):
+            compiled_library(s, K)
     results = _run_parallel(_min_cost_start, tasks, workers, "min_cost_many")
     by_problem: dict = {}
     for (problem, j), r in zip(tasks, results):

@@ -312,21 +312,31 @@ def _parametric_parameters(s: _Setup, D: np.ndarray, weights: np.ndarray) -> np.
     return np.concatenate([s.coef, D, [s.max_torque, s.hold0, s.hold_f, s.target, sag0, eps], w])
 
 
+def _solver_options(max_iter: int) -> dict:
+    return {"ipopt": dict(_IPOPT, max_iter=max_iter, tol=1e-9), "print_time": False}
+
+
+def compiled_library(s: _Setup, K: int) -> Path | None:
+    """The shared library of the parametric min-cost NLP of this shape (n, K, control_dt, sim_dt),
+    compiled on first use (None without a C compiler)."""
+    name = f"min_cost_n{s.n}_k{K}"
+    key = ["min_cost", s.n, K, s.control_dt, s.sim_dt, _formulation_digest()]
+    return solver_library(name, key, lambda: ca.nlpsol(name, "ipopt", _parametric_nlp(s.n, K, s.control_dt, s.sim_dt),
+                                                       {**_solver_options(400), "expand": False}))
+
+
 def _compiled_solver(s: _Setup, K: int, weights, max_iter: int):
     """`_min_cost_solver` on the compiled parametric NLP (None without a C compiler)."""
     weights = np.asarray(weights, dtype=float)
     if weights.size != _PARAMETRIC_WEIGHTS:
         return None
-    opts = {"ipopt": dict(_IPOPT, max_iter=max_iter, tol=1e-9), "print_time": False}
-    name = f"min_cost_n{s.n}_k{K}"
-    key = ["min_cost", s.n, K, s.control_dt, s.sim_dt, _formulation_digest()]
-    lib = solver_library(name, key, lambda: ca.nlpsol(name, "ipopt", _parametric_nlp(s.n, K, s.control_dt, s.sim_dt),
-                                                       {**opts, "expand": False}))
+    opts = _solver_options(max_iter)
+    lib = compiled_library(s, K)
     if lib is None:
         return None
     solver = _SOLVERS.get((lib, max_iter))
     if solver is None:
-        solver = _SOLVERS[(lib, max_iter)] = ca.nlpsol(name, "ipopt", str(lib), opts)
+        solver = _SOLVERS[(lib, max_iter)] = ca.nlpsol(lib.stem, "ipopt", str(lib), opts)
     D = _scale(s, s.simulate(_rigid_torques(s, min(K, 60))))
     S = s.S
     lbz, ubz = np.full((S, K + 1), -np.inf), np.full((S, K + 1), np.inf)
