@@ -151,6 +151,8 @@ def test_stage_arguments_agree_for_floats_numpy_and_casadi():
     (lambda: optimal.time_optimal(search="golden"), "search='golden'"),
     (lambda: optimal.frontier(bounds=(None, 0.001)), "0.001"),
     (lambda: optimal.min_cost(max_iter=0), "max_iter=0"),
+    (lambda: optimal.min_cost(compiled="yes"), "compiled='yes'"),
+    (lambda: optimal.min_cost(compiled=True, expand=True), "compiled=True"),
     (lambda: optimal.min_cost(rigid_durations=(0.2, -1.0)), "rigid_durations=-1.0"),
     (lambda: optimal.min_cost_many([{"target": 0.5, "traget": 0.4}]), "'traget'"),
     (lambda: optimal.min_cost_many([{}], workers=0), "workers=0"),

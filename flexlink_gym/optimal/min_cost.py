@@ -79,6 +79,8 @@ def _min_cost_problem(params, theta0, target, env_kwargs, stage_cost, weights, w
         weights = env_w
     weights = np.asarray(weights, dtype=float)
     max_iter = check_integer("max_iter", max_iter, 1)
+    if compiled not in (True, False):
+        raise ValueError(f"compiled={compiled!r} is invalid: expected True or False")
     s = _setup(t.params, theta0, target, t.max_torque, t.control_dt, t.sim_dt)
     K = t.episode_steps
     if warm_start is None:
