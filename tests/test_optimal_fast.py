@@ -15,7 +15,9 @@ ca = pytest.importorskip("casadi")
 
 from flexlink_gym import objective, optimal
 from flexlink_gym.optimal import cache as optimal_cache
+from flexlink_gym.optimal import compiled as optimal_compiled
 from flexlink_gym.optimal import transcription
+from flexlink_gym.optimal.min_cost import _min_cost_problem, _min_cost_solver
 from flexlink_gym.task import ANGLE_LIMIT
 
 COARSE = dict(control_dt=0.01, sim_dt=0.002)  # 10 ms steps keep the solves small
@@ -149,6 +151,8 @@ def test_stage_arguments_agree_for_floats_numpy_and_casadi():
     (lambda: optimal.time_optimal(search="golden"), "search='golden'"),
     (lambda: optimal.frontier(bounds=(None, 0.001)), "0.001"),
     (lambda: optimal.min_cost(max_iter=0), "max_iter=0"),
+    (lambda: optimal.min_cost(compiled="yes"), "compiled='yes'"),
+    (lambda: optimal.min_cost(compiled=True, expand=True), "compiled=True"),
     (lambda: optimal.min_cost(rigid_durations=(0.2, -1.0)), "rigid_durations=-1.0"),
     (lambda: optimal.min_cost_many([{"target": 0.5, "traget": 0.4}]), "'traget'"),
     (lambda: optimal.min_cost_many([{}], workers=0), "workers=0"),
@@ -190,3 +194,110 @@ def test_time_optimal_answers_within_its_budget():
     with pytest.raises(optimal.TimeOptimalError) as e:
         optimal.time_optimal(max_tip_deflection=0.0192, time_budget=1.0)
     assert e.value.reason == "budget" and "time_budget" in str(e.value)
+
+
+# --- compiled parametric solvers -------------------------------------------------------------------
+
+@pytest.mark.parametrize("n", [2, 3])
+def test_plant_step_function_of_any_row_equals_the_core_step(n):
+    # one function for every plant with n coordinates, held to the numba core (`core.step`) on
+    # two plants that exercise every coefficient block (payload, damping, clamped-mass shapes)
+    from flexlink_gym import FlexibleLink
+    from flexlink_gym.physics import core
+
+    F = transcription.plant_step_function(n, 0.005, 0.001)
+    rng = np.random.default_rng(n)
+    for params in ({"n_modes": n}, {"n_modes": n, "damping_ratio": 0.03, "payload_mass": 0.4,
+                                    "mode_shapes": "clamped-mass"}):
+        link = FlexibleLink(params)
+        x = link.static_state(-0.4)
+        for _ in range(30):
+            tau = rng.uniform(-50, 50)
+            x_next = core.step(x, tau, 0.005, 5, link.coef)
+            assert np.max(np.abs(np.asarray(F(x, tau, link.coef[0])).ravel() - x_next)) < 1e-10
+            x = x_next
+        assert np.max(np.abs(x[n + 1:])) > 1.0  # the trajectory really moves (rates of order rad/s)
+
+# one mode and one RK4 substep per 10 ms control step keep the generated Hessian small (seconds of
+# gcc); ω·h ≈ 0.3 < 2.8, inside RK4's stability bound (tests above hold the n-mode dynamics)
+ONE_SUBSTEP = {"episode_duration": 0.2, "control_dt": 0.01, "sim_dt": 0.01}
+
+
+def _compiled_and_reference(params, theta0, target):
+    s, K, cost, w, starts, _ = _min_cost_problem(params, theta0, target, ONE_SUBSTEP, None, None, None, 400,
+                                                 (0.1, 0.15))
+    new = _min_cost_solver(s, K, cost, w, 400, False, compiled=True)
+    ref = _min_cost_solver(s, K, cost, w, 400, False, compiled=False)
+    return [(new(ws), ref(ws)) for ws in starts]
+
+
+@pytest.mark.skipif(optimal_compiled.compiler() is None, reason="no C compiler")
+def test_one_compiled_min_cost_nlp_serves_every_plant_and_manoeuvre_with_the_reference_optimum():
+    # the reference is each plant's own NLP on CasADi's virtual machine (the code before the
+    # parametric one): the same KKT point from the same start, so the same return to IPOPT's tolerance
+    cases = [({"n_modes": 1}, 0.0, 0.5), ({"n_modes": 1, "payload_mass": 0.3, "damping_ratio": 0.02}, 0.4, -0.2)]
+    for params, theta0, target in cases:
+        for (new, new_info), (ref, ref_info) in _compiled_and_reference(params, theta0, target):
+            assert new_info["compiled"] and "compiled" not in ref_info
+            assert new.ret == pytest.approx(ref.ret, rel=1e-6)
+            assert np.max(np.abs(new.torques - ref.torques)) < 1e-3  # [N·m] of a 50 N·m limit
+    libraries = list((optimal.cache_dir() / "compiled").glob("min_cost_n1_k20_*.so"))
+    assert len(libraries) == 1  # both plants and manoeuvres, one library
+    # two worker processes load that library (no compile) and return what this process does
+    problems = [{"params": params, "theta0": theta0, "target": target, "env_kwargs": ONE_SUBSTEP,
+                 "rigid_durations": (0.1, 0.15), "compiled": True} for params, theta0, target in cases]
+    here = [optimal.min_cost(**p) for p in problems]
+    there = optimal.min_cost_many(problems, workers=2)
+    for a, b in zip(there, here):
+        assert a.info["compiled"] and a.ret == b.ret and np.array_equal(a.torques, b.torques)
+    assert list((optimal.cache_dir() / "compiled").glob("min_cost_n1_k20_*.so")) == libraries
+
+
+def _tiny_function():
+    x = ca.SX.sym("x", 2)
+    return ca.Function("tiny", [x], [ca.vertcat(ca.sin(x[0]) * x[1], x[0] ** 3)])
+
+
+def _build_tiny(where, out):
+    import os
+
+    os.environ["FLEXLINK_CACHE_DIR"] = str(where)
+    f = optimal_compiled.compiled_function(_tiny_function(), ["test"])
+    out.put(float(f([0.3, 2.0])[0]))
+
+
+@pytest.mark.skipif(optimal_compiled.compiler() is None, reason="no C compiler")
+def test_concurrent_processes_build_one_loadable_library_and_later_calls_reuse_it(tmp_path):
+    ctx = multiprocessing.get_context("fork")
+    out = ctx.Queue()
+    procs = [ctx.Process(target=_build_tiny, args=(tmp_path, out)) for _ in range(3)]
+    for p in procs:
+        p.start()
+    for p in procs:
+        p.join()
+        assert p.exitcode == 0
+    assert [out.get() for _ in procs] == pytest.approx([math.sin(0.3) * 2.0] * 3, rel=1e-15)
+    libs = [p.name for p in (tmp_path / "compiled").iterdir()]
+    assert len(libs) == 1 and libs[0].endswith(".so")  # no temporary directory left
+    import os
+
+    os.environ["FLEXLINK_CACHE_DIR"] = str(tmp_path)
+
+    def must_not_generate(directory):
+        raise AssertionError("the cached library was compiled again")
+
+    f = _tiny_function()
+    lib = optimal_compiled.shared_library("tiny", ["test", "tiny", f.n_instructions()], must_not_generate)
+    assert lib is not None and lib.name == libs[0]
+
+
+def test_without_a_c_compiler_min_cost_falls_back_to_the_virtual_machine_with_a_warning(monkeypatch, caplog):
+    monkeypatch.setattr(optimal_compiled, "compiler", lambda: None)
+    monkeypatch.setattr(optimal_compiled, "_warned", False)
+    kw = {"episode_duration": 0.1, "control_dt": 0.01, "sim_dt": 0.01}
+    with caplog.at_level("WARNING", logger="flexlink_gym.optimal"):
+        plan = optimal.min_cost(env_kwargs=kw, rigid_durations=(0.1,), compiled=True)
+    assert "no C compiler" in caplog.text
+    s, K, cost, w, starts, _ = _min_cost_problem(None, 0.0, 0.5, kw, None, None, None, 400, (0.1,))
+    ref, info = _min_cost_solver(s, K, cost, w, 400, False, compiled=False)(starts[0])
+    assert "compiled" not in plan.info and plan.ret == ref.ret
