@@ -53,14 +53,7 @@ against `optimal.min_cost` and the LQR. The policy with SB3's `predict()` is
 from __future__ import annotations
 
 import argparse
-import hashlib
-import json
-import os
-import shutil
-import subprocess
-import tempfile
 import time
-from pathlib import Path
 from dataclasses import dataclass
 from typing import Any, Callable, Mapping, Sequence
 
@@ -68,7 +61,7 @@ import casadi as ca
 import numpy as np
 from scipy.linalg import solve_discrete_are
 
-from . import objective, optimal
+from . import optimal
 from .physics.checks import check_real
 from .physics.params import LinkParams
 from .task import DEFLECTION_LIMIT, HUB_RATE_LIMIT
@@ -98,7 +91,7 @@ class NMPCController:
     (>= 2); disturbance_observer: estimate a constant input torque disturbance (offset-free);
     observer_gain: its update gain in (0, 1]; qp_solver: one of QP_SOLVERS; initial_iterations:
     Gauss-Newton steps of the first solve of an episode (>= 1); regularisation: added to the QP
-    Hessian's diagonal [1/(N·m)²]; compile: the step and its Jacobians as C (`compiled`, ~8× faster
+    Hessian's diagonal [1/(N·m)²]; compile: the step and its Jacobians as C (`optimal.compiled_function`, ~8× faster
     than CasADi's SX virtual machine; None: when a C compiler is found).
 
     Call `controller(x, target, theta0, previous_torque)` once per control step with the measured
@@ -122,8 +115,8 @@ class NMPCController:
         check_real("regularisation", regularisation, 0.0)
         if compile not in (None, True, False):
             raise ValueError(f"compile={compile!r} is invalid: expected None (when a C compiler is found), True or False")
-        self.compile = (compiler() is not None) if compile is None else bool(compile)
-        if self.compile and compiler() is None:
+        self.compile = (optimal.compiler() is not None) if compile is None else bool(compile)
+        if self.compile and optimal.compiler() is None:
             raise ValueError("compile=True is invalid: no C compiler (cc, gcc or clang) on the PATH")
         cost, w, task = optimal.env_stage_cost(env_kwargs)
         self.task, self.stage_cost, self.weights = task, cost, w
@@ -157,7 +150,7 @@ class NMPCController:
         xn = step(x, u)
         lin = ca.Function("lin", [x, u], [xn, ca.jacobian(xn, x), ca.jacobian(xn, u)])
         if self.compile:
-            lin = compiled(lin, [self.link.coef[0].tolist(), self.task.control_dt, self.task.sim_dt])
+            lin = optimal.compiled_function(lin, [self.link.coef[0].tolist(), self.task.control_dt, self.task.sim_dt])
         #: (x0, U (1, H)) -> (X (S, H) = x_1..x_H, A (S, S·H), B (S, H))
         self._roll = lin.mapaccum("roll", self.H)
         self._lin = lin
@@ -349,37 +342,6 @@ class NMPCController:
         if self.U is None:
             raise ValueError("predicted_states needs a plan: call the controller first")
         return self._rollout(np.asarray(x, dtype=float), self.U)[0]
-
-
-def compiler() -> str | None:
-    """The C compiler `compiled` uses (cc, gcc or clang on the PATH), or None."""
-    for name in ("cc", "gcc", "clang"):
-        path = shutil.which(name)
-        if path:
-            return path
-    return None
-
-
-def compiled(f: "ca.Function", key: Sequence[Any]) -> "ca.Function":
-    """`f` as compiled C, loaded with `casadi.external`; the shared library is cached under
-    `optimal.cache_dir()`/nmpc by a hash of `key` (what f was built from), the CasADi version and
-    f's name, and written atomically (concurrent processes share it). Compiling takes ~5 s once."""
-    digest = hashlib.sha256(json.dumps([list(key), ca.__version__, f.name(), f.n_instructions()],
-                                       default=str).encode()).hexdigest()[:24]
-    root = optimal.cache_dir() / "nmpc"
-    lib = root / f"{f.name()}_{digest}.so"
-    if not lib.exists():
-        root.mkdir(parents=True, exist_ok=True)
-        with tempfile.TemporaryDirectory(dir=root) as tmp:
-            gen = ca.CodeGenerator(f"{f.name()}.c", {"with_header": False})
-            gen.add(f)
-            gen.generate(tmp + os.sep)
-            src = Path(tmp) / f"{f.name()}.c"
-            out = Path(tmp) / lib.name
-            subprocess.run([compiler(), "-O1", "-fPIC", "-shared", str(src), "-o", str(out), "-lm"], check=True,
-                           capture_output=True)
-            os.replace(out, lib)
-    return ca.external(f.name(), str(lib))
 
 
 _QP_OPTIONS = {

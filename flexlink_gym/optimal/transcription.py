@@ -49,7 +49,7 @@ def row_derivative(x, tau, cf, n: int, sin=math.sin, cos=math.cos) -> list:
     a = [x[1 + i] for i in range(n)]
     ad = [x[n + 2 + i] for i in range(n)]
     cth, sth = cos(th), sin(th)
-    g = scalar(core._GRAV)
+    g = scalar(core.GRAVITY_SLOT)
 
     def dot(row, v):
         s = 0.0
@@ -62,11 +62,11 @@ def row_derivative(x, tau, cf, n: int, sin=math.sin, cos=math.cos) -> list:
     aMca = sum((a[i] * Mca[i] for i in range(1, n)), a[0] * Mca[0])
     aMcad = sum((ad[i] * Mca[i] for i in range(1, n)), ad[0] * Mca[0])
     gta = dot(c_gam, a)
-    f_th = tau - 2.0 * thd * aMcad - scalar(core._G) * cth + g * sth * gta
+    f_th = tau - 2.0 * thd * aMcad - scalar(core.GRAVITY_MOMENT_SLOT) * cth + g * sth * gta
     thd2 = thd * thd
     fa = [thd2 * Mca[i] - g * cth * c_gam[i] - dot(c_k[i * n:(i + 1) * n], a)
           - dot(c_c[i * n:(i + 1) * n], ad) for i in range(n)]
-    thdd = (f_th - dot(c_mic, fa)) / (scalar(core._S0) + aMca)
+    thdd = (f_th - dot(c_mic, fa)) / (scalar(core.S0_SLOT) + aMca)
     out = [thd] + ad + [thdd] + [dot(c_minv[i * n:(i + 1) * n], fa) - c_mic[i] * thdd for i in range(n)]
     return out
 
