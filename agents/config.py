@@ -37,6 +37,8 @@ from typing import Any, Callable, Mapping
 
 import yaml
 
+from flexlink_gym.physics.checks import check_integer
+
 ENV_ID = "FlexLink-v0"
 DEFAULT_HYPERPARAMS = Path(__file__).with_name("hyperparams") / "ppo.yml"
 HARNESS_SECTION = "harness"  # top-level key of the yml that RL Zoo ignores
@@ -276,6 +278,8 @@ _RATE = _WRAPPERS + "TorqueRateAction"
 _OBSERVATION = _WRAPPERS + "AgentObservation"
 _SHAPING = _WRAPPERS + "PrecisionReward"
 _METRICS = _WRAPPERS + "EpisodeMetrics"
+_HISTORY = _WRAPPERS + "HistoryObservation"
+_HISTORY_NAMES = (_HISTORY, "flexlink_gym.history.HistoryObservation")  # re-exported by flexlink_gym.wrappers
 
 
 @dataclass(frozen=True)
@@ -285,7 +289,10 @@ class AgentSettings:
     The agent acts in [-1, 1]: a torque change through `TorqueRateAction(max_torque_rate)` when
     `max_torque_rate` is set, else a torque through `GravityFeedforwardAction(feedforward=
     gravity_feedforward, params=feedforward_params)` (one of the two is always applied by the
-    harness). It sees `AgentObservation(drop=drop, angle_error=angle_error, scale=scale)`.
+    harness). It sees `AgentObservation(drop=drop, angle_error=angle_error, scale=scale)`, and with
+    `history=k` the last k of those observations and of its [-1, 1] actions through
+    `HistoryObservation(k=history, actions=history_actions)`, the outermost wrapper (the last entry
+    of `env_wrapper`): the policy's memory.
     """
 
     gravity_feedforward: bool = False  # add the nominal link's holding torque τ_hold(θ) to the action
@@ -294,6 +301,8 @@ class AgentSettings:
     drop: tuple[str, ...] = ()  # task features hidden from the agent: any of target, theta0, time, previous_torque
     angle_error: bool = False  # append θ − target [rad] to what the agent sees
     scale: str | None = None  # AgentObservation's scale: None, "bounds" or "typical"
+    history: int | None = None  # k of HistoryObservation: observations (and actions) stacked (None: no history)
+    history_actions: bool = True  # HistoryObservation's actions: stack the agent's [-1, 1] actions too
     reward_shaping: Mapping[str, float] | None = field(default=None, compare=False)  # training only
 
     def __post_init__(self):
@@ -304,6 +313,10 @@ class AgentSettings:
         for key in ("gravity_feedforward", "angle_error"):
             if not isinstance(getattr(self, key), bool):
                 raise ValueError(f"{key}={getattr(self, key)!r} is invalid: expected true or false")
+        if self.history is not None:
+            object.__setattr__(self, "history", check_integer("HistoryObservation.k", self.history, low=1))
+        if not isinstance(self.history_actions, bool):
+            raise ValueError(f"HistoryObservation.actions={self.history_actions!r} is invalid: expected true or false")
         if self.max_torque_rate is not None and (self.gravity_feedforward or self.feedforward_params is not None):
             raise ValueError(f"gravity_feedforward={self.gravity_feedforward!r} is invalid with max_torque_rate="
                              f"{self.max_torque_rate!r}: the torque-rate action adds no holding torque (expected false)")
@@ -312,9 +325,17 @@ class AgentSettings:
     def from_hyperparams(cls, hp: Mapping[str, Any]) -> "AgentSettings":
         """From `env_wrapper` (RL Zoo syntax), then `reward_shaping`."""
         kw: dict[str, Any] = {}
-        for name, kwargs in _wrapper_entries(hp.get("env_wrapper")):
+        entries = _wrapper_entries(hp.get("env_wrapper"))
+        for position, (name, kwargs) in enumerate(entries):
             kwargs = dict(kwargs or {})
-            if name == _FEEDFORWARD:
+            if name in _HISTORY_NAMES:
+                _only(name, kwargs, ("k", "actions"))
+                if position != len(entries) - 1:
+                    raise ValueError(f"env_wrapper entry {name!r} is at position {position} of {len(entries)}: "
+                                     "expected it last (the history stacks what the agent sees and does)")
+                kw["history"] = kwargs.get("k", 4)
+                kw["history_actions"] = kwargs.get("actions", True)
+            elif name == _FEEDFORWARD:
                 _only(name, kwargs, ("feedforward", "params"))
                 kw["gravity_feedforward"] = kwargs.get("feedforward", True)
                 kw["feedforward_params"] = kwargs.get("params")
@@ -332,7 +353,7 @@ class AgentSettings:
                 pass  # the harness always records the episode metrics
             else:
                 raise ValueError(f"env_wrapper entry {name!r} is invalid: the harness applies the vector forms of "
-                                 f"{[_FEEDFORWARD, _RATE, _OBSERVATION, _SHAPING]} only")
+                                 f"{[_FEEDFORWARD, _RATE, _OBSERVATION, _SHAPING, _HISTORY]} only")
         if hp.get("reward_shaping"):
             kw["reward_shaping"] = dict(hp["reward_shaping"])
         return cls(**kw)
@@ -347,7 +368,16 @@ class AgentSettings:
         obs = self.observation_kwargs()
         if obs:
             out.append({_OBSERVATION: {k: (list(v) if isinstance(v, tuple) else v) for k, v in obs.items()}})
+        history = self.history_kwargs()
+        if history:
+            out.append({_HISTORY: history})
         return out
+
+    def history_kwargs(self) -> dict[str, Any]:
+        """HistoryObservation's kwargs, or {} without a history."""
+        if self.history is None:
+            return {}
+        return {"k": int(self.history)} if self.history_actions else {"k": int(self.history), "actions": False}
 
     def action_wrapper(self) -> tuple[str, dict[str, Any]]:
         """(name in flexlink_gym.wrappers, kwargs) of the action wrapper; only non-default kwargs."""
@@ -376,7 +406,9 @@ class AgentSettings:
         name, action = self.action_wrapper()
         env = getattr(wrappers, name)(env, **action)
         obs = self.observation_kwargs()
-        return wrappers.AgentObservation(env, **obs) if obs else env
+        env = wrappers.AgentObservation(env, **obs) if obs else env
+        history = self.history_kwargs()
+        return wrappers.HistoryObservation(env, **history) if history else env
 
     def wrap_vector_env(self, venv, training: bool = True, residual_window: float = 0.5):
         """The native vector env as the agent sees it, with the episode metrics and (training) the shaping."""
@@ -388,7 +420,9 @@ class AgentSettings:
         if training and self.reward_shaping:
             venv = wrappers.VectorPrecisionReward(venv, **dict(self.reward_shaping))
         obs = self.observation_kwargs()
-        return wrappers.VectorAgentObservation(venv, **obs) if obs else venv
+        venv = wrappers.VectorAgentObservation(venv, **obs) if obs else venv
+        history = self.history_kwargs()
+        return wrappers.VECTOR_FORMS[wrappers.HistoryObservation](venv, **history) if history else venv
 
 
 def _wrapper_entries(spec: Any) -> list[tuple[str, Mapping[str, Any] | None]]:

@@ -128,7 +128,8 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
                    seed: int) -> Demonstrations:
     """`rollouts` noisy rollouts of each plan's tracking expert through the agent's training stack."""
     from flexlink_gym.lqr import LQRController
-    from flexlink_gym.wrappers import VectorAgentObservation, VectorGravityFeedforwardAction, VectorTorqueRateAction
+    from flexlink_gym.wrappers import (VectorAgentObservation, VectorGravityFeedforwardAction,
+                                       VectorHistoryObservation, VectorTorqueRateAction)
 
     from .vec_env import make_native_vec_env
 
@@ -137,8 +138,11 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
     native = make_native_vec_env(B, env_kwargs)
     task = native.task
     stack = agent.wrap_vector_env(native, training=True)
-    observe = stack.observation if isinstance(stack, VectorAgentObservation) else (lambda o: o)
-    inner = stack.env if isinstance(stack, VectorAgentObservation) else stack
+    # with a history, what the agent sees is the history of its observations and of the executed actions
+    history = stack.history if isinstance(stack, VectorHistoryObservation) else None
+    below = stack.env if history is not None else stack
+    observe = below.observation if isinstance(below, VectorAgentObservation) else (lambda o: o)
+    inner = below.env if isinstance(below, VectorAgentObservation) else below
     act = inner
     while not isinstance(act, (VectorGravityFeedforwardAction, VectorTorqueRateAction)):
         act = act.env
@@ -152,6 +156,9 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
     rng = np.random.default_rng(seed)
     raw, _ = inner.reset(seed=int(seed), options={"theta0": np.array([p.theta0 for p in plans])[plan_of],
                                                   "target": np.array([p.target for p in plans])[plan_of]})
+    every_row = np.arange(B)
+    if history is not None:
+        history.start(every_row, observe(raw))
     obs = np.empty((K, B, stack.single_observation_space.shape[0]), dtype=np.float32)
     actions = np.empty((K, B), dtype=np.float32)
     rewards = np.zeros((K, B))
@@ -164,10 +171,12 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
         x = raw[:, :S].astype(np.float64)
         tau = np.clip(tau_plan[:, k] - np.einsum("bs,bs->b", gains, x - x_plan[:, k]), -max_torque, max_torque)
         a = act.action_for(tau, raw)[:, 0]
-        obs[k] = observe(raw)
+        obs[k] = observe(raw) if history is None else history.view()
         actions[k] = a
         executed = np.clip(a + sigma * rng.standard_normal(B), -1.0, 1.0).astype(np.float32)
         raw, r, terminated, truncated, info = inner.step(executed[:, None])
+        if history is not None:
+            history.push(every_row, observe(raw), executed[:, None])
         env_r = np.asarray(info.get("env_reward", r), dtype=np.float64)
         rewards[k] = np.where(running, r, 0.0)
         env_returns += np.where(running, env_r, 0.0)

@@ -14,6 +14,14 @@ statistics and no updates; the [-1, 1] action of the network becomes a torque th
 Any model a run writes loads with its own statistics: `load_policy(run, model_file=...)` takes
 model.zip (default), last_model.zip, eval/best_model.zip (or "best_model.zip") and
 checkpoints/rl_model_<steps>_steps.zip (see `agents.run_dir.RunDir`).
+
+A run whose agent sees a history (`HistoryObservation` last in its `env_wrapper`) has memory, and
+its policy follows SB3's recurrent protocol: `predict(obs, state, episode_start)` returns the
+history as `state` (one row per observation, `HISTORY_STATE` below), and a row starts afresh
+where `episode_start` is True (or when `state` is None), exactly as the training wrapper resets:
+
+    torque, state = policy.predict(obs, state=None, episode_start=np.array([True]))
+    torque, state = policy.predict(obs, state=state, episode_start=np.array([False]))
 """
 
 from __future__ import annotations
@@ -25,7 +33,7 @@ from typing import Any, Mapping
 import numpy as np
 import yaml
 
-from flexlink_gym.wrappers import AgentObservation
+from flexlink_gym.wrappers import AgentObservation, HistoryObservation
 
 from .config import AgentSettings
 from .run_dir import RunDir
@@ -37,7 +45,12 @@ class FlexLinkPolicy:
     The raw observation goes through the run's `AgentObservation` (then VecNormalize); the
     network's [-1, 1] action goes through its action wrapper to a torque [N·m]: the
     very wrappers of training (`flexlink_gym.wrappers`), built on the env of `env_kwargs`.
+    With a history its state is HISTORY_STATE (module docstring).
     """
+
+    #: state of a history policy, per row: [the k·D + k·A entries the network saw last (HistoryObservation's
+    #: layout), the [-1, 1] action (A,) it took then]; None for a memoryless policy
+    HISTORY_STATE = "history view, last action"
 
     def __init__(self, model, vecnormalize=None, env_kwargs: Mapping[str, Any] | None = None,
                  agent: AgentSettings | None = None):
@@ -46,28 +59,82 @@ class FlexLinkPolicy:
         self.env_kwargs = dict(env_kwargs or {})
         self.agent = agent if agent is not None else AgentSettings()
         self.observation_space = model.observation_space
-        env = self.agent.wrap_env(_make_env(self.env_kwargs))
+        env = outer = self.agent.wrap_env(_make_env(self.env_kwargs))
+        self._history_wrapper = env if isinstance(env, HistoryObservation) else None
+        if self._history_wrapper is not None:
+            env = env.env
         self._obs_wrapper = env if isinstance(env, AgentObservation) else None
         self._action_wrapper = env if self._obs_wrapper is None else env.env
         self.action_space = self._action_wrapper.env.action_space  # the env's torque Box [N·m]
-        if self._obs_wrapper is not None and self._obs_wrapper.observation_space.shape != model.observation_space.shape:
+        if outer is not self._action_wrapper and outer.observation_space.shape != model.observation_space.shape:
             raise ValueError(f"agent settings {self.agent} give observations of shape "
-                             f"{self._obs_wrapper.observation_space.shape}, the model expects {model.observation_space.shape}")
-        env.close()
+                             f"{outer.observation_space.shape}, the model expects {model.observation_space.shape}")
+        outer.close()
+
+    @property
+    def has_memory(self) -> bool:
+        """True when the agent sees a history: `predict` then needs `state` and `episode_start` threaded."""
+        return self._history_wrapper is not None
+
+    def agent_observation(self, obs: np.ndarray) -> np.ndarray:
+        """Raw FlexLink-v0 observation(s) -> the agent's observation (AgentObservation), before any history."""
+        obs = np.asarray(obs, dtype=np.float32)
+        return self._obs_wrapper.observation(obs) if self._obs_wrapper is not None else obs
 
     def normalize(self, obs: np.ndarray) -> np.ndarray:
-        """Raw FlexLink-v0 observation(s) -> what the network sees (the agent's observation, normalised)."""
-        obs = np.asarray(obs, dtype=np.float32)
-        if self._obs_wrapper is not None:
-            obs = self._obs_wrapper.observation(obs)
+        """Raw FlexLink-v0 observation(s) -> what a memoryless network sees (the agent's observation, normalised)."""
+        return self._normalized(self.agent_observation(obs))
+
+    def _normalized(self, obs: np.ndarray) -> np.ndarray:
         if self.vecnormalize is None or not getattr(self.vecnormalize, "norm_obs", False):
             return obs
         return self.vecnormalize.normalize_obs(obs).astype(np.float32)
 
     def predict(self, observation: np.ndarray, state=None, episode_start=None, deterministic: bool = True):
-        """Raw observation(s) (obs_dim,) or (B, obs_dim) -> (torque(s) [N·m], state)."""
-        action, state = self.model.predict(self.normalize(observation), state, episode_start, deterministic)
+        """Raw observation(s) (obs_dim,) or (B, obs_dim) -> (torque(s) [N·m], state).
+
+        With a history, `state` is HISTORY_STATE (B, k·D + k·A + A) and rows whose `episode_start` is
+        True, or all rows when `state` is None, begin a new history at this observation."""
+        if self._history_wrapper is None:
+            action, state = self.model.predict(self.normalize(observation), state, episode_start, deterministic)
+            return self._action_wrapper.torque_for(action, observation), state
+        seen, state = self.remember(observation, state, episode_start)
+        single = np.ndim(observation) == 1
+        action, _ = self.model.predict(self._normalized(seen[0] if single else seen), None, None, deterministic)
+        action = np.clip(action, self.model.action_space.low, self.model.action_space.high)  # as PPO steps the env
+        if state.shape[1] > seen.shape[1]:  # the history stacks actions: keep this one for the next step
+            state[:, seen.shape[1]:] = np.asarray(action, dtype=np.float32).reshape(state.shape[0], -1)
         return self._action_wrapper.torque_for(action, observation), state
+
+    def remember(self, observation: np.ndarray, state=None, episode_start=None) -> tuple[np.ndarray, np.ndarray]:
+        """(the history the network sees now (B, k·D + k·A), the new state): the history of `state`
+        advanced by this observation and the action stored in `state`, or begun afresh at it (as
+        `HistoryObservation` does at reset) where `episode_start` is True or `state` is None."""
+        buffer = self._history_wrapper.history
+        obs = np.atleast_2d(self.agent_observation(observation))
+        rows = obs.shape[0]
+        view_size = buffer.space.shape[0]
+        width = view_size + buffer.act_size
+        history = type(buffer)(self._history_wrapper.env.observation_space, self._history_wrapper.env.action_space,
+                               buffer.k, rows, buffer.actions, type(self).__name__)
+        if state is None:
+            fresh = np.ones(rows, dtype=bool)
+            last = np.zeros((rows, buffer.act_size), dtype=np.float32)
+        else:
+            state = np.asarray(state, dtype=np.float32)
+            if state.shape != (rows, width):
+                raise ValueError(f"state has shape {state.shape}: expected ({rows}, {width}) ({self.HISTORY_STATE}) "
+                                 "or None")
+            history.obs[:] = state[:, :buffer.k * buffer.obs_size].reshape(rows, buffer.k, buffer.obs_size)
+            history.act[:] = state[:, buffer.k * buffer.obs_size:view_size].reshape(rows, buffer.k, buffer.act_size)
+            last = state[:, view_size:]
+            fresh = np.zeros(rows, dtype=bool) if episode_start is None else np.asarray(
+                np.broadcast_to(np.asarray(episode_start, dtype=bool).ravel(), (rows,)))
+        going = np.flatnonzero(~fresh)
+        history.push(going, obs[going], last[going])
+        history.start(np.flatnonzero(fresh), obs[fresh])
+        seen = history.view()
+        return seen, np.concatenate([seen, np.zeros((rows, buffer.act_size), dtype=np.float32)], axis=1)
 
     def reset(self) -> None:
         """Stateless policy: nothing to reset (kept for the baselines' interface)."""

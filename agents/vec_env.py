@@ -19,7 +19,8 @@ applied to the native vector env before it is adapted (`AgentSettings.wrap_vecto
         around the nominal link's gravity holding torque) or VectorTorqueRateAction ([-1, 1] -> the
         torque's change) -> VectorEpisodeMetrics (residual
         vibration, final angle error: infos[i]["flexlink"]) -> VectorPrecisionReward (optional
-        training-only shaping) -> VectorAgentObservation (optional)
+        training-only shaping) -> VectorAgentObservation (optional) -> VectorHistoryObservation
+        (optional: the last k agent observations and actions, the policy's memory)
         -> GymnasiumVecEnv -> VecMonitor -> VecNormalize
 """
 
