@@ -17,6 +17,13 @@ states the noise visits, so the clone learns to correct its own errors). Then:
   discounted as in training), for `epochs` passes with Adam;
 - PPO trains from there.
 
+With `payload_plants: true` the demonstrations are payload-aware: each manoeuvre comes with the
+plant the training env draws for it at the same reset (its payload mass, damping ratio and hub
+inertia, from the env's own randomisation ranges), its plan is that plant's own `min_cost` plan
+(`params` = the nominal link with the drawn values) and it is tracked by that plant's LQR gain, on
+that plant (`plant_env_kwargs`). Without it every plan is the nominal link's, rolled out on the
+randomised links.
+
 The expert is used before training only: the policy has no controller in its loop. The settings are
 `harness: {FlexLink-v0: {warm_start: {...}}}` in the hyperparameter file (the fields of `WarmStart`).
 """
@@ -52,6 +59,8 @@ class WarmStart:
     # PPO env steps during which only the value network learns (the clone's actor is held): PPO's first
     # updates otherwise follow advantages of a critic fitted to the expert rather than to the clone
     critic_steps: int = 0
+    # each demonstration on the plant the training env draws for its manoeuvre, with that plant's own plan and LQR gain
+    payload_plants: bool = False
 
     @classmethod
     def from_mapping(cls, value: Mapping[str, Any] | None) -> "WarmStart":
@@ -68,8 +77,9 @@ class WarmStart:
         for name, low_open in (("noise", False), ("learning_rate", True), ("value_weight", False)):
             if name in kw:
                 kw[name] = check_real(f"warm_start.{name}", kw[name], 0.0, low_open=low_open)
-        if "freeze_log_std" in kw and not isinstance(kw["freeze_log_std"], bool):
-            raise ValueError(f"warm_start.freeze_log_std={kw['freeze_log_std']!r} is invalid: expected true or false")
+        for name in ("freeze_log_std", "payload_plants"):
+            if name in kw and not isinstance(kw[name], bool):
+                raise ValueError(f"warm_start.{name}={kw[name]!r} is invalid: expected true or false")
         if "plan_starts" in kw:
             starts = kw["plan_starts"]
             if not isinstance(starts, (list, tuple)) or not starts:
@@ -84,27 +94,54 @@ class WarmStart:
         return tuple(f.name for f in dataclasses.fields(cls))
 
 
+#: env kwargs that draw the plant of each episode (off on a demonstration's own plant)
+PLANT_RANGES = ("payload_mass_range", "damping_ratio_range", "hub_inertia_range")
+
+
 def draw_manoeuvres(env_kwargs: Mapping[str, Any], count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """(θ0, target) (count,) [rad] of the training env's first resets with `seed`."""
+    theta0, target, _ = draw_episodes(env_kwargs, count, seed)
+    return theta0, target
+
+
+def draw_episodes(env_kwargs: Mapping[str, Any], count: int, seed: int) -> tuple[np.ndarray, np.ndarray, list]:
+    """(θ0, target) (count,) [rad] and the plant (`LinkParams`) of each of the training env's first
+    resets with `seed`: the nominal link with the payload mass, damping ratio and hub inertia that
+    the env drew (for the ranges it sets)."""
+    from flexlink_gym import LinkParams
     from flexlink_gym.task import ObservationLayout
 
     from .vec_env import make_native_vec_env
 
     venv = make_native_vec_env(count, env_kwargs)
-    obs, _ = venv.reset(seed=int(seed))
+    obs, info = venv.reset(seed=int(seed))
     layout = ObservationLayout(venv.task.n)
     venv.close()
-    return obs[:, layout.theta0].astype(np.float64), obs[:, layout.target].astype(np.float64)
+    nominal = LinkParams.coerce(env_kwargs.get("params"))
+    fields = {"payload_mass_range": "payload_mass", "damping_ratio_range": "damping_ratio",
+              "hub_inertia_range": "hub_inertia"}
+    drawn = {name: np.asarray(info[name], dtype=np.float64) for key, name in fields.items() if env_kwargs.get(key)}
+    plants = [nominal.replace(**{name: float(values[i]) for name, values in drawn.items()}) for i in range(count)]
+    return obs[:, layout.theta0].astype(np.float64), obs[:, layout.target].astype(np.float64), plants
+
+
+def plant_env_kwargs(env_kwargs: Mapping[str, Any], params) -> dict[str, Any]:
+    """The training env kwargs on one fixed plant `params` (its randomisation of the plant off)."""
+    out = {k: v for k, v in env_kwargs.items() if k not in PLANT_RANGES}
+    out["params"] = params
+    return out
 
 
 def expert_plans(env_kwargs: Mapping[str, Any], theta0: np.ndarray, target: np.ndarray, starts=(0.25,),
-                 verbose: int = 0) -> list:
-    """The `min_cost` plan of each manoeuvre on the env's nominal link (disk-cached)."""
+                 verbose: int = 0, plants: list | None = None) -> list:
+    """The `min_cost` plan of each manoeuvre on the env's nominal link (disk-cached); with `plants`
+    (one `LinkParams` per manoeuvre), each on its own plant (`plant_env_kwargs`)."""
     from flexlink_gym import optimal
 
     plans = []
     for i, (a, b) in enumerate(zip(theta0, target)):
-        plans.append(optimal.min_cost(theta0=float(a), target=float(b), env_kwargs=env_kwargs,
+        kwargs = env_kwargs if plants is None else plant_env_kwargs(env_kwargs, plants[i])
+        plans.append(optimal.min_cost(theta0=float(a), target=float(b), env_kwargs=kwargs,
                                       rigid_durations=tuple(starts), cache=True))
         if verbose > 1:
             print(f"  plan {i + 1}/{len(theta0)}: {a:+.3f} -> {b:+.3f} rad, return {plans[-1].ret:.2f}", flush=True)
@@ -121,7 +158,7 @@ class Demonstrations:
     alive: np.ndarray  # (K, B) bool: the row's episode was still running (False after a failure)
     noise: np.ndarray  # (B,) action-noise standard deviation of each row
     env_returns: np.ndarray  # (B,) FlexLink-v0's return of each row
-    plan_returns: np.ndarray  # (B,) the plan's return on the nominal link
+    plan_returns: np.ndarray  # (B,) the plan's return on its link (the nominal one, or its own plant)
 
 
 def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: int, noise: float,
@@ -186,6 +223,15 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
                           np.array([p.ret for p in plans])[plan_of])
 
 
+def rollout_on_plants(plans: list, plants: list, env_kwargs: Mapping[str, Any], agent, rollouts: int,
+                      noise: float, seed: int) -> Demonstrations:
+    """`rollout_expert` of each plan on its own plant (its plan, its LQR gain), rows in plan order."""
+    parts = [rollout_expert([plan], plant_env_kwargs(env_kwargs, params), agent, rollouts, noise, seed + i)
+             for i, (plan, params) in enumerate(zip(plans, plants))]
+    return Demonstrations(*(np.concatenate([getattr(p, f.name) for p in parts], axis=1 if getattr(parts[0], f.name).ndim > 1
+                                           else 0) for f in dataclasses.fields(Demonstrations)))
+
+
 def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: WarmStart, seed: int,
                verbose: int = 0) -> dict[str, Any]:
     """Fit `model`'s policy and value networks (and `venv`'s VecNormalize statistics) to the
@@ -196,11 +242,15 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     from .vec_env import find_wrapper
 
     t0 = time.time()
-    theta0, target = draw_manoeuvres(env_kwargs, settings.manoeuvres, settings.seed)
-    plans = expert_plans(env_kwargs, theta0, target, settings.plan_starts, verbose)
+    theta0, target, plants = draw_episodes(env_kwargs, settings.manoeuvres, settings.seed)
+    plants = plants if settings.payload_plants else None
+    plans = expert_plans(env_kwargs, theta0, target, settings.plan_starts, verbose, plants)
     t_plans = time.time() - t0
     threads = torch.get_num_threads()
-    demo = rollout_expert(plans, env_kwargs, agent, settings.rollouts, settings.noise, seed)
+    if plants is None:
+        demo = rollout_expert(plans, env_kwargs, agent, settings.rollouts, settings.noise, seed)
+    else:
+        demo = rollout_on_plants(plans, plants, env_kwargs, agent, settings.rollouts, settings.noise, seed)
     # its large batches start numba's OpenMP workers, which reset the OpenMP thread count that torch reads
     # (1 -> 2 here: the fit and PPO's updates then ran 5x slower)
     torch.set_num_threads(threads)
@@ -264,6 +314,8 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     report = {
         "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(settings).items()},
         "samples": int(N), "plans": len(plans),
+        "plants": None if plants is None else [{"payload_mass": p.payload_mass, "damping_ratio": p.damping_ratio,
+                                                "hub_inertia": p.hub_inertia} for p in plants],
         "plan_return_mean": float(np.mean([p.ret for p in plans])),
         "expert_return_mean_noise_free": float(demo.env_returns[clean].mean()),
         "expert_return_mean_noisy": float(demo.env_returns[~clean].mean()) if (~clean).any() else None,

@@ -1,0 +1,67 @@
+# PPO for FlexLink-v0 carrying a tip payload it is not told: ppo.yml (every setting not named below is the
+# default config's) with the payload randomised and never observed, a history as memory, and
+# payload-aware demonstrations for the warm start.
+#
+#   python train.py --config agents/hyperparams/ppo_payload.yml
+#   python -m rl_zoo3.train --algo ppo --env FlexLink-v0 --gym-packages flexlink_gym \
+#       --conf-file agents/hyperparams/ppo_payload.yml
+#
+# The payload never enters the observation: the policy must infer it from how the link answers its
+# torques (the history) and from the static sag of the link at rest (the modal coordinates of the
+# first observation).
+FlexLink-v0:
+  n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
+  n_timesteps: !!float 5.0e6
+  policy: MlpPolicy
+  normalize: {norm_obs: true, norm_reward: true}   # obs scales span 0.38 .. 140 (bounds); gamma follows PPO's
+  n_steps: 128               # rollout 128 x 32 = 4096 steps (~20 episodes of 200 steps)
+  batch_size: 1024
+  n_epochs: 10
+  gamma: 0.995               # horizon ~200 steps = one episode: residual vibration is paid late
+  gae_lambda: 0.95
+  learning_rate: lin_3e-4    # annealed to 0; from the warm start, lin_1e-3 unlearned the clone (back to holding still)
+  clip_range: 0.2
+  ent_coef: 0.0
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+  # log_std_init -2: std 0.135 of the [-1, 1] action = 2 N·m per step of exploration torque rate (kept
+  # fixed through training: warm_start.freeze_log_std)
+  policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-2.0)"
+  env_kwargs:
+    move_range: [-0.9, 0.9]              # covers every evaluation manoeuvre (up to 0.8 rad)
+    payload_mass_range: [0.0, 0.72]      # tip payload per episode [kg]: m_p/m from 0 to 0.5 (m = 1.445 kg)
+    damping_ratio_range: [0.0, 0.03]     # modal damping per episode
+    # a failure costs 0.02 x the worst live step (~5.7) for every step left: still far above any live
+    # step of a move, but early failures no longer swamp VecNormalize's running return scale
+    w_failure: 0.02
+    # reward weights: the env defaults (w_band, w_guide, w_effort, w_torque_rate, w_peak, w_peak4)
+  env_wrapper:               # the agent-side transforms; train.py applies their vector forms
+    # the action is a torque rate: τ = τ_prev + 15·action [N·m per 5 ms step], so chatter is impossible;
+    # 15 lets the expert follow every optimum of the demonstrations (10 made it fail on 1-2 large moves of 48)
+    - flexlink_gym.wrappers.TorqueRateAction: {max_torque_rate: 15.0}
+    # a time-invariant feedback law (the time limit is bootstrapped through) that also sees θ − target
+    - flexlink_gym.wrappers.AgentObservation: {drop: [time], angle_error: true}
+    # memory: the last 8 agent observations and actions (8·10 + 8 = 88 inputs). 8 steps = 40 ms is about a
+    # quarter of the loaded link's first period (~4-6 Hz), long enough to tell the rigid acceleration that
+    # the payload's inertia and weight set (θ̈ ≈ (τ − gravity torque)/J0) from the vibration riding on it,
+    # short enough to keep the MLP's input small; 4 steps (15 ms of differences) mostly sees the vibration
+    - flexlink_gym.wrappers.HistoryObservation: {k: 8}
+
+# Settings of train.py alone: RL Zoo reads only the env id's entry above, so it ignores these.
+harness:
+  FlexLink-v0:
+    eval_freq: 250000          # env steps between evaluations on the fixed manoeuvres
+    checkpoint_freq: 500000    # env steps between checkpoints
+    stop_on_target: null       # {metric: threshold}: stop once every eval mean is at or below it
+    # training-only shaping (flexlink_gym.wrappers.PrecisionReward): potential-based progress towards the
+    # target and calm (tip vibration) terms; with gamma 1 an episode's shaping is Φ(end) − Φ(start)
+    reward_shaping: {w_progress: 50.0, w_calm: 20.0, gamma: 1.0}
+    torch_threads: 1
+    # payload-aware behaviour cloning: 24 drawn manoeuvres, each on the plant (payload, damping) the training
+    # env draws with it, planned by that plant's own min_cost and tracked by that plant's LQR gain; 24 plans
+    # (not ppo.yml's 48) so that they solve in a few minutes cold (sequential min_cost solves)
+    warm_start: {manoeuvres: 24, rollouts: 16, noise: 0.3, epochs: 30, critic_steps: 250000, payload_plants: true}
+    # model.zip is the best of the 20 evaluations of training (mean return over the four evaluation
+    # manoeuvres; the held-out ones are not among them), the end of training last_model.zip: PPO can still
+    # unlearn the clone late (seed 2 of five fell from -68 at 0.5M steps to -197 at the end)
+    final_model: best
