@@ -3,6 +3,7 @@
     python -m agents.payload_report            # the table (about 10 s on one core)
     python -m agents.payload_report --tune     # redo the tuning that chose the defaults (about 3 min)
     python -m agents.payload_report --json out/payload.json
+    python -m agents.payload_report --policy runs/payload_s0   # a trained run's policy as the row `ppo`
 
 **Report.** Each controller runs one deterministic 1 s episode of FlexLink-v0 per point through
 `agents.evaluate.rollout` (the evaluation's own loop: `gym.make("FlexLink-v0", params=...)`,
@@ -12,6 +13,13 @@ damping ∈ {0, 0.01, 0.03}, payload = ratio × 1.445 kg) and on held-out points
 saw (payload ratios 0.2 and 0.5 at ξ = 0.02, on the paper manoeuvre and the two
 HELDOUT_MANOEUVRES). `adaptive_lqr` also reports `estimate_time`: the time [s] after which its
 payload estimate stays within 10 % of the true payload (`payload_control.convergence_time`).
+
+**A learned policy** (`--policy RUN`, optionally `--model-file last_model.zip`): `load_policy(RUN)`
+runs the same episodes as the row `ppo`, through the same loop (its memory, if any, threaded by
+SB3's state and episode_start), in the run's own env kwargs with randomisation off and the
+point's plant. `comparison` then counts the points where it is ahead of `lqi` and of
+`adaptive_lqr` on both settling time and residual, and those meeting the payload targets
+(settles, final error ≤ 2 mrad, residual ≤ 1 mm, max tip ≤ 150 mm, torque variation ≤ 300 N·m).
 
 **Tuning** (`tune`): on its own set, payload ratios {0.1, 0.25, 0.4} × ξ ∈ {0, 0.02} × the paper
 and `large_up` manoeuvres (none of them a report point), stepped by `LinkSimulator.rollout`.
@@ -81,9 +89,12 @@ class _EstimateRecorder:
         return action, state
 
 
-def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict) -> dict:
-    """{controller: metrics} of one plant and manoeuvre; `policies` holds the nominal lqr, lqi, adaptive_lqr."""
+def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict, learned: dict | None = None) -> dict:
+    """{controller: metrics} of one plant and manoeuvre; `policies` holds the nominal lqr, lqi, adaptive_lqr;
+    `learned` maps further names to policies of trained runs (`FlexLinkPolicy`), run in their own env kwargs."""
     out = {}
+    for name, policy in (learned or {}).items():
+        out[name] = dict(rollout(policy, manoeuvre, policy.env_kwargs, params).metrics)
     for name in CONTROLLERS:
         policy = OracleLQRPolicy(params) if name == "oracle_lqr" else policies[name]
         if name == "adaptive_lqr":
@@ -96,16 +107,17 @@ def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict) -> 
     return out
 
 
-def report() -> dict:
-    """The grid and the held-out points: {"grid": [...], "heldout": [...], "settings": {...}}."""
+def report(learned: dict | None = None) -> dict:
+    """The grid and the held-out points: {"grid": [...], "heldout": [...], "settings": {...}}; `learned`:
+    {name: policy} of trained runs evaluated beside the baselines."""
     nominal = LinkParams()
     policies = {"lqr": LQRPolicy(nominal), "lqi": LQIPolicy(nominal), "adaptive_lqr": AdaptiveLQRPolicy(nominal)}
     grid = [{"payload_ratio": r, "damping_ratio": xi, "manoeuvre": "paper_manoeuvre",
-             "controllers": evaluate_point(plant(r, xi), PAPER_MANOEUVRE, policies)}
+             "controllers": evaluate_point(plant(r, xi), PAPER_MANOEUVRE, policies, learned)}
             for r in GRID_PAYLOAD_RATIOS for xi in GRID_DAMPING_RATIOS]
     heldout_moves = {"paper_manoeuvre": PAPER_MANOEUVRE, **HELDOUT_MANOEUVRES}
     heldout = [{"payload_ratio": r, "damping_ratio": HELDOUT_DAMPING, "manoeuvre": name,
-                "controllers": evaluate_point(plant(r, HELDOUT_DAMPING), man, policies)}
+                "controllers": evaluate_point(plant(r, HELDOUT_DAMPING), man, policies, learned)}
                for r in HELDOUT_PAYLOAD_RATIOS for name, man in heldout_moves.items()]
     settings = {"weights": asdict(PAYLOAD_LQR_WEIGHTS), "lqi_weights": asdict(LQI_WEIGHTS), "lqi": asdict(LQISettings()),
                 "rls": asdict(RLSSettings())}
@@ -133,7 +145,7 @@ def table(points: list[dict]) -> str:
 def summary(points: list[dict]) -> str:
     """Per controller: points settled, and those meeting final error ≤ 2 mrad and residual ≤ 1 mm."""
     lines = ["| controller | settled | final ≤ 2 mrad | residual ≤ 1 mm | all three |", "|---|---|---|---|---|"]
-    for name in CONTROLLERS:
+    for name in points[0]["controllers"]:
         ms = [p["controllers"][name] for p in points]
         settled = [m["settling_time"] is not None for m in ms]
         final = [m["final_angle_error"] <= 2e-3 for m in ms]
@@ -141,6 +153,35 @@ def summary(points: list[dict]) -> str:
         both = [a and b and c for a, b, c in zip(settled, final, resid)]
         lines.append(f"| {name} | {sum(settled)}/{len(ms)} | {sum(final)}/{len(ms)} | {sum(resid)}/{len(ms)} | "
                      f"{sum(both)}/{len(ms)} |")
+    return "\n".join(lines)
+
+
+#: the payload targets of a learned controller at every point: metric -> bound (settling: it settles)
+PAYLOAD_TARGETS = {"final_angle_error": 2e-3, "residual_tip_amplitude": 1e-3, "max_tip_deflection": 0.150,
+                   "torque_variation": 300.0}
+
+
+def comparison(points: list[dict], name: str, rivals=("lqi", "adaptive_lqr")) -> str:
+    """For controller `name`: the points where it beats every rival on both settling time (an unsettled
+    rival is beaten by any settled run) and residual, and the points meeting each payload target."""
+    ahead, met = 0, {key: 0 for key in ("settles", *PAYLOAD_TARGETS)}
+    for p in points:
+        m = p["controllers"][name]
+        settle = NEVER if m["settling_time"] is None else m["settling_time"]
+        wins = True
+        for rival in rivals:
+            r = p["controllers"][rival]
+            rival_settle = NEVER if r["settling_time"] is None else r["settling_time"]
+            wins &= settle < rival_settle and m["residual_tip_amplitude"] < r["residual_tip_amplitude"]
+        ahead += bool(wins)
+        met["settles"] += m["settling_time"] is not None
+        for key, bound in PAYLOAD_TARGETS.items():
+            met[key] += m[key] <= bound
+    n = len(points)
+    lines = [f"| {name} | ahead of {' and '.join(rivals)} (settling and residual) | settles | final ≤ 2 mrad | "
+             "residual ≤ 1 mm | max tip ≤ 150 mm | torque variation ≤ 300 N·m |", "|---|---|---|---|---|---|---|",
+             f"| points | {ahead}/{n} | {met['settles']}/{n} | " + " | ".join(f"{met[k]}/{n}" for k in PAYLOAD_TARGETS)
+             + " |"]
     return "\n".join(lines)
 
 
@@ -242,13 +283,27 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agents.payload_report", description=__doc__.split("\n\n")[0])
     parser.add_argument("--tune", action="store_true", help="redo the tuning that chose the defaults")
     parser.add_argument("--json", type=Path, default=None, help="also write the report as JSON to this file")
+    parser.add_argument("--policy", default=None, metavar="RUN",
+                        help="a training run directory: its policy joins the table as the row ppo")
+    parser.add_argument("--model-file", default=None,
+                        help="with --policy: another model of the run (last_model.zip, best_model.zip, ...)")
     args = parser.parse_args(argv)
+    learned = {}
+    if args.policy is not None:
+        from .policy import load_policy
+
+        try:
+            learned["ppo"] = load_policy(args.policy, model_file=args.model_file)
+        except ValueError as exc:
+            parser.error(f"--policy {args.policy}: {exc}")
+    elif args.model_file is not None:
+        parser.error(f"--model-file={args.model_file!r} is invalid without --policy")
     if args.json is not None and not (args.json.parent.is_dir() or not args.json.parent.exists()):
         parser.error(f"--json {args.json}: its folder is not a directory")
     if args.tune:
         tune()
         return 0
-    result = report()
+    result = report(learned)
     print(f"settings: {json.dumps(result['settings'])}\n")
     print("Robustness grid (paper manoeuvre, 1 s episodes):\n")
     print(table(result["grid"]))
@@ -256,6 +311,9 @@ def main(argv=None) -> int:
     print("Held-out points (never seen by the tuning):\n")
     print(table(result["heldout"]))
     print("\n" + summary(result["heldout"]))
+    for name in learned:
+        print(f"\n{name} on the grid:\n\n{comparison(result['grid'], name)}")
+        print(f"\n{name} on the held-out points:\n\n{comparison(result['heldout'], name)}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=1))

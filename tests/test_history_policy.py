@@ -38,6 +38,8 @@ def history_policy():
     torch.manual_seed(0)
     model = PPO("MlpPolicy", venv, n_steps=16, batch_size=32, seed=0, device="cpu",
                 policy_kwargs={"net_arch": [16]})
+    with torch.no_grad():  # large actions, some beyond [-1, 1] (clipped as PPO clips them): torques that move
+        model.policy.action_net.weight.mul_(30.0)
     vecnorm = find_wrapper(venv, VecNormalize)
     size = vecnorm.obs_rms.mean.shape[0]
     rng = np.random.default_rng(1)
@@ -71,22 +73,56 @@ def test_bad_history_entries_are_named(entries, message):
         cfg.AgentSettings.from_hyperparams({"env_wrapper": entries})
 
 
-def test_rollout_of_a_history_policy_applies_the_training_stacks_torques_step_for_step(history_policy):
-    policy, model, vecnorm, agent = history_policy
-    assert policy.has_memory
-    run = rollout(policy, SHORT, ENV_KWARGS)
-    native = make_native_vec_env(1, eval_env_kwargs(ENV_KWARGS, SHORT))
+def training_stack_torques(model, vecnorm, agent, env_kwargs, steps):
+    """The torques [N·m] the training stack (vector wrappers, VecNormalize statistics, PPO) applies on SHORT."""
+    native = make_native_vec_env(1, eval_env_kwargs(env_kwargs, SHORT))
     stack = agent.wrap_vector_env(native, training=False)
     obs, _ = stack.reset(seed=0, options={"theta0": SHORT.theta0, "target": SHORT.target})
     torques = []
-    for _ in range(run.torque.size):
+    for _ in range(steps):
         action, _ = model.predict(vecnorm.normalize_obs(obs).astype(np.float32), deterministic=True)
         obs, _, terminated, truncated, info = stack.step(action)
         torques.append(float(info["torque"][0]))
         if terminated[0] or truncated[0]:
             break
     stack.close()
-    assert len(torques) == run.torque.size == 30
+    return np.array(torques)
+
+
+def test_rollout_of_a_history_policy_applies_the_training_stacks_torques_step_for_step(history_policy):
+    policy, model, vecnorm, agent = history_policy
+    assert policy.has_memory
+    run = rollout(policy, SHORT, ENV_KWARGS)
+    torques = training_stack_torques(model, vecnorm, agent, ENV_KWARGS, run.torque.size)
+    assert torques.size == run.torque.size == 30
+    np.testing.assert_allclose(run.torque, torques, rtol=1e-5, atol=1e-5)
+    assert np.ptp(run.torque) > 1.0  # a real trajectory, not a constant torque
+
+
+def test_load_policy_of_a_payload_run_keeps_the_history_as_memory(tmp_path):
+    """train.py on ppo_payload.yml (shortened, no warm start): load_policy(run) is a memory policy whose
+    rollout is the training stack's, with the run's saved VecNormalize statistics."""
+    import subprocess
+    import sys
+    from pathlib import Path
+
+    from agents.policy import load_policy
+
+    root = Path(__file__).resolve().parents[1]
+    run_dir = tmp_path / "run"
+    res = subprocess.run(
+        [sys.executable, str(root / "train.py"), "--config", str(root / "agents/hyperparams/ppo_payload.yml"),
+         "--timesteps", "512", "--n-envs", "4", "--out", str(run_dir), "--no-eval", "--no-progress-bar",
+         "--env-kwargs", "episode_duration=0.4", "--hyperparams", "n_steps=128", "batch_size=128", "n_epochs=1",
+         "policy_kwargs={net_arch: [16], log_std_init: -2.0}", "warm_start=null"],
+        cwd=root, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    policy = load_policy(run_dir)
+    assert policy.has_memory and policy.agent.history == 8
+    assert policy.env_kwargs["payload_mass_range"] == [0.0, 0.72]
+    run = rollout(policy, SHORT, policy.env_kwargs)
+    torques = training_stack_torques(policy.model, policy.vecnormalize, policy.agent, policy.env_kwargs,
+                                     run.torque.size)
     np.testing.assert_allclose(run.torque, torques, rtol=1e-5, atol=1e-5)
 
 
