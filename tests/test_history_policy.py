@@ -150,3 +150,28 @@ def test_episode_start_resets_the_history_row_by_row(history_policy):
     np.testing.assert_allclose(both[:, 0], [float(carried[0]), float(fresh[0])], rtol=1e-6)
     with pytest.raises(ValueError, match="state has shape"):
         policy.predict(stepped[-1], state[:, :-1], np.array([False]))
+
+
+def test_the_zoo_and_the_harness_build_the_same_history_env_from_ppo_payload_yml():
+    """RL Zoo's `get_wrapper_class` on ppo_payload.yml's env_wrapper (HistoryObservation last) and the harness's
+    `AgentSettings.wrap_env` give the same 88-entry observations and torques step for step."""
+    from pathlib import Path
+
+    import gymnasium as gym
+    import yaml
+    from rl_zoo3.utils import get_wrapper_class
+
+    path = Path(__file__).resolve().parents[1] / "agents" / "hyperparams" / "ppo_payload.yml"
+    entry = yaml.safe_load(path.read_text())["FlexLink-v0"]
+    zoo = get_wrapper_class(entry)(gym.make("FlexLink-v0", **entry["env_kwargs"]))
+    ours = cfg.AgentSettings.from_hyperparams(cfg.load_hyperparams(path)).wrap_env(
+        gym.make("FlexLink-v0", **entry["env_kwargs"]))
+    assert zoo.observation_space == ours.observation_space and ours.observation_space.shape == (88,)
+    (obs_z, _), (obs_o, _) = zoo.reset(seed=3), ours.reset(seed=3)
+    np.testing.assert_array_equal(obs_z, obs_o)
+    for a in np.random.default_rng(0).uniform(-1, 1, size=(20, 1)).astype(np.float32):
+        obs_z, _, _, _, info_z = zoo.step(a)
+        obs_o, _, _, _, info_o = ours.step(a)
+        np.testing.assert_array_equal(obs_z, obs_o)
+        assert info_z["torque"] == info_o["torque"]
+    assert np.count_nonzero(obs_o[-8:]) == 8  # the last 8 actions are in the history

@@ -1,0 +1,40 @@
+"""agents.payload_report.comparison: the counts of the learned row against the classical payload answers."""
+
+from __future__ import annotations
+
+import pytest
+
+from agents.payload_report import comparison, main
+
+
+def _m(settling, residual, final=1e-3, tip=0.1, variation=100.0):
+    return {"settling_time": settling, "residual_tip_amplitude": residual, "final_angle_error": final,
+            "max_tip_deflection": tip, "torque_variation": variation}
+
+
+def test_ahead_needs_both_settling_and_residual_against_both_rivals():
+    points = [
+        # ahead of both on both: counts
+        {"controllers": {"ppo": _m(0.3, 1e-4), "lqi": _m(0.5, 2e-4), "adaptive_lqr": _m(0.4, 3e-4)}},
+        # faster but a larger residual than adaptive_lqr: does not count
+        {"controllers": {"ppo": _m(0.3, 5e-4), "lqi": _m(0.5, 9e-4), "adaptive_lqr": _m(0.4, 3e-4)}},
+        # the rivals never settle; ppo settles with a smaller residual: counts; its final error misses 2 mrad
+        {"controllers": {"ppo": _m(0.9, 1e-4, final=3e-3), "lqi": _m(None, 2e-3), "adaptive_lqr": _m(None, 2e-3)}},
+        # ppo never settles: not ahead, not settled; its tip and torque variation miss their bounds
+        {"controllers": {"ppo": _m(None, 1e-4, tip=0.2, variation=400.0), "lqi": _m(None, 2e-3),
+                         "adaptive_lqr": _m(0.4, 3e-4)}},
+    ]
+    row = comparison(points, "ppo").splitlines()[-1]
+    assert row == "| points | 2/4 | 3/4 | 3/4 | 4/4 | 3/4 | 3/4 |"
+
+
+def test_model_file_needs_a_policy(capsys):
+    with pytest.raises(SystemExit):
+        main(["--model-file", "last_model.zip"])
+    assert "--model-file='last_model.zip' is invalid without --policy" in capsys.readouterr().err
+
+
+def test_policy_must_be_a_run_directory(tmp_path, capsys):
+    with pytest.raises(SystemExit):
+        main(["--policy", str(tmp_path / "missing")])
+    assert "is invalid: not a directory" in capsys.readouterr().err
