@@ -21,6 +21,11 @@ point's plant. `comparison` then counts the points where it is ahead of `lqi` an
 `adaptive_lqr` on both settling time and residual, and those meeting the payload targets
 (settles, final error ≤ 2 mrad, residual ≤ 1 mm, max tip ≤ 150 mm, torque variation ≤ 300 N·m).
 
+**The limits of each grid plant** (`--limits`): that plant's `min_cost` optimum of the paper
+manoeuvre (FlexLink-v0's default reward, disk-cached) gives every controller its `cost_ratio`
+(−return over −the optimum's return); a learned row also gets its `time_optimal_ratio` (settling
+time over that plant's time-optimal duration at the run's own peak |v_t|, `optimal.time_optimal_ratio`).
+
 **Tuning** (`tune`): on its own set, payload ratios {0.1, 0.25, 0.4} × ξ ∈ {0, 0.02} × the paper
 and `large_up` manoeuvres (none of them a report point), stepped by `LinkSimulator.rollout`.
 Score: the mean settling time (2 s for a run that never settles) subject to a torque variation
@@ -122,6 +127,42 @@ def report(learned: dict | None = None) -> dict:
     settings = {"weights": asdict(PAYLOAD_LQR_WEIGHTS), "lqi_weights": asdict(LQI_WEIGHTS), "lqi": asdict(LQISettings()),
                 "rls": asdict(RLSSettings())}
     return {"grid": grid, "heldout": heldout, "settings": settings}
+
+
+def add_limits(points: list[dict], learned=(), log=print) -> None:
+    """Each point's `min_cost_return`, each controller's `cost_ratio` and each learned row's
+    `time_optimal_ratio`, on that point's plant (solves are disk-cached)."""
+    import time
+
+    from flexlink_gym import optimal
+
+    for p in points:
+        man = {"paper_manoeuvre": PAPER_MANOEUVRE, **HELDOUT_MANOEUVRES}[p["manoeuvre"]]
+        params = plant(p["payload_ratio"], p["damping_ratio"])
+        start = time.time()
+        best = optimal.min_cost(params, man.theta0, man.target, env_kwargs={"episode_duration": man.horizon},
+                                rigid_durations=(0.25,), cache=True)
+        p["min_cost_return"] = best.ret
+        for name, m in p["controllers"].items():
+            m["cost_ratio"] = m["return"] / best.ret
+            if name in learned:
+                m["time_optimal_ratio"] = optimal.time_optimal_ratio(
+                    m["settling_time"], m["max_tip_deflection"], params, man.theta0, man.target, cache=True)
+        log(f"  limits of m_p/m {p['payload_ratio']}, ξ {p['damping_ratio']}: min_cost return {best.ret:.2f} "
+            f"({time.time() - start:.0f} s)")
+
+
+def limits_table(points: list[dict]) -> str:
+    names = list(points[0]["controllers"])
+    lines = ["| m_p/m | ξ | min_cost return | " + " | ".join(f"{n} cost ratio" for n in names)
+             + " | time-optimal ratio |", "|---" * (len(names) + 4) + "|"]
+    for p in points:
+        ratios = [p["controllers"][n].get("time_optimal_ratio") for n in names if "time_optimal_ratio" in
+                  p["controllers"][n]]
+        lines.append(f"| {p['payload_ratio']} | {p['damping_ratio']} | {p['min_cost_return']:.2f} | "
+                     + " | ".join(_fmt(p["controllers"][n]["cost_ratio"]) for n in names)
+                     + f" | {', '.join(_fmt(r) for r in ratios)} |")
+    return "\n".join(lines)
 
 
 def _fmt(value, scale: float = 1.0, digits: int = 2) -> str:
@@ -287,6 +328,8 @@ def main(argv=None) -> int:
                         help="a training run directory: its policy joins the table as the row ppo")
     parser.add_argument("--model-file", default=None,
                         help="with --policy: another model of the run (last_model.zip, best_model.zip, ...)")
+    parser.add_argument("--limits", action="store_true",
+                        help="solve each grid plant's min_cost (and, for --policy, its frontier) for the cost ratios")
     args = parser.parse_args(argv)
     learned = {}
     if args.policy is not None:
@@ -311,6 +354,10 @@ def main(argv=None) -> int:
     print("Held-out points (never seen by the tuning):\n")
     print(table(result["heldout"]))
     print("\n" + summary(result["heldout"]))
+    if args.limits:
+        print("\nThe limits of each grid plant (paper manoeuvre):\n")
+        add_limits(result["grid"], learned)
+        print("\n" + limits_table(result["grid"]))
     for name in learned:
         print(f"\n{name} on the grid:\n\n{comparison(result['grid'], name)}")
         print(f"\n{name} on the held-out points:\n\n{comparison(result['heldout'], name)}")
