@@ -82,7 +82,11 @@ class FlexLinkPolicy:
         return self._obs_wrapper.observation(obs) if self._obs_wrapper is not None else obs
 
     def normalize(self, obs: np.ndarray) -> np.ndarray:
-        """Raw FlexLink-v0 observation(s) -> what a memoryless network sees (the agent's observation, normalised)."""
+        """Raw FlexLink-v0 observation(s) -> what a memoryless network sees (the agent's observation, normalised).
+        A history policy's network sees a history: `remember` builds it from the state."""
+        if self._history_wrapper is not None:
+            raise ValueError("normalize(obs) is invalid for a policy with a history: what its network sees depends "
+                             "on the state (use remember(obs, state, episode_start))")
         return self._normalized(self.agent_observation(obs))
 
     def _normalized(self, obs: np.ndarray) -> np.ndarray:

@@ -150,6 +150,8 @@ def test_episode_start_resets_the_history_row_by_row(history_policy):
     np.testing.assert_allclose(both[:, 0], [float(carried[0]), float(fresh[0])], rtol=1e-6)
     with pytest.raises(ValueError, match="state has shape"):
         policy.predict(stepped[-1], state[:, :-1], np.array([False]))
+    with pytest.raises(ValueError, match="normalize.obs. is invalid for a policy with a history"):
+        policy.normalize(stepped[-1])
 
 
 def test_the_zoo_and_the_harness_build_the_same_history_env_from_ppo_payload_yml():
