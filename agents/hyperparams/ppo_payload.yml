@@ -9,6 +9,12 @@
 # The payload never enters the observation: the policy must infer it from how the link answers its
 # torques (the history) and from the static sag of the link at rest (the modal coordinates of the
 # first observation).
+#
+# Measured (seed 0, 2 shared CPU cores): the 24 payload plans solve in 331 s cold (sequential min_cost,
+# 1-48 s each) and load in 2.4 s cached (the whole warm start: 341 s cold, 84 s cached); PPO's 5M steps took
+# 1309 s. On the payload grid (python -m agents.payload_report --policy RUN) the clone alone (the warm start,
+# before PPO) settles at 11 of 12 points, but PPO then unlearns it: model.zip (the best nominal evaluation,
+# at 0.5M steps) settles at 4 of 12, last_model.zip at 1 of 12; no point meets the 1 mm residual target.
 FlexLink-v0:
   n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
   n_timesteps: !!float 5.0e6
