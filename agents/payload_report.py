@@ -3,6 +3,7 @@
     python -m agents.payload_report            # the table (about 10 s on one core)
     python -m agents.payload_report --tune     # redo the tuning that chose the defaults (about 3 min)
     python -m agents.payload_report --json out/payload.json
+    python -m agents.payload_report --policy runs/payload_s0   # a trained run's policy as the row `ppo`
 
 **Report.** Each controller runs one deterministic 1 s episode of FlexLink-v0 per point through
 `agents.evaluate.rollout` (the evaluation's own loop: `gym.make("FlexLink-v0", params=...)`,
@@ -12,6 +13,18 @@ damping ∈ {0, 0.01, 0.03}, payload = ratio × 1.445 kg) and on held-out points
 saw (payload ratios 0.2 and 0.5 at ξ = 0.02, on the paper manoeuvre and the two
 HELDOUT_MANOEUVRES). `adaptive_lqr` also reports `estimate_time`: the time [s] after which its
 payload estimate stays within 10 % of the true payload (`payload_control.convergence_time`).
+
+**A learned policy** (`--policy RUN`, optionally `--model-file last_model.zip`): `load_policy(RUN)`
+runs the same episodes as the row `ppo`, through the same loop (its memory, if any, threaded by
+SB3's state and episode_start), in the run's own env kwargs with randomisation off and the
+point's plant. `comparison` then counts the points where it is ahead of `lqi` and of
+`adaptive_lqr` on both settling time and residual, and those meeting the payload targets
+(settles, final error ≤ 2 mrad, residual ≤ 1 mm, max tip ≤ 150 mm, torque variation ≤ 300 N·m).
+
+**The limits of each grid plant** (`--limits`): that plant's `min_cost` optimum of the paper
+manoeuvre (FlexLink-v0's default reward, disk-cached) gives every controller its `cost_ratio`
+(−return over −the optimum's return); a learned row also gets its `time_optimal_ratio` (settling
+time over that plant's time-optimal duration at the run's own peak |v_t|, `optimal.time_optimal_ratio`).
 
 **Tuning** (`tune`): on its own set, payload ratios {0.1, 0.25, 0.4} × ξ ∈ {0, 0.02} × the paper
 and `large_up` manoeuvres (none of them a report point), stepped by `LinkSimulator.rollout`.
@@ -81,9 +94,12 @@ class _EstimateRecorder:
         return action, state
 
 
-def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict) -> dict:
-    """{controller: metrics} of one plant and manoeuvre; `policies` holds the nominal lqr, lqi, adaptive_lqr."""
+def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict, learned: dict | None = None) -> dict:
+    """{controller: metrics} of one plant and manoeuvre; `policies` holds the nominal lqr, lqi, adaptive_lqr;
+    `learned` maps further names to policies of trained runs (`FlexLinkPolicy`), run in their own env kwargs."""
     out = {}
+    for name, policy in (learned or {}).items():
+        out[name] = dict(rollout(policy, manoeuvre, policy.env_kwargs, params).metrics)
     for name in CONTROLLERS:
         policy = OracleLQRPolicy(params) if name == "oracle_lqr" else policies[name]
         if name == "adaptive_lqr":
@@ -96,20 +112,57 @@ def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict) -> 
     return out
 
 
-def report() -> dict:
-    """The grid and the held-out points: {"grid": [...], "heldout": [...], "settings": {...}}."""
+def report(learned: dict | None = None) -> dict:
+    """The grid and the held-out points: {"grid": [...], "heldout": [...], "settings": {...}}; `learned`:
+    {name: policy} of trained runs evaluated beside the baselines."""
     nominal = LinkParams()
     policies = {"lqr": LQRPolicy(nominal), "lqi": LQIPolicy(nominal), "adaptive_lqr": AdaptiveLQRPolicy(nominal)}
     grid = [{"payload_ratio": r, "damping_ratio": xi, "manoeuvre": "paper_manoeuvre",
-             "controllers": evaluate_point(plant(r, xi), PAPER_MANOEUVRE, policies)}
+             "controllers": evaluate_point(plant(r, xi), PAPER_MANOEUVRE, policies, learned)}
             for r in GRID_PAYLOAD_RATIOS for xi in GRID_DAMPING_RATIOS]
     heldout_moves = {"paper_manoeuvre": PAPER_MANOEUVRE, **HELDOUT_MANOEUVRES}
     heldout = [{"payload_ratio": r, "damping_ratio": HELDOUT_DAMPING, "manoeuvre": name,
-                "controllers": evaluate_point(plant(r, HELDOUT_DAMPING), man, policies)}
+                "controllers": evaluate_point(plant(r, HELDOUT_DAMPING), man, policies, learned)}
                for r in HELDOUT_PAYLOAD_RATIOS for name, man in heldout_moves.items()]
     settings = {"weights": asdict(PAYLOAD_LQR_WEIGHTS), "lqi_weights": asdict(LQI_WEIGHTS), "lqi": asdict(LQISettings()),
                 "rls": asdict(RLSSettings())}
     return {"grid": grid, "heldout": heldout, "settings": settings}
+
+
+def add_limits(points: list[dict], learned=(), log=print) -> None:
+    """Each point's `min_cost_return`, each controller's `cost_ratio` and each learned row's
+    `time_optimal_ratio`, on that point's plant (solves are disk-cached)."""
+    import time
+
+    from flexlink_gym import optimal
+
+    for p in points:
+        man = {"paper_manoeuvre": PAPER_MANOEUVRE, **HELDOUT_MANOEUVRES}[p["manoeuvre"]]
+        params = plant(p["payload_ratio"], p["damping_ratio"])
+        start = time.time()
+        best = optimal.min_cost(params, man.theta0, man.target, env_kwargs={"episode_duration": man.horizon},
+                                rigid_durations=(0.25,), cache=True)
+        p["min_cost_return"] = best.ret
+        for name, m in p["controllers"].items():
+            m["cost_ratio"] = m["return"] / best.ret
+            if name in learned:
+                m["time_optimal_ratio"] = optimal.time_optimal_ratio(
+                    m["settling_time"], m["max_tip_deflection"], params, man.theta0, man.target, cache=True)
+        log(f"  limits of m_p/m {p['payload_ratio']}, ξ {p['damping_ratio']}: min_cost return {best.ret:.2f} "
+            f"({time.time() - start:.0f} s)")
+
+
+def limits_table(points: list[dict]) -> str:
+    names = list(points[0]["controllers"])
+    lines = ["| m_p/m | ξ | min_cost return | " + " | ".join(f"{n} cost ratio" for n in names)
+             + " | time-optimal ratio |", "|---" * (len(names) + 4) + "|"]
+    for p in points:
+        ratios = [p["controllers"][n].get("time_optimal_ratio") for n in names if "time_optimal_ratio" in
+                  p["controllers"][n]]
+        lines.append(f"| {p['payload_ratio']} | {p['damping_ratio']} | {p['min_cost_return']:.2f} | "
+                     + " | ".join(_fmt(p["controllers"][n]["cost_ratio"]) for n in names)
+                     + f" | {', '.join(_fmt(r) for r in ratios)} |")
+    return "\n".join(lines)
 
 
 def _fmt(value, scale: float = 1.0, digits: int = 2) -> str:
@@ -133,7 +186,7 @@ def table(points: list[dict]) -> str:
 def summary(points: list[dict]) -> str:
     """Per controller: points settled, and those meeting final error ≤ 2 mrad and residual ≤ 1 mm."""
     lines = ["| controller | settled | final ≤ 2 mrad | residual ≤ 1 mm | all three |", "|---|---|---|---|---|"]
-    for name in CONTROLLERS:
+    for name in points[0]["controllers"]:
         ms = [p["controllers"][name] for p in points]
         settled = [m["settling_time"] is not None for m in ms]
         final = [m["final_angle_error"] <= 2e-3 for m in ms]
@@ -141,6 +194,35 @@ def summary(points: list[dict]) -> str:
         both = [a and b and c for a, b, c in zip(settled, final, resid)]
         lines.append(f"| {name} | {sum(settled)}/{len(ms)} | {sum(final)}/{len(ms)} | {sum(resid)}/{len(ms)} | "
                      f"{sum(both)}/{len(ms)} |")
+    return "\n".join(lines)
+
+
+#: the payload targets of a learned controller at every point: metric -> bound (settling: it settles)
+PAYLOAD_TARGETS = {"final_angle_error": 2e-3, "residual_tip_amplitude": 1e-3, "max_tip_deflection": 0.150,
+                   "torque_variation": 300.0}
+
+
+def comparison(points: list[dict], name: str, rivals=("lqi", "adaptive_lqr")) -> str:
+    """For controller `name`: the points where it beats every rival on both settling time (an unsettled
+    rival is beaten by any settled run) and residual, and the points meeting each payload target."""
+    ahead, met = 0, {key: 0 for key in ("settles", *PAYLOAD_TARGETS)}
+    for p in points:
+        m = p["controllers"][name]
+        settle = NEVER if m["settling_time"] is None else m["settling_time"]
+        wins = True
+        for rival in rivals:
+            r = p["controllers"][rival]
+            rival_settle = NEVER if r["settling_time"] is None else r["settling_time"]
+            wins &= settle < rival_settle and m["residual_tip_amplitude"] < r["residual_tip_amplitude"]
+        ahead += bool(wins)
+        met["settles"] += m["settling_time"] is not None
+        for key, bound in PAYLOAD_TARGETS.items():
+            met[key] += m[key] <= bound
+    n = len(points)
+    lines = [f"| {name} | ahead of {' and '.join(rivals)} (settling and residual) | settles | final ≤ 2 mrad | "
+             "residual ≤ 1 mm | max tip ≤ 150 mm | torque variation ≤ 300 N·m |", "|---|---|---|---|---|---|---|",
+             f"| points | {ahead}/{n} | {met['settles']}/{n} | " + " | ".join(f"{met[k]}/{n}" for k in PAYLOAD_TARGETS)
+             + " |"]
     return "\n".join(lines)
 
 
@@ -242,13 +324,29 @@ def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agents.payload_report", description=__doc__.split("\n\n")[0])
     parser.add_argument("--tune", action="store_true", help="redo the tuning that chose the defaults")
     parser.add_argument("--json", type=Path, default=None, help="also write the report as JSON to this file")
+    parser.add_argument("--policy", default=None, metavar="RUN",
+                        help="a training run directory: its policy joins the table as the row ppo")
+    parser.add_argument("--model-file", default=None,
+                        help="with --policy: another model of the run (last_model.zip, best_model.zip, ...)")
+    parser.add_argument("--limits", action="store_true",
+                        help="solve each grid plant's min_cost (and, for --policy, its frontier) for the cost ratios")
     args = parser.parse_args(argv)
+    learned = {}
+    if args.policy is not None:
+        from .policy import load_policy
+
+        try:
+            learned["ppo"] = load_policy(args.policy, model_file=args.model_file)
+        except ValueError as exc:
+            parser.error(f"--policy {args.policy}: {exc}")
+    elif args.model_file is not None:
+        parser.error(f"--model-file={args.model_file!r} is invalid without --policy")
     if args.json is not None and not (args.json.parent.is_dir() or not args.json.parent.exists()):
         parser.error(f"--json {args.json}: its folder is not a directory")
     if args.tune:
         tune()
         return 0
-    result = report()
+    result = report(learned)
     print(f"settings: {json.dumps(result['settings'])}\n")
     print("Robustness grid (paper manoeuvre, 1 s episodes):\n")
     print(table(result["grid"]))
@@ -256,6 +354,13 @@ def main(argv=None) -> int:
     print("Held-out points (never seen by the tuning):\n")
     print(table(result["heldout"]))
     print("\n" + summary(result["heldout"]))
+    if args.limits:
+        print("\nThe limits of each grid plant (paper manoeuvre):\n")
+        add_limits(result["grid"], learned)
+        print("\n" + limits_table(result["grid"]))
+    for name in learned:
+        print(f"\n{name} on the grid:\n\n{comparison(result['grid'], name)}")
+        print(f"\n{name} on the held-out points:\n\n{comparison(result['heldout'], name)}")
     if args.json is not None:
         args.json.parent.mkdir(parents=True, exist_ok=True)
         args.json.write_text(json.dumps(result, indent=1))
