@@ -8,14 +8,16 @@ from __future__ import annotations
 
 import json
 import math
+import time
 from pathlib import Path
 from typing import TYPE_CHECKING, Any, Mapping
 
 import numpy as np
-from stable_baselines3.common.callbacks import BaseCallback, CheckpointCallback
+from stable_baselines3.common.callbacks import BaseCallback
 from stable_baselines3.common.vec_env import VecNormalize
 
-from .run_dir import CHECKPOINT_PREFIX, RunDir
+from .run_dir import RunDir
+from .run_files import save_model_and_statistics
 from .vec_env import find_wrapper
 
 if TYPE_CHECKING:
@@ -61,7 +63,7 @@ class ManoeuvreEvalCallback(BaseCallback):
     The policy is the deterministic one, with the training VecNormalize's current observation
     statistics (frozen for the evaluation). Logs `eval/<metric>` (the mean over manoeuvres) and
     `eval/<manoeuvre>/<metric>`, appends to the run's eval/evaluations.json, and keeps
-    eval/best_model.zip (+ its eval/best_vecnormalize.pkl) by the mean return (`RunDir`). With `stop_on_target` ({metric: threshold}),
+    eval/best_model.zip (+ its eval/best_vecnormalize.json) by the mean return (`RunDir`). With `stop_on_target` ({metric: threshold}),
     training stops at the first evaluation where every mean metric is at or below its threshold.
     """
 
@@ -123,9 +125,7 @@ class ManoeuvreEvalCallback(BaseCallback):
         self.run.evaluations.write_text(json.dumps(self.history, indent=1))
         if mean["return"] is not None and mean["return"] > self.best_return:
             self.best_return = mean["return"]
-            self.model.save(self.run.best_model)
-            if vecnorm is not None:
-                vecnorm.save(str(self.run.best_vecnormalize))
+            save_model_and_statistics(self.model, vecnorm, self.run.best_model, self.run.best_vecnormalize)
         if self.verbose:
             print(
                 f"eval @ {self.num_timesteps}: return {mean['return']:.2f}  residual "
@@ -142,9 +142,37 @@ class ManoeuvreEvalCallback(BaseCallback):
         return True
 
 
-def checkpoint_callback(checkpoint_freq: int, n_envs: int, run_dir: str | Path) -> CheckpointCallback:
-    """SB3's CheckpointCallback with VecNormalize stats: the run's `RunDir.checkpoint(steps)` files."""
-    return CheckpointCallback(
-        save_freq=calls_for(checkpoint_freq, n_envs), save_path=str(RunDir(run_dir).checkpoints), name_prefix=CHECKPOINT_PREFIX,
-        save_vecnormalize=True, verbose=0,
-    )
+class RunCheckpoint(BaseCallback):
+    """Checkpoints of the run (`RunDir.checkpoint(steps)`: the model and its normaliser statistics as
+    JSON) every `checkpoint_freq` env steps and, whichever comes first, every `checkpoint_seconds`
+    of wall-clock time [s], so that a `kill -9` loses at most that much training. None disables either.
+    """
+
+    def __init__(self, run_dir: str | Path, n_envs: int, checkpoint_freq: int | None = None,
+                 checkpoint_seconds: float | None = 60.0, clock=time.monotonic, verbose: int = 0):
+        super().__init__(verbose)
+        self.run = RunDir(run_dir)
+        self.freq_calls = calls_for(checkpoint_freq, n_envs) if checkpoint_freq else None
+        self.seconds = float(checkpoint_seconds) if checkpoint_seconds else None
+        self.clock = clock
+        self.saved: list[int] = []
+
+    def _on_training_start(self) -> None:
+        self.run.checkpoints.mkdir(parents=True, exist_ok=True)
+        self._last = self.clock()
+
+    def _on_step(self) -> bool:
+        due_steps = self.freq_calls is not None and self.n_calls % self.freq_calls == 0
+        due_time = self.seconds is not None and self.clock() - self._last >= self.seconds
+        if due_steps or due_time:
+            self.save()
+        return True
+
+    def save(self) -> None:
+        """Write the checkpoint at the current step (the zip first, the statistics beside it)."""
+        model_path, stats_path = self.run.checkpoint(self.num_timesteps)
+        save_model_and_statistics(self.model, find_wrapper(self.training_env, VecNormalize), model_path, stats_path)
+        self.saved.append(int(self.num_timesteps))
+        self._last = self.clock()
+        if self.verbose:
+            print(f"checkpoint at {self.num_timesteps} steps -> {model_path}", flush=True)

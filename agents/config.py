@@ -50,6 +50,7 @@ HARNESS_KEYS = {
     "env_kwargs": "kwargs of gymnasium.make / make_vec for FlexLink-v0",
     "eval_freq": "env steps between evaluations on the fixed manoeuvres",
     "checkpoint_freq": "env steps between checkpoints",
+    "checkpoint_seconds": "wall-clock seconds between checkpoints (at most; null: by steps only), so a kill loses at most that",
     "stop_on_target": "mapping of eval metric -> threshold; training stops once all are met (or null)",
     "torch_threads": "torch intra-op threads",
     "reward_shaping": "training-only precision terms (flexlink_gym.wrappers.PrecisionReward kwargs) or null",
@@ -57,6 +58,10 @@ HARNESS_KEYS = {
     "final_model": "last (the end of training) or best (the best evaluation of training) as model.zip",
     "env_wrapper": "RL Zoo's list of flexlink_gym.wrappers with their kwargs (the agent-side transforms)",
 }
+#: the largest n_timesteps accepted: 1e9 env steps is about a day of training on 2 cores (the default run is 5e6)
+MAX_TIMESTEPS = 10**9
+#: the wall-clock checkpoint interval when the config names none [s]
+CHECKPOINT_SECONDS = 60.0
 #: the keys of HARNESS_KEYS that RL Zoo reads too (they stay in the env id's entry)
 ZOO_KEYS = ("n_envs", "n_timesteps", "policy", "normalize", "env_kwargs", "env_wrapper")
 
@@ -104,8 +109,13 @@ def validate_hyperparams(hp: Mapping[str, Any], source: str = "config") -> None:
                 raise ValueError(f"{source}: {key}={value!r} is invalid: expected an integer >= 1")
     if "n_timesteps" in hp:
         value = hp["n_timesteps"]
-        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 1:
-            raise ValueError(f"{source}: n_timesteps={value!r} is invalid: expected a number >= 1")
+        if (isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value < 1
+                or value > MAX_TIMESTEPS):
+            raise ValueError(f"{source}: n_timesteps={value!r} is invalid: expected an integer in [1, {MAX_TIMESTEPS:.0e}]")
+    if hp.get("checkpoint_seconds") is not None:
+        value = hp["checkpoint_seconds"]
+        if isinstance(value, bool) or not isinstance(value, (int, float)) or not math.isfinite(value) or value <= 0:
+            raise ValueError(f"{source}: checkpoint_seconds={value!r} is invalid: expected a number > 0 [s] or null")
     for key in _SCHEDULE_KEYS:
         if key in hp and hp[key] is not None:
             parse_schedule(hp[key], key)

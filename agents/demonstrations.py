@@ -111,6 +111,83 @@ def expert_plans(env_kwargs: Mapping[str, Any], theta0: np.ndarray, target: np.n
     return plans
 
 
+DEMONSTRATIONS_FORMAT = "flexlink-demonstrations-1"
+
+
+@dataclass(frozen=True)
+class RecordedPlan:
+    """A min_cost plan as a run records it: what the expert of `rollout_expert` reads."""
+
+    theta0: float  # [rad]
+    target: float  # [rad]
+    torques: np.ndarray  # (K,) [N·m]
+    states: np.ndarray  # (K+1, 2+2n) [θ, a, θ̇, ȧ]
+    ret: float  # the env's return of the torques
+
+
+def plans_key(env_kwargs: Mapping[str, Any], settings: WarmStart) -> dict[str, Any]:
+    """The inputs that determine the warm start's plans (besides the drawn manoeuvres themselves)."""
+    from .config import to_plain
+
+    return {"env_kwargs": to_plain(dict(env_kwargs)), "manoeuvres": settings.manoeuvres, "seed": settings.seed,
+            "plan_starts": list(settings.plan_starts)}
+
+
+def save_plans(path, plans, env_kwargs: Mapping[str, Any], settings: WarmStart) -> None:
+    """Record the warm start's plans as plain arrays (npz, no pickles) with the inputs that keyed them
+    (`plans_key`, as JSON) and the solver versions that made them."""
+    import json
+    from importlib.metadata import version
+
+    meta = {"format": DEMONSTRATIONS_FORMAT, "key": plans_key(env_kwargs, settings),
+            "solver": {"casadi": version("casadi"), "numpy": np.__version__}}
+    tmp = f"{path}.partial.npz"
+    np.savez(tmp, theta0=np.array([p.theta0 for p in plans], dtype=np.float64),
+             target=np.array([p.target for p in plans], dtype=np.float64),
+             torques=np.stack([p.torques for p in plans]).astype(np.float64),
+             states=np.stack([p.states for p in plans]).astype(np.float64),
+             returns=np.array([p.ret for p in plans], dtype=np.float64), meta=np.array(json.dumps(meta)))
+    __import__("os").replace(tmp, path)
+
+
+def load_plans(path, env_kwargs: Mapping[str, Any] | None = None, settings: WarmStart | None = None,
+               theta0: np.ndarray | None = None, target: np.ndarray | None = None) -> list[RecordedPlan]:
+    """The plans recorded in `path` (npz read with allow_pickle=False). With env_kwargs and settings,
+    and the drawn theta0/target, checks that they are this warm start's plans: a ValueError names the
+    file and the input that differs."""
+    import json
+    import zipfile
+
+    try:
+        with np.load(path, allow_pickle=False) as data:
+            arrays = {k: data[k] for k in ("theta0", "target", "torques", "states", "returns", "meta")}
+    except (OSError, KeyError, ValueError, zipfile.BadZipFile, EOFError) as exc:
+        raise ValueError(f"{str(path)!r} is not a valid demonstrations file: {type(exc).__name__}: {exc}") from None
+    try:
+        meta = json.loads(str(arrays["meta"]))
+    except ValueError:
+        meta = {}
+    if meta.get("format") != DEMONSTRATIONS_FORMAT:
+        raise ValueError(f"{str(path)!r} is not a valid demonstrations file: format {meta.get('format')!r}, expected "
+                         f"{DEMONSTRATIONS_FORMAT!r}")
+    M = arrays["theta0"].shape[0]
+    if arrays["torques"].ndim != 2 or arrays["states"].ndim != 3 or any(
+            arrays[k].shape[0] != M for k in ("target", "torques", "states", "returns")) or \
+            arrays["states"].shape[1] != arrays["torques"].shape[1] + 1:
+        raise ValueError(f"{str(path)!r} is not a valid demonstrations file: inconsistent array shapes")
+    if env_kwargs is not None and settings is not None:
+        recorded, wanted = meta.get("key", {}), plans_key(env_kwargs, settings)
+        for name in wanted:
+            if recorded.get(name) != wanted[name]:
+                raise ValueError(f"{str(path)!r} does not hold this run's plans: {name} is {recorded.get(name)!r} there, "
+                                 f"{wanted[name]!r} here")
+    for name, drawn in (("theta0", theta0), ("target", target)):
+        if drawn is not None and not np.array_equal(np.asarray(drawn, dtype=np.float64), arrays[name]):
+            raise ValueError(f"{str(path)!r} does not hold this run's plans: its {name} differ from this run's draw")
+    return [RecordedPlan(float(a), float(b), u, x, float(r)) for a, b, u, x, r in
+            zip(arrays["theta0"], arrays["target"], arrays["torques"], arrays["states"], arrays["returns"])]
+
+
 @dataclass
 class Demonstrations:
     """Noisy expert rollouts, (steps, rows) major: what the agent saw, the expert's action, the reward."""
@@ -178,9 +255,13 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
 
 
 def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: WarmStart, seed: int,
-               verbose: int = 0) -> dict[str, Any]:
+               verbose: int = 0, recorded=None, record_to=None) -> dict[str, Any]:
     """Fit `model`'s policy and value networks (and `venv`'s VecNormalize statistics) to the
-    demonstrations; returns a report (sizes, expert returns, losses, times)."""
+    demonstrations; returns a report (sizes, expert returns, losses, times).
+
+    recorded: a demonstrations.npz whose plans are used instead of solving (checked to be this warm
+    start's: same inputs, same drawn manoeuvres); record_to: where to record the plans used.
+    """
     import torch
     from stable_baselines3.common.vec_env import VecNormalize
 
@@ -188,7 +269,14 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
 
     t0 = time.time()
     theta0, target = draw_manoeuvres(env_kwargs, settings.manoeuvres, settings.seed)
-    plans = expert_plans(env_kwargs, theta0, target, settings.plan_starts, verbose)
+    if recorded is not None:
+        plans = load_plans(recorded, env_kwargs, settings, theta0, target)
+        if verbose:
+            print(f"warm start: {len(plans)} plans recorded in {recorded} (not solved)", flush=True)
+    else:
+        plans = expert_plans(env_kwargs, theta0, target, settings.plan_starts, verbose)
+    if record_to is not None:
+        save_plans(record_to, plans, env_kwargs, settings)
     t_plans = time.time() - t0
     threads = torch.get_num_threads()
     demo = rollout_expert(plans, env_kwargs, agent, settings.rollouts, settings.noise, seed)
@@ -260,7 +348,7 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
         "expert_return_mean_noisy": float(demo.env_returns[~clean].mean()) if (~clean).any() else None,
         "expert_failures": int((~demo.alive[-1]).sum()),
         "final": history[-1], "history": history,
-        "plans_time_s": t_plans, "total_time_s": time.time() - t0,
+        "plans_source": str(recorded) if recorded is not None else "solved", "plans_time_s": t_plans, "total_time_s": time.time() - t0,
     }
     if verbose:
         print(f"warm start: {len(plans)} plans (mean return {report['plan_return_mean']:.2f}), expert "
@@ -293,3 +381,43 @@ def hold_actor_callback(policy, until_steps: int):
                 p.requires_grad_(trainable)
 
     return HoldActor()
+
+
+def record_run_plans(run_dir, verbose: int = 1) -> dict[str, Any]:
+    """Solve (or read from the optimal-control cache) the plans of a finished run's warm start, record
+    them as RUN/demonstrations.npz, and compare their plan and noise-free expert returns with the run's
+    warm_start.json. Returns {quantity: (recorded, now)}."""
+    import json
+
+    from .config import AgentSettings
+    from .policy import read_config
+    from .run_dir import RunDir
+
+    run = RunDir(run_dir)
+    config = read_config(run.root)
+    hp, env_kwargs = config["hyperparams"], dict(config.get("env_kwargs", {}))
+    if not hp.get("warm_start"):
+        raise ValueError(f"run_dir={str(run_dir)!r} is invalid: its config has no warm_start")
+    settings = WarmStart.from_mapping(hp["warm_start"])
+    theta0, target = draw_manoeuvres(env_kwargs, settings.manoeuvres, settings.seed)
+    plans = expert_plans(env_kwargs, theta0, target, settings.plan_starts, verbose)
+    save_plans(run.demonstrations, plans, env_kwargs, settings)
+    demo = rollout_expert(plans, env_kwargs, AgentSettings.from_hyperparams(hp), settings.rollouts, settings.noise,
+                          int(config["seed"]))
+    now = {"plan_return_mean": float(np.mean([p.ret for p in plans])),
+           "expert_return_mean_noise_free": float(demo.env_returns[demo.noise == 0.0].mean())}
+    recorded = json.loads(run.warm_start.read_text()) if run.warm_start.is_file() else {}
+    out = {k: (recorded.get(k), v) for k, v in now.items()}
+    if verbose:
+        for k, (was, is_) in out.items():
+            diff = "" if was is None else f"  (difference {is_ - was:+.3g})"
+            print(f"{k}: recorded {was}, now {is_!r}{diff}")
+    return out
+
+
+if __name__ == "__main__":
+    import sys
+
+    if len(sys.argv) != 2:
+        sys.exit("usage: python -m agents.demonstrations RUN_DIR   (records RUN_DIR/demonstrations.npz)")
+    record_run_plans(sys.argv[1])

@@ -18,7 +18,6 @@ checkpoints/rl_model_<steps>_steps.zip (see `agents.run_dir.RunDir`).
 
 from __future__ import annotations
 
-import pickle
 from pathlib import Path
 from typing import Any, Mapping
 
@@ -89,32 +88,56 @@ def read_config(run_dir: str | Path) -> dict[str, Any]:
         return yaml.safe_load(f) or {}
 
 
-def load_policy(run_dir: str | Path, model_file: str | None = None, device: str = "cpu") -> FlexLinkPolicy:
-    """The policy of a training run directory (model.zip, vecnormalize.pkl, config.yml).
+def load_policy(run_dir: str | Path, model_file: str | None = None, device: str = "cpu",
+                trusted: bool = False) -> FlexLinkPolicy:
+    """The policy of a training run directory (model.zip, vecnormalize.json, config.yml).
 
     model_file: another model of the run, relative to it or by name ("last_model.zip",
     "best_model.zip" = eval/best_model.zip, "checkpoints/rl_model_512_steps.zip"); its VecNormalize
     statistics are the ones saved with it (`RunDir.stats_for`). `policy.env_kwargs` are the
     gymnasium.make kwargs of training (domain-randomisation ranges included).
+
+    Safe by default: nothing from the run is unpickled (`agents.run_files`): the statistics are
+    JSON, the model's pickled entries are rebuilt from config.yml and its weights are read with
+    torch.load(weights_only=True). A run that holds pickles (*.pkl) is refused unless trusted=True,
+    which unpickles its statistics and the model's entries as SB3 and RL Zoo do: only for a run
+    directory whose author you trust.
     """
-    from stable_baselines3 import PPO
+    from .run_files import load_model, load_statistics, refuse_pickles, statistics_venv
 
     run = RunDir(run_dir)
     if not run.root.is_dir():
         raise ValueError(f"run_dir={str(run_dir)!r} is invalid: not a directory")
+    refuse_pickles(run.root, trusted)
     config = read_config(run.root)
     model_path = run.model_path(model_file)
     if not model_path.is_file():
         raise ValueError(f"run_dir={str(run_dir)!r} is invalid: no {model_path.name} in it")
-    model = PPO.load(model_path, device=device)
+    hp = config.get("hyperparams", {})
+    agent = AgentSettings.from_hyperparams(hp)
+    env_kwargs = dict(config.get("env_kwargs", {}))
+    venv = statistics_venv(config)  # the agent's env: its spaces stand in for the model's pickled ones
+    model = load_model(model_path, hp, venv.observation_space, venv.action_space, device=device, trusted=trusted)
     vecnormalize = None
     stats_path = run.stats_for(model_path)
+    legacy = stats_path.with_suffix(".pkl")
     if stats_path.is_file():
-        with open(stats_path, "rb") as f:
-            vecnormalize = pickle.load(f)
-        vecnormalize.training = False
-    elif config.get("hyperparams", {}).get("normalize"):
+        vecnormalize = load_statistics(stats_path, venv, training=False)
+    elif trusted and legacy.is_file():  # a run written before the statistics were JSON
+        vecnormalize = _unpickle_statistics(legacy, venv)
+    elif hp.get("normalize"):
         raise ValueError(f"run_dir={str(run_dir)!r} is invalid: the run normalises observations but has no "
                          f"{stats_path.relative_to(run.root)} for {model_path.relative_to(run.root)}")
-    agent = AgentSettings.from_hyperparams(config.get("hyperparams", {}))
-    return FlexLinkPolicy(model, vecnormalize, dict(config.get("env_kwargs", {})), agent)
+    return FlexLinkPolicy(model, vecnormalize, env_kwargs, agent)
+
+
+def _unpickle_statistics(path: Path, venv):
+    """A trusted VecNormalize pickle (this runs any code the file names)."""
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    try:
+        vecnormalize = VecNormalize.load(str(path), venv)
+    except Exception as exc:  # noqa: BLE001 - any unpickling failure is a corrupt file
+        raise ValueError(f"{str(path)!r} is not a valid VecNormalize pickle: {type(exc).__name__}: {exc}") from None
+    vecnormalize.training = False
+    return vecnormalize

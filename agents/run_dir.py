@@ -5,12 +5,14 @@ evaluation and the sweep.
     RUN/args.yml            the parsed command-line arguments (args_<k>.yml for the k-th resumed session)
     RUN/command.txt         the command line (one line per session)
     RUN/model.zip           the final (or interrupted) model; with final_model: best, the best evaluation
-    RUN/vecnormalize.pkl    its VecNormalize statistics
-    RUN/last_model.zip      with final_model: best, the end of training (+ last_vecnormalize.pkl)
+    RUN/vecnormalize.json   its VecNormalize statistics (plain JSON: `agents.run_files`)
+    RUN/last_model.zip      with final_model: best, the end of training (+ last_vecnormalize.json)
     RUN/state.json          num_timesteps of model.zip and whether training finished
+    RUN/demonstrations.npz  with a warm start: the min_cost plans it trained from and the inputs that keyed them
     RUN/warm_start.json     with a warm start: its demonstrations, the expert's returns, the fit's losses
-    RUN/checkpoints/        rl_model_{steps}_steps.zip + rl_model_vecnormalize_{steps}_steps.pkl
-    RUN/eval/               evaluations.json over training, best_model.zip + best_vecnormalize.pkl
+    RUN/checkpoints/        rl_model_{steps}_steps.zip + rl_model_vecnormalize_{steps}_steps.json
+                            (by env steps and at least every `checkpoint_seconds` of wall-clock time)
+    RUN/eval/               evaluations.json over training, best_model.zip + best_vecnormalize.json
     RUN/logs/<session>/     progress.csv and TensorBoard events (one folder per training session)
     RUN/evaluation/         evaluation.json, evaluation.md and plots of the final evaluation
 
@@ -45,15 +47,16 @@ class RunDir:
     root: Path
 
     MODEL = "model.zip"
-    VECNORMALIZE = "vecnormalize.pkl"
+    VECNORMALIZE = "vecnormalize.json"
     LAST_MODEL = "last_model.zip"
-    LAST_VECNORMALIZE = "last_vecnormalize.pkl"
+    LAST_VECNORMALIZE = "last_vecnormalize.json"
     BEST_MODEL = "best_model.zip"
-    BEST_VECNORMALIZE = "best_vecnormalize.pkl"
+    BEST_VECNORMALIZE = "best_vecnormalize.json"
     CONFIG = "config.yml"
     COMMAND = "command.txt"
     STATE = "state.json"
     WARM_START = "warm_start.json"
+    DEMONSTRATIONS = "demonstrations.npz"
     EVALUATIONS = "evaluations.json"
     EVALUATION = "evaluation.json"
 
@@ -72,6 +75,7 @@ class RunDir:
     command = _At(COMMAND)
     state = _At(STATE)
     warm_start = _At(WARM_START)
+    demonstrations = _At(DEMONSTRATIONS)  # the warm start's plans as plain data
     checkpoints = _At("checkpoints")
     eval = _At("eval")  # the evaluations during training (evaluations.json, best_model.zip)
     evaluations = _At("eval", EVALUATIONS)
@@ -82,7 +86,7 @@ class RunDir:
     def checkpoint(self, steps: int) -> tuple[Path, Path]:
         """(model, VecNormalize statistics) of the checkpoint at `steps` env steps."""
         return (self.checkpoints / f"{CHECKPOINT_PREFIX}_{int(steps)}_steps.zip",
-                self.checkpoints / f"{CHECKPOINT_PREFIX}_vecnormalize_{int(steps)}_steps.pkl")
+                self.checkpoints / f"{CHECKPOINT_PREFIX}_vecnormalize_{int(steps)}_steps.json")
 
     def saved_checkpoints(self) -> list[tuple[int, Path]]:
         """[(steps, model)] of the checkpoints on disk, by steps."""
@@ -91,8 +95,8 @@ class RunDir:
         return sorted(found)
 
     def stats_for(self, model: Path) -> Path:
-        """The VecNormalize statistics saved with `model`: vecnormalize.pkl for model.zip, the
-        checkpoint's own for a checkpoint, <prefix>vecnormalize.pkl for <prefix>model.zip, X.pkl for X.zip."""
+        """The VecNormalize statistics saved with `model`: vecnormalize.json for model.zip, the
+        checkpoint's own for a checkpoint, <prefix>vecnormalize.json for <prefix>model.zip, X.json for X.zip."""
         model = Path(model)
         if model.parent == self.checkpoints and (m := _CHECKPOINT.fullmatch(model.name)):
             return self.checkpoint(int(m.group(1)))[1]
@@ -100,9 +104,9 @@ class RunDir:
                  self.best_model: self.best_vecnormalize}
         if model in pairs:
             return pairs[model]
-        if model.stem.endswith("model"):  # <prefix>model.zip -> <prefix>vecnormalize.pkl beside it
-            return model.with_name(model.stem.removesuffix("model") + "vecnormalize.pkl")
-        return model.with_suffix(".pkl")
+        if model.stem.endswith("model"):  # <prefix>model.zip -> <prefix>vecnormalize.json beside it
+            return model.with_name(model.stem.removesuffix("model") + "vecnormalize.json")
+        return model.with_suffix(".json")
 
     def model_path(self, model_file: str | None = None) -> Path:
         """The model file `model_file` names: a path relative to the run ("eval/best_model.zip",

@@ -22,7 +22,7 @@ from typing import Any, Mapping
 import yaml
 
 from . import config as cfg
-from .callbacks import EpisodeMetricsCallback, ManoeuvreEvalCallback, checkpoint_callback
+from .callbacks import EpisodeMetricsCallback, ManoeuvreEvalCallback, RunCheckpoint
 from .run_dir import RunDir
 from .vec_env import make_training_env
 
@@ -41,6 +41,8 @@ class TrainArgs:
     hyperparams: dict[str, Any] = field(default_factory=dict)  # hyperparameter overrides, over the config's
     eval_freq: int | None = None  # env steps between evaluations on fixed manoeuvres
     checkpoint_freq: int | None = None  # env steps between checkpoints
+    checkpoint_seconds: float | None = None  # wall-clock seconds between checkpoints at most (default: the config's)
+    demonstrations: str | None = None  # a run (its demonstrations.npz) or an .npz: the warm start's plans, not solved
     progress_bar: bool = True
     evaluate: bool = True  # run the full evaluation at the end
     quick_eval: bool = False  # ... on the paper manoeuvre only (no robustness grid / FE plant)
@@ -70,7 +72,9 @@ def latest_model(run_dir: Path) -> tuple[Path, Path | None, int]:
     for steps, path in run.saved_checkpoints():
         candidates.append((steps, path, run.stats_for(path)))
     if not candidates:
-        raise ValueError(f"--resume={str(run_dir)!r} is invalid: no {run.MODEL} or checkpoints/rl_model_*_steps.zip in it")
+        raise ValueError(f"--resume={str(run_dir)!r} is invalid: the run has no saved model yet (no {run.MODEL}, no "
+                         f"checkpoints/rl_model_*_steps.zip; it was stopped before its first checkpoint). Start it "
+                         f"over with the same command and --out {run_dir} --overwrite")
     steps, model, stats = max(candidates, key=lambda c: c[0])
     return model, (stats if stats.is_file() else None), steps
 
@@ -83,7 +87,7 @@ def check_env_kwargs(env_kwargs: Mapping[str, Any]) -> None:
 
     try:
         env = gym.make(cfg.ENV_ID, **dict(env_kwargs))
-    except TypeError as exc:
+    except (TypeError, ValueError) as exc:
         raise ValueError(f"--env-kwargs {dict(env_kwargs)!r} is invalid: {exc}") from None
     env.close()
 
@@ -111,6 +115,7 @@ def resolve(args: TrainArgs) -> tuple[Path, dict[str, Any]]:
         if args.n_envs is not None and args.n_envs != hp["n_envs"]:
             raise ValueError(f"--n-envs={args.n_envs!r} is invalid with --resume: the run uses {hp['n_envs']}")
         hp.update(args.hyperparams)
+        latest_model(run_dir)  # fails now, with how to start over, when nothing was saved
     else:
         hp = cfg.load_hyperparams(args.config)
         hp.update(args.hyperparams)
@@ -131,6 +136,9 @@ def resolve(args: TrainArgs) -> tuple[Path, dict[str, Any]]:
         hp["eval_freq"] = args.eval_freq
     if args.checkpoint_freq is not None:
         hp["checkpoint_freq"] = args.checkpoint_freq
+    if args.checkpoint_seconds is not None:
+        hp["checkpoint_seconds"] = args.checkpoint_seconds
+    hp.setdefault("checkpoint_seconds", cfg.CHECKPOINT_SECONDS)
     cfg.validate_hyperparams(hp, source="hyperparams")
     canonical_agent_settings(hp)
     for key in ("eval_freq", "checkpoint_freq"):
@@ -145,9 +153,44 @@ def resolve(args: TrainArgs) -> tuple[Path, dict[str, Any]]:
         from .demonstrations import WarmStart
 
         WarmStart.from_mapping(hp["warm_start"])
+    if args.demonstrations is not None:
+        demonstrations_file(args.demonstrations, hp)
     if hp.get("final_model", "last") not in ("last", "best"):
         raise ValueError(f"final_model={hp['final_model']!r} is invalid: expected last or best")
+    check_writable(run_dir, "--resume" if args.resume is not None else "--out")
     return run_dir, config
+
+
+def demonstrations_file(source: str | Path, hp: Mapping[str, Any]) -> Path:
+    """The demonstrations.npz that --demonstrations names (a run directory or the file itself)."""
+    path = Path(source)
+    path = RunDir(path).demonstrations if path.is_dir() else path
+    if not hp.get("warm_start"):
+        raise ValueError(f"--demonstrations={str(source)!r} is invalid: the config has no warm_start to use them")
+    if not path.is_file():
+        raise ValueError(f"--demonstrations={str(source)!r} is invalid: no {path} (a run records its plans as "
+                         f"{RunDir.DEMONSTRATIONS} when it warm-starts)")
+    return path
+
+
+def check_writable(directory: str | Path, flag: str) -> None:
+    """ValueError naming `flag` unless `directory` exists and is writable, or can be created (a test
+    file is written and removed: permissions alone mislead on /proc, read-only mounts and as root)."""
+    import tempfile
+
+    path = Path(directory)
+    if path.exists() and not path.is_dir():
+        raise ValueError(f"{flag}={str(directory)!r} is invalid: it is a file, expected a directory")
+    existing = path
+    while not existing.exists():
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ValueError(f"{flag}={str(directory)!r} is invalid: {str(existing)!r} is a file, not a directory")
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as exc:
+        raise ValueError(f"{flag}={str(directory)!r} is invalid: cannot write in {str(existing)!r} ({exc.strerror})") from None
 
 
 def canonical_agent_settings(hp: dict[str, Any]) -> None:
@@ -178,7 +221,8 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
     with open(run.command, "a" if resuming else "w") as f:
         f.write(" ".join(shlex.quote(a) for a in sys.argv) + "\n")
 
-    torch.set_num_threads(int(hp.get("torch_threads", 1)))
+    pin_determinism(int(hp.get("torch_threads", 1)))
+    _record_system(run)
     n_envs = int(hp["n_envs"])
     total = int(hp["n_timesteps"])
     seed = int(config["seed"]) + session  # a resumed session draws fresh episodes
@@ -189,20 +233,31 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
 
         warm = WarmStart.from_mapping(hp["warm_start"])
     if resuming:
+        from .run_files import load_model
+
         model_path, stats_path, done_steps = latest_model(run_dir)
         venv = make_training_env(n_envs, env_kwargs, seed=seed, vecnormalize_path=str(stats_path) if stats_path else None,
                                  agent=agent)
-        model = PPO.load(model_path, env=venv, device="cpu")
+        model = load_model(model_path, hp, venv.observation_space, venv.action_space, env=venv)  # nothing unpickled
         model.set_random_seed(seed)
         if args.verbose:
-            print(f"resuming {run_dir} from {model_path.name} at {done_steps} steps")
+            print(f"resuming {run_dir} from {model_path.relative_to(run_dir)} at {done_steps} steps")
     else:
         venv = make_training_env(n_envs, env_kwargs, seed=seed, normalize=cfg.normalize_kwargs(hp), agent=agent)
         model = PPO(hp.get("policy", "MlpPolicy"), venv, seed=seed, device="cpu", verbose=0, **cfg.ppo_kwargs(hp))
         if warm is not None:
             from .demonstrations import warm_start
 
-            report = warm_start(model, venv, agent, env_kwargs, warm, seed, verbose=args.verbose)
+            recorded = demonstrations_file(args.demonstrations, hp) if args.demonstrations is not None else None
+            try:
+                report = warm_start(model, venv, agent, env_kwargs, warm, seed, verbose=args.verbose,
+                                    recorded=recorded, record_to=run.demonstrations)
+            except KeyboardInterrupt:
+                print(f"\ninterrupted during the warm start: no model was saved ({run_dir} holds its config only; the "
+                      "plans solved so far are in the optimal-control cache). Start again with the same command and "
+                      f"--out {run_dir} --overwrite", file=sys.stderr)
+                venv.close()
+                raise
             run.warm_start.write_text(json.dumps(report, indent=1))
     if warm is not None and warm.freeze_log_std and hasattr(model.policy, "log_std"):
         model.policy.log_std.requires_grad_(False)  # no gradient: Adam leaves the exploration noise as it is
@@ -217,8 +272,8 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
             stop_on_target=hp.get("stop_on_target"), verbose=args.verbose, agent=agent,
         )
         callbacks.append(eval_cb)
-    if hp.get("checkpoint_freq"):
-        callbacks.append(checkpoint_callback(int(hp["checkpoint_freq"]), n_envs, run.root))
+    if hp.get("checkpoint_freq") or hp.get("checkpoint_seconds"):
+        callbacks.append(RunCheckpoint(run.root, n_envs, hp.get("checkpoint_freq"), hp.get("checkpoint_seconds")))
     if warm is not None and warm.critic_steps > 0:
         from .demonstrations import hold_actor_callback
 
@@ -244,6 +299,8 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         save_run(model, run_dir, finished=not interrupted, wall_time=time.time() - start)
         venv.close()
     if interrupted:
+        print(f"saved {run.model} and {run.vecnormalize.name} at {model.num_timesteps} steps; continue with "
+              f"python train.py --resume {run_dir}", file=sys.stderr)
         raise KeyboardInterrupt
     if hp.get("final_model", "last") == "best" and eval_cb is not None and eval_cb.history:
         select_best_model(run_dir, eval_cb.history)
@@ -252,8 +309,57 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
     if args.evaluate:
         from .evaluate import evaluate_run
 
-        evaluate_run(run_dir, run.evaluation, seed=int(config["seed"]), quick=args.quick_eval, verbose=args.verbose)
+        try:
+            evaluate_run(run_dir, run.evaluation, seed=int(config["seed"]), quick=args.quick_eval, verbose=args.verbose)
+        except KeyboardInterrupt:
+            print(f"\ninterrupted during the final evaluation: the trained model is saved ({run.model}, "
+                  f"{model.num_timesteps} steps); no evaluation was written. Evaluate it with "
+                  f"python -m agents.evaluate {run_dir} --out {run.evaluation}", file=sys.stderr)
+            raise
     return run_dir
+
+
+def pin_determinism(threads: int = 1) -> None:
+    """What makes a run repeat bit for bit on one machine: `threads` torch intra-op threads (the
+    config's torch_threads) and torch's deterministic algorithms (an error, not a silent difference,
+    if an op has none). numba's batched core computes each row alone, so its thread count does
+    not change its results."""
+    import torch
+
+    torch.set_num_threads(int(threads))
+    torch.use_deterministic_algorithms(True)
+
+
+def system_record() -> dict[str, Any]:
+    """The machine and library versions a run ran on (reproduction on another CPU is not promised)."""
+    import platform
+    from importlib.metadata import PackageNotFoundError, version
+
+    out: dict[str, Any] = {"python": platform.python_version(), "machine": platform.machine(), "cpu": _cpu_name()}
+    for name in ("numpy", "numba", "torch", "stable_baselines3", "gymnasium", "casadi"):
+        try:
+            out[name] = version(name)
+        except PackageNotFoundError:
+            out[name] = None
+    return out
+
+
+def _cpu_name() -> str:
+    import platform
+
+    try:
+        for line in Path("/proc/cpuinfo").read_text().splitlines():
+            if line.startswith("model name"):
+                return line.split(":", 1)[1].strip()
+    except OSError:
+        pass
+    return platform.processor()
+
+
+def _record_system(run: RunDir) -> None:
+    state = json.loads(run.state.read_text()) if run.state.is_file() else {}
+    state.setdefault("system", system_record())
+    run.state.write_text(json.dumps(state, indent=1))
 
 
 def _set_signal(signum, handler):
@@ -287,19 +393,17 @@ def select_best_model(run_dir: Path, history: list[dict[str, Any]]) -> None:
 
 
 def save_run(model, run_dir: Path, finished: bool, wall_time: float) -> None:
-    """model.zip + vecnormalize.pkl + state.json; interrupted saves are as loadable as final ones."""
+    """model.zip + vecnormalize.json + state.json; interrupted saves are as loadable as final ones."""
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from .run_files import save_model_and_statistics
     from .vec_env import find_wrapper
 
     # Ctrl-C is ignored while writing, so that a second one cannot leave a half-written zip.
     previous = _set_signal(signal.SIGINT, signal.SIG_IGN)
     run = RunDir(run_dir)
     try:
-        model.save(run.model)
-        vecnorm = find_wrapper(model.get_env(), VecNormalize)
-        if vecnorm is not None:
-            vecnorm.save(str(run.vecnormalize))
+        save_model_and_statistics(model, find_wrapper(model.get_env(), VecNormalize), run.model, run.vecnormalize)
         state_path = run.state
         state = json.loads(state_path.read_text()) if state_path.is_file() else {}
         state.update(num_timesteps=int(model.num_timesteps), finished=bool(finished))

@@ -185,9 +185,10 @@ def make_training_env(
     venv = VecMonitor(venv)  # episode returns of the reward PPO sees (the env's, unless shaped)
     if check_nan:
         venv = VecCheckNan(venv, raise_exception=True)
-    if vecnormalize_path is not None:
-        venv = VecNormalize.load(vecnormalize_path, venv)
-        venv.training = training
+    if vecnormalize_path is not None:  # plain JSON statistics (agents.run_files), never a pickle
+        from .run_files import load_statistics
+
+        venv = load_statistics(vecnormalize_path, venv, training=training)
     elif normalize is not None:
         venv = VecNormalize(venv, training=training, **dict(normalize))
     if seed is not None:

@@ -28,6 +28,20 @@ def check_action(action: Any, shape: tuple[int, ...]) -> np.ndarray:
     return a
 
 
+def check_env_kwargs(kwargs: Any, own: tuple[str, ...] = ("render_mode",)) -> None:
+    """ValueError naming every unknown kwarg and listing the valid ones (`FlexLinkTask`'s and `own`),
+    with the nearest valid name of each."""
+    import difflib
+    import inspect
+
+    valid = [n for n in inspect.signature(FlexLinkTask.__init__).parameters if n != "self"] + list(own)
+    unknown = [k for k in kwargs if k not in valid]
+    if unknown:
+        hints = [f"{k!r} (did you mean {close[0]!r}?)" if (close := difflib.get_close_matches(k, valid, 1)) else repr(k)
+                 for k in unknown]
+        raise ValueError(f"unknown FlexLink-v0 kwarg(s) {', '.join(hints)}: expected some of {sorted(valid)}")
+
+
 class FlexLinkEnv(BatchRendering, gym.Env):
     r"""
     ## Description
@@ -250,6 +264,7 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     metadata = {"render_modes": ["rgb_array"], "render_fps": 200}
 
     def __init__(self, render_mode: str | None = None, **kwargs: Any):
+        check_env_kwargs(kwargs)
         self.task = FlexLinkTask(**kwargs)
         check_render_mode(render_mode, self.metadata["render_modes"])
         self.render_mode = render_mode

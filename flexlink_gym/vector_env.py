@@ -15,7 +15,7 @@ from gymnasium import spaces
 from gymnasium.vector import AutoresetMode, VectorEnv
 from gymnasium.vector.utils import batch_space
 
-from .env import check_action
+from .env import check_action, check_env_kwargs
 from .physics.checks import check_integer
 from .rendering import BatchRendering, check_render_mode
 from .task import REWARD_TERMS, FlexLinkTask, decode_outputs
@@ -67,6 +67,7 @@ class FlexLinkVectorEnv(BatchRendering, VectorEnv):
             raise ValueError(f"autoreset_mode={autoreset_mode!r} is invalid: expected one of "
                              f"{[m.value for m in AutoresetMode]}") from None
         check_render_mode(render_mode, self.metadata["render_modes"])
+        check_env_kwargs(kwargs, ("num_envs", "max_episode_steps", "autoreset_mode", "render_mode"))
         self.task = task = FlexLinkTask(**kwargs)
         self.num_envs = int(num_envs)
         self.max_episode_steps = max_episode_steps

@@ -208,8 +208,8 @@ def test_train_resume_load_evaluate(tmp_path):
     res = run_train("--timesteps", "1024", "--out", str(run), "--checkpoint-freq", "512", "--eval-freq", "512",
                     "--no-eval", "--env-kwargs", "payload_mass_range=0,0.3", *TINY)
     assert res.returncode == 0, res.stderr[-3000:]
-    for name in ("model.zip", "vecnormalize.pkl", "config.yml", "args.yml", "command.txt", "state.json",
-                 "checkpoints/rl_model_512_steps.zip", "checkpoints/rl_model_vecnormalize_512_steps.pkl",
+    for name in ("model.zip", "vecnormalize.json", "config.yml", "args.yml", "command.txt", "state.json",
+                 "checkpoints/rl_model_512_steps.zip", "checkpoints/rl_model_vecnormalize_512_steps.json",
                  "eval/evaluations.json"):
         assert (run / name).is_file(), name
     assert json.loads((run / "state.json").read_text())["num_timesteps"] == 1024
@@ -276,6 +276,11 @@ def test_ctrl_c_saves_a_loadable_model(tmp_path):
 
 @pytest.mark.parametrize("args, names", [
     (["--timesteps", "-5"], "--timesteps"),
+    (["--timesteps", "1e99"], "--timesteps='1e99' is invalid: expected an integer >= 1 and <= 1e+09"),
+    (["--hyperparams", "n_timesteps=1e99"], "n_timesteps=1e+99 is invalid: expected an integer in [1, 1e+09]"),
+    (["--checkpoint-seconds", "0"], "--checkpoint-seconds"),
+    (["--demonstrations", "no/such/run"], "--demonstrations"),
+    (["--env-kwargs", "w_bandd=1.0"], "w_band"),
     (["--n-envs", "0"], "--n-envs"),
     (["--env-kwargs", "payload_mass_range=oops"], "payload_mass_range"),
     (["--env-kwargs", "max_torque"], "--env-kwargs"),
@@ -329,17 +334,16 @@ def test_final_model_best_ships_the_best_evaluation_and_resumes_from_the_last(tm
                     "--no-eval", *TINY[:-1], "final_model=best", "--no-progress-bar")
     assert res.returncode == 0, res.stderr[-2000:]
     assert (run / "model.zip").read_bytes() == (run / "eval" / "best_model.zip").read_bytes()
-    assert (run / "vecnormalize.pkl").read_bytes() == (run / "eval" / "best_vecnormalize.pkl").read_bytes()
+    assert (run / "vecnormalize.json").read_bytes() == (run / "eval" / "best_vecnormalize.json").read_bytes()
+    assert not list(run.rglob("*.pkl"))  # a run writes no pickles of its own
     state = json.loads((run / "state.json").read_text())
     history = json.loads((run / "eval" / "evaluations.json").read_text())
     best = max(history, key=lambda e: e["mean"]["return"])
     assert state["final_model"] == "best" and state["best_timesteps"] == best["timesteps"] and state["num_timesteps"] >= 1024
     model, stats, steps = latest_model(run)
-    assert model.name == "last_model.zip" and stats.name == "last_vecnormalize.pkl" and steps == state["num_timesteps"]
+    assert model.name == "last_model.zip" and stats.name == "last_vecnormalize.json" and steps == state["num_timesteps"]
 
     # load_policy takes every model the run holds, each with the statistics saved beside it
-    import pickle
-
     from stable_baselines3 import PPO
 
     from agents.policy import load_policy
@@ -357,10 +361,9 @@ def test_final_model_best_ships_the_best_evaluation_and_resumes_from_the_last(tm
     seen = {}
     for model_file, stats in pairs.items():
         policy = load_policy(run, model_file=model_file)
-        with open(stats, "rb") as f:
-            saved = pickle.load(f)
-        np.testing.assert_array_equal(policy.vecnormalize.obs_rms.mean, saved.obs_rms.mean)
-        np.testing.assert_array_equal(policy.vecnormalize.obs_rms.var, saved.obs_rms.var)
+        saved = json.loads(stats.read_text())["obs_rms"]
+        np.testing.assert_array_equal(policy.vecnormalize.obs_rms.mean, saved["mean"])
+        np.testing.assert_array_equal(policy.vecnormalize.obs_rms.var, saved["var"])
         assert policy.vecnormalize.training is False
         path = layout.model_path(model_file)
         reference = PPO.load(path, device="cpu")
