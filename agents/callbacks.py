@@ -144,8 +144,12 @@ class ManoeuvreEvalCallback(BaseCallback):
 
 class RunCheckpoint(BaseCallback):
     """Checkpoints of the run (`RunDir.checkpoint(steps)`: the model and its normaliser statistics as
-    JSON) every `checkpoint_freq` env steps and, whichever comes first, every `checkpoint_seconds`
-    of wall-clock time [s], so that a `kill -9` loses at most that much training. None disables either.
+    JSON) every `checkpoint_freq` env steps and at the first rollout start after `checkpoint_seconds`
+    of wall-clock time [s] since the last one, so that a `kill -9` loses at most that time plus one
+    rollout and its update. None disables either.
+
+    The wall-clock saves fall between PPO's update and its next rollout: their weights are those that
+    every counted step has trained, so a resumed run ends at exactly its total.
     """
 
     def __init__(self, run_dir: str | Path, n_envs: int, checkpoint_freq: int | None = None,
@@ -161,10 +165,12 @@ class RunCheckpoint(BaseCallback):
         self.run.checkpoints.mkdir(parents=True, exist_ok=True)
         self._last = self.clock()
 
+    def _on_rollout_start(self) -> None:
+        if self.seconds is not None and self.clock() - self._last >= self.seconds:
+            self.save()
+
     def _on_step(self) -> bool:
-        due_steps = self.freq_calls is not None and self.n_calls % self.freq_calls == 0
-        due_time = self.seconds is not None and self.clock() - self._last >= self.seconds
-        if due_steps or due_time:
+        if self.freq_calls is not None and self.n_calls % self.freq_calls == 0:
             self.save()
         return True
 

@@ -142,7 +142,7 @@ def save_plans(path, plans, env_kwargs: Mapping[str, Any], settings: WarmStart) 
     meta = {"format": DEMONSTRATIONS_FORMAT, "key": plans_key(env_kwargs, settings),
             "solver": {"casadi": version("casadi"), "numpy": np.__version__}}
     tmp = f"{path}.partial.npz"
-    np.savez(tmp, theta0=np.array([p.theta0 for p in plans], dtype=np.float64),
+    np.savez_compressed(tmp, theta0=np.array([p.theta0 for p in plans], dtype=np.float64),
              target=np.array([p.target for p in plans], dtype=np.float64),
              torques=np.stack([p.torques for p in plans]).astype(np.float64),
              states=np.stack([p.states for p in plans]).astype(np.float64),

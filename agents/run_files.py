@@ -146,7 +146,8 @@ def _data_entries(path: Path) -> dict[str, Any]:
             names = archive.namelist()
             for needed in ("data", "policy.pth"):
                 if needed not in names:
-                    raise ValueError(f"{str(path)!r} is not a valid SB3 model: no {needed!r} entry (it holds {names})")
+                    raise ValueError(f"{str(path)!r} is not a valid SB3 model: no {needed!r} entry (truncated, or not "
+                                     f"saved by SB3? it holds {len(names)} entries: {names[:4]}...)")
             broken = archive.testzip()
             if broken is not None:
                 raise ValueError(f"{str(path)!r} is not a valid SB3 model: entry {broken!r} is corrupt")

@@ -23,6 +23,8 @@ import yaml
 
 from . import config as cfg
 from .callbacks import EpisodeMetricsCallback, ManoeuvreEvalCallback, RunCheckpoint
+from flexlink_gym.physics.checks import check_writable_dir
+
 from .run_dir import RunDir
 from .vec_env import make_training_env
 
@@ -157,7 +159,7 @@ def resolve(args: TrainArgs) -> tuple[Path, dict[str, Any]]:
         demonstrations_file(args.demonstrations, hp)
     if hp.get("final_model", "last") not in ("last", "best"):
         raise ValueError(f"final_model={hp['final_model']!r} is invalid: expected last or best")
-    check_writable(run_dir, "--resume" if args.resume is not None else "--out")
+    check_writable_dir("--resume" if args.resume is not None else "--out", run_dir)
     return run_dir, config
 
 
@@ -171,26 +173,6 @@ def demonstrations_file(source: str | Path, hp: Mapping[str, Any]) -> Path:
         raise ValueError(f"--demonstrations={str(source)!r} is invalid: no {path} (a run records its plans as "
                          f"{RunDir.DEMONSTRATIONS} when it warm-starts)")
     return path
-
-
-def check_writable(directory: str | Path, flag: str) -> None:
-    """ValueError naming `flag` unless `directory` exists and is writable, or can be created (a test
-    file is written and removed: permissions alone mislead on /proc, read-only mounts and as root)."""
-    import tempfile
-
-    path = Path(directory)
-    if path.exists() and not path.is_dir():
-        raise ValueError(f"{flag}={str(directory)!r} is invalid: it is a file, expected a directory")
-    existing = path
-    while not existing.exists():
-        existing = existing.parent
-    if not existing.is_dir():
-        raise ValueError(f"{flag}={str(directory)!r} is invalid: {str(existing)!r} is a file, not a directory")
-    try:
-        with tempfile.TemporaryFile(dir=existing):
-            pass
-    except OSError as exc:
-        raise ValueError(f"{flag}={str(directory)!r} is invalid: cannot write in {str(existing)!r} ({exc.strerror})") from None
 
 
 def canonical_agent_settings(hp: dict[str, Any]) -> None:

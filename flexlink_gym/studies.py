@@ -40,6 +40,7 @@ import numpy as np
 
 from .manoeuvres import PAPER_MANOEUVRE
 from .metrics import episode_metrics
+from .physics.checks import check_writable_dir
 from .physics.fem import FiniteElementLink
 from .physics.link import FlexibleLink
 from .physics.params import LinkParams
@@ -471,8 +472,10 @@ def _jobs(value: str) -> int:
         n = int(value)
     except ValueError:
         raise argparse.ArgumentTypeError(f"--jobs={value!r} is invalid: expected an integer >= 1") from None
-    if n < 1:
-        raise argparse.ArgumentTypeError(f"--jobs={value!r} is invalid: expected an integer >= 1")
+    cpus = os.cpu_count() or 1
+    if not 1 <= n <= cpus:
+        raise argparse.ArgumentTypeError(f"--jobs={value!r} is invalid: expected an integer in [1, {cpus}] (this "
+                                         "machine's CPUs)")
     return n
 
 
@@ -482,8 +485,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     parser.add_argument("--quick", action="store_true", help="reduced grids (a few seconds)")
     parser.add_argument("--jobs", type=_jobs, default=1, help="worker processes for the sweeps (default 1)")
     args = parser.parse_args(argv)
-    if os.path.exists(args.out) and not os.path.isdir(args.out):
-        parser.error(f"--out={args.out!r} is invalid: it exists and is not a directory")
+    try:
+        check_writable_dir("--out", args.out)  # before any study runs
+    except ValueError as exc:
+        parser.error(str(exc))
     run_all(args.out, quick=args.quick, jobs=args.jobs)
     return 0
 

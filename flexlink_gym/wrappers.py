@@ -47,7 +47,7 @@ from gymnasium.vector.utils import batch_space
 from .history import HistoryObservation, VectorHistoryObservation
 from .physics.link import FlexibleLink
 from .physics.params import LinkParams
-from .task import BAND_ANGLE, BAND_ANGLE_MIN, BAND_VIBRATION, OBS_FEATURES, ObservationLayout
+from .task import BAND_ANGLE, BAND_ANGLE_MIN, BAND_VIBRATION, OBS_FEATURES, FlexLinkTask, ObservationLayout
 
 #: names of the task features after the physical state [θ, a, θ̇, ȧ] in FlexLink-v0 observations
 TASK_FEATURES = OBS_FEATURES
@@ -73,8 +73,17 @@ def _check_weight(name: str, value: Any, positive: bool = False) -> float:
     return float(value)
 
 
-def _unwrapped_task(env):
-    return getattr(getattr(env, "unwrapped", None), "task", None)
+def _flexlink_task(env, wrapper: str) -> FlexLinkTask:
+    """The `FlexLinkTask` under `env` (single or vector); ValueError naming the wrapper when `env` does
+    not wrap FlexLink-v0 (a Pendulum-v1 has a torque Box too, and a holding torque would silently saturate it)."""
+    base = getattr(env, "unwrapped", None)
+    task = getattr(base, "task", None)
+    if not isinstance(task, FlexLinkTask):
+        spec = getattr(base, "spec", None) or getattr(env, "spec", None)
+        name = getattr(spec, "id", None) or type(base if base is not None else env).__name__
+        raise ValueError(f"{wrapper}: env={name!r} is invalid: expected a FlexLink-v0 env (gym.make('FlexLink-v0') or "
+                         "gym.make_vec('FlexLink-v0', n)), the wrappers read its task and observation layout")
+    return task
 
 
 def _layout(space: spaces.Space, task, wrapper: str) -> ObservationLayout:
@@ -306,7 +315,7 @@ class GravityFeedforwardAction(_TorqueActionWrapper, RecordConstructorArgs):
 
     def __init__(self, env: gym.Env, params: LinkParams | Mapping[str, Any] | None = None, feedforward: bool = True):
         RecordConstructorArgs.__init__(self, params=params, feedforward=feedforward)
-        self._init_action(env, _Feedforward(env.action_space, params, feedforward, _unwrapped_task(env),
+        self._init_action(env, _Feedforward(env.action_space, params, feedforward, _flexlink_task(env, type(self).__name__),
                                             type(self).__name__))
 
 
@@ -316,7 +325,7 @@ class VectorGravityFeedforwardAction(_VectorTorqueActionWrapper):
 
     def __init__(self, env: gym.vector.VectorEnv, params: LinkParams | Mapping[str, Any] | None = None,
                  feedforward: bool = True):
-        self._init_action(env, _Feedforward(env.single_action_space, params, feedforward, _unwrapped_task(env),
+        self._init_action(env, _Feedforward(env.single_action_space, params, feedforward, _flexlink_task(env, type(self).__name__),
                                             type(self).__name__))
 
 
@@ -326,7 +335,7 @@ class TorqueRateAction(_TorqueActionWrapper, RecordConstructorArgs):
     def __init__(self, env: gym.Env, max_torque_rate: float):
         RecordConstructorArgs.__init__(self, max_torque_rate=max_torque_rate)
         rate = _check_weight("max_torque_rate", max_torque_rate, positive=True)  # required: None is refused
-        self._init_action(env, _Feedforward(env.action_space, None, False, _unwrapped_task(env), type(self).__name__,
+        self._init_action(env, _Feedforward(env.action_space, None, False, _flexlink_task(env, type(self).__name__), type(self).__name__,
                                             rate, env.observation_space))
 
 
@@ -335,7 +344,7 @@ class VectorTorqueRateAction(_VectorTorqueActionWrapper):
 
     def __init__(self, env: gym.vector.VectorEnv, max_torque_rate: float):
         rate = _check_weight("max_torque_rate", max_torque_rate, positive=True)  # required: None is refused
-        self._init_action(env, _Feedforward(env.single_action_space, None, False, _unwrapped_task(env),
+        self._init_action(env, _Feedforward(env.single_action_space, None, False, _flexlink_task(env, type(self).__name__),
                                             type(self).__name__, rate, env.single_observation_space))
 
 
@@ -448,7 +457,7 @@ class AgentObservation(gym.ObservationWrapper, RecordConstructorArgs):
     def __init__(self, env: gym.Env, drop: Sequence[str] = (), angle_error: bool = False, scale: str | None = None):
         RecordConstructorArgs.__init__(self, drop=list(drop), angle_error=angle_error, scale=scale)
         gym.ObservationWrapper.__init__(self, env)
-        self._transform = _Observation(env.observation_space, drop, angle_error, scale, _unwrapped_task(env),
+        self._transform = _Observation(env.observation_space, drop, angle_error, scale, _flexlink_task(env, type(self).__name__),
                                        type(self).__name__)
         self.observation_space = self._transform.space
 
@@ -463,7 +472,7 @@ class VectorAgentObservation(VectorWrapper):
     def __init__(self, env: gym.vector.VectorEnv, drop: Sequence[str] = (), angle_error: bool = False,
                  scale: str | None = None):
         super().__init__(env)
-        self._transform = _Observation(env.single_observation_space, drop, angle_error, scale, _unwrapped_task(env),
+        self._transform = _Observation(env.single_observation_space, drop, angle_error, scale, _flexlink_task(env, type(self).__name__),
                                        type(self).__name__)
         self.single_observation_space = self._transform.space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
@@ -552,7 +561,7 @@ class EpisodeMetrics(gym.Wrapper, RecordConstructorArgs):
     def __init__(self, env: gym.Env, residual_window: float = 0.5):
         RecordConstructorArgs.__init__(self, residual_window=residual_window)
         gym.Wrapper.__init__(self, env)
-        self._m = _Metrics(env.observation_space, _unwrapped_task(env), 1, residual_window, type(self).__name__)
+        self._m = _Metrics(env.observation_space, _flexlink_task(env, type(self).__name__), 1, residual_window, type(self).__name__)
 
     def reset(self, *, seed=None, options=None):
         self._m.clear()
@@ -575,7 +584,7 @@ class VectorEpisodeMetrics(VectorWrapper):
 
     def __init__(self, env: gym.vector.VectorEnv, residual_window: float = 0.5):
         super().__init__(env)
-        self._m = _Metrics(env.single_observation_space, _unwrapped_task(env), self.num_envs, residual_window,
+        self._m = _Metrics(env.single_observation_space, _flexlink_task(env, type(self).__name__), self.num_envs, residual_window,
                            type(self).__name__)
         self._mode = _mode(env)
         self._pending = np.zeros(self.num_envs, dtype=bool)  # NEXT_STEP: rows whose next step is a reset
@@ -703,7 +712,7 @@ class PrecisionReward(gym.Wrapper, RecordConstructorArgs):
         RecordConstructorArgs.__init__(self, w_angle=w_angle, angle_scale=angle_scale, w_vib=w_vib, vib_scale=vib_scale,
                                        w_progress=w_progress, gamma=gamma, w_calm=w_calm, w_settle=w_settle)
         gym.Wrapper.__init__(self, env)
-        self._s = _Shaping(env.observation_space, _unwrapped_task(env), w_angle, angle_scale, w_vib, vib_scale,
+        self._s = _Shaping(env.observation_space, _flexlink_task(env, type(self).__name__), w_angle, angle_scale, w_vib, vib_scale,
                            type(self).__name__, w_progress, gamma, w_calm, w_settle)
         self._phi = 0.0
 
@@ -728,7 +737,7 @@ class VectorPrecisionReward(VectorWrapper):
                  w_vib: float = 0.0, vib_scale: float = 0.005, w_progress: float = 0.0, gamma: float = 0.995,
                  w_calm: float = 0.0, w_settle: float = 0.0):
         super().__init__(env)
-        self._s = _Shaping(env.single_observation_space, _unwrapped_task(env), w_angle, angle_scale, w_vib,
+        self._s = _Shaping(env.single_observation_space, _flexlink_task(env, type(self).__name__), w_angle, angle_scale, w_vib,
                            vib_scale, type(self).__name__, w_progress, gamma, w_calm, w_settle)
         self._mode = _mode(env)
         self._pending = np.zeros(self.num_envs, dtype=bool)

@@ -60,10 +60,13 @@ def evaluate_run(run_dir: str | Path, out_dir: str | Path, seed: int = 0, quick:
     """Evaluate the run's policy and every baseline; writes evaluation.json, evaluation.md, plots."""
     from ..policy import load_policy
 
+    from flexlink_gym.physics.checks import check_writable_dir
+
     start = time.time()
+    check_writable_dir("--out", out_dir)  # before anything is computed
     out_dir = Path(out_dir)
-    out_dir.mkdir(parents=True, exist_ok=True)
     policy = load_policy(run_dir, model_file=model_file)
+    out_dir.mkdir(parents=True, exist_ok=True)
     env_kwargs = policy.env_kwargs
     paper_runs = evaluate_manoeuvre(policy, PAPER_MANOEUVRE, env_kwargs, seed)
     results: dict[str, Any] = {"paper_manoeuvre": {name: r.metrics for name, r in paper_runs.items()}}
@@ -109,7 +112,7 @@ def evaluate_run(run_dir: str | Path, out_dir: str | Path, seed: int = 0, quick:
 
 def main(argv: list[str] | None = None) -> int:
     parser = argparse.ArgumentParser(prog="python -m agents.evaluate", description=__doc__.split("\n\n")[0])
-    parser.add_argument("run_dir", help="training run directory (model.zip, vecnormalize.pkl, config.yml)")
+    parser.add_argument("run_dir", help="training run directory (model.zip, vecnormalize.json, config.yml)")
     parser.add_argument("--out", required=True, help="output directory")
     parser.add_argument("--seed", type=int, default=0, help="seed of env.reset (default 0)")
     parser.add_argument("--quick", action="store_true", help="paper manoeuvre only (no other manoeuvres, grid or FE plant)")

@@ -48,6 +48,8 @@ from typing import Sequence
 
 import yaml
 
+from flexlink_gym.physics.checks import check_writable_dir
+
 from .. import cli as train_cli
 from ..run_dir import RunDir
 from .report import write_search_reports, write_sweep_reports
@@ -155,6 +157,10 @@ def main(argv: Sequence[str] | None = None) -> int:
     shown_as = out
     if out is None:
         parser.error("--out is required (the sweep directory)" if not ns.resume else "--resume needs DIR or --out DIR")
+    try:
+        check_writable_dir("--resume" if ns.resume else "--out", out)  # before Ray or any trial starts
+    except ValueError as exc:
+        parser.error(str(exc))
     out = Path(out).resolve()
     request = {"seeds": ns.seeds, "train_argv": train_argv, "search": ns.search, "trials": ns.trials,
                "search_space": str(Path(ns.search_space).resolve()) if ns.search else None,

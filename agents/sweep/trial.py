@@ -27,16 +27,33 @@ def load_search_space(path: str | Path) -> tuple[dict[str, dict[str, Any]], dict
     path = Path(path)
     if not path.is_file():
         raise ValueError(f"--search-space={str(path)!r} is invalid: no such file")
-    with open(path) as f:
-        data = yaml.safe_load(f) or {}
+    try:
+        with open(path) as f:
+            data = yaml.safe_load(f) or {}
+    except yaml.YAMLError as exc:
+        raise ValueError(f"--search-space={str(path)!r} is invalid: not valid YAML ({exc})") from None
+    except (OSError, UnicodeDecodeError) as exc:
+        raise ValueError(f"--search-space={str(path)!r} is invalid: cannot be read ({exc})") from None
+    if not isinstance(data, dict):
+        raise ValueError(f"--search-space={str(path)!r} is invalid: expected a mapping with 'space' and 'objective'")
     space = data.get("space")
     if not isinstance(space, dict) or not space:
         raise ValueError(f"--search-space={str(path)!r} is invalid: expected a non-empty 'space' mapping")
+    from ..config import HARNESS_KEYS, ppo_argument_names
+
+    allowed = set(HARNESS_KEYS) | ppo_argument_names()
+    unknown = sorted(set(space) - allowed)
+    if unknown:  # found here, before Ray starts a trial
+        raise ValueError(f"{path}: space has unknown hyperparameter(s) {unknown}; expected PPO arguments or "
+                         f"{sorted(HARNESS_KEYS)}")
     kinds = ("uniform", "loguniform", "randint", "choice")
     for key, spec in space.items():
         if not isinstance(spec, dict) or sum(k in spec for k in kinds) != 1 or set(spec) - set(kinds) - {"format"}:
             raise ValueError(f"{path}: space.{key}={spec!r} is invalid: expected one of {list(kinds)} (and optionally format)")
         kind = next(k for k in kinds if k in spec)
+        if kind != "choice" and isinstance(spec[kind], list):
+            # YAML 1.1 reads 1e-4 (no dot) as a string: numeric strings are taken as the numbers they spell
+            spec[kind] = [_as_number(v) for v in spec[kind]]
         values = spec[kind]
         if kind == "choice":
             if not isinstance(values, list) or not values:
@@ -55,6 +72,16 @@ def load_search_space(path: str | Path) -> tuple[dict[str, dict[str, Any]], dict
     if not isinstance(objective, dict):
         raise ValueError(f"{path}: objective={objective!r} is invalid: expected a mapping with metric and mode")
     return space, objective
+
+
+def _as_number(value: Any) -> Any:
+    """'1e-4' -> 0.0001 (a numeric string as its number); anything else unchanged."""
+    if isinstance(value, str):
+        try:
+            return float(value)
+        except ValueError:
+            return value
+    return value
 
 
 def _is_primitive(value: Any) -> bool:

@@ -68,3 +68,25 @@ def check_integer(name: str, value: Any, low: int = 1, high: int | None = None, 
         allowed = f"an integer >= {low}" if high is None else f"an integer in {low}..{high}"
         raise ValueError(f"{name}={value!r} is invalid: expected {'None or ' if optional else ''}{allowed}")
     return int(value)
+
+
+def check_writable_dir(name: str, path: Any) -> None:
+    """ValueError naming `name` unless `path` is a writable directory or can be created as one (a
+    temporary file is written and removed: permission bits alone mislead on /proc, read-only mounts
+    and as root). Call it before any computation whose results go there."""
+    import tempfile
+    from pathlib import Path
+
+    target = Path(path)
+    if target.exists() and not target.is_dir():
+        raise ValueError(f"{name}={str(path)!r} is invalid: it is a file, expected a directory")
+    existing = target
+    while not existing.exists() and existing != existing.parent:
+        existing = existing.parent
+    if not existing.is_dir():
+        raise ValueError(f"{name}={str(path)!r} is invalid: {str(existing)!r} is a file, not a directory")
+    try:
+        with tempfile.TemporaryFile(dir=existing):
+            pass
+    except OSError as exc:
+        raise ValueError(f"{name}={str(path)!r} is invalid: cannot write in {str(existing)!r} ({exc.strerror})") from None
