@@ -182,3 +182,14 @@ class RunCheckpoint(BaseCallback):
         self._last = self.clock()
         if self.verbose:
             print(f"checkpoint at {self.num_timesteps} steps -> {model_path}", flush=True)
+
+
+class StopAfter(BaseCallback):
+    """Stops training once `steps` env steps are done (a prefix of a longer run: its schedules unchanged)."""
+
+    def __init__(self, steps: int):
+        super().__init__(0)
+        self.steps = int(steps)
+
+    def _on_step(self) -> bool:
+        return self.num_timesteps < self.steps

@@ -22,7 +22,7 @@ from typing import Any, Mapping
 import yaml
 
 from . import config as cfg
-from .callbacks import EpisodeMetricsCallback, ManoeuvreEvalCallback, RunCheckpoint
+from .callbacks import EpisodeMetricsCallback, ManoeuvreEvalCallback, RunCheckpoint, StopAfter
 from flexlink_gym.physics.checks import check_writable_dir
 
 from .run_dir import RunDir
@@ -45,6 +45,7 @@ class TrainArgs:
     checkpoint_freq: int | None = None  # env steps between checkpoints
     checkpoint_seconds: float | None = None  # wall-clock seconds between checkpoints at most (default: the config's)
     demonstrations: str | None = None  # a run (its demonstrations.npz) or an .npz: the warm start's plans, not solved
+    stop_after: int | None = None  # stop after this many env steps, n_timesteps (and so the schedules) unchanged
     progress_bar: bool = True
     evaluate: bool = True  # run the full evaluation at the end
     quick_eval: bool = False  # ... on the paper manoeuvre only (no robustness grid / FE plant)
@@ -256,6 +257,8 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         callbacks.append(eval_cb)
     if hp.get("checkpoint_freq") or hp.get("checkpoint_seconds"):
         callbacks.append(RunCheckpoint(run.root, n_envs, hp.get("checkpoint_freq"), hp.get("checkpoint_seconds")))
+    if args.stop_after is not None:
+        callbacks.append(StopAfter(int(args.stop_after)))
     if warm is not None and warm.critic_steps > 0:
         from .demonstrations import hold_actor_callback
 
