@@ -274,6 +274,8 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
         if verbose:
             print(f"warm start: {len(plans)} plans recorded in {recorded} (not solved)", flush=True)
     else:
+        if verbose:
+            print(f"warm start: solving {len(theta0)} min_cost plans (or reading them from the cache)", flush=True)
         plans = expert_plans(env_kwargs, theta0, target, settings.plan_starts, verbose)
     if record_to is not None:
         save_plans(record_to, plans, env_kwargs, settings)

@@ -13,7 +13,8 @@ anneals over the recorded total), so that it is a prefix of the run and its eval
 compare one for one.
 
 - the weights of each model both runs hold at the same step count (model.zip, last_model.zip, and
-  any checkpoint of the same steps): equal tensor for tensor, or the largest |Δ| of each that differs;
+  any checkpoint of the same steps) and their normaliser statistics: equal tensor for tensor, or the
+  largest |Δ| of each that differs;
 
 - the evaluations during training (eval/evaluations.json) at every step both reached;
 - the final evaluation's PPO row on the paper manoeuvre (evaluation/evaluation.json), when both have one.
@@ -70,8 +71,10 @@ def _numbers_equal(a, b) -> bool:
 def compare_runs(recorded_dir: str | Path, reproduced_dir: str | Path) -> dict[str, Any]:
     """Every difference between two runs of one config (see module doc): {"weights": [...],
     "evaluations": [...], "final": [...], "compared": {...}, "verdict": ..., "spread": [...]}."""
+    import numpy as np
+
     from .policy import read_config
-    from .run_files import statistics_venv
+    from .run_files import read_statistics, statistics_venv
 
     recorded, reproduced = RunDir(recorded_dir), RunDir(reproduced_dir)
     config = read_config(recorded.root)
@@ -83,6 +86,16 @@ def compare_runs(recorded_dir: str | Path, reproduced_dir: str | Path) -> dict[s
                            "compared": {"models": [], "evaluation_steps": [], "final_metrics": 0}}
     for name, a, b in _model_pairs(recorded, reproduced):
         out["compared"]["models"].append(name)
+        stats_a, stats_b = recorded.stats_for(a), reproduced.stats_for(b)
+        if stats_a.is_file() and stats_b.is_file():
+            sa_, sb_ = read_statistics(stats_a), read_statistics(stats_b)
+            for rms in ("obs_rms", "ret_rms"):
+                for field in ("mean", "var", "count"):
+                    x, y = np.asarray(sa_[rms][field]), np.asarray(sb_[rms][field])
+                    if x.shape != y.shape or not np.array_equal(x, y):
+                        diff = float(np.max(np.abs(x - y))) if x.shape == y.shape else None
+                        out["weights"].append({"model": name, "tensor": f"normaliser {rms}.{field}",
+                                               "max_abs_diff": diff})
         sa, sb = _state_dict(a, hp, spaces), _state_dict(b, hp, spaces)
         for key in sorted(set(sa) | set(sb)):
             if key not in sa or key not in sb or sa[key].shape != sb[key].shape:

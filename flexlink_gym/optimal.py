@@ -124,6 +124,14 @@ def _substeps(control_dt: float, sim_dt: float) -> int:
 # --- plans ------------------------------------------------------------------------------------
 
 
+def raise_if_interrupted(stats: Mapping[str, Any]) -> None:
+    """KeyboardInterrupt when IPOPT stopped on Ctrl-C: CasADi catches the signal, warns
+    KeyboardInterruptException and returns the unfinished iterate (status NonIpopt_Exception_Thrown
+    with CasADi 3.8, User_Requested_Stop in others), which must be neither used nor cached."""
+    if stats.get("return_status") in ("User_Requested_Stop", "NonIpopt_Exception_Thrown"):
+        raise KeyboardInterrupt
+
+
 @dataclass(frozen=True)
 class Plan:
     """An open-loop torque plan and the states the core reaches with it.
@@ -285,6 +293,7 @@ class _Transcription:
         sol = solver(x0=w0, lbx=lbx, ubx=ubx, lbg=np.concatenate(self.lbg), ubg=np.concatenate(self.ubg))
         elapsed = time.perf_counter() - t0
         stats = solver.stats()
+        raise_if_interrupted(stats)
         w = np.asarray(sol["x"]).ravel()
         S, N = self.s.S, self.N
         torques = w[S * (N + 1):] * self.s.max_torque
@@ -766,6 +775,7 @@ def _min_cost_solver(s: _Setup, K: int, stage_cost, weights, max_iter: int, expa
                      ubg=np.concatenate(tr.ubg))
         elapsed = time.perf_counter() - t0
         stats = solver.stats()
+        raise_if_interrupted(stats)
         plan = s.plan(np.asarray(sol["x"]).ravel()[s.S * (K + 1):] * s.max_torque)
         costs = stage_costs(stage_cost, weights, s, plan.states, plan.torques, s.theta0, s.target, s.hold0,
                             s.hold_f, tip_vec, sag0)

@@ -347,3 +347,34 @@ def test_kill_9_loses_at_most_the_checkpoint_interval_and_resume_completes(tmp_p
     assert res.returncode == 0, res.stderr[-3000:]
     state = json.loads(RunDir(run).state.read_text())
     assert state["finished"] is True and state["num_timesteps"] == total
+
+
+@pytest.mark.parametrize("stage, wait_for, says", [
+    ("warm start", "warm start: solving", "interrupted during the warm start: no model was saved"),
+    ("final evaluation", "trained ", "interrupted during the final evaluation: the trained model is saved"),
+])
+def test_ctrl_c_at_every_stage_says_what_was_saved(tmp_path, stage, wait_for, says):
+    run = tmp_path / "run"
+    warm = "warm_start={manoeuvres: 1, rollouts: 2, epochs: 2}" if stage == "warm start" else "warm_start=null"
+    cmd = [sys.executable, str(ROOT / "train.py"), "--timesteps", "256", "--out", str(run), "--quick-eval",
+           *TINY[:-2], warm, "--no-progress-bar"]
+    env = {**os.environ, "PYTHONUNBUFFERED": "1", "FLEXLINK_CACHE_DIR": str(tmp_path / "empty_cache")}
+    proc = subprocess.Popen(cmd, cwd=ROOT, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True, env=env,
+                            preexec_fn=lambda: signal.signal(signal.SIGINT, signal.SIG_DFL))
+    try:
+        for line in proc.stdout:
+            if line.startswith(wait_for):
+                break
+        time.sleep(1.0)
+        assert proc.poll() is None, f"ended before the {stage} could be interrupted"
+        proc.send_signal(signal.SIGINT)
+        _, err = proc.communicate(timeout=120)
+    finally:
+        if proc.poll() is None:
+            proc.kill()
+    assert proc.returncode == 130, err[-3000:]
+    assert says in err and "Traceback" not in err, err[-3000:]
+    if stage == "final evaluation":
+        assert (run / "model.zip").is_file() and f"python -m agents.evaluate {run}" in err
+    else:
+        assert not (run / "model.zip").exists() and "--overwrite" in err
