@@ -5,6 +5,7 @@
     python train.py --env-kwargs payload_mass_range=0,0.5 damping_ratio_range=0,0.05
     python train.py --hyperparams learning_rate=lin_1e-3 n_epochs=5
     python train.py --resume runs/short --timesteps 400000
+    python train.py --seed 4 --demonstrations agents/pretrained    # its recorded plans, not solved again
 
 Every run directory holds model.zip, vecnormalize.json, config.yml, args.yml, command.txt,
 checkpoints/ (by steps and at least every 60 s), eval/ and, at the end, evaluation/ (see
