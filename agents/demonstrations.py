@@ -392,8 +392,7 @@ def record_run_plans(run_dir, verbose: int = 1) -> dict[str, Any]:
     import json
 
     from .config import AgentSettings
-    from .policy import read_config
-    from .run_dir import RunDir
+    from .run_dir import RunDir, read_config
 
     run = RunDir(run_dir)
     config = read_config(run.root)

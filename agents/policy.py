@@ -22,12 +22,11 @@ from pathlib import Path
 from typing import Any, Mapping
 
 import numpy as np
-import yaml
 
 from flexlink_gym.wrappers import AgentObservation
 
 from .config import AgentSettings
-from .run_dir import RunDir
+from .run_dir import RunDir, read_config  # noqa: F401  (read_config: also agents.policy's)
 
 
 class FlexLinkPolicy:
@@ -78,14 +77,6 @@ def _make_env(env_kwargs: Mapping[str, Any]):
     import flexlink_gym  # noqa: F401
 
     return gym.make("FlexLink-v0", **dict(env_kwargs))
-
-
-def read_config(run_dir: str | Path) -> dict[str, Any]:
-    path = RunDir(run_dir).config
-    if not path.is_file():
-        raise ValueError(f"run_dir={str(run_dir)!r} is invalid: no {path.name} in it")
-    with open(path) as f:
-        return yaml.safe_load(f) or {}
 
 
 def load_policy(run_dir: str | Path, model_file: str | None = None, device: str = "cpu",

@@ -132,3 +132,14 @@ class RunDir:
     def args(self, session: int = 0) -> Path:
         """The parsed arguments of training session `session` (0: the first)."""
         return self.root / ("args.yml" if session == 0 else f"args_{session}.yml")
+
+
+def read_config(run_dir: str | Path) -> dict:
+    """The run's config.yml as plain data; ValueError when the run has none."""
+    import yaml
+
+    path = RunDir(run_dir).config
+    if not path.is_file():
+        raise ValueError(f"run_dir={str(run_dir)!r} is invalid: no {path.name} in it")
+    with open(path) as f:
+        return yaml.safe_load(f) or {}

@@ -245,7 +245,7 @@ def convert_run(root: str | Path, check_samples: int = 4096, seed: int = 0, verb
     """Replace every VecNormalize pickle of a TRUSTED run by its JSON twin (X.pkl -> X.json), after
     checking that both normalise `check_samples` observations bit for bit (drawn around the stored
     mean, up to 8 standard deviations out, so that clipping is exercised too). Returns the JSON files."""
-    from .policy import read_config
+    from .run_dir import read_config
 
     root = Path(root)
     venv = statistics_venv(read_config(root))
