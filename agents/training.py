@@ -21,12 +21,10 @@ from typing import Any, Mapping
 
 import yaml
 
-from . import config as cfg
-from .callbacks import EpisodeMetricsCallback, ManoeuvreEvalCallback, RunCheckpoint, StopAfter
 from flexlink_gym.physics.checks import check_writable_dir
 
+from . import config as cfg
 from .run_dir import RunDir
-from .vec_env import make_training_env
 
 
 @dataclass
@@ -191,6 +189,10 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
     from stable_baselines3.common.logger import configure
 
     from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES
+
+    # SB3 and torch are imported here, not at the top: a bad argument is refused before they load
+    from .callbacks import EpisodeMetricsCallback, ManoeuvreEvalCallback, RunCheckpoint, StopAfter
+    from .vec_env import make_training_env
 
     run_dir, config = resolved if resolved is not None else resolve(args)
     hp = config["hyperparams"]
