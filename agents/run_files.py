@@ -20,9 +20,8 @@ that names the file and what is wrong with it.
 from __future__ import annotations
 
 import argparse
-import io
 import json
-import math
+import pickle
 import sys
 import zipfile
 from pathlib import Path
@@ -208,7 +207,7 @@ def load_model(path: str | Path, hp: Mapping[str, Any], observation_space, actio
         return PPO.load(path, env=env, device=device, custom_objects=custom)
     except (RuntimeError, KeyError, AssertionError) as exc:  # wrong shapes, missing tensors
         raise ValueError(f"{str(path)!r} does not load as this run's PPO model: {exc}") from None
-    except __import__("pickle").UnpicklingError as exc:
+    except pickle.UnpicklingError as exc:
         raise ValueError(f"{str(path)!r} holds a tensor file that is not plain weights: {exc}") from None
 
 
@@ -217,8 +216,6 @@ def load_model(path: str | Path, hp: Mapping[str, Any], observation_space, actio
 
 
 def _unpickle_trusted(path: Path):
-    import pickle
-
     with open(path, "rb") as f:
         try:
             return pickle.load(f)

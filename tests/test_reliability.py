@@ -242,7 +242,7 @@ def test_studies_check_their_output_directory_and_jobs(tmp_path, capsys):
     from flexlink_gym.studies import main
 
     (tmp_path / "file.txt").write_text("")
-    for argv, message in ((["--out", str(tmp_path / "file.txt")], "it is a file"),
+    for argv, message in ((["--out", str(tmp_path / "file.txt")], "it exists and is not a directory"),
                           (["--out", "/proc/x/y"], "cannot write"),
                           (["--out", str(tmp_path), "--jobs", "100000"], "--jobs='100000' is invalid")):
         with pytest.raises(SystemExit):
@@ -257,7 +257,7 @@ def test_sweep_refuses_bad_output_and_search_spaces_before_ray(tmp_path, capsys)
     (tmp_path / "file.txt").write_text("")
     with pytest.raises(SystemExit):
         sweep.main(["--seeds", "0", "--out", str(tmp_path / "file.txt")])
-    assert "it is a file, expected a directory" in capsys.readouterr().err
+    assert "it exists and is not a directory" in capsys.readouterr().err
 
     bad_yaml = tmp_path / "bad.yml"
     bad_yaml.write_text("space: {learning_rate: {loguniform: [1e-4, 3e-3]}\n  oops: [")

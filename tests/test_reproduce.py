@@ -7,10 +7,12 @@ equality of numbers, not training quality.
 
 from __future__ import annotations
 
+import io
 import json
 import os
 import subprocess
 import sys
+import zipfile
 from pathlib import Path
 
 import numpy as np
@@ -31,10 +33,9 @@ def _train(*args, env=None):
 
 def _weights(path: Path) -> dict:
     import torch
-    import zipfile
 
     with zipfile.ZipFile(path) as z:
-        return torch.load(__import__("io").BytesIO(z.read("policy.pth")), weights_only=True)
+        return torch.load(io.BytesIO(z.read("policy.pth")), weights_only=True)
 
 
 def test_a_run_trained_from_recorded_plans_equals_one_that_solved_them(tmp_path):
@@ -93,7 +94,9 @@ def test_reproduce_is_bit_for_bit_here_and_reports_a_changed_weight(tmp_path, ca
     config = read_config(run)
     venv = statistics_venv(config)
     model = load_model(again / "model.zip", config["hyperparams"], venv.observation_space, venv.action_space)
-    with __import__("torch").no_grad():
+    import torch
+
+    with torch.no_grad():
         model.policy.action_net.weight[0, 3] += 1e-3
     model.save(again / "model.zip")
     assert reproduce.main([str(run), "--against", str(again)]) == 1

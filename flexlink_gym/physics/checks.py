@@ -79,7 +79,7 @@ def check_writable_dir(name: str, path: Any) -> None:
 
     target = Path(path)
     if target.exists() and not target.is_dir():
-        raise ValueError(f"{name}={str(path)!r} is invalid: it is a file, expected a directory")
+        raise ValueError(f"{name}={str(path)!r} is invalid: it exists and is not a directory")
     existing = target
     while not existing.exists() and existing != existing.parent:
         existing = existing.parent
