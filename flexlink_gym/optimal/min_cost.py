@@ -22,7 +22,7 @@ from ..physics import core
 from .cache import CACHE_VERSION, _cache_file, _read_cached, _write_cached
 from .compiled import solver_library
 from .transcription import (_IPOPT, Plan, _rigid_torques, _scale, _setup, _Setup, _Transcription, ca,
-                            plant_step_function)
+                            plant_step_function, raise_if_interrupted)
 
 log = logging.getLogger(__package__)  # progress of long solves (INFO)
 
@@ -241,6 +241,7 @@ def _min_cost_solver(s: _Setup, K: int, stage_cost, weights, max_iter: int, expa
                      ubg=np.concatenate(tr.ubg))
         elapsed = time.perf_counter() - t0
         stats = solver.stats()
+        raise_if_interrupted(stats)
         plan = s.plan(np.asarray(sol["x"]).ravel()[s.S * (K + 1):] * s.max_torque)
         costs = stage_costs(stage_cost, weights, s, plan.states, plan.torques, s.theta0, s.target, s.hold0,
                             s.hold_f, tip_vec, sag0)
@@ -362,6 +363,7 @@ def _compiled_solver(s: _Setup, K: int, weights, max_iter: int):
         sol = solver(x0=np.clip(w0, lbx, ubx), p=p, lbx=lbx, ubx=ubx, lbg=lbg, ubg=ubg)
         elapsed = time.perf_counter() - t0
         stats = solver.stats()
+        raise_if_interrupted(stats)
         plan = s.plan(np.asarray(sol["x"]).ravel()[S * (K + 1):] * s.max_torque)
         costs = stage_costs(objective.band_cost, weights, s, plan.states, plan.torques, s.theta0, s.target, s.hold0,
                             s.hold_f, tip_vec, sag0)

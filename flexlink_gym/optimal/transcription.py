@@ -116,6 +116,14 @@ def _substeps(control_dt: float, sim_dt: float) -> int:
     return k
 
 
+def raise_if_interrupted(stats) -> None:
+    """KeyboardInterrupt when IPOPT stopped on Ctrl-C: CasADi catches the signal, warns
+    KeyboardInterruptException and returns the unfinished iterate (status NonIpopt_Exception_Thrown
+    with CasADi 3.8, User_Requested_Stop in others), which must be neither used nor cached."""
+    if stats.get("return_status") in ("User_Requested_Stop", "NonIpopt_Exception_Thrown"):
+        raise KeyboardInterrupt
+
+
 @dataclass(frozen=True)
 class Plan:
     """An open-loop torque plan and the states the core reaches with it.
@@ -285,6 +293,7 @@ class _Transcription:
         sol = solver(x0=w0, lbx=lbx, ubx=ubx, lbg=np.concatenate(self.lbg), ubg=np.concatenate(self.ubg))
         elapsed = time.perf_counter() - t0
         stats = solver.stats()
+        raise_if_interrupted(stats)
         w = np.asarray(sol["x"]).ravel()
         S, N = self.s.S, self.N
         torques = w[S * (N + 1):] * self.s.max_torque
