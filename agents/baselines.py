@@ -36,7 +36,10 @@ treat them exactly like a PPO model.
   the row to beat). Their `state` is the per-row memory (N, memory_size), started on the rows
   with `episode_start` (or when `state` is None) and returned for the caller to thread back.
 
-`make_baselines(params)` builds the baselines of the evaluation by name (BASELINE_NAMES).
+`make_baselines(params, true_params=...)` builds the baselines of the evaluation by name
+(BASELINE_NAMES): every one designed on `params` (the nominal link) except `oracle_lqr`, which is
+designed on `true_params` (the plant it runs on); `lqg` (in SENSOR_BASELINES) must be run on
+FlexLink-v0 made with `observation="sensors"` and the default sensor settings.
 """
 
 from __future__ import annotations
@@ -56,7 +59,11 @@ from flexlink_gym.profiles import OPEN_LOOP, TorqueProfile, make_profile
 from flexlink_gym.task import ObservationLayout
 
 PLAN_NAMES = ("time_optimal", "optimal")
-BASELINE_NAMES = OPEN_LOOP + ("lqr",) + PLAN_NAMES + ("nmpc",)
+#: the payload baselines: lqi and adaptive_lqr know the nominal link, oracle_lqr the true plant
+PAYLOAD_NAMES = ("lqi", "adaptive_lqr", "oracle_lqr")
+BASELINE_NAMES = OPEN_LOOP + ("lqr",) + PAYLOAD_NAMES + PLAN_NAMES + ("nmpc", "lqg")
+#: baselines with memory (SB3's recurrent protocol: they return a state to thread back)
+MEMORY_NAMES = ("lqi", "adaptive_lqr", "lqg")
 
 
 def _batch(obs, n_modes: int | None) -> tuple[np.ndarray, bool, ObservationLayout]:
@@ -383,16 +390,20 @@ SENSOR_BASELINES = {"lqg": LQGPolicy}
 
 def make_baselines(params: LinkParams | dict | None = None, max_torque: float = MAX_TORQUE,
                    duration: float = 0.2, control_dt: float = CONTROL_DT,
-                   env_kwargs: dict | None = None) -> dict[str, _Policy]:
-    """The evaluation's baselines by name (BASELINE_NAMES), all sized for `params`.
+                   env_kwargs: dict | None = None, true_params: LinkParams | dict | None = None) -> dict[str, _Policy]:
+    """The evaluation's baselines by name (BASELINE_NAMES), all designed on `params` except
+    `oracle_lqr`, designed on `true_params` (default `params`): the plant it runs on.
 
     Open-loop profiles move in `duration` [s] (ZV/ZVD then last longer by half / one damped
     period of the free-hub mode); a manoeuvre they cannot do within max_torque raises ValueError
     when first met. The plans (`time_optimal`, `optimal`) are solved for `params` when first met
     (CasADi; cached on disk by `flexlink_gym.optimal`); `optimal` optimises the return of
-    FlexLink-v0 made with `env_kwargs` (its episode length and reward weights).
+    FlexLink-v0 made with `env_kwargs` (its episode length and reward weights). `nmpc` predicts
+    with the env of `env_kwargs` on `params`; `lqg` reads the sensor observation with the default
+    sensor settings (SENSOR_BASELINES).
     """
     params = LinkParams.coerce(params)
+    true_params = params if true_params is None else LinkParams.coerce(true_params)
     check_real("duration", duration, 0.0, low_open=True, unit="s")
 
     def factory(name: str):
@@ -402,12 +413,15 @@ def make_baselines(params: LinkParams | dict | None = None, max_torque: float = 
         name: OpenLoopPolicy(factory(name), control_dt, max_torque, params.n_modes) for name in OPEN_LOOP
     }
     out["lqr"] = LQRPolicy(params, max_torque)
+    out["lqi"] = LQIPolicy(params, max_torque, control_dt=control_dt)
+    out["adaptive_lqr"] = AdaptiveLQRPolicy(params, max_torque, control_dt=control_dt)
+    out["oracle_lqr"] = OracleLQRPolicy(true_params, max_torque, control_dt=control_dt)
     plan_kwargs = {**dict(env_kwargs or {}), "params": params, "max_torque": max_torque, "control_dt": control_dt}
+    sim_dt = plan_kwargs.get("sim_dt", SIM_DT)
 
     def time_optimal_plan(theta0: float, target: float) -> np.ndarray:
         from flexlink_gym.optimal import time_optimal
 
-        sim_dt = plan_kwargs.get("sim_dt", SIM_DT)
         return time_optimal(params, theta0, target, max_torque, None, control_dt, sim_dt, cache=True).torques
 
     def min_cost_plan(theta0: float, target: float) -> np.ndarray:
@@ -418,4 +432,5 @@ def make_baselines(params: LinkParams | dict | None = None, max_torque: float = 
     for name, factory in (("time_optimal", time_optimal_plan), ("optimal", min_cost_plan)):
         out[name] = PlanPolicy(factory, out["lqr"], control_dt, max_torque, params.n_modes)
     out["nmpc"] = NMPCPolicy(plan_kwargs)
-    return out
+    out["lqg"] = LQGPolicy(params, max_torque=max_torque, control_dt=control_dt, sim_dt=sim_dt)
+    return {name: out[name] for name in BASELINE_NAMES}

@@ -5,7 +5,9 @@
     run.metrics["residual_tip_amplitude"]                          # [m]
 
 A policy is anything with SB3's `predict(obs, state, episode_start, deterministic)` on raw
-FlexLink-v0 observations, torque [N·m] out (the baselines, `FlexLinkPolicy`). The loop keeps
+FlexLink-v0 observations, torque [N·m] out (the baselines, `FlexLinkPolicy`); with
+`observation="sensors"` in the env kwargs it reads the sensor observation (`lqg`), and the
+metrics still come from the true state (`info["state"]`, `info["tip_deflection"]`). The loop keeps
 SB3's recurrent protocol: `state` is threaded from one call to the next, and `episode_start` is
 True on the first step of the episode only; a policy's `reset()`, when it has one, is called
 before the episode. Every episode is deterministic: one manoeuvre from rest in static
@@ -99,7 +101,9 @@ def rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], params:
     try:
         obs, info = env.reset(seed=seed, options={"theta0": manoeuvre.theta0, "target": manoeuvre.target})
         stepper = PolicyStepper(policy)
-        t, theta, vt, vs = [0.0], [float(obs[0])], [float(info["tip_deflection"])], [float(info["static_tip_deflection"])]
+        # θ from the true state (float64): the observation may be the sensors' (lqg) or float32
+        t, theta = [0.0], [float(info["state"][0])]
+        vt, vs = [float(info["tip_deflection"])], [float(info["static_tip_deflection"])]
         states = [np.asarray(info["state"], dtype=np.float64)]
         tau, rew = [], []
         failure, done = False, False
@@ -107,7 +111,7 @@ def rollout(policy, manoeuvre: Manoeuvre, env_kwargs: Mapping[str, Any], params:
             action = stepper.act(obs)
             obs, reward, terminated, truncated, info = env.step(np.asarray(action, dtype=np.float32).reshape(env.action_space.shape))
             t.append(float(info["time"]))
-            theta.append(float(obs[0]))
+            theta.append(float(info["state"][0]))
             vt.append(float(info["tip_deflection"]))
             vs.append(float(info["static_tip_deflection"]))
             states.append(np.asarray(info["state"], dtype=np.float64))

@@ -9,7 +9,7 @@ References: the profile's own step average (open loop); the LQR's closed form u 
 import numpy as np
 import pytest
 
-from agents.baselines import BASELINE_NAMES, LQRPolicy, OpenLoopPolicy, make_baselines
+from agents.baselines import BASELINE_NAMES, MEMORY_NAMES, SENSOR_BASELINES, LQRPolicy, OpenLoopPolicy, make_baselines
 from flexlink_gym import FlexibleLink, LinkParams
 from flexlink_gym.metrics import episode_metrics
 from flexlink_gym.lqr import LQRController
@@ -45,14 +45,18 @@ def baselines():
 
 
 def test_make_baselines_builds_every_named_controller_with_predict(baselines):
-    """Every name maps to a controller that takes a FlexLink-v0 observation and returns a torque within ±max_torque."""
+    """Every name maps to a controller that takes a FlexLink-v0 observation and returns a torque within ±max_torque
+    (the sensor baselines, on the sensor observation, in tests/test_lqg.py); the memory policies return a state."""
     assert tuple(baselines) == BASELINE_NAMES and len(set(BASELINE_NAMES)) == len(BASELINE_NAMES)
     x = FlexibleLink(LinkParams()).static_state(0.0)
     obs = observation(x, 0.5, 0.0, 0.0)
     hold = FlexibleLink(LinkParams()).holding_torque(0.0)
     for name, policy in baselines.items():
+        if name in SENSOR_BASELINES:
+            continue
         torque, state = policy.predict(obs)
-        assert torque.shape == (1,) and torque.dtype == np.float32 and state is None, name
+        assert torque.shape == (1,) and torque.dtype == np.float32, name
+        assert (state is not None) == (name in MEMORY_NAMES), name
         assert abs(float(torque[0])) <= 50.0, name
         assert abs(float(torque[0]) - hold) > 1.0, name  # at rest 0.5 rad short of the target, every controller pushes
 

@@ -50,3 +50,58 @@ def plot_paper_manoeuvre(runs: Mapping[str, Rollout], path: str | Path) -> None:
     fig.tight_layout()
     fig.savefig(path, dpi=110)
     plt.close(fig)
+
+
+def payload_points(results: Mapping[str, Any]) -> list[Mapping[str, Any]]:
+    """The paper manoeuvre's points at ξ = the payload sweep's damping, from the robustness grid and
+    the sweep (one per payload ratio, ascending)."""
+    xi = results["payload_sweep"]["damping_ratio"]
+    pts = {p["payload_ratio"]: p for p in results["robustness"]["points"] if p["damping_ratio"] == xi}
+    pts.update({p["payload_ratio"]: p for p in results["payload_sweep"]["manoeuvres"]["paper_manoeuvre"]})
+    return [pts[r] for r in sorted(pts)]
+
+
+def plot_payload_robustness(results: Mapping[str, Any], path: str | Path, horizon: float = 1.0) -> None:
+    """Settling time [s] and residual tip amplitude [mm] against the payload ratio m_p/m on the paper
+    manoeuvre at the sweep's damping, one line per controller; a run that never settles is drawn at
+    the episode's end (`horizon` [s]) with an open marker."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+    import numpy as np
+
+    points = payload_points(results)
+    ratios = np.array([p["payload_ratio"] for p in points])
+    names = list(points[0]["controllers"])
+    fig, (ax_s, ax_r) = plt.subplots(2, 1, figsize=(8, 8), sharex=True)
+    cmap = plt.get_cmap("tab20")
+    for i, name in enumerate(names):
+        ms = [p["controllers"][name] for p in points]
+        if all(m.get("residual_tip_amplitude") is None for m in ms):
+            continue  # infeasible on every plant
+        style = dict(lw=2.2, color="k") if name == "ppo" else dict(lw=1.1, color=cmap(i % 20))
+        if name == "oracle_lqr":
+            style["ls"] = "--"
+        settle = np.array([np.nan if m.get("settling_time") is None else m["settling_time"] for m in ms])
+        never = np.array([m.get("residual_tip_amplitude") is not None and m.get("settling_time") is None for m in ms])
+        resid = np.array([np.nan if m.get("residual_tip_amplitude") is None else m["residual_tip_amplitude"] * 1e3
+                          for m in ms])
+        label = "oracle_lqr (knows the payload)" if name == "oracle_lqr" else name
+        ax_s.plot(ratios, settle, marker="o", ms=4, label=label, **style)
+        ax_s.plot(ratios[never], np.full(never.sum(), horizon), ls="none", marker="o", mfc="none", ms=6,
+                  color=style["color"])
+        ax_r.semilogy(ratios, np.maximum(resid, 1e-4), marker="o", ms=4, label=label, **style)
+    ax_s.axhline(horizon, color="grey", ls=":", lw=0.8)
+    ax_r.axhline(1.0, color="grey", ls=":", lw=0.8)
+    ax_s.set_ylabel("settling time [s] (open marker at 1 s: never)")
+    ax_r.set_ylabel("residual tip amplitude [mm]")
+    ax_r.set_xlabel("payload m_p / m (m = %.3g kg)" % (points[-1]["payload_mass"] / max(ratios[-1], 1e-12)))
+    ax_s.legend(ncol=3, fontsize=7)
+    for ax in (ax_s, ax_r):
+        ax.grid(alpha=0.3, which="both")
+    xi = results["payload_sweep"]["damping_ratio"]
+    fig.suptitle(f"paper manoeuvre with an unknown tip payload (ξ = {xi:g}): only oracle_lqr is told it")
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
