@@ -5,6 +5,7 @@ written."""
 
 from __future__ import annotations
 
+import logging
 import math
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
@@ -18,6 +19,8 @@ from flexlink_gym.task import FlexLinkTask
 
 from ..baselines import BASELINE_NAMES, SENSOR_BASELINES
 from ..rollout import eval_env_kwargs, fe_rollout, nominal_params, rollout
+
+log = logging.getLogger(__name__)
 
 CONTROLLERS = BASELINE_NAMES + ("ppo",)
 #: controllers that keep the nominal link's design on a perturbed plant: the feedback laws, the
@@ -33,6 +36,8 @@ DAMPING_RATIOS = (0.0, 0.01, 0.03)  # ξ of the robustness grid
 #: the payload sweep on every manoeuvre: 0.2 is no grid point (and no value training names)
 SWEEP_PAYLOAD_RATIOS = (0.0, 0.2, 0.45)
 SWEEP_DAMPING_RATIO = 0.01
+#: wall-time budget [s] of each bound's time-optimal search in the batches (a loaded machine is slow)
+SEARCH_BUDGET = 600.0
 
 
 def payload_plant(nominal: LinkParams, payload_ratio: float, damping_ratio: float) -> LinkParams:
@@ -199,7 +204,7 @@ def solve_plant_optima(cases: Sequence[PlantCase], env_kwargs: Mapping[str, Any]
     fronts: dict = {}
     for c in unique:
         fronts.setdefault(_key(c), {None}).update(c.bounds)
-    frontier_many([{**time_optimal_kwargs(c.manoeuvre, env_kwargs, c.params),
+    frontier_many([{**time_optimal_kwargs(c.manoeuvre, env_kwargs, c.params), "time_budget": SEARCH_BUDGET,
                     "bounds": sorted(fronts[_key(c)], key=lambda b: -math.inf if b is None else -b)} for c in unique],
                   workers=workers)
     min_cost_many([_min_cost_problem(c, env_kwargs) for c in unique], workers=workers, cache=True)
@@ -224,7 +229,7 @@ def add_plant_limits(cases: Sequence[PlantCase], env_kwargs: Mapping[str, Any], 
     frontier in one `frontier_many` batch (one task per plant, its bounds loosest first); the
     ratios are then read from the cache by `flexlink_gym.optimal.time_optimal_ratio`.
     """
-    from flexlink_gym.optimal import frontier_many, min_cost, time_optimal, time_optimal_ratio
+    from flexlink_gym.optimal import TimeOptimalError, frontier_many, min_cost, time_optimal, time_optimal_ratio
 
     solve_plant_optima(cases, env_kwargs, workers)
     bounds: dict = {}
@@ -239,7 +244,11 @@ def add_plant_limits(cases: Sequence[PlantCase], env_kwargs: Mapping[str, Any], 
                 b = _ratio_bound(kw, m["max_tip_deflection"])
                 if b < peak:  # at or above the free peak the free duration is the answer
                     bounds.setdefault(_key(c), (kw, set()))[1].add(b)
-    frontier_many([{**kw, "bounds": sorted(bs, reverse=True)} for kw, bs in bounds.values()], workers=workers)
+    try:
+        frontier_many([{**kw, "bounds": sorted(bs, reverse=True), "time_budget": SEARCH_BUDGET}
+                       for kw, bs in bounds.values()], workers=workers)
+    except TimeOptimalError as exc:  # the bounds solved before it are cached; the rest are solved below
+        log.warning("frontier batch: %s", exc)
     for c in cases:
         kw = time_optimal_kwargs(c.manoeuvre, env_kwargs, c.params)
         problem = _min_cost_problem(c, env_kwargs)
@@ -249,8 +258,11 @@ def add_plant_limits(cases: Sequence[PlantCase], env_kwargs: Mapping[str, Any], 
                          "min_cost_return": optimum})
         for m in c.controllers.values():
             peak = m.get("max_tip_deflection")
-            m["time_optimal_ratio"] = None if peak is None else time_optimal_ratio(
-                m.get("settling_time"), peak, cache=True, **kw)
+            try:
+                m["time_optimal_ratio"] = None if peak is None else time_optimal_ratio(
+                    m.get("settling_time"), peak, cache=True, **kw)
+            except TimeOptimalError as exc:  # no move within the search's horizon or budget: no ratio
+                m["time_optimal_ratio"], m["time_optimal_error"] = None, str(exc)
             ret = m.get("return")
             m["cost_ratio"] = None if ret is None or optimum >= 0 else float(ret) / float(optimum)
 
