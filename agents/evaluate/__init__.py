@@ -139,8 +139,10 @@ def evaluate_run(run_dir: str | Path, out_dir: str | Path, seed: int = 0, quick:
         "run_dir": str(run_dir), "model_file": model_file or RunDir.MODEL, "seed": int(seed), "quick": bool(quick),
         "env_kwargs": _plain(env_kwargs), "metrics": list(METRIC_NAMES + EXTRA_METRIC_NAMES) + ["cost_ratio"],
         "controllers": list(CONTROLLERS),
-        "wall_time_s": {"optima": round(solved - start, 2), "runs": round(ran - solved, 2),
-                        "total": round(time.time() - start, 2)},
+        "wall_time_s": round(time.time() - start, 2),
+        # [s] the first batch of solves (nominal plans, every plant's optima), the runs, the rest
+        "wall_time_parts_s": {"optima": round(solved - start, 2), "runs": round(ran - solved, 2),
+                              "limits_and_figures": round(time.time() - ran, 2)},
     }
     (out_dir / RunDir.EVALUATION).write_text(json.dumps(_plain(results), indent=1, allow_nan=False))
     (out_dir / "evaluation.md").write_text(markdown_report(results))
