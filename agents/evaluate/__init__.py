@@ -55,7 +55,8 @@ so the evaluation is deterministic given the seed (the seed only reaches env.res
   (`FlexLinkTask.score`): the return and the failure rules are the env's. Its ratios are those of
   the nominal modal link's limits.
 
-`--quick`: the paper manoeuvre on the nominal link only.
+`--quick`: the paper manoeuvre on the nominal link only. `--no-payload-limits`: every run, but
+the limits of the nominal link only (the payload plants' ratios null).
 """
 
 from __future__ import annotations
@@ -83,9 +84,12 @@ from .suite import (  # noqa: F401
 
 
 def evaluate_run(run_dir: str | Path, out_dir: str | Path, seed: int = 0, quick: bool = False, verbose: int = 1,
-                 model_file: str | None = None, video: bool = False, workers: int | None = None) -> dict[str, Any]:
+                 model_file: str | None = None, video: bool = False, workers: int | None = None,
+                 payload_limits: bool = True) -> dict[str, Any]:
     """Evaluate the run's policy and every baseline; writes evaluation.json, evaluation.md, plots.
-    workers: processes of the batch solves (default: the machine's cores)."""
+    workers: processes of the batch solves (default: the machine's cores); payload_limits: False
+    solves the limits of the nominal link only (the payload plants' time_optimal_ratio and
+    cost_ratio are then null, and meta.payload_limits says so)."""
     from flexlink_gym.optimal import FRONTIER_BOUNDS
 
     from ..policy import load_policy
@@ -101,7 +105,7 @@ def evaluate_run(run_dir: str | Path, out_dir: str | Path, seed: int = 0, quick:
     # 1. the plans of the nominal link and the optima of every plant: one parallel batch
     nominal_cases = {name: PlantCase(man, nominal, {}, bounds=FRONTIER_BOUNDS[1:] if name in figures else ())
                      for name, man in manoeuvres.items()}
-    plants = [] if quick else (
+    plants = [] if quick or not payload_limits else (
         [PlantCase(PAPER_MANOEUVRE, payload_plant(nominal, r, xi), {}) for r in PAYLOAD_RATIOS for xi in DAMPING_RATIOS]
         + [PlantCase(man, payload_plant(nominal, r, SWEEP_DAMPING_RATIO), {}) for man in manoeuvres.values()
            for r in SWEEP_PAYLOAD_RATIOS])
@@ -122,7 +126,13 @@ def evaluate_run(run_dir: str | Path, out_dir: str | Path, seed: int = 0, quick:
         results["fe_plant"] = {"n_elements": FE_ELEMENTS, "manoeuvre": "paper_manoeuvre",
                                "controllers": fe_plant_runs(policy, env_kwargs)}
         cases += [PlantCase(PAPER_MANOEUVRE, nominal, results["fe_plant"]["controllers"])]
-        cases += grid_cases(results["robustness"], env_kwargs) + sweep_cases(results["payload_sweep"], env_kwargs)
+        plant_cases = grid_cases(results["robustness"], env_kwargs) + sweep_cases(results["payload_sweep"], env_kwargs)
+        if payload_limits:
+            cases += plant_cases
+        else:  # not solved: null, never the nominal link's
+            for c in plant_cases:
+                for m in c.controllers.values():
+                    m.update(time_optimal_ratio=None, cost_ratio=None)
     ran = time.time()
     # 3. every run's bound on its plant's frontier: the second batch; then the ratios
     add_plant_limits(cases, env_kwargs, workers)
@@ -137,6 +147,7 @@ def evaluate_run(run_dir: str | Path, out_dir: str | Path, seed: int = 0, quick:
     results["summary"] = summarise(results, env_kwargs)
     results["meta"] = {
         "run_dir": str(run_dir), "model_file": model_file or RunDir.MODEL, "seed": int(seed), "quick": bool(quick),
+        "payload_limits": bool(payload_limits and not quick),
         "env_kwargs": _plain(env_kwargs), "metrics": list(METRIC_NAMES + EXTRA_METRIC_NAMES) + ["cost_ratio"],
         "controllers": list(CONTROLLERS),
         "wall_time_s": round(time.time() - start, 2),
@@ -168,6 +179,9 @@ def main(argv: list[str] | None = None) -> int:
     parser.add_argument("--model", default=None, help="model file in the run (default model.zip; e.g. best_model.zip)")
     parser.add_argument("--workers", type=int, default=None,
                         help="processes of the parallel optimal-control solves (default: the machine's cores)")
+    parser.add_argument("--no-payload-limits", action="store_true",
+                        help="solve the limits of the nominal link only: the payload plants' time_optimal_ratio "
+                             "and cost_ratio stay null (their cold solves take tens of minutes on 2 cores)")
     parser.add_argument("--video", action="store_true",
                         help="also write paper_manoeuvre.mp4/.gif: PPO beside the best paper profile and the LQR")
     ns = parser.parse_args(argv)
@@ -175,7 +189,7 @@ def main(argv: list[str] | None = None) -> int:
         if ns.workers is not None and ns.workers < 1:
             raise ValueError(f"--workers {ns.workers} is invalid: expected a whole number >= 1")
         evaluate_run(ns.run_dir, ns.out, seed=ns.seed, quick=ns.quick, model_file=ns.model, video=ns.video,
-                     workers=ns.workers)
+                     workers=ns.workers, payload_limits=not ns.no_payload_limits)
     except ValueError as exc:
         parser.error(str(exc))
     return 0

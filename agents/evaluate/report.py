@@ -114,6 +114,9 @@ def markdown_report(results: Mapping[str, Any]) -> str:
              "duration at the run's own peak |v_t|; cost / optimum: −return over −return of the plant's own "
              "`min_cost` optimum.", "",
              markdown_table(results["paper_manoeuvre"], "paper manoeuvre (0 → 0.5 rad in 0.2 s)")]
+    if results.get("meta", {}).get("payload_limits") is False and "robustness" in results:
+        parts.insert(3, "The payload plants' limits were not solved in this run (`--no-payload-limits`): their "
+                        "settling and cost ratios are null.\n")
     for name, per in results.get("manoeuvres", {}).items():
         man = OTHER_MANOEUVRES[name]
         parts.append(markdown_table(per, f"{name} ({man.theta0:g} → {man.target:g} rad in {man.duration:g} s)"))
