@@ -419,15 +419,18 @@ def make_baselines(params: LinkParams | dict | None = None, max_torque: float = 
     plan_kwargs = {**dict(env_kwargs or {}), "params": params, "max_torque": max_torque, "control_dt": control_dt}
     sim_dt = plan_kwargs.get("sim_dt", SIM_DT)
 
+    # the angles come from float32 observations: rounded to 1 µrad, a manoeuvre's plan is the one
+    # solved (and cached) for its exact angles, e.g. by the evaluation's batch
     def time_optimal_plan(theta0: float, target: float) -> np.ndarray:
         from flexlink_gym.optimal import time_optimal
 
-        return time_optimal(params, theta0, target, max_torque, None, control_dt, sim_dt, cache=True).torques
+        return time_optimal(params, round(theta0, 6), round(target, 6), max_torque, None, control_dt, sim_dt,
+                            cache=True).torques
 
     def min_cost_plan(theta0: float, target: float) -> np.ndarray:
         from flexlink_gym.optimal import min_cost
 
-        return min_cost(params, theta0, target, env_kwargs=plan_kwargs, cache=True).torques
+        return min_cost(params, round(theta0, 6), round(target, 6), env_kwargs=plan_kwargs, cache=True).torques
 
     for name, factory in (("time_optimal", time_optimal_plan), ("optimal", min_cost_plan)):
         out[name] = PlanPolicy(factory, out["lqr"], control_dt, max_torque, params.n_modes)
