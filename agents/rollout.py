@@ -5,7 +5,9 @@
     run.metrics["residual_tip_amplitude"]                          # [m]
 
 A policy is anything with SB3's `predict(obs, state, episode_start, deterministic)` on raw
-FlexLink-v0 observations, torque [N·m] out (the baselines, `FlexLinkPolicy`). The loop keeps
+FlexLink-v0 observations, torque [N·m] out (the baselines, `FlexLinkPolicy`); with
+`observation="sensors"` in the env kwargs it reads the sensor observation (`lqg`), and the
+metrics still come from the true state (`info["state"]`, `info["tip_deflection"]`). The loop keeps
 SB3's recurrent protocol: `state` is threaded from one call to the next, and `episode_start` is
 True on the first step of the episode only; a policy's `reset()`, when it has one, is called
 before the episode. Every episode is deterministic: one manoeuvre from rest in static

@@ -297,7 +297,8 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         from .evaluate import evaluate_run
 
         try:
-            evaluate_run(run_dir, run.evaluation, seed=int(config["seed"]), quick=args.quick_eval, verbose=args.verbose)
+            evaluate_run(run_dir, run.evaluation, seed=int(config["seed"]), quick=args.quick_eval, verbose=args.verbose,
+                         payload_limits=False)  # the payload plants' limits: `python -m agents.evaluate RUN` (slow cold)
         except KeyboardInterrupt:
             print(f"\ninterrupted during the final evaluation: the trained model is saved ({run.model}, "
                   f"{model.num_timesteps} steps); no evaluation was written. Evaluate it with "

@@ -200,7 +200,8 @@ def run_trial(config: Mapping[str, Any], plan: Mapping[str, Any]) -> None:
     if state == "trained":
         from ..evaluate import evaluate_run  # what train() runs after training
 
-        evaluate_run(run_dir, RunDir(run_dir).evaluation, seed=seed, quick=args.quick_eval, verbose=args.verbose)
+        evaluate_run(run_dir, RunDir(run_dir).evaluation, seed=seed, quick=args.quick_eval, verbose=args.verbose,
+                     payload_limits=False)  # as train() evaluates
     elif not skipped:
         if run_dir.exists():
             shutil.rmtree(run_dir)  # an interrupted or replaced run restarts from scratch (reproducible)
