@@ -62,11 +62,12 @@ from flexlink_gym.payload_control import (LQI_WEIGHTS, PAYLOAD_LQR_WEIGHTS, Adap
                                           LQISettings, RLSSettings, convergence_time, feedback)
 
 from .baselines import AdaptiveLQRPolicy, LQIPolicy, LQRPolicy, OracleLQRPolicy
-from .evaluate import rollout
+from .rollout import rollout
+from .evaluate.suite import DAMPING_RATIOS as GRID_DAMPING_RATIOS
+from .evaluate.suite import PAYLOAD_RATIOS as GRID_PAYLOAD_RATIOS
+from .run_files import write_json
 
 CONTROLLERS = ("lqr", "lqi", "adaptive_lqr", "oracle_lqr")
-GRID_PAYLOAD_RATIOS = (0.0, 0.15, 0.3, 0.45)
-GRID_DAMPING_RATIOS = (0.0, 0.01, 0.03)
 HELDOUT_PAYLOAD_RATIOS = (0.2, 0.5)
 HELDOUT_DAMPING = 0.02
 TUNING_PAYLOAD_RATIOS = (0.1, 0.25, 0.4)
@@ -362,8 +363,7 @@ def main(argv=None) -> int:
         print(f"\n{name} on the grid:\n\n{comparison(result['grid'], name)}")
         print(f"\n{name} on the held-out points:\n\n{comparison(result['heldout'], name)}")
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1))
+        write_json(args.json, result, indent=1)
     return 0
 
 

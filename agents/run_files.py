@@ -54,12 +54,18 @@ def statistics_dict(vecnorm) -> dict[str, Any]:
     return out
 
 
+def write_json(path: str | Path, data: Any, indent: int | None = None) -> None:
+    """Write plain data to `path` as JSON, creating its folder (a temporary file, then renamed)."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(path.name + ".tmp")
+    tmp.write_text(json.dumps(data, indent=indent))
+    tmp.replace(path)
+
+
 def save_statistics(vecnorm, path: str | Path) -> None:
     """Write a VecNormalize's statistics to `path` as JSON (written to a temporary file, then renamed)."""
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp")
-    tmp.write_text(json.dumps(statistics_dict(vecnorm)))
-    tmp.replace(path)
+    write_json(path, statistics_dict(vecnorm))
 
 
 def save_model_and_statistics(model, vecnorm, model_path: str | Path, stats_path: str | Path) -> None:

@@ -51,6 +51,7 @@ from flexlink_gym.task import ObservationLayout
 
 from .baselines import LQGPolicy, LQRPolicy
 from .rollout import Rollout, rollout
+from .run_files import write_json
 
 #: lqg variants: {name: sensor settings of both the env and the filter}
 VARIANTS: dict[str, dict[str, Any]] = {
@@ -243,8 +244,7 @@ def main(argv=None) -> int:
         print("\nStep rates (best of the interleaved windows):\n")
         print(speed_table(result["speed"]["env_steps_per_s"]))
     if args.json is not None:
-        args.json.parent.mkdir(parents=True, exist_ok=True)
-        args.json.write_text(json.dumps(result, indent=1))
+        write_json(args.json, result, indent=1)
     return 0
 
 
