@@ -65,6 +65,7 @@ from .baselines import AdaptiveLQRPolicy, LQIPolicy, LQRPolicy, OracleLQRPolicy
 from .rollout import rollout
 from .evaluate.suite import DAMPING_RATIOS as GRID_DAMPING_RATIOS
 from .evaluate.suite import PAYLOAD_RATIOS as GRID_PAYLOAD_RATIOS
+from .evaluate.suite import payload_plant
 from .run_files import write_json
 
 CONTROLLERS = ("lqr", "lqi", "adaptive_lqr", "oracle_lqr")
@@ -79,8 +80,9 @@ NEVER = 2.0  # [s] the settling time scored for a run that never settles
 MAX_TORQUE_VARIATION = 300.0  # [N·m] the tuning's constraint (the issue's target)
 
 
-def plant(ratio: float, damping: float, nominal: LinkParams = LinkParams()) -> LinkParams:
-    return nominal.replace(payload_mass=ratio * nominal.link_mass, damping_ratio=damping)
+def plant(ratio: float, damping: float) -> LinkParams:
+    """The Table-1 link with a payload of `ratio` × its mass and damping ξ (the evaluation's plants)."""
+    return payload_plant(LinkParams(), ratio, damping)
 
 
 class _EstimateRecorder:
