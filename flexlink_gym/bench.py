@@ -23,11 +23,13 @@ single ≥ 0.5 × CartPole-v1; vector at N = 1024 ≥ 0.25 × CartPoleVectorEnv.
 
 `--optimal` times `flexlink_gym.optimal` instead, the reference and the fast solve side by side in
 one run, every solve cold (a fresh cache directory each): `min_cost` on the three check
-manoeuvres (serial starts, as before, against `min_cost_many` with the starts in parallel), one
-time-optimal bound and a whole frontier (search="bisect", the search of earlier versions, against
-the default "descend"), and the warm start's 48-plan batch estimated from the measured start
-times. It prints the returns and durations beside the timings, so that a reader sees they match.
-Then (alone with `--compiled-only`) `min_cost` uncompiled (the reference) against
+manoeuvres and two payload plants (hessian="exact" with serial starts, as before, against
+hessian="objective" through `min_cost_many` with the starts in parallel), the unconstrained and
+one bounded time-optimal move and a whole frontier (search="bisect" with the exact Hessian, the
+solves of earlier versions, against the defaults "descend" and "objective"), and the warm start's
+48-plan batch (measured fast, estimated for the reference from its start times). It prints the
+returns and durations beside the timings, so that a reader sees where they match.
+`--optimal --compiled-only` prints instead `min_cost` uncompiled (the reference) against
 `min_cost(compiled=True)` on the check manoeuvres and two payload plants, all served by ONE
 compiled library, whose one-time compile is timed on its own row; each row lists every start's
 return, so that it shows which start wins and by how much.
@@ -237,8 +239,24 @@ def _timed(fn):
     return out, time.perf_counter() - t0
 
 
+def _warm_start_manoeuvres(count: int = 48, seed: int = 0) -> list[tuple[float, float]]:
+    """(θ0, target) of FlexLink-v0's first `count` resets with the default warm start's move range."""
+    from flexlink_gym.task import ObservationLayout
+    from flexlink_gym.vector_env import FlexLinkVectorEnv
+
+    envs = FlexLinkVectorEnv(count, move_range=(-0.9, 0.9))
+    obs, _ = envs.reset(seed=seed)
+    lay = ObservationLayout(envs.task.n)
+    envs.close()
+    return [(float(a), float(b)) for a, b in zip(obs[:, lay.theta0], obs[:, lay.target])]
+
+
 def optimal_rows(workers: int | None = None, bound: float = 0.065) -> list[str]:
-    """The reference and the fast optimal-control solves side by side (markdown lines)."""
+    """The reference and the fast optimal-control solves side by side (markdown lines).
+
+    reference: CasADi's exact Hessian of the Lagrangian, starts solved one after another, the
+    bisection; fast: the objective's Hessian with the compiled constraint Jacobian
+    (`flexlink_gym.optimal.derivatives`), starts in parallel, the descending search."""
     import os
     import tempfile
 
@@ -248,30 +266,44 @@ def optimal_rows(workers: int | None = None, bound: float = 0.065) -> list[str]:
     lines = [f"optimal control, cold, {workers} worker process(es) for the parallel rows", "",
              "| problem | reference | ref. time [s] | fast | fast time [s] | speed-up | match |",
              "|---|---|---:|---|---:|---:|---|"]
+    per = lambda p: ", ".join(f"{r:.4f}" for r in p.info["starts"])  # noqa: E731
     start_times = []
-    for name, (theta0, target) in optimal.CHECK_MANOEUVRES.items():
-        ref, t_ref = _timed(lambda: optimal.min_cost(None, theta0, target))
-        [new], t_new = _timed(lambda: optimal.min_cost_many([{"theta0": theta0, "target": target}], workers=workers))
+    for name, params, (theta0, target) in [(n, None, m) for n, m in optimal.CHECK_MANOEUVRES.items()] + [
+            (f"paper, {', '.join(f'{k} {v:g}' for k, v in p.items())}", p, (0.0, 0.5)) for p in COMPILED_PLANTS]:
+        ref, t_ref = _timed(lambda: optimal.min_cost(params, theta0, target, hessian="exact"))
+        [new], t_new = _timed(lambda: optimal.min_cost_many(
+            [{"params": params, "theta0": theta0, "target": target, "hessian": "objective"}], workers=workers))
         start_times.append(t_ref)
-        rel = abs(new.ret - ref.ret) / abs(ref.ret)
-        lines.append(f"| min_cost {name} | serial starts: return {ref.ret:.6f} | {t_ref:.1f} | parallel starts: "
-                     f"return {new.ret:.6f} | {t_new:.1f} | {t_ref / t_new:.2f} | rel. {rel:.1e} |")
+        rel = (new.ret - ref.ret) / abs(ref.ret)
+        lines.append(f"| min_cost {name} | exact, serial starts: {ref.ret:.6f} ({per(ref)}) | {t_ref:.1f} | "
+                     f"objective, parallel starts: {new.ret:.6f} ({per(new)}) | {t_new:.1f} | {t_ref / t_new:.2f} | "
+                     f"{rel:+.1e} ({'better' if rel > 1e-4 else 'worse' if rel < -1e-4 else 'equal'}) |")
     with tempfile.TemporaryDirectory() as d:
-        ref, t_ref = _timed(lambda: optimal.time_optimal(max_tip_deflection=bound, search="bisect"))
-        new, t_new = _timed(lambda: optimal.time_optimal(max_tip_deflection=bound, search="descend"))
-        lines.append(f"| time_optimal {1e3 * bound:g} mm | bisect: {ref.steps} steps, {len(ref.info['log'])} probes | "
-                     f"{t_ref:.1f} | descend: {new.steps} steps, {len(new.info['log'])} probes | {t_new:.1f} | "
-                     f"{t_ref / t_new:.2f} | {'equal' if ref.steps == new.steps else 'DIFFERENT'} |")
-        ref, t_ref = _timed(lambda: optimal.frontier(search="bisect", cache=os.path.join(d, "bisect")))
-        new, t_new = _timed(lambda: optimal.frontier(search="descend", cache=os.path.join(d, "descend")))
+        ref, t_ref = _timed(lambda: optimal.time_optimal(hessian="exact", search="bisect"))
+        new, t_new = _timed(lambda: optimal.time_optimal())
+        lines.append(f"| time_optimal unconstrained | bisect, exact: {ref.steps} steps, {len(ref.info['log'])} probes | "
+                     f"{t_ref:.1f} | descend, objective: {new.steps} steps, {len(new.info['log'])} probes | "
+                     f"{t_new:.1f} | {t_ref / t_new:.2f} | {'equal' if ref.steps == new.steps else 'DIFFERENT'} |")
+        ref, t_ref = _timed(lambda: optimal.time_optimal(max_tip_deflection=bound, hessian="exact", search="bisect"))
+        new, t_new = _timed(lambda: optimal.time_optimal(max_tip_deflection=bound))
+        lines.append(f"| time_optimal {1e3 * bound:g} mm | bisect, exact: {ref.steps} steps, {len(ref.info['log'])} "
+                     f"probes | {t_ref:.1f} | descend, objective: {new.steps} steps, {len(new.info['log'])} probes | "
+                     f"{t_new:.1f} | {t_ref / t_new:.2f} | {'equal' if ref.steps == new.steps else 'DIFFERENT'} |")
+        ref, t_ref = _timed(lambda: optimal.frontier(search="bisect", hessian="exact", cache=os.path.join(d, "ref")))
+        new, t_new = _timed(lambda: optimal.frontier(cache=os.path.join(d, "fast")))
         steps = lambda f: "/".join(str(round(x / 0.005)) for x in f.durations)  # noqa: E731
-        lines.append(f"| frontier ({len(ref.bounds)} bounds) | bisect: {steps(ref)} steps | {t_ref:.1f} | "
-                     f"descend: {steps(new)} steps | {t_new:.1f} | {t_ref / t_new:.2f} | "
+        lines.append(f"| frontier ({len(ref.bounds)} bounds) | bisect, exact: {steps(ref)} steps | {t_ref:.1f} | "
+                     f"descend, objective: {steps(new)} steps | {t_new:.1f} | {t_ref / t_new:.2f} | "
                      f"{'equal' if np.array_equal(ref.durations, new.durations) else 'DIFFERENT'} |")
+    manoeuvres = _warm_start_manoeuvres()
+    problems = [{"theta0": a, "target": b, "rigid_durations": (0.25,)} for a, b in manoeuvres]
+    plans, t_batch = _timed(lambda: optimal.min_cost_many([{**p, "hessian": "objective"} for p in problems],
+                                                          workers=workers))
     mean = sum(start_times) / len(start_times)
-    lines += ["", f"48-plan batch (estimate from the min_cost rows above; the warm start uses one start a plan): "
-              f"serial {48 * mean / 3:.0f} s, over {workers} processes ~{48 * mean / 3 / workers:.0f} s "
-              f"(plus ~2 s to start each process)"]
+    lines += ["", f"the warm start's 48 plans (one start each, FlexLink-v0's first 48 resets): objective Hessian over "
+              f"{workers} processes, measured: {t_batch:.0f} s (mean return {np.mean([p.ret for p in plans]):.4f}); "
+              f"exact Hessian, estimated from the min_cost rows above: serial {48 * mean / 3:.0f} s, over {workers} "
+              f"processes ~{48 * mean / 3 / workers:.0f} s"]
     return lines
 
 
@@ -333,7 +365,7 @@ def main(argv: list[str] | None = None) -> None:
     if args.compiled_only and not args.optimal:
         parser.error("--compiled-only is invalid without --optimal")
     if args.optimal:
-        print("\n".join(([] if args.compiled_only else optimal_rows(args.workers)) + compiled_rows()), flush=True)
+        print("\n".join(compiled_rows() if args.compiled_only else optimal_rows(args.workers)), flush=True)
         return
     if not args.seconds > 0:
         parser.error(f"--seconds={args.seconds!r} is invalid: expected a number > 0")

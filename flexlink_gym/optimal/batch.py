@@ -30,11 +30,12 @@ def _min_cost_start(problem: dict, start: int):
     """(plan, info) of one start of one `min_cost` problem (a worker's task)."""
     s, K, stage_cost, weights, starts, _ = _min_cost_problem(**_min_cost_args(problem))
     return _min_cost_solver(s, K, stage_cost, weights, problem.get("max_iter", 400),
-                            problem.get("expand", False), problem.get("compiled", False))(starts[start])
+                            problem.get("expand", False), problem.get("compiled", False),
+                            problem.get("hessian", "exact"))(starts[start])
 
 
 _MIN_COST_ARGS = ("params", "theta0", "target", "env_kwargs", "stage_cost", "weights", "warm_start", "max_iter",
-                  "rigid_durations", "compiled")
+                  "rigid_durations", "compiled", "hessian")
 
 
 def _min_cost_args(problem: dict) -> dict:

@@ -21,6 +21,7 @@ from ..physics.params import LinkParams
 from ..physics import core
 from .cache import CACHE_VERSION, _cache_file, _read_cached, _write_cached
 from .compiled import solver_library
+from .derivatives import check_hessian, nlp_options
 from .transcription import (_IPOPT, Plan, _rigid_torques, _scale, _setup, _Setup, _Transcription, ca,
                             plant_step_function, raise_if_interrupted)
 
@@ -65,7 +66,7 @@ def stage_costs(stage_cost: StageCost, w, s_or_plan, states: np.ndarray, torques
 
 
 def _min_cost_problem(params, theta0, target, env_kwargs, stage_cost, weights, warm_start, max_iter,
-                      rigid_durations, compiled=False):
+                      rigid_durations, compiled=False, hessian="exact"):
     """Validated inputs of `min_cost`: (setup, K, stage_cost, weights, starts, cache key)."""
     kw = _task_kwargs(env_kwargs)
     if params is not None:
@@ -81,6 +82,7 @@ def _min_cost_problem(params, theta0, target, env_kwargs, stage_cost, weights, w
     max_iter = check_integer("max_iter", max_iter, 1)
     if compiled not in (True, False):
         raise ValueError(f"compiled={compiled!r} is invalid: expected True or False")
+    check_hessian(hessian)
     s = _setup(t.params, theta0, target, t.max_torque, t.control_dt, t.sim_dt)
     K = t.episode_steps
     if warm_start is None:
@@ -106,7 +108,8 @@ def _min_cost_problem(params, theta0, target, env_kwargs, stage_cost, weights, w
         {"v": CACHE_VERSION, "problem": "min_cost", "params": dataclasses.asdict(s.params), "theta0": s.theta0,
          "target": s.target, "max_torque": s.max_torque, "control_dt": s.control_dt, "sim_dt": s.sim_dt,
          "steps": K, "cost": getattr(stage_cost, "__qualname__", repr(stage_cost)), "weights": weights.tolist(),
-         "starts": durations, "max_iter": max_iter, **({"compiled": True} if compiled else {})}, sort_keys=True,
+         "starts": durations, "max_iter": max_iter, **({"compiled": True} if compiled else {}),
+         **({} if compiled or hessian == "exact" else {"hessian": hessian})}, sort_keys=True,
         default=list)
     return s, K, stage_cost, weights, starts, key
 
@@ -121,7 +124,7 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
              env_kwargs: Mapping[str, Any] | None = None, stage_cost: StageCost | None = None, weights=None,
              warm_start: np.ndarray | None = None, max_iter: int = 400, expand: bool = False,
              rigid_durations: Sequence[float] = (0.2, 0.25, 0.3),
-             cache: bool | str | os.PathLike = False, compiled: bool = False) -> Plan:
+             cache: bool | str | os.PathLike = False, compiled: bool = False, hessian: str = "exact") -> Plan:
     """The open-loop optimum over one episode of Σ stage costs (default: FlexLink-v0's own reward).
 
     The episode is that of FlexLink-v0 made with `env_kwargs` (params given here override its
@@ -152,17 +155,24 @@ def min_cost(params: LinkParams | Mapping[str, Any] | None = None, theta0: float
     default) keeps the results of earlier versions (`python -m flexlink_gym.bench --optimal
     --compiled-only` prints this comparison). Without a C compiler True solves uncompiled, with a
     warning; a custom stage_cost or expand=True is refused. The cache key records compiled=True.
+    hessian: "exact" (the default: CasADi's Hessian of the whole Lagrangian, the results of earlier
+    versions) or "objective" (the objective's Hessian alone, with the exact constraint Jacobian:
+    `flexlink_gym.optimal.derivatives`), ~5x faster. Both converge to KKT points of the same problem,
+    but IPOPT takes other steps and, the problem not being convex, often ends in another local
+    optimum: on the 48 single-start plans of the default warm start, "objective" was better on 18 (by up
+    to 2.7 %), equal to 1e-4 on 20 and worse on 10 (by up to 2.2 %); mean return −50.07 against −50.22
+    (`python -m flexlink_gym.bench --optimal` prints such a comparison). The cache key records it.
     `min_cost_many` solves many (and each one's starts) in parallel.
     """
     s, K, stage_cost, weights, starts, key = _min_cost_problem(params, theta0, target, env_kwargs, stage_cost,
                                                                weights, warm_start, max_iter, rigid_durations,
-                                                               compiled)
+                                                               compiled, hessian)
     store = _cache_file(cache, "min_cost", key) if cache and key is not None else None
     if store is not None:
         hit = _read_cached(store, key)
         if hit is not None:
             return _cached_min_cost(s, hit, stage_cost, weights)
-    solve = _min_cost_solver(s, K, stage_cost, weights, max_iter, expand, compiled)
+    solve = _min_cost_solver(s, K, stage_cost, weights, max_iter, expand, compiled, hessian)
     results = []
     for ws in starts:
         results.append(solve(ws))
@@ -194,7 +204,7 @@ def _best_start(results: list, store: Path | None, key: str | None) -> Plan:
 
 
 def _min_cost_solver(s: _Setup, K: int, stage_cost, weights, max_iter: int, expand: bool,
-                     compiled: bool = False):
+                     compiled: bool = False, hessian: str = "exact"):
     """A function warm-start torques -> (plan, info) for the min-cost problem over K steps.
 
     compiled: the parametric NLP of `_parametric_nlp` as compiled C (the plant's own NLP on
@@ -228,7 +238,8 @@ def _min_cost_solver(s: _Setup, K: int, stage_cost, weights, max_iter: int, expa
     f = ca.sum2(stage.map(K)(X[:, 1:], tau, prev))
     opts = dict(_IPOPT, max_iter=max_iter, tol=1e-9)
     nlp = {"x": tr.w, "f": f, "g": ca.vertcat(*tr.g)}
-    solver = ca.nlpsol("solver", "ipopt", nlp, {"ipopt": opts, "print_time": False, "expand": expand})
+    solver = ca.nlpsol("solver", "ipopt", nlp, {"ipopt": opts, "print_time": False, "expand": expand,
+                                                **(nlp_options(tr, f, hessian) if not expand else {})})
     lbx = np.concatenate([tr.lbz.ravel(order="F"), tr.lbu])
     ubx = np.concatenate([tr.ubz.ravel(order="F"), tr.ubu])
 

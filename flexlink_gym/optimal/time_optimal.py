@@ -19,6 +19,7 @@ from ..defaults import CONTROL_DT, MAX_TORQUE, SIM_DT
 from ..physics.checks import check_real
 from ..physics.params import LinkParams
 from .cache import _bound_key, _Cache
+from .derivatives import check_hessian
 from .transcription import Plan, _resample, _rigid_torques, _scale, _setup, _Setup, _Transcription, ca
 
 log = logging.getLogger(__package__)  # progress of long solves (INFO)
@@ -44,7 +45,7 @@ _TERMINAL_TOL = 1e-6  # replayed end state vs static rest at target (scaled unit
 
 
 def _feasible_move(s: _Setup, N: int, bound: float | None, warm: np.ndarray, smooth: float = 1.0,
-                   max_wall_time: float | None = None, max_iter: int | None = None):
+                   max_wall_time: float | None = None, max_iter: int | None = None, hessian: str = "objective"):
     """A rest-to-rest move in N steps, or None. Returns (torques, info)."""
     states0 = s.simulate(warm)
     tr = _Transcription(s, N, _scale(s, states0))
@@ -53,7 +54,7 @@ def _feasible_move(s: _Setup, N: int, bound: float | None, warm: np.ndarray, smo
     u = tr.U
     prev = ca.horzcat(ca.DM([[s.hold0 / s.max_torque]]), u[:, :-1])
     f = smooth * (ca.sumsqr(u - prev) + (s.hold_f / s.max_torque - u[0, -1]) ** 2)
-    torques, fval, status, elapsed, iters = tr.solve(f, warm, states0, max_wall_time, max_iter)
+    torques, fval, status, elapsed, iters = tr.solve(f, warm, states0, max_wall_time, max_iter, hessian)
     torques = np.clip(torques, -s.max_torque, s.max_torque)
     xs = s.simulate(torques)
     D = tr.D
@@ -79,8 +80,9 @@ class _Search:
     """The feasibility probes of one time-optimal search, within a horizon and a time budget."""
 
     def __init__(self, s: _Setup, bound: float | None, max_steps: int, time_budget: float, log: list,
-                 max_iter: int | None = None):
+                 max_iter: int | None = None, hessian: str = "objective"):
         self.s, self.bound, self.max_steps, self.log, self.max_iter = s, bound, max_steps, log, max_iter
+        self.hessian = hessian
         self.time_budget = time_budget
         self.deadline = time.perf_counter() + time_budget
 
@@ -88,7 +90,8 @@ class _Search:
         remaining = self.deadline - time.perf_counter()
         if remaining <= 0:
             raise self.error("budget")
-        tq, info = _feasible_move(self.s, N, self.bound, warm, max_wall_time=remaining, max_iter=self.max_iter)
+        tq, info = _feasible_move(self.s, N, self.bound, warm, max_wall_time=remaining, max_iter=self.max_iter,
+                                  hessian=self.hessian)
         self.log.append(info)
         log.info("time_optimal bound %s: N=%d %s (%d iterations, %.2f s)", self.bound, N, info["status"],
                  info["iters"], info["time"])
@@ -102,7 +105,7 @@ class _Search:
         if tq is None and info["status"] != "Infeasible_Problem_Detected":
             tq, info2 = _feasible_move(self.s, N, self.bound, _rigid_torques(self.s, N),
                                        max_wall_time=max(1e-3, self.deadline - time.perf_counter()),
-                                       max_iter=self.max_iter)
+                                       max_iter=self.max_iter, hessian=self.hessian)
             info = {**info2, "first": info}
             self.log[-1] = info
             if info2["status"] == "Maximum_WallTime_Exceeded":
@@ -190,10 +193,11 @@ _SEARCH = {"descend": _descend, "bisect": _bisect}
 _PROBE_ITER = {"descend": 200, "bisect": None}
 
 
-def _check_search_args(max_tip_deflection, max_duration, time_budget, search, control_dt):
+def _check_search_args(max_tip_deflection, max_duration, time_budget, search, control_dt, hessian="objective"):
     bound = check_real("max_tip_deflection", max_tip_deflection, 0.0, low_open=True, unit="m", optional=True)
     max_duration = check_real("max_duration", max_duration, 0.0, low_open=True, unit="s")
     time_budget = check_real("time_budget", time_budget, 0.0, low_open=True, unit="s")
+    check_hessian(hessian)
     if search not in _SEARCH:
         raise ValueError(f"search={search!r} is invalid: expected one of {', '.join(map(repr, SEARCHES))}")
     if max_duration < control_dt:
@@ -206,7 +210,7 @@ def time_optimal(params: LinkParams | Mapping[str, Any] | None = None, theta0: f
                  max_torque: float = MAX_TORQUE, max_tip_deflection: float | None = None,
                  control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT,
                  cache: bool | str | os.PathLike | None = False, max_duration: float = MAX_DURATION,
-                 time_budget: float = TIME_BUDGET, search: str = "descend") -> Plan:
+                 time_budget: float = TIME_BUDGET, search: str = "descend", hessian: str = "objective") -> Plan:
     """The shortest rest-to-rest move θ0 → target on the env's discretisation.
 
     Ends exactly at rest in static equilibrium at the target (θ = target, θ̇ = 0, ȧ = 0,
@@ -219,21 +223,22 @@ def time_optimal(params: LinkParams | Mapping[str, Any] | None = None, theta0: f
     TIME_BUDGET = 120 s): the wall time of the search. TimeOptimalError (a RuntimeError) when no move
     is found within the horizon or the budget is spent, listing every step count tried.
     search: "descend" (default) or "bisect" (the reference), see the module docstring.
+    hessian: "objective" (default) or "exact" (the reference), see `flexlink_gym.optimal.derivatives`.
     """
     s = _setup(params, theta0, target, max_torque, control_dt, sim_dt)
     bound, max_duration, time_budget = _check_search_args(max_tip_deflection, max_duration, time_budget, search,
-                                                          s.control_dt)
+                                                          s.control_dt, hessian)
     if bound is not None:
         start = max(abs(s.link.tip_deflection(s.x0)), abs(s.link.tip_deflection(s.xf)))
         if start > bound:
             raise ValueError(f"max_tip_deflection={max_tip_deflection!r} is invalid: the static sag at the start or "
                              f"the target ({start:.4g} m) already exceeds it")
     store = _Cache(s, cache) if cache else None
-    return _time_optimal(s, bound, store, max_duration, time_budget, search)
+    return _time_optimal(s, bound, store, max_duration, time_budget, search, hessian)
 
 
 def _time_optimal(s: _Setup, bound: float | None, store: "_Cache | None", max_duration: float, time_budget: float,
-                  search: str) -> Plan:
+                  search: str, hessian: str = "objective") -> Plan:
     t0 = time.perf_counter()
     lo, hi, hi_tq, guess = None, None, None, None
     if store is not None:
@@ -246,8 +251,8 @@ def _time_optimal(s: _Setup, bound: float | None, store: "_Cache | None", max_du
         guess = store.guess(bound)
     probes: list = []
     max_steps = max(1, int(math.floor(max_duration / s.control_dt + 1e-9)))
-    N, tq, lo = _SEARCH[search](_Search(s, bound, max_steps, time_budget, probes, _PROBE_ITER[search]), lo, hi,
-                                hi_tq, guess)
+    N, tq, lo = _SEARCH[search](_Search(s, bound, max_steps, time_budget, probes, _PROBE_ITER[search], hessian),
+                                lo, hi, hi_tq, guess)
     elapsed = time.perf_counter() - t0
     plan = s.plan(tq, solve_time=elapsed, info={"bracket": (lo, N), "log": probes, "cached": False,
                                                 "first_solve_time": elapsed})
@@ -316,16 +321,16 @@ FRONTIER_BOUNDS = (None, 0.13, 0.1, 0.08, 0.065, 0.05, 0.04, 0.03)  # [m] defaul
 def frontier(params=None, theta0: float = 0.0, target: float = 0.5, bounds: Sequence[float | None] = FRONTIER_BOUNDS,
              max_torque: float = MAX_TORQUE, control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT,
              cache: bool | str | os.PathLike = True, max_duration: float = MAX_DURATION,
-             time_budget: float = TIME_BUDGET, search: str = "descend") -> Frontier:
+             time_budget: float = TIME_BUDGET, search: str = "descend", hessian: str = "objective") -> Frontier:
     """Durations of `time_optimal` for each bound on peak |v_t| [m], solved loosest first so each
     solve is bracketed and seeded by the ones before it (in memory when cache=False), and cached on
-    disk. time_budget [s] applies to each bound's search."""
+    disk. time_budget [s] applies to each bound's search; search and hessian as in `time_optimal`."""
     s = _setup(params, theta0, target, max_torque, control_dt, sim_dt)
     try:
         bounds = tuple(bounds)
     except TypeError:
         raise ValueError(f"bounds={bounds!r} is invalid: expected a sequence of None or numbers > 0 [m]") from None
-    checked = [_check_search_args(b, max_duration, time_budget, search, s.control_dt)[0] for b in bounds]
+    checked = [_check_search_args(b, max_duration, time_budget, search, s.control_dt, hessian)[0] for b in bounds]
     sag = max(abs(s.link.tip_deflection(s.x0)), abs(s.link.tip_deflection(s.xf)))
     for b in checked:
         if b is not None and b < sag:
@@ -333,7 +338,7 @@ def frontier(params=None, theta0: float = 0.0, target: float = 0.5, bounds: Sequ
     store = _Cache(s, cache) if cache else (_Cache(s, None) if search == "descend" else None)
     plans = {}
     for b in sorted(checked, key=lambda b: -math.inf if b is None else -b):
-        plans[_bound_key(b)] = _time_optimal(s, b, store, max_duration, time_budget, search)
+        plans[_bound_key(b)] = _time_optimal(s, b, store, max_duration, time_budget, search, hessian)
     got = [plans[_bound_key(b)] for b in checked]
     return Frontier(bounds=tuple(bounds), durations=np.array([p.duration for p in got]),
                     peaks=np.array([p.max_tip_deflection for p in got]),

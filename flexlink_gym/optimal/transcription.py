@@ -83,10 +83,24 @@ def _rk4(x, tau, cf, n, h, substeps, sin, cos):
     return x
 
 
+_STEP_FUNCTIONS: dict = {}  # (row bytes, control_dt, sim_dt) -> step_function, the last few built
+_STEP_FUNCTIONS_KEPT = 32
+
+
 def step_function(coef_row: np.ndarray, control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT) -> "ca.Function":
     """CasADi Function step(x (S,), τ) -> x after control_dt: RK4 substeps of sim_dt with τ held,
-    from the coefficient row `coef_row` (P,) exactly as `core.step(x, τ, control_dt, substeps, row)`."""
+    from the coefficient row `coef_row` (P,) exactly as `core.step(x, τ, control_dt, substeps, row)`.
+    Built once per row and time steps in a process (~60 ms each), then reused."""
     row = np.asarray(coef_row, dtype=float).ravel()
+    key = (row.tobytes(), float(control_dt), float(sim_dt))
+    if key not in _STEP_FUNCTIONS:
+        if len(_STEP_FUNCTIONS) >= _STEP_FUNCTIONS_KEPT:
+            _STEP_FUNCTIONS.pop(next(iter(_STEP_FUNCTIONS)))
+        _STEP_FUNCTIONS[key] = _build_step_function(row, control_dt, sim_dt)
+    return _STEP_FUNCTIONS[key]
+
+
+def _build_step_function(row: np.ndarray, control_dt: float, sim_dt: float) -> "ca.Function":
     n = core.n_from_row_size(row.size)
     substeps = _substeps(control_dt, sim_dt)
     S = 2 + 2 * n
@@ -254,12 +268,9 @@ class _Transcription:
         U = ca.MX.sym("u", 1, N)
         X = Z * ca.repmat(ca.DM(self.D), 1, N + 1)
         tau = U * s.max_torque
-        Xn = F.map(N)(X[:, :-1], tau)
-        defects = (Xn - X[:, 1:]) / ca.repmat(ca.DM(self.D), 1, N)
-        tip = ca.DM(s.link.model.tip).T @ X[1:s.n + 1, :]
-        self.Z, self.U, self.X, self.tau, self.tip = Z, U, X, tau, tip
+        self.Z, self.U, self.X, self.tau = Z, U, X, tau
         self.w = ca.vertcat(ca.vec(Z), ca.vec(U))
-        self.g = [ca.vec(defects), ca.vec(tip)]
+        self.g = self.constraints(F.map(N)(X[:, :-1], tau))
         self.lbg = [np.zeros(S * N), np.full(N + 1, -np.inf)]
         self.ubg = [np.zeros(S * N), np.full(N + 1, np.inf)]
         self.lbz = np.full((S, N + 1), -np.inf)
@@ -267,6 +278,12 @@ class _Transcription:
         self.lbz[:, 0] = self.ubz[:, 0] = s.x0 / self.D
         self.lbu = np.full(N, -1.0)
         self.ubu = np.full(N, 1.0)
+
+    def constraints(self, Xn: "ca.MX") -> list:
+        """g = [defects (S·N), v_t at steps 0..N] from Xn (S, N), the states the step reaches
+        from x_0..x_{N-1}."""
+        D = ca.repmat(ca.DM(self.D), 1, self.N)
+        return [ca.vec((Xn - self.X[:, 1:]) / D), ca.vec(ca.DM(self.s.link.model.tip).T @ self.X[1:self.s.n + 1, :])]
 
     def tip_bound(self, bound: float | None, lo: int = 0) -> None:
         if bound is not None:
@@ -277,14 +294,17 @@ class _Transcription:
         self.lbz[:, -1] = self.ubz[:, -1] = xf / self.D
 
     def solve(self, f, torques0: np.ndarray, states0: np.ndarray, max_wall_time: float | None = None,
-              max_iter: int | None = None):
+              max_iter: int | None = None, hessian: str = "objective"):
+        from .derivatives import nlp_options
+
         nlp = {"x": self.w, "f": f, "g": ca.vertcat(*self.g)}
         opts = dict(_IPOPT)
         if max_wall_time is not None:
             opts["max_wall_time"] = max(1e-3, float(max_wall_time))
         if max_iter is not None:
             opts["max_iter"] = int(max_iter)
-        solver = ca.nlpsol("solver", "ipopt", nlp, {"ipopt": opts, "print_time": False, "expand": False})
+        solver = ca.nlpsol("solver", "ipopt", nlp, {"ipopt": opts, "print_time": False, "expand": False,
+                                                    **nlp_options(self, f, hessian)})
         z0 = (np.clip(states0, self.lbz.T * self.D, self.ubz.T * self.D) / self.D).T
         w0 = np.concatenate([z0.ravel(order="F"), np.clip(torques0 / self.s.max_torque, -1, 1)])
         lbx = np.concatenate([self.lbz.ravel(order="F"), self.lbu])
