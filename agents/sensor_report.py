@@ -29,9 +29,7 @@ sensors) over the paper manoeuvre, and their difference.
 
 **Step rates** (`--speed`): FlexLink-v0 with the state observation, the sensor observation and
 the sensor observation with the accelerometer, single env (`gym.make`) and native vector env at
-N = 1024, env-steps/s by `flexlink_gym.bench.single_rate`/`vector_rate` (cycled random actions);
-the windows of the three cases are interleaved and the best of `--repeats` is kept (the machine is
-shared); ratios against the state env of the same run.
+N = 1024: `flexlink_gym.bench.sensor_rates` (also printed by `python -m flexlink_gym.bench`).
 """
 
 from __future__ import annotations
@@ -49,6 +47,11 @@ from flexlink_gym import FlexibleLink, LinkParams
 from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES, Manoeuvre
 from flexlink_gym.task import ObservationLayout
 
+from flexlink_gym.bench import SENSOR_CASES as SPEED_CASES  # noqa: F401  (the cases of --speed)
+from flexlink_gym.bench import SENSOR_N as SPEED_N
+from flexlink_gym.bench import sensor_rates as speed
+from flexlink_gym.bench import sensor_table as speed_table
+
 from .baselines import LQGPolicy, LQRPolicy
 from .rollout import Rollout, rollout
 from .run_files import write_json
@@ -63,10 +66,6 @@ VARIANTS: dict[str, dict[str, Any]] = {
 LABELS = {"lqr": "lqr (full state)", "lqg": "lqg", "lqg_accelerometer": "lqg + accelerometer",
           "lqg_4096_counts": "lqg, 4096 counts", "lqg_delay_1": "lqg, 1 step delay"}
 ESTIMATE_METRICS = ("estimate_rms_theta", "estimate_rms_tip_deflection", "estimate_rms_theta_dot")
-#: step-rate cases: {name: env kwargs}
-SPEED_CASES = {"state": {}, "sensors": {"observation": "sensors"},
-               "sensors+accelerometer": {"observation": "sensors", "sensors": {"accelerometer": True}}}
-SPEED_N = 1024
 
 
 class EstimateRecorder:
@@ -178,40 +177,6 @@ def plot_estimate(run: SensorRun, path: str | Path, title: str = "lqg, default s
     Path(path).parent.mkdir(parents=True, exist_ok=True)
     fig.savefig(path, dpi=110)
     plt.close(fig)
-
-
-# ---------------------------------------------------------------------------------------------
-# step rates
-
-
-def speed(seconds: float = 0.5, repeats: int = 5, n: int = SPEED_N) -> dict[str, dict[str, float]]:
-    """env-steps/s of SPEED_CASES, {"single": {case: rate}, "vector": {case: rate}} (vector at N = n)."""
-    import gymnasium as gym
-
-    from flexlink_gym.bench import single_rate, vector_rate
-
-    make_single = lambda kw: gym.make("FlexLink-v0", **kw)  # noqa: E731
-    make_vector = lambda kw: gym.make_vec("FlexLink-v0", num_envs=n, **kw)  # noqa: E731
-    out: dict[str, dict[str, float]] = {}
-    for form, make, rate in (("single", make_single, single_rate), ("vector", make_vector, vector_rate)):
-        for kw in SPEED_CASES.values():  # warm-up: numba kernels load outside the timed windows
-            rate(make(kw), 0.05, 1)
-        best = dict.fromkeys(SPEED_CASES, 0.0)
-        for _ in range(repeats):  # interleaved: every case sees the same machine
-            for case, kw in SPEED_CASES.items():
-                best[case] = max(best[case], rate(make(kw), seconds, 1))
-        out[form] = best
-    return out
-
-
-def speed_table(rates: Mapping[str, Mapping[str, float]], n: int = SPEED_N) -> str:
-    lines = ["| env | " + " | ".join(f"{c} env-steps/s | / state" for c in SPEED_CASES) + " |",
-             "|---|" + "---:|---:|" * len(SPEED_CASES)]
-    for form, row in rates.items():
-        label = "single (gym.make)" if form == "single" else f"vector N={n}"
-        lines.append(f"| {label} | " + " | ".join(f"{row[c]:,.0f} | {row[c] / row['state']:.2f}" for c in SPEED_CASES)
-                     + " |")
-    return "\n".join(lines)
 
 
 def main(argv=None) -> int:

@@ -10,6 +10,8 @@ Rows:
 - vector env at N = 1, 64, 1024: FlexLink-v0's native `FlexLinkVectorEnv` (through
   `gym.make_vec`) against Gymnasium's `CartPoleVectorEnv`; env-steps/s = N × vector steps/s.
 
+- sensors: FlexLink-v0 with `observation="sensors"` (and with the accelerometer) against the
+  state observation, single env and vector env at N = 1024, interleaved windows; target ≥ 0.8;
 - threads, at N = 1024: `FlexLinkVectorEnv` with the core's kernel choice left to its
   dispatcher ("auto", the default), forced serial and forced multi-threaded, each with and without
   a competing busy process (a CPU-bound Python loop started by the bench, bounded in time and
@@ -180,9 +182,44 @@ def run(seconds: float = 0.5, repeats: int = 5, threads: bool = True) -> dict:
             "FlexLink-v0": vector_rate(gym.make_vec("FlexLink-v0", num_envs=n), seconds, repeats),
             "CartPoleVectorEnv": vector_rate(CartPoleVectorEnv(num_envs=n), seconds, repeats),
         }
+    out["sensors"] = sensor_rates(seconds, repeats)
     if threads:
         out["threads"] = threads_rates(seconds, repeats)
     return out
+
+
+#: the sensor observation against the state one: {case: env kwargs}
+SENSOR_CASES = {"state": {}, "sensors": {"observation": "sensors"},
+                "sensors+accelerometer": {"observation": "sensors", "sensors": {"accelerometer": True}}}
+SENSOR_N = 1024
+TARGET_SENSORS = 0.8  # sensor env / state env, single and vector
+
+
+def sensor_rates(seconds: float = 0.5, repeats: int = 5, n: int = SENSOR_N) -> dict[str, dict[str, float]]:
+    """env-steps/s of SENSOR_CASES, {"single": {case: rate}, "vector": {case: rate}} (vector at N = n),
+    the windows of the cases interleaved (each sees the same machine), the best of `repeats` kept."""
+    make_single = lambda kw: gym.make("FlexLink-v0", **kw)  # noqa: E731
+    make_vector = lambda kw: gym.make_vec("FlexLink-v0", num_envs=n, **kw)  # noqa: E731
+    out: dict[str, dict[str, float]] = {}
+    for form, make, rate in (("single", make_single, single_rate), ("vector", make_vector, vector_rate)):
+        for kw in SENSOR_CASES.values():  # warm-up: numba kernels load outside the timed windows
+            rate(make(kw), 0.05, 1)
+        best = dict.fromkeys(SENSOR_CASES, 0.0)
+        for _ in range(repeats):
+            for case, kw in SENSOR_CASES.items():
+                best[case] = max(best[case], rate(make(kw), seconds, 1))
+        out[form] = best
+    return out
+
+
+def sensor_table(rates: dict, n: int = SENSOR_N) -> str:
+    lines = ["| env | " + " | ".join(f"{c} env-steps/s | / state" for c in SENSOR_CASES) + " | target |",
+             "|---|" + "---:|---:|" * len(SENSOR_CASES) + "---:|"]
+    for form, row in rates.items():
+        label = "single (gym.make)" if form == "single" else f"vector N={n}"
+        lines.append(f"| {label} | " + " | ".join(f"{row[c]:,.0f} | {row[c] / row['state']:.2f}" for c in SENSOR_CASES)
+                     + f" | >= {TARGET_SENSORS} |")
+    return "\n".join(lines)
 
 
 def threads_table(rows: dict, n: int = THREADS_N) -> list[str]:
@@ -223,6 +260,10 @@ def table(result: dict) -> str:
     lines.append("")
     lines.append(f"single-env target {'met' if single_ok else 'MISSED'}; "
                  f"vector N={max(result['vector'])} target {'met' if vector_ok else 'MISSED'}")
+    if "sensors" in result:
+        lines += ["", sensor_table(result["sensors"])]
+        ok = all(row[c] / row["state"] >= TARGET_SENSORS for row in result["sensors"].values() for c in SENSOR_CASES)
+        lines.append(f"sensor observation target {'met' if ok else 'MISSED'} (every sensor case, single and vector)")
     if "threads" in result:
         lines.extend(threads_table(result["threads"]))
         t = result["threads"]

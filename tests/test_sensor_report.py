@@ -65,8 +65,8 @@ def test_speed_table_gives_ratios_to_the_state_env():
     rates = {"single": {"state": 1000.0, "sensors": 820.0, "sensors+accelerometer": 750.0},
              "vector": {"state": 2.0e6, "sensors": 1.7e6, "sensors+accelerometer": 1.5e6}}
     lines = sensor_report.speed_table(rates).splitlines()
-    assert lines[2] == "| single (gym.make) | 1,000 | 1.00 | 820 | 0.82 | 750 | 0.75 |"
-    assert lines[3] == "| vector N=1024 | 2,000,000 | 1.00 | 1,700,000 | 0.85 | 1,500,000 | 0.75 |"
+    assert lines[2] == "| single (gym.make) | 1,000 | 1.00 | 820 | 0.82 | 750 | 0.75 | >= 0.8 |"
+    assert lines[3] == "| vector N=1024 | 2,000,000 | 1.00 | 1,700,000 | 0.85 | 1,500,000 | 0.75 | >= 0.8 |"
 
 
 @pytest.mark.parametrize("argv, match", [
