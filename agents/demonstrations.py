@@ -61,6 +61,9 @@ class WarmStart:
     critic_steps: int = 0
     # each demonstration on the plant the training env draws for its manoeuvre, with that plant's own plan and LQR gain
     payload_plants: bool = False
+    # the Hessian of the plans' min_cost solves: "exact" (the plans every run so far recorded) or "objective"
+    # (~5x faster; other local optima, better or worse by a few per cent: see flexlink_gym.optimal.min_cost)
+    plan_hessian: str = "exact"
 
     @classmethod
     def from_mapping(cls, value: Mapping[str, Any] | None) -> "WarmStart":
@@ -80,6 +83,12 @@ class WarmStart:
         for name in ("freeze_log_std", "payload_plants"):
             if name in kw and not isinstance(kw[name], bool):
                 raise ValueError(f"warm_start.{name}={kw[name]!r} is invalid: expected true or false")
+        if "plan_hessian" in kw:
+            from flexlink_gym.optimal.derivatives import HESSIANS
+
+            if kw["plan_hessian"] not in HESSIANS:
+                raise ValueError(f"warm_start.plan_hessian={kw['plan_hessian']!r} is invalid: expected one of "
+                                 f"{', '.join(HESSIANS)}")
         if "plan_starts" in kw:
             starts = kw["plan_starts"]
             if not isinstance(starts, (list, tuple)) or not starts:
@@ -133,18 +142,19 @@ def plant_env_kwargs(env_kwargs: Mapping[str, Any], params) -> dict[str, Any]:
 
 
 def expert_plans(env_kwargs: Mapping[str, Any], theta0: np.ndarray, target: np.ndarray, starts=(0.25,),
-                 verbose: int = 0, plants: list | None = None) -> list:
-    """The `min_cost` plan of each manoeuvre on the env's nominal link (disk-cached); with `plants`
-    (one `LinkParams` per manoeuvre), each on its own plant (`plant_env_kwargs`)."""
+                 verbose: int = 0, plants: list | None = None, hessian: str = "exact") -> list:
+    """The `min_cost` plan of each manoeuvre on the env's nominal link (disk-cached), solved over the
+    machine's cores (`min_cost_many`: each plan equals its `min_cost`); with `plants` (one
+    `LinkParams` per manoeuvre), each on its own plant (`plant_env_kwargs`)."""
     from flexlink_gym import optimal
 
-    plans = []
-    for i, (a, b) in enumerate(zip(theta0, target)):
-        kwargs = env_kwargs if plants is None else plant_env_kwargs(env_kwargs, plants[i])
-        plans.append(optimal.min_cost(theta0=float(a), target=float(b), env_kwargs=kwargs,
-                                      rigid_durations=tuple(starts), cache=True))
-        if verbose > 1:
-            print(f"  plan {i + 1}/{len(theta0)}: {a:+.3f} -> {b:+.3f} rad, return {plans[-1].ret:.2f}", flush=True)
+    problems = [{"theta0": float(a), "target": float(b), "rigid_durations": tuple(starts), "hessian": hessian,
+                 "env_kwargs": env_kwargs if plants is None else plant_env_kwargs(env_kwargs, plants[i])}
+                for i, (a, b) in enumerate(zip(theta0, target))]
+    plans = optimal.min_cost_many(problems, cache=True)
+    if verbose > 1:
+        for i, (a, b, plan) in enumerate(zip(theta0, target, plans)):
+            print(f"  plan {i + 1}/{len(theta0)}: {a:+.3f} -> {b:+.3f} rad, return {plan.ret:.2f}", flush=True)
     return plans
 
 
@@ -166,8 +176,11 @@ def plans_key(env_kwargs: Mapping[str, Any], settings: WarmStart) -> dict[str, A
     """The inputs that determine the warm start's plans (besides the drawn manoeuvres themselves)."""
     from .config import to_plain
 
-    return {"env_kwargs": to_plain(dict(env_kwargs)), "manoeuvres": settings.manoeuvres, "seed": settings.seed,
-            "plan_starts": list(settings.plan_starts)}
+    key = {"env_kwargs": to_plain(dict(env_kwargs)), "manoeuvres": settings.manoeuvres, "seed": settings.seed,
+           "plan_starts": list(settings.plan_starts)}
+    if settings.plan_hessian != "exact":  # the key of the plans recorded before the setting existed
+        key["plan_hessian"] = settings.plan_hessian
+    return key
 
 
 def save_plans(path, plans, env_kwargs: Mapping[str, Any], settings: WarmStart) -> None:
@@ -332,7 +345,8 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     else:
         if verbose:
             print(f"warm start: solving {len(theta0)} min_cost plans (or reading them from the cache)", flush=True)
-        plans = expert_plans(env_kwargs, theta0, target, settings.plan_starts, verbose, plants)
+        plans = expert_plans(env_kwargs, theta0, target, settings.plan_starts, verbose, plants,
+                             settings.plan_hessian)
     if record_to is not None:
         save_plans(record_to, plans, env_kwargs, settings)
     t_plans = time.time() - t0
@@ -462,7 +476,7 @@ def record_run_plans(run_dir, verbose: int = 1) -> dict[str, Any]:
         raise ValueError(f"run_dir={str(run_dir)!r} is invalid: its config has no warm_start")
     settings = WarmStart.from_mapping(hp["warm_start"])
     theta0, target = draw_manoeuvres(env_kwargs, settings.manoeuvres, settings.seed)
-    plans = expert_plans(env_kwargs, theta0, target, settings.plan_starts, verbose)
+    plans = expert_plans(env_kwargs, theta0, target, settings.plan_starts, verbose, hessian=settings.plan_hessian)
     save_plans(run.demonstrations, plans, env_kwargs, settings)
     demo = rollout_expert(plans, env_kwargs, AgentSettings.from_hyperparams(hp), settings.rollouts, settings.noise,
                           int(config["seed"]))

@@ -150,3 +150,13 @@ def test_hold_actor_keeps_the_clone_while_the_critic_learns():
     model.learn(256, reset_num_timesteps=False, callback=hold_actor_callback(model.policy, until_steps=300))
     actor2, _ = params(model)
     assert not all(np.array_equal(a, b) for a, b in zip(actor1, actor2))  # released at 300 steps
+
+
+def test_plan_hessian_is_validated_and_keys_only_the_new_plans():
+    from agents.demonstrations import WarmStart, plans_key
+
+    with pytest.raises(ValueError, match="warm_start.plan_hessian='gauss' is invalid: expected one of objective, exact"):
+        WarmStart.from_mapping({"plan_hessian": "gauss"})
+    exact, fast = WarmStart.from_mapping({}), WarmStart.from_mapping({"plan_hessian": "objective"})
+    assert "plan_hessian" not in plans_key({}, exact)  # the key of every run recorded before the setting
+    assert plans_key({}, fast)["plan_hessian"] == "objective"

@@ -7,7 +7,6 @@ from __future__ import annotations
 
 import logging
 import math
-import sys
 from dataclasses import dataclass, field
 from typing import Any, Mapping, Sequence
 
@@ -199,43 +198,16 @@ def solve_plant_optima(cases: Sequence[PlantCase], env_kwargs: Mapping[str, Any]
     """Solves in two parallel batches the unconstrained time-optimal move and the `min_cost`
     optimum of every distinct plant and manoeuvre of `cases` (plus each case's extra `bounds`),
     filling the on-disk cache: the nominal plans of the evaluation, the limits of every plant."""
+    from flexlink_gym.optimal import frontier_many, min_cost_many
+
     unique = list({_key(c): c for c in cases}.values())
     fronts: dict = {}
     for c in unique:
         fronts.setdefault(_key(c), {None}).update(c.bounds)
-    _frontiers([{**time_optimal_kwargs(c.manoeuvre, env_kwargs, c.params), "time_budget": SEARCH_BUDGET,
+    frontier_many([{**time_optimal_kwargs(c.manoeuvre, env_kwargs, c.params), "time_budget": SEARCH_BUDGET,
                     "bounds": sorted(fronts[_key(c)], key=lambda b: -math.inf if b is None else -b)} for c in unique],
-               workers)
-    _min_costs([_min_cost_problem(c, env_kwargs) for c in unique], workers)
-
-
-def _inside_ray_actor() -> bool:
-    """True in a Ray actor, such as a Tune trial of `agents.sweep`: it has no resources for the
-    batch's own Ray tasks."""
-    ray = sys.modules.get("ray")
-    return ray is not None and ray.is_initialized() and ray.get_runtime_context().get_actor_id() is not None
-
-
-def _frontiers(problems: list, workers: int | None) -> None:
-    """`frontier_many(problems)`, or each `frontier` in turn in this process inside a Ray actor."""
-    from flexlink_gym.optimal import frontier, frontier_many
-
-    if _inside_ray_actor():
-        for p in problems:
-            frontier(**p)
-    else:
-        frontier_many(problems, workers=workers)
-
-
-def _min_costs(problems: list, workers: int | None) -> None:
-    """`min_cost_many(problems)` into the cache, or each `min_cost` in turn inside a Ray actor."""
-    from flexlink_gym.optimal import min_cost, min_cost_many
-
-    if _inside_ray_actor():
-        for p in problems:
-            min_cost(**p, cache=True)
-    else:
-        min_cost_many(problems, workers=workers, cache=True)
+                  workers=workers)
+    min_cost_many([_min_cost_problem(c, env_kwargs) for c in unique], workers=workers, cache=True)
 
 
 def _min_cost_problem(case: PlantCase, env_kwargs: Mapping[str, Any]) -> dict[str, Any]:
@@ -257,7 +229,7 @@ def add_plant_limits(cases: Sequence[PlantCase], env_kwargs: Mapping[str, Any], 
     frontier in one `frontier_many` batch (one task per plant, its bounds loosest first); the
     ratios are then read from the cache by `flexlink_gym.optimal.time_optimal_ratio`.
     """
-    from flexlink_gym.optimal import TimeOptimalError, min_cost, time_optimal, time_optimal_ratio
+    from flexlink_gym.optimal import TimeOptimalError, frontier_many, min_cost, time_optimal, time_optimal_ratio
 
     solve_plant_optima(cases, env_kwargs, workers)
     bounds: dict = {}
@@ -273,7 +245,7 @@ def add_plant_limits(cases: Sequence[PlantCase], env_kwargs: Mapping[str, Any], 
                 if b < peak:  # at or above the free peak the free duration is the answer
                     bounds.setdefault(_key(c), (kw, set()))[1].add(b)
     try:
-        _frontiers([{**kw, "bounds": sorted(bs, reverse=True), "time_budget": SEARCH_BUDGET}
+        frontier_many([{**kw, "bounds": sorted(bs, reverse=True), "time_budget": SEARCH_BUDGET}
                     for kw, bs in bounds.values()], workers)
     except TimeOptimalError as exc:  # the bounds solved before it are cached; the rest are solved below
         log.warning("frontier batch: %s", exc)

@@ -26,6 +26,13 @@ def _ray():
     return ray if ray is not None and ray.is_initialized() else None
 
 
+def inside_ray_actor() -> bool:
+    """True in a Ray actor, such as a Tune trial of `agents.sweep`: it holds only its own CPUs, and
+    has none for further Ray tasks or processes, so batches run in it one task after another."""
+    ray = _ray()
+    return ray is not None and ray.get_runtime_context().get_actor_id() is not None
+
+
 def _min_cost_start(problem: dict, start: int):
     """(plan, info) of one start of one `min_cost` problem (a worker's task)."""
     s, K, stage_cost, weights, starts, _ = _min_cost_problem(**_min_cost_args(problem))
@@ -45,10 +52,13 @@ def _min_cost_args(problem: dict) -> dict:
 
 def _run_parallel(fn, tasks: list, workers: int | None, what: str) -> list:
     """fn(*task) for each task, over Ray (when initialised) or a process pool of `workers`
-    (default: the machine's cores; 1: in this process), in order; logs each completion."""
+    (default: the machine's cores; 1: in this process), in order; logs each completion. Inside a
+    Ray actor (`inside_ray_actor`) every task runs in this process."""
     if not tasks:
         return []
-    ray = _ray()
+    if inside_ray_actor():
+        workers = 1
+    ray = None if workers == 1 else _ray()
     done = 0
     if ray is not None:
         remote = ray.remote(fn)
