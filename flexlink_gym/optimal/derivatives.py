@@ -110,8 +110,9 @@ def objective_hessian(w: "ca.MX", f: "ca.MX", n_constraints: int) -> "ca.Functio
 
 
 def nlp_options(tr: _Transcription, f: "ca.MX", hessian: str = "objective") -> dict:
-    """The nlpsol options that give IPOPT these derivatives for the NLP (tr.w, f, tr.g)."""
-    opts = {"jac_g": constraint_jacobian(tr)}
-    if check_hessian(hessian) == "objective":
-        opts["hess_lag"] = objective_hessian(tr.w, f, int(sum(np.size(b) for b in tr.lbg)))
-    return opts
+    """The nlpsol options that give IPOPT these derivatives for the NLP (tr.w, f, tr.g): none for
+    hessian="exact" (CasADi's own, bit for bit the solves of earlier versions), the compiled
+    constraint Jacobian and the objective's Hessian for "objective"."""
+    if check_hessian(hessian) == "exact":
+        return {}
+    return {"jac_g": constraint_jacobian(tr), "hess_lag": objective_hessian(tr.w, f, int(sum(np.size(b) for b in tr.lbg)))}
