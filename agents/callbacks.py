@@ -63,17 +63,27 @@ class ManoeuvreEvalCallback(BaseCallback):
     The policy is the deterministic one, with the training VecNormalize's current observation
     statistics (frozen for the evaluation). Logs `eval/<metric>` (the mean over manoeuvres) and
     `eval/<manoeuvre>/<metric>`, appends to the run's eval/evaluations.json, and keeps
-    eval/best_model.zip (+ its eval/best_vecnormalize.json) by the mean return (`RunDir`). With `stop_on_target` ({metric: threshold}),
-    training stops at the first evaluation where every mean metric is at or below its threshold.
+    eval/best_model.zip (+ its eval/best_vecnormalize.json) by the selection return (`selection_return`).
+    With `stop_on_target` ({metric: threshold}), training stops at the first evaluation where every mean
+    metric is at or below its threshold.
+
+    `plants` ({label: LinkParams}, the harness's `eval_plants`): every manoeuvre is also run on each of
+    these plants (randomisation off). An entry of evaluations.json then carries, beside `mean` and
+    `manoeuvres` (the nominal link's, as without plants), `plants` ({label: {manoeuvre: metrics}}),
+    `payload_mean` (the mean of each metric over the plants' episodes) and `selection_return`: the
+    mean return over every episode, nominal and plants, which picks best_model.zip, so that a payload
+    policy is kept by how it carries payloads and not by the nominal link alone. Logged as
+    `eval/payload/<metric>` and `eval/selection_return`.
     """
 
     def __init__(
         self, env_kwargs: Mapping[str, Any], manoeuvres: Mapping[str, Any], eval_freq: int, n_envs: int,
         run_dir: str | Path, stop_on_target: Mapping[str, float] | None = None, verbose: int = 1,
-        agent: "AgentSettings | None" = None,
+        agent: "AgentSettings | None" = None, plants: "Mapping[str, Any] | None" = None,
     ):
         super().__init__(verbose)
         self.agent = agent
+        self.plants = dict(plants or {})
         self.env_kwargs = dict(env_kwargs)
         self.manoeuvres = dict(manoeuvres)
         self.eval_freq_calls = calls_for(eval_freq, n_envs)
@@ -89,7 +99,7 @@ class ManoeuvreEvalCallback(BaseCallback):
         if path.is_file():  # resumed run: keep the earlier evaluations
             try:
                 self.history = json.loads(path.read_text())
-                self.best_return = max((h["mean"]["return"] for h in self.history), default=-math.inf)
+                self.best_return = max((selection_return(h) for h in self.history), default=-math.inf)
             except (ValueError, KeyError, TypeError):
                 self.history = []
 
@@ -104,16 +114,21 @@ class ManoeuvreEvalCallback(BaseCallback):
 
         vecnorm = find_wrapper(self.training_env, VecNormalize)
         policy = FlexLinkPolicy(self.model, vecnorm, self.env_kwargs, self.agent)
-        per: dict[str, dict[str, float]] = {}
-        for name, man in self.manoeuvres.items():
-            per[name] = rollout(policy, man, self.env_kwargs).metrics
-        from flexlink_gym.metrics import METRIC_NAMES
-
-        mean = {}
-        for k in METRIC_NAMES:
-            values = [m[k] for m in per.values() if m.get(k) is not None]
-            mean[k] = float(np.mean(values)) if values else None
-        mean["failures"] = sum(bool(m.get("failure")) for m in per.values())
+        per = {name: rollout(policy, man, self.env_kwargs).metrics for name, man in self.manoeuvres.items()}
+        mean = mean_metrics(list(per.values()))
+        entry = {"timesteps": int(self.num_timesteps), "mean": mean, "manoeuvres": per}
+        if self.plants:
+            on_plants = {label: {name: rollout(policy, man, self.env_kwargs, params).metrics
+                                 for name, man in self.manoeuvres.items()} for label, params in self.plants.items()}
+            episodes = [m for by_man in on_plants.values() for m in by_man.values()]
+            entry.update(plants=on_plants, payload_mean=mean_metrics(episodes))
+            every = [m["return"] for m in list(per.values()) + episodes if m.get("return") is not None]
+            entry["selection_return"] = float(np.mean(every)) if every else None
+            for k, v in entry["payload_mean"].items():
+                if v is not None:
+                    self.logger.record(f"eval/payload/{k}", v)
+            if entry["selection_return"] is not None:
+                self.logger.record("eval/selection_return", entry["selection_return"])
         for k, v in mean.items():
             if v is not None:
                 self.logger.record(f"eval/{k}", v)
@@ -121,15 +136,19 @@ class ManoeuvreEvalCallback(BaseCallback):
             for k in ("residual_tip_amplitude", "final_angle_error", "return"):
                 if m.get(k) is not None:
                     self.logger.record(f"eval/{name}/{k}", m[k])
-        self.history.append({"timesteps": int(self.num_timesteps), "mean": mean, "manoeuvres": per})
+        self.history.append(entry)
         self.run.evaluations.write_text(json.dumps(self.history, indent=1))
-        if mean["return"] is not None and mean["return"] > self.best_return:
-            self.best_return = mean["return"]
+        score = selection_return(entry)
+        if score > self.best_return:
+            self.best_return = score
             save_model_and_statistics(self.model, vecnorm, self.run.best_model, self.run.best_vecnormalize)
         if self.verbose:
             print(
                 f"eval @ {self.num_timesteps}: return {mean['return']:.2f}  residual "
                 f"{mean['residual_tip_amplitude'] * 1e3:.2f} mm  angle error {mean['final_angle_error']:.2e} rad"
+                + (f"  | plants: return {entry['payload_mean']['return']:.2f} residual "
+                   f"{entry['payload_mean']['residual_tip_amplitude'] * 1e3:.2f} mm  angle error "
+                   f"{entry['payload_mean']['final_angle_error']:.2e} rad" if self.plants else "")
             )
         self.logger.dump(self.num_timesteps)
         if self.stop_on_target and all(
@@ -140,6 +159,29 @@ class ManoeuvreEvalCallback(BaseCallback):
                 print(f"stop_on_target {self.stop_on_target} reached at {self.num_timesteps} steps")
             return False
         return True
+
+
+def mean_metrics(episodes: list[Mapping[str, Any]]) -> dict[str, float | None]:
+    """The mean of each metric of `flexlink_gym.metrics.METRIC_NAMES` over episodes (None where none has
+    it) and `failures`, their count of failed episodes."""
+    from flexlink_gym.metrics import METRIC_NAMES
+
+    mean: dict[str, Any] = {}
+    for k in METRIC_NAMES:
+        values = [m[k] for m in episodes if m.get(k) is not None]
+        mean[k] = float(np.mean(values)) if values else None
+    mean["failures"] = sum(bool(m.get("failure")) for m in episodes)
+    return mean
+
+
+def selection_return(entry: Mapping[str, Any]) -> float:
+    """The return that ranks an evaluation of evaluations.json for best_model.zip: its
+    `selection_return` (every episode, nominal and `plants`) when it has one, else the nominal mean
+    return; -inf when there is none."""
+    value = entry.get("selection_return")
+    if value is None:
+        value = entry["mean"].get("return")
+    return -math.inf if value is None else float(value)
 
 
 class RunCheckpoint(BaseCallback):

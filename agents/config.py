@@ -58,6 +58,8 @@ HARNESS_KEYS = {
     "reward_shaping": "training-only precision terms (flexlink_gym.wrappers.PrecisionReward kwargs) or null",
     "warm_start": "behaviour-cloning warm start from the optimum (agents.demonstrations.WarmStart fields) or null",
     "final_model": "last (the end of training) or best (the best evaluation of training) as model.zip",
+    "eval_plants": "list of [payload_ratio, damping_ratio] plants every evaluation also runs on (the best model is "
+                   "then chosen over them and the nominal link) or null",
     "env_wrapper": "RL Zoo's list of flexlink_gym.wrappers with their kwargs (the agent-side transforms)",
 }
 #: the largest n_timesteps accepted: 1e9 env steps is about a day of training on 2 cores (the default run is 5e6)
@@ -121,6 +123,7 @@ def validate_hyperparams(hp: Mapping[str, Any], source: str = "config") -> None:
     for key in _SCHEDULE_KEYS:
         if key in hp and hp[key] is not None:
             parse_schedule(hp[key], key)
+    eval_plants(hp.get("eval_plants"), None)
     if "env_kwargs" in hp and not isinstance(hp["env_kwargs"] or {}, dict):
         raise ValueError(f"{source}: env_kwargs={hp['env_kwargs']!r} is invalid: expected a mapping")
     AgentSettings.from_hyperparams(hp)
@@ -195,6 +198,34 @@ def _literal(node: ast.AST) -> Any:
     if isinstance(node, ast.Attribute):  # nn.Tanh -> "Tanh"
         return node.attr
     return ast.literal_eval(node)
+
+
+#: the largest payload ratio (payload mass / link mass) of an evaluation plant
+MAX_EVAL_PAYLOAD_RATIO = 5.0
+
+
+def eval_plants(value: Any, nominal) -> dict[str, Any]:
+    """The harness's `eval_plants` ([[payload_ratio, damping_ratio], ...], payload = ratio × the link's
+    mass, ratio in [0, 5], ξ in [0, 1)) as {label: LinkParams} of `nominal` (a `LinkParams`), labelled
+    `mp<ratio>_xi<damping>`; None or [] gives {}. With nominal None it only checks the value."""
+    from flexlink_gym.physics.checks import check_real
+
+    if value is None:
+        return {}
+    if not isinstance(value, (list, tuple)):
+        raise ValueError(f"eval_plants={value!r} is invalid: expected a list of [payload_ratio, damping_ratio] pairs")
+    pairs = []
+    for i, pair in enumerate(value):
+        if not isinstance(pair, (list, tuple)) or len(pair) != 2:
+            raise ValueError(f"eval_plants[{i}]={pair!r} is invalid: expected [payload_ratio, damping_ratio]")
+        ratio = check_real(f"eval_plants[{i}] payload_ratio", pair[0], 0.0, MAX_EVAL_PAYLOAD_RATIO)
+        damping = check_real(f"eval_plants[{i}] damping_ratio", pair[1], 0.0, 1.0, high_open=True)
+        pairs.append((ratio, damping))
+    if nominal is None:
+        return {}
+    from .evaluate.suite import payload_plant
+
+    return {f"mp{ratio:g}_xi{damping:g}": payload_plant(nominal, ratio, damping) for ratio, damping in pairs}
 
 
 def ppo_kwargs(hp: Mapping[str, Any]) -> dict[str, Any]:

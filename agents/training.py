@@ -7,7 +7,6 @@ named once, in `agents.run_dir.RunDir` (whose docstring lists them).
 from __future__ import annotations
 
 import json
-import math
 import re
 import shlex
 import shutil
@@ -192,6 +191,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
 
     # SB3 and torch are imported here, not at the top: a bad argument is refused before they load
     from .callbacks import EpisodeMetricsCallback, ManoeuvreEvalCallback, RunCheckpoint, StopAfter
+    from .rollout import nominal_params
     from .vec_env import make_training_env
 
     run_dir, config = resolved if resolved is not None else resolve(args)
@@ -255,6 +255,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         eval_cb = ManoeuvreEvalCallback(
             env_kwargs, EVALUATION_MANOEUVRES, int(hp["eval_freq"]), n_envs, run.root,
             stop_on_target=hp.get("stop_on_target"), verbose=args.verbose, agent=agent,
+            plants=cfg.eval_plants(hp.get("eval_plants"), nominal_params(env_kwargs)),
         )
         callbacks.append(eval_cb)
     if hp.get("checkpoint_freq") or hp.get("checkpoint_seconds"):
@@ -363,8 +364,9 @@ def _raise_keyboard_interrupt(signum, frame):  # SIGTERM is handled like Ctrl-C
 
 
 def select_best_model(run_dir: Path, history: list[dict[str, Any]]) -> None:
-    """final_model: best: model.zip becomes the best evaluation of training (eval/best_model.zip, by the
-    mean return over the evaluation manoeuvres); the end of training stays as last_model.zip."""
+    """final_model: best: model.zip becomes the best evaluation of training (eval/best_model.zip, by
+    `callbacks.selection_return`: the mean return over the evaluation manoeuvres, on the nominal link
+    and on the config's `eval_plants`); the end of training stays as last_model.zip."""
     run = RunDir(run_dir)
     if not run.best_model.is_file():
         return
@@ -374,9 +376,13 @@ def select_best_model(run_dir: Path, history: list[dict[str, Any]]) -> None:
     shutil.copyfile(run.best_model, run.model)
     if run.best_vecnormalize.is_file():
         shutil.copyfile(run.best_vecnormalize, run.vecnormalize)
-    top = max(history, key=lambda e: e["mean"]["return"] if e["mean"].get("return") is not None else -math.inf)
+    from .callbacks import selection_return
+
+    top = max(history, key=selection_return)
     state = json.loads(run.state.read_text()) if run.state.is_file() else {}
     state.update(final_model="best", best_timesteps=int(top["timesteps"]), best_eval_return=float(top["mean"]["return"]))
+    if top.get("selection_return") is not None:
+        state["best_selection_return"] = float(top["selection_return"])
     run.state.write_text(json.dumps(state, indent=1))
 
 
