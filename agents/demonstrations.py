@@ -61,6 +61,10 @@ class WarmStart:
     critic_steps: int = 0
     # each demonstration on the plant the training env draws for its manoeuvre, with that plant's own plan and LQR gain
     payload_plants: bool = False
+    # train.py keeps VecNormalize's observation and return statistics at the demonstrations' through PPO (new and
+    # resumed runs): updated by the training rollouts, they move the clone's inputs under its frozen actor (payload
+    # run: 0.2 std of mean shift in 0.5M critic-only steps took its final angle error from 4-5 to 7-16 mrad)
+    freeze_normalization: bool = False
 
     @classmethod
     def from_mapping(cls, value: Mapping[str, Any] | None) -> "WarmStart":
@@ -77,7 +81,7 @@ class WarmStart:
         for name, low_open in (("noise", False), ("learning_rate", True), ("value_weight", False)):
             if name in kw:
                 kw[name] = check_real(f"warm_start.{name}", kw[name], 0.0, low_open=low_open)
-        for name in ("freeze_log_std", "payload_plants"):
+        for name in ("freeze_log_std", "payload_plants", "freeze_normalization"):
             if name in kw and not isinstance(kw[name], bool):
                 raise ValueError(f"warm_start.{name}={kw[name]!r} is invalid: expected true or false")
         if "plan_starts" in kw:

@@ -246,6 +246,14 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
             run.warm_start.write_text(json.dumps(report, indent=1))
     if warm is not None and warm.freeze_log_std and hasattr(model.policy, "log_std"):
         model.policy.log_std.requires_grad_(False)  # no gradient: Adam leaves the exploration noise as it is
+    if warm is not None and warm.freeze_normalization:
+        from stable_baselines3.common.vec_env import VecNormalize
+
+        from .vec_env import find_wrapper
+
+        vecnorm = find_wrapper(venv, VecNormalize)
+        if vecnorm is not None:
+            vecnorm.training = False  # still normalises, with the warm start's statistics (or the resumed run's)
     model.set_logger(configure(str(run.logs / str(session)), ["csv", "tensorboard"] + (["stdout"] if args.verbose > 1 else [])))
     # tensorboard events go to logs/<session>/ beside progress.csv
 

@@ -93,3 +93,28 @@ def test_final_model_best_picks_by_the_payload_plants_too(tmp_path):
         assert again["return"] == pytest.approx(best["plants"]["mp0.4_xi0"][name]["return"], rel=1e-9, abs=1e-9)
         # the payload plant is not the nominal link: its hold and motion cost differently
         assert again["return"] != pytest.approx(best["manoeuvres"][name]["return"], rel=1e-6)
+
+
+def test_freeze_normalization_keeps_the_warm_starts_statistics_through_ppo_and_resume(tmp_path):
+    """warm_start.freeze_normalization: VecNormalize's statistics after PPO (and after a resume) are
+    those the warm start set from its demonstrations: their count stays the demonstrations' sample
+    count (updating them would add every training step to it)."""
+    run = tmp_path / "run"
+    common = ["--no-eval", "--no-progress-bar"]
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), "--timesteps", "1024", "--n-envs", "4", "--out", str(run),
+         "--checkpoint-freq", "512", *common, "--env-kwargs", "episode_duration=0.4", "--hyperparams", "n_steps=128",
+         "batch_size=128", "n_epochs=2", "policy_kwargs={net_arch: [16]}",
+         "warm_start={manoeuvres: 2, rollouts: 2, epochs: 2, freeze_normalization: true}"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    samples = json.loads(RunDir(run).warm_start.read_text())["samples"]
+    first = json.loads(RunDir(run).vecnormalize.read_text())
+    assert first["obs_rms"]["count"] == samples
+    assert first["obs_rms"] == json.loads(RunDir(run).checkpoint(512)[1].read_text())["obs_rms"]
+    res = subprocess.run([sys.executable, str(ROOT / "train.py"), "--resume", str(run), "--timesteps", "1536", *common],
+                         cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    again = json.loads(RunDir(run).vecnormalize.read_text())
+    assert json.loads(RunDir(run).state.read_text())["num_timesteps"] == 1536
+    assert again["obs_rms"] == first["obs_rms"] and again["ret_rms"] == first["ret_rms"]
