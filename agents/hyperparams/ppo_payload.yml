@@ -11,21 +11,38 @@
 # first observation).
 #
 # Measured (seed 0, 2 shared CPU cores): the 24 payload plans solve in 331 s cold (sequential min_cost,
-# 1-48 s each) and load in 2.4 s cached (the whole warm start: 341 s cold, 84 s cached); PPO's 5M steps took
-# 1309 s. On the payload grid (python -m agents.payload_report --policy RUN) the clone alone (the warm start,
-# before PPO) settles at 11 of 12 points, but PPO then unlearns it: model.zip (the best nominal evaluation,
-# at 0.5M steps) settles at 4 of 12, last_model.zip at 1 of 12; no point meets the 1 mm residual target.
+# 1-48 s each) and load in 2.4 s cached (the whole warm start: 341 s cold, 16-40 s cached); PPO's 3M steps
+# took 279 s. On the payload grid (python -m agents.payload_report --policy RUN, 12 points):
+#
+#   run (seed 0)                                   settles  final <= 2 mrad  residual <= 1 mm  ahead of lqi and adaptive_lqr
+#   the clone alone (warm start, statistics kept)    9/12        0/12             5/12               5/12
+#   this config, model.zip (best eval, 2.5M steps)  11/12        9/12             3/12               3/12
+#   this config, last_model.zip (3M steps)          10/12        9/12             6/12               6/12
+#   before (lin_3e-4, gae_lambda 0.95, critic 250k,
+#     statistics updated, nominal selection):
+#     model.zip (0.5M) / last_model.zip (5M)        4/12 / 1/12  3/12 / 7/12     0/12 / 0/12        0/12 / 0/12
+#
+# Why PPO unlearned the clone, and what each setting below does about it:
+# - VecNormalize's statistics moved under the held actor (0.2 std of mean shift in 0.5M critic-only steps):
+#   the clone itself went from 9 to 0 of 12 settling points. warm_start.freeze_normalization keeps them.
+# - With them kept, PPO still lowered its own training return from the moment the actor was released
+#   (shaped -145 -> -169 within 0.45M steps, KL 0.005 an update, explained variance 0.97): with gae_lambda
+#   0.95 (an 18-step window) the advantages lean on a critic that cannot see the payload, over a link whose
+#   first period is ~40 steps. gae_lambda 0.99 (a ~70-step window) is the one change between the run that
+#   unlearned (0/12 at 3M) and this one (eval return, nominal / payload plants: -148.7 / -164.5 for the
+#   clone, -136.3 / -143.2 at 2.5M).
+# - eval_plants: model.zip is chosen over payload plants too (none of them a grid or held-out point).
 FlexLink-v0:
   n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
-  n_timesteps: !!float 5.0e6
+  n_timesteps: !!float 3.0e6   # measured at 3M (the best evaluation came at 2.5M)
   policy: MlpPolicy
   normalize: {norm_obs: true, norm_reward: true}   # obs scales span 0.38 .. 140 (bounds); gamma follows PPO's
   n_steps: 128               # rollout 128 x 32 = 4096 steps (~20 episodes of 200 steps)
   batch_size: 1024
   n_epochs: 10
   gamma: 0.995               # horizon ~200 steps = one episode: residual vibration is paid late
-  gae_lambda: 0.95
-  learning_rate: lin_3e-4    # annealed to 0; from the warm start, lin_1e-3 unlearned the clone (back to holding still)
+  gae_lambda: 0.99           # ~70-step advantage window: the critic does not see the payload (see the top)
+  learning_rate: lin_1e-4    # annealed to 0 (ppo.yml: lin_3e-4; not measured apart from gae_lambda and critic_steps)
   clip_range: 0.2
   ent_coef: 0.0
   vf_coef: 0.5
@@ -65,9 +82,13 @@ harness:
     torch_threads: 1
     # payload-aware behaviour cloning: 24 drawn manoeuvres, each on the plant (payload, damping) the training
     # env draws with it, planned by that plant's own min_cost and tracked by that plant's LQR gain; 24 plans
-    # (not ppo.yml's 48) so that they solve in a few minutes cold (sequential min_cost solves)
-    warm_start: {manoeuvres: 24, rollouts: 16, noise: 0.3, epochs: 30, critic_steps: 250000, payload_plants: true}
-    # model.zip is the best of the 20 evaluations of training (mean return over the four evaluation
-    # manoeuvres; the held-out ones are not among them), the end of training last_model.zip: PPO can still
-    # unlearn the clone late (seed 2 of five fell from -68 at 0.5M steps to -197 at the end)
+    # (not ppo.yml's 48) so that they solve in a few minutes cold (sequential min_cost solves); the actor is held
+    # for 0.5M steps while the critic fits the clone's returns; the normaliser keeps the demonstrations' statistics
+    warm_start: {manoeuvres: 24, rollouts: 16, noise: 0.3, epochs: 30, critic_steps: 500000, payload_plants: true,
+                 freeze_normalization: true}
+    # model.zip is the best of the 12 evaluations of training by the mean return over the four evaluation
+    # manoeuvres on the nominal link and on these three payload plants [payload/link mass, damping ratio]
+    # (16 episodes an evaluation; the held-out manoeuvres and the report's grid and held-out plants are not
+    # among them), the end of training last_model.zip
     final_model: best
+    eval_plants: [[0.1, 0.02], [0.25, 0.02], [0.4, 0.02]]
