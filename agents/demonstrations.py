@@ -109,13 +109,12 @@ def draw_episodes(env_kwargs: Mapping[str, Any], count: int, seed: int) -> tuple
     resets with `seed`: the nominal link with the payload mass, damping ratio and hub inertia that
     the env drew (for the ranges it sets)."""
     from flexlink_gym import LinkParams
-    from flexlink_gym.task import ObservationLayout
 
     from .vec_env import make_native_vec_env
 
     venv = make_native_vec_env(count, env_kwargs)
     obs, info = venv.reset(seed=int(seed))
-    layout = ObservationLayout(venv.task.n)
+    layout = venv.task.obs_index  # the state or the sensor layout: both name target and theta0
     venv.close()
     nominal = LinkParams.coerce(env_kwargs.get("params"))
     fields = {"payload_mass_range": "payload_mass", "damping_ratio_range": "damping_ratio",
@@ -240,7 +239,12 @@ class Demonstrations:
 
 def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: int, noise: float,
                    seed: int) -> Demonstrations:
-    """`rollouts` noisy rollouts of each plan's tracking expert through the agent's training stack."""
+    """`rollouts` noisy rollouts of each plan's tracking expert through the agent's training stack.
+
+    The expert acts on the true state, the recorded observations are what the agent sees: with the
+    state observation both are the observation's state entries (float32, as the agent sees them);
+    with `observation="sensors"` the expert reads `info["state"]` and the agent's observations are
+    the sensor readings (noise, quantisation and delay included) through the agent's wrappers."""
     from flexlink_gym.lqr import LQRController
     from flexlink_gym.wrappers import (VectorAgentObservation, VectorGravityFeedforwardAction,
                                        VectorHistoryObservation, VectorTorqueRateAction)
@@ -262,14 +266,14 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
         act = act.env
     plan_of = np.repeat(np.arange(M), rollouts)
     K = plans[0].torques.size
-    S = plans[0].states.shape[1]
     tau_plan = np.stack([p.torques for p in plans])[plan_of]  # (B, K)
     x_plan = np.stack([p.states for p in plans])[plan_of]  # (B, K+1, S)
     gains = np.stack([LQRController(task.params, p.target, max_torque=None).K[0] for p in plans])[plan_of]  # (B, S)
     sigma = np.tile(np.linspace(0.0, noise, rollouts), M)
     rng = np.random.default_rng(seed)
-    raw, _ = inner.reset(seed=int(seed), options={"theta0": np.array([p.theta0 for p in plans])[plan_of],
-                                                  "target": np.array([p.target for p in plans])[plan_of]})
+    raw, info = inner.reset(seed=int(seed), options={"theta0": np.array([p.theta0 for p in plans])[plan_of],
+                                                     "target": np.array([p.target for p in plans])[plan_of]})
+    sensors = task.obs_index is not task.state_index  # the expert reads info["state"], not the observation
     every_row = np.arange(B)
     if history is not None:
         history.start(every_row, observe(raw))
@@ -282,7 +286,7 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
     max_torque = float(task.max_torque)
     for k in range(K):
         alive[k] = running
-        x = raw[:, :S].astype(np.float64)
+        x = np.asarray(info["state"] if sensors else raw[:, task.state_index.state], dtype=np.float64)
         tau = np.clip(tau_plan[:, k] - np.einsum("bs,bs->b", gains, x - x_plan[:, k]), -max_torque, max_torque)
         a = act.action_for(tau, raw)[:, 0]
         obs[k] = observe(raw) if history is None else history.view()

@@ -12,9 +12,13 @@ CleanRL `make_env` or an RLlib config can name them:
     env = AgentObservation(GravityFeedforwardAction(gym.make("FlexLink-v0")), drop=["time"], angle_error=True)
     envs = VectorAgentObservation(VectorGravityFeedforwardAction(gym.make_vec("FlexLink-v0", 8)), drop=["time"])
 
-Order: each wrapper reads the raw FlexLink-v0 observation [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target,
-θ0, time, τ_prev] of the env it wraps, so `AgentObservation` goes last (outermost). θ stays at index 0
-through every wrapper.
+Order: each wrapper reads the raw FlexLink-v0 observation of the env it wraps, by name: the state
+layout [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, θ0, time, τ_prev] (`task.ObservationLayout`) or, with
+`observation="sensors"`, the sensor layout [encoder_angle, root_strain, (tip_acceleration), target,
+θ0, time, τ_prev] (`sensors.SensorLayout`), so `AgentObservation` goes last (outermost). The hub
+angle ("the angle" below: θ, or the encoder's reading of it) is entry 0 of both and stays there
+through every wrapper. What needs the true state with sensors (the training-only shaping, the
+episode metrics' final angle error) reads `info["state"]`, never the observation.
 
 | wrapper                    | what it does                                                        |
 |----------------------------|---------------------------------------------------------------------|
@@ -47,6 +51,7 @@ from gymnasium.vector.utils import batch_space
 from .history import HistoryObservation, VectorHistoryObservation
 from .physics.link import FlexibleLink
 from .physics.params import LinkParams
+from .sensors import SensorLayout
 from .task import BAND_ANGLE, BAND_ANGLE_MIN, BAND_VIBRATION, OBS_FEATURES, FlexLinkTask, ObservationLayout
 
 #: names of the task features after the physical state [θ, a, θ̇, ȧ] in FlexLink-v0 observations
@@ -86,11 +91,18 @@ def _flexlink_task(env, wrapper: str) -> FlexLinkTask:
     return task
 
 
-def _layout(space: spaces.Space, task, wrapper: str) -> ObservationLayout:
-    """The `ObservationLayout` of a raw FlexLink-v0 observation space; ValueError if the space is not one."""
+def _layout(space: spaces.Space, task, wrapper: str) -> ObservationLayout | SensorLayout:
+    """The layout of a raw FlexLink-v0 observation space: the task's `SensorLayout` when it observes
+    sensors, else the `ObservationLayout`; ValueError if the space is not the raw observation."""
     if not isinstance(space, spaces.Box) or len(space.shape) != 1:
         raise ValueError(f"{wrapper}: observation_space={space!r} is invalid: expected the raw FlexLink-v0 Box (2n+6,)")
     dim = int(space.shape[0])
+    sensors = getattr(task, "obs_index", None)
+    if isinstance(sensors, SensorLayout):
+        if dim != sensors.size:
+            raise ValueError(f"{wrapper}: observation_space has {dim} entries: expected the raw FlexLink-v0 sensor "
+                             f"observation {list(sensors.names)} (apply it below AgentObservation)")
+        return sensors
     try:
         layout = ObservationLayout.from_size(dim, "observation_space")
     except ValueError:
@@ -100,6 +112,17 @@ def _layout(space: spaces.Space, task, wrapper: str) -> ObservationLayout:
                          "[θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, theta0, time, previous_torque] "
                          "(apply it below AgentObservation)")
     return layout
+
+
+def _angle_index(layout: ObservationLayout | SensorLayout) -> int:
+    """Index of the hub angle in a raw observation: θ, or the encoder's reading of it."""
+    return layout.encoder_angle if isinstance(layout, SensorLayout) else layout.theta
+
+
+def _true_state_layout(layout: ObservationLayout | SensorLayout, task) -> ObservationLayout | None:
+    """The layout of `info["state"]` when the observation is the sensors' (the state is read from the
+    info then), None when the observation holds the state itself."""
+    return ObservationLayout(int(task.n)) if isinstance(layout, SensorLayout) else None
 
 
 def _nominal_params(params, task) -> LinkParams:
@@ -159,9 +182,9 @@ class _Feedforward:
         self.max_torque_rate = (None if max_torque_rate is None
                                 else _check_weight("max_torque_rate", max_torque_rate, positive=True))
         self.link = FlexibleLink(_nominal_params(params, task)) if self.feedforward and self.max_torque_rate is None else None
-        self.prev_index = None
-        if self.max_torque_rate is not None:  # τ_prev is read from the raw observation
-            self.prev_index = _layout(observation_space, task, wrapper).previous_torque
+        layout = _layout(observation_space, task, wrapper)
+        self.angle_index = _angle_index(layout)
+        self.prev_index = layout.previous_torque if self.max_torque_rate is not None else None  # τ_prev of the raw observation
 
     def holding_torque(self, theta: np.ndarray) -> np.ndarray:
         """τ_hold(θ) [N·m] of the nominal link, θ (B,) [rad]."""
@@ -192,10 +215,10 @@ class _Feedforward:
         return np.clip(a, -1.0, 1.0).astype(np.float32)
 
     def remember(self, obs: np.ndarray) -> tuple[np.ndarray, np.ndarray | None]:
-        """(θ, τ_prev) of raw observations (D,) or (B, D), as float64 arrays (B,)."""
+        """(the angle θ [rad], τ_prev) of raw observations (D,) or (B, D), as float64 arrays (B,)."""
         obs2 = np.asarray(obs, dtype=np.float64).reshape(-1, np.shape(obs)[-1])
         prev = obs2[:, self.prev_index].copy() if self.prev_index is not None else None
-        return obs2[:, ObservationLayout.theta].copy(), prev
+        return obs2[:, self.angle_index].copy(), prev
 
 
 _FEEDFORWARD_DOC = """
@@ -207,7 +230,8 @@ _FEEDFORWARD_DOC = """
     in static equilibrium at the current hub angle θ (`FlexibleLink.holding_torque`; about
     5.4 N·m horizontal on the Table-1 link). So a = 0 holds the link still, and the action is
     the torque beyond gravity compensation. θ is that of the raw observation of the current
-    step: the wrapper keeps the last θ it saw (from reset, then from each step).
+    step (with sensors, the encoder's reading): the wrapper keeps the last θ it saw (from reset,
+    then from each step).
 
     | Num | Action                             | Min | Max | Unit         |
     |-----|------------------------------------|-----|-----|--------------|
@@ -316,7 +340,7 @@ class GravityFeedforwardAction(_TorqueActionWrapper, RecordConstructorArgs):
     def __init__(self, env: gym.Env, params: LinkParams | Mapping[str, Any] | None = None, feedforward: bool = True):
         RecordConstructorArgs.__init__(self, params=params, feedforward=feedforward)
         self._init_action(env, _Feedforward(env.action_space, params, feedforward, _flexlink_task(env, type(self).__name__),
-                                            type(self).__name__))
+                                            type(self).__name__, observation_space=env.observation_space))
 
 
 class VectorGravityFeedforwardAction(_VectorTorqueActionWrapper):
@@ -326,7 +350,7 @@ class VectorGravityFeedforwardAction(_VectorTorqueActionWrapper):
     def __init__(self, env: gym.vector.VectorEnv, params: LinkParams | Mapping[str, Any] | None = None,
                  feedforward: bool = True):
         self._init_action(env, _Feedforward(env.single_action_space, params, feedforward, _flexlink_task(env, type(self).__name__),
-                                            type(self).__name__))
+                                            type(self).__name__, observation_space=env.single_observation_space))
 
 
 class TorqueRateAction(_TorqueActionWrapper, RecordConstructorArgs):
@@ -366,9 +390,12 @@ class _Observation:
         if scale is not None and scale not in OBS_SCALES:
             raise ValueError(f"scale={scale!r} is invalid: expected null or one of {list(OBS_SCALES)}")
         layout = _layout(space, task, wrapper)
+        if scale == "typical" and isinstance(layout, SensorLayout):
+            raise ValueError(f"scale={scale!r} is invalid with observation='sensors': typical scales are those of the "
+                             "state entries; expected null (with VecNormalize) or 'bounds'")
         gone = {layout.feature(name) for name in drop}
         self.columns = np.array([i for i in range(layout.size) if i not in gone], dtype=np.int64)
-        self.theta_index, self.target_index = layout.theta, layout.target
+        self.theta_index, self.target_index = _angle_index(layout), layout.target
         self.identity = not gone and not self.angle_error and scale is None
         low, high = space.low[self.columns], space.high[self.columns]
         if self.angle_error:
@@ -425,11 +452,13 @@ def typical_scales(space: spaces.Box, task=None) -> np.ndarray:
 _OBSERVATION_DOC = """
     Of the raw observation [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n, target, θ0, time, τ_prev] (2n+6 entries), keeps the
     physical state and the task features not in `drop`, in their order, then appends the angle
-    error e = θ − target when `angle_error`:
+    error e = θ − target when `angle_error`. Of the sensor observation (`observation="sensors"`:
+    [encoder_angle, root_strain, (tip_acceleration), target, θ0, time, τ_prev]) it keeps the
+    readings in place of the state, the same way, and e is encoder_angle − target:
 
     | Num     | Observation                                  | Min             | Max            | Unit  |
     |---------|----------------------------------------------|-----------------|----------------|-------|
-    | 0..2n+1 | [θ, a, θ̇, ȧ] as in FlexLink-v0               | as FlexLink-v0  | as FlexLink-v0 | SI    |
+    | 0..2n+1 | [θ, a, θ̇, ȧ] as in FlexLink-v0 (sensors: the 2 or 3 readings) | as FlexLink-v0 | as FlexLink-v0 | SI |
     | next    | target, θ0, time, τ_prev: those not dropped, in order | as FlexLink-v0 | as FlexLink-v0 | rad, s, N·m |
     | last    | e = θ − target (only with angle_error)        | -(θ_max+π/2)    | θ_max + π/2    | rad   |
 
@@ -447,7 +476,7 @@ _OBSERVATION_DOC = """
         angle_error: append e = θ − target [rad], the regulation error, so that a network need
             not form the difference of two separately normalised inputs to the precision the
             final angle needs.
-        scale: None (SI units), "bounds" or "typical".
+        scale: None (SI units), "bounds" or "typical" (the state layout only).
 """
 
 
@@ -504,7 +533,8 @@ class _Metrics:
 
     def __init__(self, space: spaces.Box, task, size: int, residual_window: float, wrapper: str):
         layout = _layout(space, task, wrapper)
-        self.theta_index, self.target_index = layout.theta, layout.target
+        self.theta_index, self.target_index = _angle_index(layout), layout.target
+        self.state_layout = _true_state_layout(layout, task)  # with sensors θ comes from info["state"]
         duration = float(task.episode_duration) if task is not None else 1.0
         window = _check_weight("residual_window", residual_window, positive=True)
         self.window_start = duration - window
@@ -524,11 +554,20 @@ class _Metrics:
         self.peak[rows] = np.maximum(self.peak[rows], np.abs(np.asarray(torque, dtype=np.float64)))
         self.ret[rows] += np.asarray(reward, dtype=np.float64)
 
-    def finish(self, rows: np.ndarray, last_obs: np.ndarray, failure: np.ndarray) -> dict[str, np.ndarray]:
+    def finish(self, rows: np.ndarray, last_obs: np.ndarray, failure: np.ndarray,
+               last_state: np.ndarray | None = None) -> dict[str, np.ndarray]:
+        """The metrics of `rows` ending at raw observations last_obs (len(rows), D) and, with sensors,
+        true states last_state (len(rows), 2+2n) (`info["state"]`)."""
         last = np.asarray(last_obs, dtype=np.float32)
+        if self.state_layout is None:
+            theta = last[..., self.theta_index]
+        else:
+            if last_state is None:
+                raise ValueError("the sensor observation's final angle error needs info['state'] (the true state)")
+            theta = np.asarray(last_state, dtype=np.float32)[..., self.state_layout.theta]
         return {
             "residual_vibration": self.resid[rows].copy(),
-            "final_angle_error": np.abs(last[..., self.theta_index] - last[..., self.target_index]).astype(np.float64),
+            "final_angle_error": np.abs(theta - last[..., self.target_index]).astype(np.float64),
             "peak_torque": self.peak[rows].copy(),
             "env_return": self.ret[rows].copy(),
             "failure": np.asarray(failure, dtype=bool),
@@ -542,7 +581,7 @@ _METRICS_DOC = """
     | key                  | meaning                                                               | unit |
     |----------------------|-----------------------------------------------------------------------|------|
     | `residual_vibration` | max \\|v_t − v_s(θ)\\| over the last `residual_window` of the episode   | m    |
-    | `final_angle_error`  | \\|θ − target\\| of the last observation                                | rad  |
+    | `final_angle_error`  | \\|θ − target\\| of the last observation (sensors: θ of info["state"])  | rad  |
     | `peak_torque`        | max \\|τ\\| applied                                                     | N·m  |
     | `env_return`         | the episode's summed reward of the env it wraps                       | -    |
     | `failure`            | whether the episode ended on a failure                                | -    |
@@ -572,7 +611,9 @@ class EpisodeMetrics(gym.Wrapper, RecordConstructorArgs):
         self._m.add(np.array([0]), [reward], [info.get("tip_deflection", 0.0)],
                     [info.get("static_tip_deflection", 0.0)], [info.get("torque", 0.0)], [info.get("time", 0.0)])
         if terminated or truncated:
-            metrics = self._m.finish(np.array([0]), obs[None, :], np.array([bool(info.get("failure"))]))
+            state = info.get("state")
+            metrics = self._m.finish(np.array([0]), obs[None, :], np.array([bool(info.get("failure"))]),
+                                     None if state is None else np.asarray(state)[None, :])
             info = {**info, "flexlink": {k: (bool(v[0]) if k == "failure" else float(v[0])) for k, v in metrics.items()}}
             self._m.clear()
         return obs, reward, terminated, truncated, info
@@ -616,7 +657,7 @@ class VectorEpisodeMetrics(VectorWrapper):
             if "failure" in step_info:
                 mask = step_info.get("_failure", np.ones(n, dtype=bool))
                 failure = np.asarray([bool(mask[i] and step_info["failure"][i]) for i in range(n)])
-            full = self._m.finish(np.arange(n), last, failure)
+            full = self._m.finish(np.arange(n), last, failure, step_info.get("state"))
             metrics = {k: np.where(done, v, np.zeros_like(v)) for k, v in full.items()}
             self._m.clear(done)
             info = dict(info)
@@ -636,6 +677,7 @@ class _Shaping:
     def __init__(self, space, task, w_angle, angle_scale, w_vib, vib_scale, wrapper, w_progress=0.0, gamma=0.995,
                  w_calm=0.0, w_settle=0.0):
         self.layout = _layout(space, task, wrapper)
+        self.state_layout = _true_state_layout(self.layout, task)  # with sensors θ and a come from info["state"]
         self.w_settle = _check_weight("w_settle", w_settle)
         self.w_calm = _check_weight("w_calm", w_calm)
         link = FlexibleLink(_nominal_params(None, task))
@@ -650,15 +692,27 @@ class _Shaping:
         if self.gamma > 1.0:
             raise ValueError(f"gamma={gamma!r} is invalid: expected a number in (0, 1]")
 
-    def potential(self, obs: np.ndarray) -> np.ndarray:
-        """Φ(s) of raw observations (D,) or (B, D): the progress, calm and settle potentials (see the doc)."""
+    def _true(self, obs: np.ndarray, state) -> tuple[np.ndarray, np.ndarray]:
+        """(θ [rad], a [m]) of the true state: from the raw observation (float64), or with sensors
+        from the states (D,) or (B, 2+2n) of `info["state"]`."""
+        if self.state_layout is None:
+            return obs[..., self.layout.theta], obs[..., self.layout.a]
+        if state is None:
+            raise ValueError("the shaping of the sensor observation needs info['state'] (the true state)")
+        x = np.asarray(state, dtype=np.float64)
+        return x[..., self.state_layout.theta], x[..., self.state_layout.a]
+
+    def potential(self, obs: np.ndarray, state: np.ndarray | None = None) -> np.ndarray:
+        """Φ(s) of raw observations (D,) or (B, D) (and with sensors their true states `info["state"]`):
+        the progress, calm and settle potentials (see the doc)."""
         o = np.asarray(obs, dtype=np.float64)
         lay = self.layout
-        theta, target = o[..., lay.theta], o[..., lay.target]
+        theta, a = self._true(o, state)
+        target = o[..., lay.target]
         e = theta - target
         phi = -self.w_progress * np.abs(e) / PROGRESS_SCALE
         if self.w_calm > 0 or self.w_settle > 0:  # the nominal link's tip vibration about its static sag
-            vib = o[..., lay.a] @ self.tip - np.cos(theta) * self.sag0
+            vib = a @ self.tip - np.cos(theta) * self.sag0
             if self.w_calm > 0:
                 phi = phi - self.w_calm * np.abs(vib) / CALM_SCALE
             if self.w_settle > 0:  # log distances to the settling band (1 % of the move, 1 mm)
@@ -667,9 +721,9 @@ class _Shaping:
                 phi = phi - self.w_settle * (np.log1p(np.abs(e) / eps) + np.log1p(np.abs(vib) / BAND_VIBRATION))
         return phi
 
-    def cost(self, last_obs: np.ndarray, tip, sag) -> np.ndarray:
+    def cost(self, last_obs: np.ndarray, tip, sag, state: np.ndarray | None = None) -> np.ndarray:
         last = np.asarray(last_obs, dtype=np.float64)
-        e = np.abs(last[..., self.layout.theta] - last[..., self.layout.target])
+        e = np.abs(self._true(last, state)[0] - last[..., self.layout.target])
         dv = np.abs(np.asarray(tip, dtype=np.float64) - np.asarray(sag, dtype=np.float64))
         return self.w_angle * np.minimum(e / self.angle_scale, 1.0) + self.w_vib * np.minimum(dv / self.vib_scale, 1.0)
 
@@ -685,7 +739,9 @@ _SHAPING_DOC = """
     with e = θ − target [rad] and δv = v_t − v_s(θ) [m] after the step, and the progress
     potential Φ(s) = −w_progress·|e|/0.5 rad − w_calm·|δv|/0.01 m − w_settle·[ln(1 + |e|/ε_θ) +
     ln(1 + |δv|/ε_v)] with ε_θ, ε_v the settling band of the reward (a failed state keeps its Φ: with Φ = 0 there, a
-    failure far from the target would be paid |Φ|). The linear terms keep a
+    failure far from the target would be paid |Φ|). θ, a and δv are the true state's: with the sensor
+    observation θ and a are read from `info["state"]` (training-only shaping may use what the agent does
+    not see). The linear terms keep a
     constant pull towards exact rest at the target, and they move the optimum. The potential term
     does not (Ng, Harada & Russell 1999: potential-based shaping leaves the optimal policies of the
     γ-discounted return unchanged): FlexLink-v0's settling-band reward is flat far from the
@@ -718,13 +774,14 @@ class PrecisionReward(gym.Wrapper, RecordConstructorArgs):
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
-        self._phi = float(self._s.potential(obs))
+        self._phi = float(self._s.potential(obs, info.get("state")))
         return obs, info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        cost = float(self._s.cost(obs, info.get("tip_deflection", 0.0), info.get("static_tip_deflection", 0.0)))
-        phi = float(self._s.potential(obs))
+        state = info.get("state")
+        cost = float(self._s.cost(obs, info.get("tip_deflection", 0.0), info.get("static_tip_deflection", 0.0), state))
+        phi = float(self._s.potential(obs, state))
         shaped = float(reward) - cost + self._s.gamma * phi - self._phi
         self._phi = phi
         return obs, shaped, terminated, truncated, {**info, "env_reward": float(reward)}
@@ -744,9 +801,12 @@ class VectorPrecisionReward(VectorWrapper):
         self._phi = np.zeros(self.num_envs)
 
     def reset(self, *, seed=None, options=None):
-        self._pending[:] = False
         obs, info = self.env.reset(seed=seed, options=options)
-        self._phi = self._s.potential(obs)  # a partial reset returns every row's observation
+        mask = (options or {}).get("reset_mask")
+        rows = slice(None) if mask is None else np.asarray(mask, dtype=bool)
+        self._pending[rows] = False
+        # the reset rows' info holds their true state; the others keep their potential
+        self._phi[rows] = self._s.potential(obs, info.get("state"))[rows]
         return obs, info
 
     def step(self, actions):
@@ -754,11 +814,12 @@ class VectorPrecisionReward(VectorWrapper):
         done = np.asarray(terminated, dtype=bool) | np.asarray(truncated, dtype=bool)
         last, step_info = _last_step(obs, info, done, self._mode)
         n = self.num_envs
+        last_state = step_info.get("state")
         cost = self._s.cost(last, step_info.get("tip_deflection", np.zeros(n)),
-                            step_info.get("static_tip_deflection", np.zeros(n)))
-        cost -= self._s.gamma * self._s.potential(last) - self._phi
+                            step_info.get("static_tip_deflection", np.zeros(n)), last_state)
+        cost -= self._s.gamma * self._s.potential(last, last_state) - self._phi
         cost[self._pending] = 0.0  # NEXT_STEP reset steps carry no transition
-        self._phi = self._s.potential(obs)  # the new episode's start where a row was reset
+        self._phi = self._s.potential(obs, info.get("state"))  # the new episode's start where a row was reset
         env_reward = np.asarray(rewards, dtype=np.float64)
         info = {**info, "env_reward": env_reward.copy(), "_env_reward": ~self._pending}
         self._pending = done.copy() if self._mode == AutoresetMode.NEXT_STEP else np.zeros(n, dtype=bool)

@@ -1,0 +1,69 @@
+# PPO for FlexLink-v0 from the sensors a lab rig reads (hub encoder, root strain gauge): ppo.yml (every
+# setting not named below is the default config's) on the sensor observation of the nominal link, with a
+# history as memory and demonstrations recorded through the sensor model for the warm start.
+#
+#   python train.py --config agents/hyperparams/ppo_sensors.yml
+#
+# The policy sees [encoder_angle, root_strain, target, theta0, previous_torque, encoder_angle − target] (the
+# default sensors: 8192 counts/rev, 1 µε strain noise, 16-bit ADC; no rates, no modal coordinates) for the
+# last 8 control steps, and its last 8 actions. The warm start's expert (each min_cost plan tracked by its LQR
+# gain) acts on the true state info["state"]; the recorded observations are the sensor observations. The
+# training-only shaping reads the true state too (info["state"]); the evaluation's metrics always do.
+FlexLink-v0:
+  n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
+  n_timesteps: !!float 5.0e6
+  policy: MlpPolicy
+  normalize: {norm_obs: true, norm_reward: true}   # obs scales span 0.38 .. 140 (bounds); gamma follows PPO's
+  n_steps: 128               # rollout 128 x 32 = 4096 steps (~20 episodes of 200 steps)
+  batch_size: 1024
+  n_epochs: 10
+  gamma: 0.995               # horizon ~200 steps = one episode: residual vibration is paid late
+  gae_lambda: 0.95
+  learning_rate: lin_3e-4    # annealed to 0; from the warm start, lin_1e-3 unlearned the clone (back to holding still)
+  clip_range: 0.2
+  ent_coef: 0.0
+  vf_coef: 0.5
+  max_grad_norm: 0.5
+  # log_std_init -2: std 0.135 of the [-1, 1] action = 2 N·m per step of exploration torque rate (kept
+  # fixed through training: warm_start.freeze_log_std)
+  policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-2.0)"
+  env_kwargs:
+    observation: sensors                 # encoder and root strain gauge with the default settings (flexlink_gym.sensors)
+    move_range: [-0.9, 0.9]              # covers every evaluation manoeuvre (up to 0.8 rad)
+    damping_ratio_range: [0.0, 0.03]     # domain randomisation of the modal damping (payload: nominal)
+    # a failure costs 0.02 x the worst live step (~5.7) for every step left: still far above any live
+    # step of a move, but early failures no longer swamp VecNormalize's running return scale
+    w_failure: 0.02
+    # reward weights: the env defaults (w_band, w_guide, w_effort, w_torque_rate, w_peak, w_peak4)
+  env_wrapper:               # the agent-side transforms; train.py applies their vector forms
+    # the action is a torque rate: τ = τ_prev + 15·action [N·m per 5 ms step], so chatter is impossible;
+    # 15 lets the expert follow every optimum of the demonstrations (10 made it fail on 1-2 large moves of 48)
+    - flexlink_gym.wrappers.TorqueRateAction: {max_torque_rate: 15.0}
+    # a time-invariant feedback law (the time limit is bootstrapped through) that also sees θ − target
+    - flexlink_gym.wrappers.AgentObservation: {drop: [time], angle_error: true}
+    # memory: the last 8 agent observations and actions (8·6 + 8 = 56 inputs). The sensors give no rates: the
+    # network must difference the encoder and the strain over time. The first mode's free-hub period is about
+    # 0.15 s (6.5 Hz) = 30 steps; 8 steps = 40 ms is a quarter of it, enough to tell the strain's phase and rate
+    # (two readings give a rate, three an acceleration, the rest average the 1 µε noise and the 0.77 mrad
+    # encoder quantum), as in ppo_payload.yml; a longer history grows the MLP's input with little new to see
+    - flexlink_gym.wrappers.HistoryObservation: {k: 8}
+
+# Settings of train.py alone: RL Zoo reads only the env id's entry above, so it ignores these.
+harness:
+  FlexLink-v0:
+    eval_freq: 250000          # env steps between evaluations on the fixed manoeuvres
+    checkpoint_freq: 500000    # env steps between checkpoints
+    stop_on_target: null       # {metric: threshold}: stop once every eval mean is at or below it
+    # training-only shaping (flexlink_gym.wrappers.PrecisionReward): potential-based progress towards the
+    # target and calm (tip vibration) terms; with gamma 1 an episode's shaping is Φ(end) − Φ(start)
+    reward_shaping: {w_progress: 50.0, w_calm: 20.0, gamma: 1.0}
+    torch_threads: 1
+    # behaviour cloning before PPO (agents/demonstrations.py): 48 min_cost optima of drawn manoeuvres, each
+    # tracked by its LQR gain and rolled out 8 times with action noise 0..0.3 (DART); 30 epochs; then
+    # 250k PPO steps that train the value network only (without them, seeds 1 and 3 of five unlearned
+    # the clone: eval returns -84 -> -175 and -140 -> -199 within 1.5M steps)
+    warm_start: {manoeuvres: 48, rollouts: 8, noise: 0.3, epochs: 30, critic_steps: 250000}
+    # model.zip is the best of the 20 evaluations of training (mean return over the four evaluation
+    # manoeuvres; the held-out ones are not among them), the end of training last_model.zip: PPO can still
+    # unlearn the clone late (seed 2 of five fell from -68 at 0.5M steps to -197 at the end)
+    final_model: best
