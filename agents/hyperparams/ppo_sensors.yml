@@ -6,7 +6,7 @@
 #
 # The policy sees [encoder_angle, root_strain, target, theta0, previous_torque, encoder_angle − target] (the
 # default sensors: 8192 counts/rev, 1 µε strain noise, 16-bit ADC; no rates, no modal coordinates) for the
-# last 8 control steps, and its last 8 actions. The warm start's expert (each min_cost plan tracked by its LQR
+# last 32 control steps, and its last 32 actions. The warm start's expert (each min_cost plan tracked by its LQR
 # gain) acts on the true state info["state"]; the recorded observations are the sensor observations. The
 # training-only shaping reads the true state too (info["state"]); the evaluation's metrics always do.
 FlexLink-v0:
@@ -41,12 +41,14 @@ FlexLink-v0:
     - flexlink_gym.wrappers.TorqueRateAction: {max_torque_rate: 15.0}
     # a time-invariant feedback law (the time limit is bootstrapped through) that also sees θ − target
     - flexlink_gym.wrappers.AgentObservation: {drop: [time], angle_error: true}
-    # memory: the last 8 agent observations and actions (8·6 + 8 = 56 inputs). The sensors give no rates: the
-    # network must difference the encoder and the strain over time. The first mode's free-hub period is about
-    # 0.15 s (6.5 Hz) = 30 steps; 8 steps = 40 ms is a quarter of it, enough to tell the strain's phase and rate
-    # (two readings give a rate, three an acceleration, the rest average the 1 µε noise and the 0.77 mrad
-    # encoder quantum), as in ppo_payload.yml; a longer history grows the MLP's input with little new to see
-    - flexlink_gym.wrappers.HistoryObservation: {k: 8}
+    # memory: the last 32 agent observations and actions (32·6 + 32 = 224 inputs), 160 ms, 1.3 periods of the
+    # first flexible mode of the free hub (8.4 Hz, 0.119 s). The sensors give no rates and one strain for two modes: the network
+    # must difference the quantised encoder (0.77 mrad a count) and the strain, and tell the modes apart, over
+    # time. Measured on the warm start's clone alone (before PPO, seed 0, the four evaluation manoeuvres): k = 8
+    # (ppo_payload.yml's 40 ms) misses the target by up to 0.36 rad with 140 mm of residual vibration on the
+    # paper manoeuvre; k = 16 returns -85..-188, k = 32 -84..-122 (settling at 0.31-0.52 s), k = 64 -123..-184
+    # (the longer input fits worse in 30 epochs); the state observation's clone returns -59..-79.
+    - flexlink_gym.wrappers.HistoryObservation: {k: 32}
 
 # Settings of train.py alone: RL Zoo reads only the env id's entry above, so it ignores these.
 harness:

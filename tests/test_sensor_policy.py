@@ -1,0 +1,223 @@
+"""The learned controller's stack on the sensor observation (observation="sensors").
+
+The agent-side wrappers read the sensor layout by name (`SensorLayout`): the encoder angle in
+place of θ, info["state"] where the training-only shaping and the episode metrics need the true
+state. The warm start's expert acts on the true state while recording the sensor observations. A
+sensor run of train.py (ppo_sensors.yml) loads with `load_policy` and, through `agents.rollout`,
+applies the training stack's torques step for step.
+
+References: the sensor layout of `flexlink_gym.sensors` (encoder q = 2π/8192 rad per count); the
+state stack itself (the same true trajectory under the same torques must be shaped and scored the
+same whichever observation the agent sees); the plan's own return (a noise-free expert on the
+nominal link replays its plan, `min_cost`'s replay check to 1e-6).
+"""
+
+from __future__ import annotations
+
+import math
+from pathlib import Path
+
+import gymnasium as gym
+import numpy as np
+import pytest
+
+import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
+from agents import config as cfg
+from agents.demonstrations import draw_manoeuvres, expert_plans, rollout_expert
+from agents.vec_env import make_native_vec_env
+from flexlink_gym.sensors import SensorLayout
+from flexlink_gym.wrappers import (AgentObservation, EpisodeMetrics, GravityFeedforwardAction, PrecisionReward,
+                                   TorqueRateAction, VectorAgentObservation, VectorPrecisionReward)
+
+ROOT = Path(__file__).resolve().parents[1]
+SENSORS_YML = ROOT / "agents" / "hyperparams" / "ppo_sensors.yml"
+SENSORS = {"observation": "sensors"}
+ENCODER_STEP = 2.0 * math.pi / 8192  # [rad] the default encoder's count
+SHORT = {"episode_duration": 0.4}  # 80 control steps: a move and its settling
+SHAPING = {"w_progress": 50.0, "w_calm": 20.0, "w_settle": 1.0, "w_angle": 1.0, "w_vib": 1.0, "gamma": 1.0}
+
+
+def sensor_agent():
+    return cfg.AgentSettings.from_hyperparams(cfg.load_hyperparams(SENSORS_YML))
+
+
+def test_ppo_sensors_yml_is_the_default_config_on_the_sensor_observation_with_a_history():
+    default, sensors = cfg.load_hyperparams(), cfg.load_hyperparams(SENSORS_YML)
+    assert sensors["env_kwargs"] == {**default["env_kwargs"], "observation": "sensors"}
+    assert sensors["env_wrapper"] == default["env_wrapper"] + [{"flexlink_gym.wrappers.HistoryObservation": {"k": 32}}]
+    same = {k: v for k, v in default.items() if k not in ("env_kwargs", "env_wrapper")}
+    assert {k: sensors[k] for k in same} == same
+
+
+def test_the_agent_sees_the_sensor_readings_by_name_and_their_history():
+    """[encoder_angle, root_strain, target, theta0, previous_torque, encoder_angle − target] (time dropped),
+    32 of them and 32 actions: 32·6 + 32 = 224 entries; the vector stack gives the single env's observation."""
+    agent = sensor_agent()
+    raw_env = gym.make("FlexLink-v0", **SENSORS)
+    layout = raw_env.unwrapped.task.obs_index
+    assert isinstance(layout, SensorLayout)
+    env = agent.wrap_env(raw_env)
+    assert env.observation_space.shape == (224,)
+    obs, info = env.reset(seed=2, options={"theta0": 0.1, "target": 0.45})
+    newest = obs[31 * 6:32 * 6]  # the newest of the 8 observations (at reset all 32 are the first one)
+    names = ["encoder_angle", "root_strain", "target", "theta0", "previous_torque"]
+    assert newest[2] == np.float32(0.45) and newest[3] == np.float32(0.1)
+    assert newest[5] == np.float32(newest[0] - newest[2])  # the angle error is the encoder's
+    # the encoder reading is a whole number of counts within half a count of the true θ
+    counts = newest[0] / ENCODER_STEP
+    assert abs(counts - round(counts)) < 1e-3 and abs(newest[0] - info["state"][0]) <= ENCODER_STEP / 2 + 1e-7
+    assert names == [n for n in layout.names if n != "time"]
+    for _ in range(3):
+        single, *_ = env.step(np.array([0.7], dtype=np.float32))
+    venv = agent.wrap_vector_env(make_native_vec_env(1, SENSORS), training=False)
+    vobs, _ = venv.reset(seed=2, options={"theta0": 0.1, "target": 0.45})
+    np.testing.assert_array_equal(vobs[0], obs)
+    for _ in range(3):
+        vobs, *_ = venv.step(np.array([[0.7]], dtype=np.float32))
+    np.testing.assert_array_equal(vobs[0], single)
+    venv.close()
+    env.close()
+
+
+def test_agent_observation_of_the_accelerometer_layout_and_what_it_refuses():
+    env = gym.make("FlexLink-v0", observation="sensors", sensors={"accelerometer": True})
+    wrapped = AgentObservation(env, drop=["time", "theta0"], angle_error=True)
+    assert wrapped.observation_space.shape == (6,)  # encoder, strain, acceleration, target, τ_prev, error
+    obs, _ = wrapped.reset(seed=0, options={"theta0": 0.0, "target": 0.3})
+    assert 9.0 < obs[2] < 10.6  # at rest, horizontal: the accelerometer reads +g (ADXL345 noise and quantum)
+    with pytest.raises(ValueError, match="scale='typical' is invalid with observation='sensors'"):
+        AgentObservation(env, scale="typical")
+    bounded = AgentObservation(env, scale="bounds")
+    assert np.all(bounded.observation_space.high <= 1.0 + 1e-6)
+    with pytest.raises(ValueError, match="expected names among"):
+        AgentObservation(env, drop=["root_strain"])
+
+
+def test_action_wrappers_read_the_previous_torque_and_the_encoder_angle_by_name():
+    env = gym.make("FlexLink-v0", **SENSORS)
+    rate = TorqueRateAction(env, max_torque_rate=15.0)
+    obs, _ = rate.reset(seed=0, options={"theta0": 0.3, "target": 0.6})
+    prev = obs[env.unwrapped.task.obs_index.previous_torque]
+    assert rate.torque_for(np.array([0.5], np.float32), obs)[0] == pytest.approx(prev + 7.5, abs=1e-5)
+    ff = GravityFeedforwardAction(gym.make("FlexLink-v0", **SENSORS))
+    obs, _ = ff.reset(seed=0, options={"theta0": 0.3, "target": 0.6})
+    hold = ff.unwrapped.task.link.holding_torque(float(obs[0]))  # at the encoder's angle
+    assert ff.torque_for(np.array([0.0], np.float32), obs)[0] == pytest.approx(hold, rel=1e-6)
+    assert abs(hold - ff.unwrapped.task.link.holding_torque(0.3)) < 1e-2  # within a count of θ0
+
+
+def run_shaped(env_kwargs, torques):
+    env = EpisodeMetrics(PrecisionReward(gym.make("FlexLink-v0", **env_kwargs), **SHAPING))
+    env.reset(seed=1, options={"theta0": -0.2, "target": 0.3})
+    rewards, infos = [], []
+    for tau in torques:
+        _, r, terminated, truncated, info = env.step(np.array([tau], np.float32))
+        rewards.append(r)
+        infos.append(info)
+        if terminated or truncated:
+            break
+    env.close()
+    return np.array(rewards), infos
+
+
+def test_shaping_and_metrics_of_the_sensor_observation_are_the_true_states():
+    """The same torques give the same true trajectory under either observation (the sensor noise does not
+    act on the link): the shaped reward and the episode metrics, read from info['state'] with sensors, equal
+    those of the state observation step for step."""
+    torques = np.concatenate([np.full(20, 18.0), np.full(20, -10.0), np.full(40, 5.0)])
+    kw = {**SHORT}
+    state_r, state_i = run_shaped(kw, torques)
+    sensor_r, sensor_i = run_shaped({**kw, **SENSORS}, torques)
+    assert state_r.size == sensor_r.size == 80
+    np.testing.assert_allclose(sensor_r, state_r, rtol=1e-5, atol=5e-5)  # float32 observations against float64 states
+    assert np.ptp(state_r) > 1.0  # the shaping moved: a real move, not a constant
+    a, b = state_i[-1]["flexlink"], sensor_i[-1]["flexlink"]
+    assert b["final_angle_error"] == pytest.approx(a["final_angle_error"], rel=1e-5) and a["final_angle_error"] > 0.01
+    assert b["residual_vibration"] == pytest.approx(a["residual_vibration"], rel=1e-9)
+
+
+def test_vector_shaping_of_the_sensor_observation_equals_the_state_observations():
+    torques = np.stack([np.r_[np.full(25, 15.0), np.full(55, 4.0)], np.r_[np.full(10, -12.0), np.full(70, -3.0)]])
+    out = []
+    for kw in (SHORT, {**SHORT, **SENSORS}):
+        venv = VectorPrecisionReward(make_native_vec_env(2, kw), **SHAPING)
+        venv.reset(seed=0, options={"theta0": np.array([0.0, 0.2]), "target": np.array([0.5, -0.1])})
+        out.append(np.array([venv.step(torques[:, k:k + 1].astype(np.float32))[1] for k in range(80)]))
+        venv.close()
+    np.testing.assert_allclose(out[1], out[0], rtol=1e-5, atol=5e-5)
+
+
+@pytest.fixture(scope="module")
+def plans():
+    theta0, target = draw_manoeuvres(SHORT, 2, seed=3)
+    return expert_plans(SHORT, theta0, target)
+
+
+def test_demonstrations_through_the_sensors_have_the_sensor_layout_and_an_expert_on_the_true_state(plans):
+    """The expert tracks its plan on info['state']: noise-free on the nominal link it replays the plan
+    (return equal to 1e-6), which an expert on the quantised readings would not; what is recorded is the
+    sensor history the policy sees."""
+    agent = sensor_agent()
+    kw = {**SHORT, **SENSORS}
+    demo = rollout_expert(plans, kw, agent, rollouts=2, noise=0.2, seed=0)
+    assert demo.observations.shape == (80, 4, 224)
+    clean = demo.noise == 0.0
+    np.testing.assert_allclose(demo.env_returns[clean], demo.plan_returns[clean], rtol=1e-6)
+    newest = demo.observations[:, :, 31 * 6:32 * 6]  # (K, B, 6): the newest sensor observation of each history
+    counts = newest[..., 0] / ENCODER_STEP
+    assert np.abs(counts - np.round(counts)).max() < 1e-2  # encoder readings: whole counts
+    np.testing.assert_allclose(newest[..., 5], newest[..., 0] - newest[..., 2], atol=1e-6)  # angle error
+    assert np.abs(newest[..., 1]).max() > 1e-4  # the root strain of a move (ε ≈ 2e-4 at rest)
+    # the history carries the executed actions: the noisy rows' last 32 entries move
+    assert np.abs(demo.observations[40, ~clean, -32:]).max() > 0.05
+
+
+def training_stack_torques(policy, manoeuvre, steps):
+    """The torques [N·m] the training stack (vector wrappers, VecNormalize statistics, PPO) applies."""
+    from agents.rollout import eval_env_kwargs
+
+    native = make_native_vec_env(1, eval_env_kwargs(policy.env_kwargs, manoeuvre))
+    stack = policy.agent.wrap_vector_env(native, training=False)
+    obs, _ = stack.reset(seed=0, options={"theta0": manoeuvre.theta0, "target": manoeuvre.target})
+    torques = []
+    for _ in range(steps):
+        action, _ = policy.model.predict(policy.vecnormalize.normalize_obs(obs).astype(np.float32), deterministic=True)
+        obs, _, terminated, truncated, info = stack.step(action)
+        torques.append(float(info["torque"][0]))
+        if terminated[0] or truncated[0]:
+            break
+    stack.close()
+    return np.array(torques)
+
+
+def test_a_sensor_run_loads_and_its_rollout_applies_the_training_stacks_torques(tmp_path):
+    """train.py on ppo_sensors.yml (shortened, no warm start): load_policy(run) takes raw sensor observations,
+    keeps the history as memory, and `agents.rollout.rollout` applies the training stack's torques."""
+    import subprocess
+    import sys
+
+    import torch
+
+    from agents.policy import load_policy
+    from agents.rollout import rollout
+    from flexlink_gym.manoeuvres import Manoeuvre
+
+    run_dir = tmp_path / "run"
+    res = subprocess.run(
+        [sys.executable, str(ROOT / "train.py"), "--config", str(SENSORS_YML), "--timesteps", "512", "--n-envs", "4",
+         "--out", str(run_dir), "--no-eval", "--no-progress-bar", "--env-kwargs", "episode_duration=0.4",
+         "--hyperparams", "n_steps=128", "batch_size=128", "n_epochs=1",
+         "policy_kwargs={net_arch: [16], log_std_init: -2.0}", "warm_start=null"],
+        cwd=ROOT, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 0, res.stderr[-2000:]
+    policy = load_policy(run_dir)
+    assert policy.has_memory and policy.agent.history == 32
+    assert policy.env_kwargs["observation"] == "sensors" and policy.observation_space.shape == (224,)
+    with torch.no_grad():  # larger actions than an untrained net's: torques that move the link
+        policy.model.policy.action_net.weight.mul_(30.0)
+    short = Manoeuvre(theta0=0.1, target=0.4, duration=0.1, horizon=0.15)  # 30 control steps
+    run = rollout(policy, short, policy.env_kwargs)
+    assert run.state is not None and run.torque.size == 30
+    torques = training_stack_torques(policy, short, run.torque.size)
+    np.testing.assert_allclose(run.torque, torques, rtol=1e-5, atol=1e-5)
+    assert np.ptp(run.torque) > 1.0
