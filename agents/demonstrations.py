@@ -11,7 +11,8 @@ training env's randomised links, with Gaussian noise of standard deviation 0 .. 
 agent's [-1, 1] action (DART, Laskey et al. 2017: the labels are the expert's actions at the
 states the noise visits, so the clone learns to correct its own errors). Then:
 
-- VecNormalize's observation and return statistics start from the demonstrations;
+- VecNormalize's observation and return statistics start from the demonstrations (with
+  `hold_observation_statistics` the observation statistics stay those through PPO);
 - the policy network's mean action is fitted to the expert's actions (mean squared error) and the
   value network to the Monte Carlo returns of the reward PPO sees (shaped, normalised and
   discounted as in training), for `epochs` passes with Adam;
@@ -61,6 +62,9 @@ class WarmStart:
     critic_steps: int = 0
     # each demonstration on the plant the training env draws for its manoeuvre, with that plant's own plan and LQR gain
     payload_plants: bool = False
+    # VecNormalize's observation statistics stay those of the demonstrations through PPO (HELD_COUNT): the clone's
+    # inputs keep the scaling it was fitted with (a clone on a sensor history is thrown off by the drift)
+    hold_observation_statistics: bool = False
 
     @classmethod
     def from_mapping(cls, value: Mapping[str, Any] | None) -> "WarmStart":
@@ -77,7 +81,7 @@ class WarmStart:
         for name, low_open in (("noise", False), ("learning_rate", True), ("value_weight", False)):
             if name in kw:
                 kw[name] = check_real(f"warm_start.{name}", kw[name], 0.0, low_open=low_open)
-        for name in ("freeze_log_std", "payload_plants"):
+        for name in ("freeze_log_std", "payload_plants", "hold_observation_statistics"):
             if name in kw and not isinstance(kw[name], bool):
                 raise ValueError(f"warm_start.{name}={kw[name]!r} is invalid: expected true or false")
         if "plan_starts" in kw:
@@ -93,6 +97,10 @@ class WarmStart:
     def field_names(cls) -> tuple[str, ...]:
         return tuple(f.name for f in dataclasses.fields(cls))
 
+
+#: the sample count given to the demonstrations' observation statistics when they are held: VecNormalize's running
+#: update weighs a batch of b samples by b/(count + b), so a 5M-step run moves them by at most 5e-9 of the way
+HELD_COUNT = 1e15
 
 #: env kwargs that draw the plant of each episode (off on a demonstration's own plant)
 PLANT_RANGES = ("payload_mass_range", "damping_ratio_range", "hub_inertia_range")
@@ -358,7 +366,7 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
         if vecnorm.norm_obs:
             vecnorm.obs_rms.mean = flat_obs[keep].mean(axis=0).astype(np.float64)
             vecnorm.obs_rms.var = flat_obs[keep].var(axis=0).astype(np.float64)
-            vecnorm.obs_rms.count = float(keep.sum())
+            vecnorm.obs_rms.count = HELD_COUNT if settings.hold_observation_statistics else float(keep.sum())
         if vecnorm.norm_reward:
             ret, seen = np.zeros(B), []
             for k in range(K):

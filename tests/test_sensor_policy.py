@@ -221,3 +221,28 @@ def test_a_sensor_run_loads_and_its_rollout_applies_the_training_stacks_torques(
     torques = training_stack_torques(policy, short, run.torque.size)
     np.testing.assert_allclose(run.torque, torques, rtol=1e-5, atol=1e-5)
     assert np.ptp(run.torque) > 1.0
+
+
+def test_held_observation_statistics_stay_the_demonstrations_through_ppo(plans, monkeypatch):
+    """warm_start.hold_observation_statistics: VecNormalize's observation mean and variance after PPO's rollouts
+    are the demonstrations' (its running update weighs the new batches by b/(1e15 + b)); without it they move."""
+    from stable_baselines3 import PPO
+
+    from agents.demonstrations import HELD_COUNT, WarmStart, warm_start
+    from agents.vec_env import make_training_env
+
+    monkeypatch.setattr("agents.demonstrations.expert_plans", lambda *a, **k: plans)
+    agent = sensor_agent()
+    kw = {**SHORT, **SENSORS}
+    moved = {}
+    for hold in (True, False):
+        venv = make_training_env(4, kw, seed=0, normalize={"norm_obs": True, "norm_reward": True}, agent=agent)
+        model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, seed=0, device="cpu", policy_kwargs={"net_arch": [16]})
+        warm_start(model, venv, agent, kw, WarmStart(manoeuvres=2, rollouts=2, epochs=1, hold_observation_statistics=hold),
+                   seed=0)
+        mean, var = venv.obs_rms.mean.copy(), venv.obs_rms.var.copy()
+        assert (venv.obs_rms.count == HELD_COUNT) is hold
+        model.learn(256)
+        moved[hold] = max(np.abs(venv.obs_rms.mean - mean).max(), np.abs(venv.obs_rms.var - var).max())
+        venv.close()
+    assert moved[True] < 1e-9 < 1e-3 < moved[False]
