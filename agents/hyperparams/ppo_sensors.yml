@@ -60,11 +60,10 @@ harness:
     # target and calm (tip vibration) terms; with gamma 1 an episode's shaping is Φ(end) − Φ(start)
     reward_shaping: {w_progress: 50.0, w_calm: 20.0, gamma: 1.0}
     torch_threads: 1
-    # behaviour cloning before PPO (agents/demonstrations.py): 48 min_cost optima of drawn manoeuvres, each
-    # tracked by its LQR gain and rolled out 8 times with action noise 0..0.3 (DART); 30 epochs; then
-    # 250k PPO steps that train the value network only (without them, seeds 1 and 3 of five unlearned
-    # the clone: eval returns -84 -> -175 and -140 -> -199 within 1.5M steps)
-    warm_start: {manoeuvres: 48, rollouts: 8, noise: 0.3, epochs: 30, critic_steps: 250000}
+    # behaviour cloning before PPO (agents/demonstrations.py) as in ppo.yml, the demonstrations recorded through the
+    # sensors; VecNormalize's observation statistics held at the demonstrations' through PPO: with them updated,
+    # the clone's eval return (actor held, the critic-only phase) fell from -108 to -146 within 250k steps
+    warm_start: {manoeuvres: 48, rollouts: 8, noise: 0.3, epochs: 30, critic_steps: 250000, hold_observation_statistics: true}
     # model.zip is the best of the 20 evaluations of training (mean return over the four evaluation
     # manoeuvres; the held-out ones are not among them), the end of training last_model.zip: PPO can still
     # unlearn the clone late (seed 2 of five fell from -68 at 0.5M steps to -197 at the end)
