@@ -209,6 +209,28 @@ def ppo_kwargs(hp: Mapping[str, Any]) -> dict[str, Any]:
     return out
 
 
+def policy_class(hp: Mapping[str, Any]):
+    """The `policy` argument of PPO for `hp`: its name (an SB3 alias such as MlpPolicy), or the class
+    `agents.privileged.PrivilegedCriticPolicy` for PRIVILEGED_POLICY (which needs `CriticState`)."""
+    name = hp.get("policy", "MlpPolicy")
+    if name != PRIVILEGED_POLICY:
+        return name
+    if not AgentSettings.from_hyperparams(hp).critic_state:
+        raise ValueError(f"policy={name!r} is invalid without {_CRITIC} last in env_wrapper: its critic reads the "
+                         "true state appended there")
+    from flexlink_gym import LinkParams
+
+    from .privileged import PrivilegedCriticPolicy
+
+    state_size = 2 + 2 * LinkParams.coerce((hp.get("env_kwargs") or {}).get("params")).n_modes
+    given = resolve_policy_kwargs(hp.get("policy_kwargs")).get("critic_inputs")
+    if given != state_size:
+        raise ValueError(f"policy_kwargs.critic_inputs={given!r} is invalid: expected {state_size}, the 2+2n entries of "
+                         f"the true state that {_CRITIC} appends")
+
+    return PrivilegedCriticPolicy
+
+
 def normalize_kwargs(hp: Mapping[str, Any]) -> dict[str, Any] | None:
     """VecNormalize kwargs, or None when normalisation is off. The reward's gamma follows PPO's."""
     norm = hp.get("normalize", False)
@@ -290,6 +312,9 @@ _SHAPING = _WRAPPERS + "PrecisionReward"
 _METRICS = _WRAPPERS + "EpisodeMetrics"
 _HISTORY = _WRAPPERS + "HistoryObservation"
 _HISTORY_NAMES = (_HISTORY, "flexlink_gym.history.HistoryObservation")  # re-exported by flexlink_gym.wrappers
+_CRITIC = _WRAPPERS + "CriticState"
+#: the `policy` of a run whose critic sees the true state (`critic_state`): agents.privileged
+PRIVILEGED_POLICY = "PrivilegedCriticPolicy"
 
 
 @dataclass(frozen=True)
@@ -302,7 +327,8 @@ class AgentSettings:
     harness). It sees `AgentObservation(drop=drop, angle_error=angle_error, scale=scale)`, and with
     `history=k` the last k of those observations and of its [-1, 1] actions through
     `HistoryObservation(k=history, actions=history_actions)`, the outermost wrapper (the last entry
-    of `env_wrapper`): the policy's memory.
+    of `env_wrapper`): the policy's memory. With `critic_state` the true state is appended after all of
+    them (`CriticState`, then the very last entry) for a privileged critic (`policy: PrivilegedCriticPolicy`).
     """
 
     gravity_feedforward: bool = False  # add the nominal link's holding torque τ_hold(θ) to the action
@@ -313,6 +339,7 @@ class AgentSettings:
     scale: str | None = None  # AgentObservation's scale: None, "bounds" or "typical"
     history: int | None = None  # k of HistoryObservation: observations (and actions) stacked (None: no history)
     history_actions: bool = True  # HistoryObservation's actions: stack the agent's [-1, 1] actions too
+    critic_state: bool = False  # CriticState: the true state appended (for a privileged critic), outermost
     reward_shaping: Mapping[str, float] | None = field(default=None, compare=False)  # training only
 
     def __post_init__(self):
@@ -336,11 +363,18 @@ class AgentSettings:
         """From `env_wrapper` (RL Zoo syntax), then `reward_shaping`."""
         kw: dict[str, Any] = {}
         entries = _wrapper_entries(hp.get("env_wrapper"))
+        last = len(entries) - 1 - int(bool(entries) and entries[-1][0] == _CRITIC)  # the history's place
         for position, (name, kwargs) in enumerate(entries):
             kwargs = dict(kwargs or {})
-            if name in _HISTORY_NAMES:
-                _only(name, kwargs, ("k", "actions"))
+            if name == _CRITIC:
+                _only(name, kwargs, ())
                 if position != len(entries) - 1:
+                    raise ValueError(f"env_wrapper entry {name!r} is at position {position} of {len(entries)}: "
+                                     "expected it last (the critic's true state follows everything the actor sees)")
+                kw["critic_state"] = True
+            elif name in _HISTORY_NAMES:
+                _only(name, kwargs, ("k", "actions"))
+                if position != last:
                     raise ValueError(f"env_wrapper entry {name!r} is at position {position} of {len(entries)}: "
                                      "expected it last (the history stacks what the agent sees and does)")
                 kw["history"] = kwargs.get("k", 4)
@@ -363,7 +397,7 @@ class AgentSettings:
                 pass  # the harness always records the episode metrics
             else:
                 raise ValueError(f"env_wrapper entry {name!r} is invalid: the harness applies the vector forms of "
-                                 f"{[_FEEDFORWARD, _RATE, _OBSERVATION, _SHAPING, _HISTORY]} only")
+                                 f"{[_FEEDFORWARD, _RATE, _OBSERVATION, _SHAPING, _HISTORY, _CRITIC]} only")
         if hp.get("reward_shaping"):
             kw["reward_shaping"] = dict(hp["reward_shaping"])
         return cls(**kw)
@@ -381,6 +415,8 @@ class AgentSettings:
         history = self.history_kwargs()
         if history:
             out.append({_HISTORY: history})
+        if self.critic_state:
+            out.append({_CRITIC: {}})
         return out
 
     def history_kwargs(self) -> dict[str, Any]:
@@ -418,7 +454,8 @@ class AgentSettings:
         obs = self.observation_kwargs()
         env = wrappers.AgentObservation(env, **obs) if obs else env
         history = self.history_kwargs()
-        return wrappers.HistoryObservation(env, **history) if history else env
+        env = wrappers.HistoryObservation(env, **history) if history else env
+        return wrappers.CriticState(env) if self.critic_state else env
 
     def wrap_vector_env(self, venv, training: bool = True, residual_window: float = 0.5):
         """The native vector env as the agent sees it, with the episode metrics and (training) the shaping."""
@@ -432,7 +469,8 @@ class AgentSettings:
         obs = self.observation_kwargs()
         venv = wrappers.VectorAgentObservation(venv, **obs) if obs else venv
         history = self.history_kwargs()
-        return wrappers.VECTOR_FORMS[wrappers.HistoryObservation](venv, **history) if history else venv
+        venv = wrappers.VECTOR_FORMS[wrappers.HistoryObservation](venv, **history) if history else venv
+        return wrappers.VECTOR_FORMS[wrappers.CriticState](venv) if self.critic_state else venv
 
 
 def _wrapper_entries(spec: Any) -> list[tuple[str, Mapping[str, Any] | None]]:

@@ -254,7 +254,7 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
     with `observation="sensors"` the expert reads `info["state"]` and the agent's observations are
     the sensor readings (noise, quantisation and delay included) through the agent's wrappers."""
     from flexlink_gym.lqr import LQRController
-    from flexlink_gym.wrappers import (VectorAgentObservation, VectorGravityFeedforwardAction,
+    from flexlink_gym.wrappers import (VectorAgentObservation, VectorCriticState, VectorGravityFeedforwardAction,
                                        VectorHistoryObservation, VectorTorqueRateAction)
 
     from .vec_env import make_native_vec_env
@@ -264,9 +264,12 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
     native = make_native_vec_env(B, env_kwargs)
     task = native.task
     stack = agent.wrap_vector_env(native, training=True)
+    # with CriticState (outermost) the true state follows what the actor sees, for the critic's value fit
+    critic = stack if isinstance(stack, VectorCriticState) else None
+    seen = stack.env if critic is not None else stack
     # with a history, what the agent sees is the history of its observations and of the executed actions
-    history = stack.history if isinstance(stack, VectorHistoryObservation) else None
-    below = stack.env if history is not None else stack
+    history = seen.history if isinstance(seen, VectorHistoryObservation) else None
+    below = seen.env if history is not None else seen
     observe = below.observation if isinstance(below, VectorAgentObservation) else (lambda o: o)
     inner = below.env if isinstance(below, VectorAgentObservation) else below
     act = inner
@@ -297,7 +300,8 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
         x = np.asarray(info["state"] if sensors else raw[:, task.state_index.state], dtype=np.float64)
         tau = np.clip(tau_plan[:, k] - np.einsum("bs,bs->b", gains, x - x_plan[:, k]), -max_torque, max_torque)
         a = act.action_for(tau, raw)[:, 0]
-        obs[k] = observe(raw) if history is None else history.view()
+        view = observe(raw) if history is None else history.view()
+        obs[k] = view if critic is None else critic.append_state(view, info["state"])
         actions[k] = a
         executed = np.clip(a + sigma * rng.standard_normal(B), -1.0, 1.0).astype(np.float32)
         raw, r, terminated, truncated, info = inner.step(executed[:, None])

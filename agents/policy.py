@@ -22,6 +22,11 @@ where `episode_start` is True (or when `state` is None), exactly as the training
 
     torque, state = policy.predict(obs, state=None, episode_start=np.array([True]))
     torque, state = policy.predict(obs, state=state, episode_start=np.array([False]))
+
+A run with a privileged critic (`CriticState` last in its `env_wrapper`, `policy:
+PrivilegedCriticPolicy`) trained on observations with the true state appended for its critic; its
+actor never reads those entries, so `predict` fills them with zeros and runs from the raw
+observation alone (a sensor run: from the sensors alone).
 """
 
 from __future__ import annotations
@@ -31,7 +36,7 @@ from typing import Any, Mapping
 
 import numpy as np
 
-from flexlink_gym.wrappers import AgentObservation, HistoryObservation
+from flexlink_gym.wrappers import AgentObservation, CriticState, HistoryObservation
 
 from .config import AgentSettings
 from .run_dir import RunDir, read_config  # noqa: F401  (read_config: also agents.policy's)
@@ -58,6 +63,9 @@ class FlexLinkPolicy:
         self.agent = agent if agent is not None else AgentSettings()
         self.observation_space = model.observation_space
         env = outer = self.agent.wrap_env(_make_env(self.env_kwargs))
+        # the critic's true-state entries (CriticState), zero-filled for the actor, which never reads them
+        self._critic_entries = env.state_size if isinstance(env, CriticState) else 0
+        env = env.env if self._critic_entries else env
         self._history_wrapper = env if isinstance(env, HistoryObservation) else None
         if self._history_wrapper is not None:
             env = env.env
@@ -88,6 +96,8 @@ class FlexLinkPolicy:
         return self._normalized(self.agent_observation(obs))
 
     def _normalized(self, obs: np.ndarray) -> np.ndarray:
+        if self._critic_entries:
+            obs = np.concatenate([obs, np.zeros((*np.shape(obs)[:-1], self._critic_entries), dtype=np.float32)], axis=-1)
         if self.vecnormalize is None or not getattr(self.vecnormalize, "norm_obs", False):
             return obs
         return self.vecnormalize.normalize_obs(obs).astype(np.float32)

@@ -173,11 +173,11 @@ def custom_objects_for(path: Path, hp: Mapping[str, Any], observation_space, act
     harness's own object (from the run's hyperparameters and the env's spaces)."""
     from stable_baselines3 import PPO
 
-    from .config import ppo_kwargs
+    from .config import policy_class, ppo_kwargs
 
     data = _data_entries(path)
     kw = ppo_kwargs(hp)
-    policy = hp.get("policy", "MlpPolicy")
+    policy = policy_class(hp)
     ours = {
         "policy_class": PPO.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy,
         "policy_kwargs": kw.get("policy_kwargs") or {},

@@ -229,7 +229,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
             print(f"resuming {run_dir} from {model_path.relative_to(run_dir)} at {done_steps} steps")
     else:
         venv = make_training_env(n_envs, env_kwargs, seed=seed, normalize=cfg.normalize_kwargs(hp), agent=agent)
-        model = PPO(hp.get("policy", "MlpPolicy"), venv, seed=seed, device="cpu", verbose=0, **cfg.ppo_kwargs(hp))
+        model = PPO(cfg.policy_class(hp), venv, seed=seed, device="cpu", verbose=0, **cfg.ppo_kwargs(hp))
         if warm is not None:
             from .demonstrations import warm_start
 

@@ -28,6 +28,7 @@ episode metrics' final angle error) reads `info["state"]`, never the observation
 | `PrecisionReward`          | training-only linear pull to rest at the target (reward shaping)    |
 | `AgentObservation`         | the agent's observation: task features dropped, θ − target, scaling |
 | `HistoryObservation`       | the last k observations and actions (`flexlink_gym.history`)        |
+| `CriticState`              | the true state appended, for a privileged critic (training only)    |
 
 The vector forms work with both autoreset modes of the native vector env that reset by
 themselves (`NEXT_STEP`, the default, and `SAME_STEP`, where a finished sub-env's last observation is `info["final_obs"]` and
@@ -826,6 +827,97 @@ class VectorPrecisionReward(VectorWrapper):
         return obs, env_reward - cost, terminated, truncated, info
 
 
+# ---------------------------------------------------------------------------------------------
+# the true state for a privileged critic
+
+
+_CRITIC_DOC = """
+    Appends the true state x = [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n] of `info["state"]` (2+2n entries, float32,
+    bounded by FlexLink-v0's state bounds) to the observation of the env it wraps, as its last entries:
+
+    | Num          | Observation                                   |
+    |--------------|-----------------------------------------------|
+    | 0 .. D−1     | the wrapped env's observation (D entries)     |
+    | D .. D+2n+1  | θ [rad], a_i [m], θ̇ [rad/s], ȧ_i [m/s]        |
+
+    It is the outermost wrapper (after `HistoryObservation`): for a privileged critic that sees the
+    true state while the actor does not (`agents.privileged.PrivilegedCriticPolicy` zeroes these
+    entries on the actor's side). A deployed policy has no true state: what runs the actor fills
+    them with anything (`agents.policy` with zeros), since the actor never reads them.
+"""
+
+
+class _CriticState:
+    def __init__(self, space: spaces.Space, task: FlexLinkTask, wrapper: str):
+        if not isinstance(space, spaces.Box) or len(space.shape) != 1:
+            raise ValueError(f"{wrapper}: observation_space={space!r} is invalid: expected a flat Box")
+        self.size = int(task.state_size)
+        state = task.state_index.state  # the state entries of the state observation's bounds
+        self.space = spaces.Box(np.concatenate([space.low, task.state_low[state]]).astype(np.float32),
+                                np.concatenate([space.high, task.state_high[state]]).astype(np.float32), dtype=np.float32)
+
+    def __call__(self, obs: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """obs (D,) or (B, D), state (2+2n,) or (B, 2+2n) -> (D+2+2n,) or (B, D+2+2n) float32."""
+        return np.concatenate([np.asarray(obs, dtype=np.float32), np.asarray(state, dtype=np.float32)], axis=-1)
+
+
+class CriticState(gym.Wrapper, RecordConstructorArgs):
+    __doc__ = "The true state appended to the observation, for a privileged critic (single env).\n" + _CRITIC_DOC
+
+    def __init__(self, env: gym.Env):
+        RecordConstructorArgs.__init__(self)
+        gym.Wrapper.__init__(self, env)
+        self._c = _CriticState(env.observation_space, _flexlink_task(env, type(self).__name__), type(self).__name__)
+        self.observation_space = self._c.space
+        self.state_size = self._c.size  # the entries appended: 2+2n
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        return self._c(obs, info["state"]), info
+
+    def step(self, action):
+        obs, reward, terminated, truncated, info = self.env.step(action)
+        return self._c(obs, info["state"]), reward, terminated, truncated, info
+
+
+class VectorCriticState(VectorWrapper):
+    __doc__ = ("The true state appended to the observations, for a privileged critic (vector env; also to "
+               "`final_obs`, from `final_info['state']`).\n" + _CRITIC_DOC)
+
+    def __init__(self, env: gym.vector.VectorEnv):
+        super().__init__(env)
+        task = _flexlink_task(env, type(self).__name__)
+        self._c = _CriticState(env.single_observation_space, task, type(self).__name__)
+        self.single_observation_space = self._c.space
+        self.observation_space = batch_space(self.single_observation_space, self.num_envs)
+        self._state = np.zeros((self.num_envs, self._c.size))  # the last true state of every row
+
+    def append_state(self, obs: np.ndarray, state: np.ndarray) -> np.ndarray:
+        """Observations (B, D) with true states (B, 2+2n) appended: (B, D+2+2n) float32."""
+        return self._c(obs, state)
+
+    def _remember(self, info: Mapping[str, Any]) -> None:
+        rows = np.asarray(info.get("_state", np.ones(self.num_envs, dtype=bool)), dtype=bool)
+        self._state[rows] = np.asarray(info["state"])[rows]
+
+    def reset(self, *, seed=None, options=None):
+        obs, info = self.env.reset(seed=seed, options=options)
+        self._remember(info)  # a partial reset's info holds the reset rows only
+        return self._c(obs, self._state), info
+
+    def step(self, actions):
+        obs, rewards, terminated, truncated, info = self.env.step(actions)
+        if "final_obs" in info:
+            final = np.array(info["final_obs"], copy=True)
+            states = info["final_info"]["state"]
+            for i in np.flatnonzero(info.get("_final_obs", np.ones(self.num_envs, dtype=bool))):
+                if final[i] is not None:
+                    final[i] = self._c(final[i], states[i])
+            info = {**info, "final_obs": final}
+        self._remember(info)
+        return self._c(obs, self._state), rewards, terminated, truncated, info
+
+
 #: the vector form of each single-env wrapper (what the harness applies to the native vector env)
 VECTOR_FORMS: dict[type, type] = {
     GravityFeedforwardAction: VectorGravityFeedforwardAction,
@@ -834,8 +926,9 @@ VECTOR_FORMS: dict[type, type] = {
     PrecisionReward: VectorPrecisionReward,
     AgentObservation: VectorAgentObservation,
     HistoryObservation: VectorHistoryObservation,
+    CriticState: VectorCriticState,
 }
 
-__all__ = ["AgentObservation", "EpisodeMetrics", "GravityFeedforwardAction", "HistoryObservation", "PrecisionReward", "TASK_FEATURES",
-           "TorqueRateAction", "VECTOR_FORMS", "VectorAgentObservation", "VectorEpisodeMetrics",
+__all__ = ["AgentObservation", "CriticState", "EpisodeMetrics", "GravityFeedforwardAction", "HistoryObservation", "PrecisionReward", "TASK_FEATURES",
+           "TorqueRateAction", "VECTOR_FORMS", "VectorAgentObservation", "VectorCriticState", "VectorEpisodeMetrics",
            "VectorGravityFeedforwardAction", "VectorHistoryObservation", "VectorPrecisionReward", "VectorTorqueRateAction", "typical_scales"]

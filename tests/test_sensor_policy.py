@@ -41,23 +41,30 @@ def sensor_agent():
     return cfg.AgentSettings.from_hyperparams(cfg.load_hyperparams(SENSORS_YML))
 
 
-def test_ppo_sensors_yml_is_the_default_config_on_the_sensor_observation_with_a_history():
+def test_ppo_sensors_yml_is_the_default_config_on_the_sensor_observation_with_a_history_and_a_privileged_critic():
     default, sensors = cfg.load_hyperparams(), cfg.load_hyperparams(SENSORS_YML)
     assert sensors["env_kwargs"] == {**default["env_kwargs"], "observation": "sensors"}
-    assert sensors["env_wrapper"] == default["env_wrapper"] + [{"flexlink_gym.wrappers.HistoryObservation": {"k": 32}}]
-    same = {k: v for k, v in default.items() if k not in ("env_kwargs", "env_wrapper")}
+    assert sensors["env_wrapper"] == default["env_wrapper"] + [{"flexlink_gym.wrappers.HistoryObservation": {"k": 32}},
+                                                               {"flexlink_gym.wrappers.CriticState": {}}]
+    assert sensors["policy"] == "PrivilegedCriticPolicy"
+    assert cfg.resolve_policy_kwargs(sensors["policy_kwargs"]) == {**cfg.resolve_policy_kwargs(default["policy_kwargs"]),
+                                                                   "critic_inputs": 6}
+    assert sensors["warm_start"] == {**default["warm_start"], "hold_observation_statistics": True}
+    differ = ("env_kwargs", "env_wrapper", "policy", "policy_kwargs", "warm_start")
+    same = {k: v for k, v in default.items() if k not in differ}
     assert {k: sensors[k] for k in same} == same
 
 
 def test_the_agent_sees_the_sensor_readings_by_name_and_their_history():
     """[encoder_angle, root_strain, target, theta0, previous_torque, encoder_angle − target] (time dropped),
-    32 of them and 32 actions: 32·6 + 32 = 224 entries; the vector stack gives the single env's observation."""
+    32 of them and 32 actions: 32·6 + 32 = 224 entries, then the true state for the critic (6): 230; the vector
+    stack gives the single env's observation."""
     agent = sensor_agent()
     raw_env = gym.make("FlexLink-v0", **SENSORS)
     layout = raw_env.unwrapped.task.obs_index
     assert isinstance(layout, SensorLayout)
     env = agent.wrap_env(raw_env)
-    assert env.observation_space.shape == (224,)
+    assert env.observation_space.shape == (230,)
     obs, info = env.reset(seed=2, options={"theta0": 0.1, "target": 0.45})
     newest = obs[31 * 6:32 * 6]  # the newest of the 8 observations (at reset all 32 are the first one)
     names = ["encoder_angle", "root_strain", "target", "theta0", "previous_torque"]
@@ -66,6 +73,7 @@ def test_the_agent_sees_the_sensor_readings_by_name_and_their_history():
     # the encoder reading is a whole number of counts within half a count of the true θ
     counts = newest[0] / ENCODER_STEP
     assert abs(counts - round(counts)) < 1e-3 and abs(newest[0] - info["state"][0]) <= ENCODER_STEP / 2 + 1e-7
+    np.testing.assert_array_equal(obs[-6:], info["state"].astype(np.float32))  # the critic's true state, last
     assert names == [n for n in layout.names if n != "time"]
     for _ in range(3):
         single, *_ = env.step(np.array([0.7], dtype=np.float32))
@@ -160,7 +168,7 @@ def test_demonstrations_through_the_sensors_have_the_sensor_layout_and_an_expert
     agent = sensor_agent()
     kw = {**SHORT, **SENSORS}
     demo = rollout_expert(plans, kw, agent, rollouts=2, noise=0.2, seed=0)
-    assert demo.observations.shape == (80, 4, 224)
+    assert demo.observations.shape == (80, 4, 230)
     clean = demo.noise == 0.0
     np.testing.assert_allclose(demo.env_returns[clean], demo.plan_returns[clean], rtol=1e-6)
     newest = demo.observations[:, :, 31 * 6:32 * 6]  # (K, B, 6): the newest sensor observation of each history
@@ -168,8 +176,10 @@ def test_demonstrations_through_the_sensors_have_the_sensor_layout_and_an_expert
     assert np.abs(counts - np.round(counts)).max() < 1e-2  # encoder readings: whole counts
     np.testing.assert_allclose(newest[..., 5], newest[..., 0] - newest[..., 2], atol=1e-6)  # angle error
     assert np.abs(newest[..., 1]).max() > 1e-4  # the root strain of a move (ε ≈ 2e-4 at rest)
-    # the history carries the executed actions: the noisy rows' last 32 entries move
-    assert np.abs(demo.observations[40, ~clean, -32:]).max() > 0.05
+    # the history carries the executed actions: the noisy rows' 32 actions move
+    assert np.abs(demo.observations[40, ~clean, -38:-6]).max() > 0.05
+    # ... and the critic's true state closes each row: θ within half an encoder count of the reading
+    assert np.abs(demo.observations[..., -6] - newest[..., 0]).max() <= ENCODER_STEP / 2 + 1e-6
 
 
 def training_stack_torques(policy, manoeuvre, steps):
@@ -207,12 +217,12 @@ def test_a_sensor_run_loads_and_its_rollout_applies_the_training_stacks_torques(
         [sys.executable, str(ROOT / "train.py"), "--config", str(SENSORS_YML), "--timesteps", "512", "--n-envs", "4",
          "--out", str(run_dir), "--no-eval", "--no-progress-bar", "--env-kwargs", "episode_duration=0.4",
          "--hyperparams", "n_steps=128", "batch_size=128", "n_epochs=1",
-         "policy_kwargs={net_arch: [16], log_std_init: -2.0}", "warm_start=null"],
+         "policy_kwargs={net_arch: [16], log_std_init: -2.0, critic_inputs: 6}", "warm_start=null"],
         cwd=ROOT, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     policy = load_policy(run_dir)
     assert policy.has_memory and policy.agent.history == 32
-    assert policy.env_kwargs["observation"] == "sensors" and policy.observation_space.shape == (224,)
+    assert policy.env_kwargs["observation"] == "sensors" and policy.observation_space.shape == (230,)
     with torch.no_grad():  # larger actions than an untrained net's: torques that move the link
         policy.model.policy.action_net.weight.mul_(30.0)
     short = Manoeuvre(theta0=0.1, target=0.4, duration=0.1, horizon=0.15)  # 30 control steps
@@ -246,3 +256,59 @@ def test_held_observation_statistics_stay_the_demonstrations_through_ppo(plans, 
         moved[hold] = max(np.abs(venv.obs_rms.mean - mean).max(), np.abs(venv.obs_rms.var - var).max())
         venv.close()
     assert moved[True] < 1e-9 < 1e-3 < moved[False]
+
+
+def test_critic_state_appends_the_true_state_and_the_vector_form_its_final_state():
+    from flexlink_gym.wrappers import CriticState, VectorCriticState
+
+    env = CriticState(gym.make("FlexLink-v0", **SENSORS))
+    obs, info = env.reset(seed=0)
+    assert env.observation_space.shape == (6 + 6,) and env.state_size == 6  # 6 sensor entries, 6 of the state
+    np.testing.assert_array_equal(obs[-6:], info["state"].astype(np.float32))
+    obs, *_, info = env.step(np.array([20.0], np.float32))
+    np.testing.assert_array_equal(obs[-6:], info["state"].astype(np.float32))
+    venv = VectorCriticState(make_native_vec_env(2, {**SENSORS, "episode_duration": 0.02}))  # 4 steps an episode
+    venv.reset(seed=0)
+    for _ in range(4):
+        obs, _, terminated, truncated, info = venv.step(np.full((2, 1), 8.0, np.float32))
+    assert truncated.all()
+    for i in range(2):  # the final observations carry the final states, the new ones the reset states
+        np.testing.assert_array_equal(info["final_obs"][i][-6:], info["final_info"]["state"][i].astype(np.float32))
+        np.testing.assert_array_equal(obs[i, -6:], info["state"][i].astype(np.float32))
+    assert not np.allclose(info["final_obs"][0][-6:], obs[0, -6:])
+    venv.close()
+
+
+def test_the_privileged_actor_ignores_the_critic_state_and_the_critic_reads_it():
+    import torch
+    from stable_baselines3 import PPO
+
+    from agents.privileged import PrivilegedCriticPolicy
+    from agents.vec_env import make_training_env
+
+    agent = sensor_agent()
+    venv = make_training_env(2, SENSORS, seed=0, agent=agent)
+    model = PPO(PrivilegedCriticPolicy, venv, n_steps=16, batch_size=32, seed=0, device="cpu",
+                policy_kwargs={"net_arch": [16], "critic_inputs": 6})
+    obs = torch.as_tensor(np.stack([venv.reset()[0]] * 2))
+    changed = obs.clone()
+    changed[1, -6:] += torch.tensor([0.3, 0.02, -0.01, 2.0, 0.5, -0.4])  # another true state, the same sensor history
+    with torch.no_grad():
+        mean = model.policy.get_distribution(changed).distribution.mean
+        value = model.policy.predict_values(changed)
+    assert mean[0, 0] == mean[1, 0]  # the actor never reads the true state
+    assert abs(float(value[0, 0] - value[1, 0])) > 1e-4  # the critic does
+    model.learn(64)  # PPO trains with it
+    venv.close()
+
+
+@pytest.mark.parametrize("change, message", [
+    ({"env_wrapper": [{"flexlink_gym.wrappers.TorqueRateAction": {"max_torque_rate": 15.0}}]}, "without flexlink_gym.wrappers.CriticState"),
+    ({"policy_kwargs": "dict(log_std_init=-2.0, critic_inputs=10)"}, "critic_inputs=10 is invalid: expected 6"),
+    ({"env_wrapper": [{"flexlink_gym.wrappers.CriticState": {}}, {"flexlink_gym.wrappers.HistoryObservation": {"k": 2}}]},
+     "expected it last"),
+])
+def test_a_privileged_config_that_does_not_fit_is_refused(change, message):
+    hp = {**cfg.load_hyperparams(SENSORS_YML), **change}
+    with pytest.raises(ValueError, match=message):
+        cfg.policy_class(hp)

@@ -1,6 +1,7 @@
 # PPO for FlexLink-v0 from the sensors a lab rig reads (hub encoder, root strain gauge): ppo.yml (every
 # setting not named below is the default config's) on the sensor observation of the nominal link, with a
-# history as memory and demonstrations recorded through the sensor model for the warm start.
+# history as memory, a privileged critic (it sees the true state, the actor does not) and demonstrations
+# recorded through the sensor model for the warm start.
 #
 #   python train.py --config agents/hyperparams/ppo_sensors.yml
 #
@@ -9,10 +10,16 @@
 # last 32 control steps, and its last 32 actions. The warm start's expert (each min_cost plan tracked by its LQR
 # gain) acts on the true state info["state"]; the recorded observations are the sensor observations. The
 # training-only shaping reads the true state too (info["state"]); the evaluation's metrics always do.
+#
+# Not RL Zoo-compatible as it stands: the zoo knows no PrivilegedCriticPolicy (agents.privileged).
 FlexLink-v0:
   n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
   n_timesteps: !!float 5.0e6
-  policy: MlpPolicy
+  # the critic reads the true state that CriticState appends (critic_inputs = 2+2n = 6 entries); the actor's
+  # features zero them (agents.privileged). Without it (MlpPolicy, no CriticState) PPO unlearned the clone within
+  # 250k steps of the actor's release (seed 0: eval return -108 -> -199 at 0.5M steps, -201 at 1.25M); with
+  # log_std_init -3 (at lin_3e-4 and lin_1e-4) and at lin_2e-5 too (-198 at 1.25M): its own shaped training return fell
+  policy: PrivilegedCriticPolicy
   normalize: {norm_obs: true, norm_reward: true}   # obs scales span 0.38 .. 140 (bounds); gamma follows PPO's
   n_steps: 128               # rollout 128 x 32 = 4096 steps (~20 episodes of 200 steps)
   batch_size: 1024
@@ -26,7 +33,7 @@ FlexLink-v0:
   max_grad_norm: 0.5
   # log_std_init -2: std 0.135 of the [-1, 1] action = 2 N·m per step of exploration torque rate (kept
   # fixed through training: warm_start.freeze_log_std)
-  policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-2.0)"
+  policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-2.0, critic_inputs=6)"
   env_kwargs:
     observation: sensors                 # encoder and root strain gauge with the default settings (flexlink_gym.sensors)
     move_range: [-0.9, 0.9]              # covers every evaluation manoeuvre (up to 0.8 rad)
@@ -49,6 +56,8 @@ FlexLink-v0:
     # paper manoeuvre; k = 16 returns -85..-188, k = 32 -84..-122 (settling at 0.31-0.52 s), k = 64 -123..-184
     # (the longer input fits worse in 30 epochs); the state observation's clone returns -59..-79.
     - flexlink_gym.wrappers.HistoryObservation: {k: 32}
+    # the true state [θ, a, θ̇, ȧ] appended for the critic (training only: load_policy fills it with zeros)
+    - flexlink_gym.wrappers.CriticState: {}
 
 # Settings of train.py alone: RL Zoo reads only the env id's entry above, so it ignores these.
 harness:
