@@ -182,24 +182,6 @@ def test_demonstrations_through_the_sensors_have_the_sensor_layout_and_an_expert
     assert np.abs(demo.observations[..., -6] - newest[..., 0]).max() <= ENCODER_STEP / 2 + 1e-6
 
 
-def training_stack_torques(policy, manoeuvre, steps):
-    """The torques [N·m] the training stack (vector wrappers, VecNormalize statistics, PPO) applies."""
-    from agents.rollout import eval_env_kwargs
-
-    native = make_native_vec_env(1, eval_env_kwargs(policy.env_kwargs, manoeuvre))
-    stack = policy.agent.wrap_vector_env(native, training=False)
-    obs, _ = stack.reset(seed=0, options={"theta0": manoeuvre.theta0, "target": manoeuvre.target})
-    torques = []
-    for _ in range(steps):
-        action, _ = policy.model.predict(policy.vecnormalize.normalize_obs(obs).astype(np.float32), deterministic=True)
-        obs, _, terminated, truncated, info = stack.step(action)
-        torques.append(float(info["torque"][0]))
-        if terminated[0] or truncated[0]:
-            break
-    stack.close()
-    return np.array(torques)
-
-
 def test_a_sensor_run_loads_and_its_rollout_applies_the_training_stacks_torques(tmp_path):
     """train.py on ppo_sensors.yml (shortened, no warm start): load_policy(run) takes raw sensor observations,
     keeps the history as memory, and `agents.rollout.rollout` applies the training stack's torques."""
@@ -208,9 +190,11 @@ def test_a_sensor_run_loads_and_its_rollout_applies_the_training_stacks_torques(
 
     import torch
 
+    from test_history_policy import SHORT as short  # 30 control steps
+    from test_history_policy import training_stack_torques  # the training stack's torques, step for step
+
     from agents.policy import load_policy
     from agents.rollout import rollout
-    from flexlink_gym.manoeuvres import Manoeuvre
 
     run_dir = tmp_path / "run"
     res = subprocess.run(
@@ -225,10 +209,9 @@ def test_a_sensor_run_loads_and_its_rollout_applies_the_training_stacks_torques(
     assert policy.env_kwargs["observation"] == "sensors" and policy.observation_space.shape == (230,)
     with torch.no_grad():  # larger actions than an untrained net's: torques that move the link
         policy.model.policy.action_net.weight.mul_(30.0)
-    short = Manoeuvre(theta0=0.1, target=0.4, duration=0.1, horizon=0.15)  # 30 control steps
     run = rollout(policy, short, policy.env_kwargs)
     assert run.state is not None and run.torque.size == 30
-    torques = training_stack_torques(policy, short, run.torque.size)
+    torques = training_stack_torques(policy.model, policy.vecnormalize, policy.agent, policy.env_kwargs, run.torque.size)
     np.testing.assert_allclose(run.torque, torques, rtol=1e-5, atol=1e-5)
     assert np.ptp(run.torque) > 1.0
 
