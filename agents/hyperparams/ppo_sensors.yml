@@ -11,6 +11,14 @@
 # gain) acts on the true state info["state"]; the recorded observations are the sensor observations. The
 # training-only shaping reads the true state too (info["state"]); the evaluation's metrics always do.
 #
+# Measured (seed 0, 2 shared CPU cores): warm start 21 s with the 48 plans cached, PPO's 5M steps 1052 s, the
+# final evaluation 525 s. PPO does not improve on the clone: the eval return is best at 250k steps, the end of the
+# critic-only phase (-111.5, the clone itself), then falls to about -200 by 0.75M steps and stays there, so
+# model.zip is the clone. The same fall happens with the state observation and a 32-step history (-105 at 250k,
+# -200 at 0.75M): it comes with the history, not with the sensors. The clone (python -m agents.evaluate) settles
+# within 1.15x the full-state policy (agents/pretrained) on 2 of the 6 evaluation manoeuvres (0.88-1.79x), before
+# lqg on 5 of 6, with residual <= 1 mm on all 6 and final error <= 2 mrad on 3 of 6.
+#
 # Not RL Zoo-compatible as it stands: the zoo knows no PrivilegedCriticPolicy (agents.privileged).
 FlexLink-v0:
   n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
