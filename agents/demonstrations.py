@@ -11,7 +11,8 @@ training env's randomised links, with Gaussian noise of standard deviation 0 .. 
 agent's [-1, 1] action (DART, Laskey et al. 2017: the labels are the expert's actions at the
 states the noise visits, so the clone learns to correct its own errors). Then:
 
-- VecNormalize's observation and return statistics start from the demonstrations;
+- VecNormalize's observation and return statistics start from the demonstrations (with
+  `freeze_normalization` both stay those through PPO);
 - the policy network's mean action is fitted to the expert's actions (mean squared error) and the
   value network to the Monte Carlo returns of the reward PPO sees (shaped, normalised and
   discounted as in training), for `epochs` passes with Adam;
@@ -122,13 +123,12 @@ def draw_episodes(env_kwargs: Mapping[str, Any], count: int, seed: int) -> tuple
     resets with `seed`: the nominal link with the payload mass, damping ratio and hub inertia that
     the env drew (for the ranges it sets)."""
     from flexlink_gym import LinkParams
-    from flexlink_gym.task import ObservationLayout
 
     from .vec_env import make_native_vec_env
 
     venv = make_native_vec_env(count, env_kwargs)
     obs, info = venv.reset(seed=int(seed))
-    layout = ObservationLayout(venv.task.n)
+    layout = venv.task.obs_index  # the state or the sensor layout: both name target and theta0
     venv.close()
     nominal = LinkParams.coerce(env_kwargs.get("params"))
     fields = {"payload_mass_range": "payload_mass", "damping_ratio_range": "damping_ratio",
@@ -257,9 +257,14 @@ class Demonstrations:
 
 def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: int, noise: float,
                    seed: int) -> Demonstrations:
-    """`rollouts` noisy rollouts of each plan's tracking expert through the agent's training stack."""
+    """`rollouts` noisy rollouts of each plan's tracking expert through the agent's training stack.
+
+    The expert acts on the true state, the recorded observations are what the agent sees: with the
+    state observation both are the observation's state entries (float32, as the agent sees them);
+    with `observation="sensors"` the expert reads `info["state"]` and the agent's observations are
+    the sensor readings (noise, quantisation and delay included) through the agent's wrappers."""
     from flexlink_gym.lqr import LQRController
-    from flexlink_gym.wrappers import (VectorAgentObservation, VectorGravityFeedforwardAction,
+    from flexlink_gym.wrappers import (VectorAgentObservation, VectorCriticState, VectorGravityFeedforwardAction,
                                        VectorHistoryObservation, VectorTorqueRateAction)
 
     from .vec_env import make_native_vec_env
@@ -269,9 +274,12 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
     native = make_native_vec_env(B, env_kwargs)
     task = native.task
     stack = agent.wrap_vector_env(native, training=True)
+    # with CriticState (outermost) the true state follows what the actor sees, for the critic's value fit
+    critic = stack if isinstance(stack, VectorCriticState) else None
+    seen = stack.env if critic is not None else stack
     # with a history, what the agent sees is the history of its observations and of the executed actions
-    history = stack.history if isinstance(stack, VectorHistoryObservation) else None
-    below = stack.env if history is not None else stack
+    history = seen.history if isinstance(seen, VectorHistoryObservation) else None
+    below = seen.env if history is not None else seen
     observe = below.observation if isinstance(below, VectorAgentObservation) else (lambda o: o)
     inner = below.env if isinstance(below, VectorAgentObservation) else below
     act = inner
@@ -279,14 +287,14 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
         act = act.env
     plan_of = np.repeat(np.arange(M), rollouts)
     K = plans[0].torques.size
-    S = plans[0].states.shape[1]
     tau_plan = np.stack([p.torques for p in plans])[plan_of]  # (B, K)
     x_plan = np.stack([p.states for p in plans])[plan_of]  # (B, K+1, S)
     gains = np.stack([LQRController(task.params, p.target, max_torque=None).K[0] for p in plans])[plan_of]  # (B, S)
     sigma = np.tile(np.linspace(0.0, noise, rollouts), M)
     rng = np.random.default_rng(seed)
-    raw, _ = inner.reset(seed=int(seed), options={"theta0": np.array([p.theta0 for p in plans])[plan_of],
-                                                  "target": np.array([p.target for p in plans])[plan_of]})
+    raw, info = inner.reset(seed=int(seed), options={"theta0": np.array([p.theta0 for p in plans])[plan_of],
+                                                     "target": np.array([p.target for p in plans])[plan_of]})
+    sensors = task.obs_index is not task.state_index  # the expert reads info["state"], not the observation
     every_row = np.arange(B)
     if history is not None:
         history.start(every_row, observe(raw))
@@ -299,10 +307,11 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
     max_torque = float(task.max_torque)
     for k in range(K):
         alive[k] = running
-        x = raw[:, :S].astype(np.float64)
+        x = np.asarray(info["state"] if sensors else raw[:, task.state_index.state], dtype=np.float64)
         tau = np.clip(tau_plan[:, k] - np.einsum("bs,bs->b", gains, x - x_plan[:, k]), -max_torque, max_torque)
         a = act.action_for(tau, raw)[:, 0]
-        obs[k] = observe(raw) if history is None else history.view()
+        view = observe(raw) if history is None else history.view()
+        obs[k] = view if critic is None else critic.append_state(view, info["state"])
         actions[k] = a
         executed = np.clip(a + sigma * rng.standard_normal(B), -1.0, 1.0).astype(np.float32)
         raw, r, terminated, truncated, info = inner.step(executed[:, None])
