@@ -11,18 +11,18 @@
 # gain) acts on the true state info["state"]; the recorded observations are the sensor observations. The
 # training-only shaping reads the true state too (info["state"]); the evaluation's metrics always do.
 #
-# Measured (seed 0, 2 shared CPU cores): warm start 21 s with the 48 plans cached, PPO's 5M steps 1052 s, the
-# final evaluation 525 s. PPO does not improve on the clone: the eval return is best at 250k steps, the end of the
-# critic-only phase (-111.5, the clone itself), then falls to about -200 by 0.75M steps and stays there, so
-# model.zip is the clone. The same fall happens with the state observation and a 32-step history (-105 at 250k,
-# -200 at 0.75M): it comes with the history, not with the sensors. The clone (python -m agents.evaluate) settles
-# within 1.15x the full-state policy (agents/pretrained) on 2 of the 6 evaluation manoeuvres (0.88-1.79x), before
-# lqg on 5 of 6, with residual <= 1 mm on all 6 and final error <= 2 mrad on 3 of 6.
+# Measured (seed 0, 2 shared CPU cores). With ppo.yml's gae_lambda 0.95, lin_3e-4 and 250k critic-only steps
+# (5M steps: 1052 s), PPO did not improve on the clone: the eval return was best at 250k steps, the end of the
+# critic-only phase (-111.5, the clone itself), then fell to about -200 by 0.75M steps and stayed there. The same
+# fall happened with the state observation and a 32-step history (-105 at 250k, -200 at 0.75M), with the
+# statistics frozen and gae_lambda 0.99 alone (-151..-178 from 0.75M to 1.5M). With gae_lambda 0.99, lin_1e-4 and
+# 500k critic-only steps (the settings below) it no longer collapses: eval return -111 (the clone) at 0.5M,
+# -92 to -121 from 1.25M to 3M steps.
 #
 # Not RL Zoo-compatible as it stands: the zoo knows no PrivilegedCriticPolicy (agents.privileged).
 FlexLink-v0:
   n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
-  n_timesteps: !!float 5.0e6
+  n_timesteps: !!float 3.0e6
   # the critic reads the true state that CriticState appends (critic_inputs = 2+2n = 6 entries); the actor's
   # features zero them (agents.privileged). Without it (MlpPolicy, no CriticState) PPO unlearned the clone within
   # 250k steps of the actor's release (seed 0: eval return -108 -> -199 at 0.5M steps, -201 at 1.25M); with
@@ -33,8 +33,10 @@ FlexLink-v0:
   batch_size: 1024
   n_epochs: 10
   gamma: 0.995               # horizon ~200 steps = one episode: residual vibration is paid late
-  gae_lambda: 0.95
-  learning_rate: lin_3e-4    # annealed to 0; from the warm start, lin_1e-3 unlearned the clone (back to holding still)
+  # 0.99 (not ppo.yml's 0.95) with lin_1e-4 and 500k critic-only steps, as ppo_payload.yml: with 0.95 and
+  # lin_3e-4, PPO unlearned the clone within 0.5M steps of the actor's release (eval return -111 -> -200)
+  gae_lambda: 0.99
+  learning_rate: lin_1e-4    # annealed to 0
   clip_range: 0.2
   ent_coef: 0.0
   vf_coef: 0.5
@@ -80,7 +82,7 @@ harness:
     # behaviour cloning before PPO (agents/demonstrations.py) as in ppo.yml, the demonstrations recorded through the
     # sensors; VecNormalize's observation statistics held at the demonstrations' through PPO: with them updated,
     # the clone's eval return (actor held, the critic-only phase) fell from -108 to -146 within 250k steps
-    warm_start: {manoeuvres: 48, rollouts: 8, noise: 0.3, epochs: 30, critic_steps: 250000, freeze_normalization: true}
+    warm_start: {manoeuvres: 48, rollouts: 8, noise: 0.3, epochs: 30, critic_steps: 500000, freeze_normalization: true}
     # model.zip is the best of the 20 evaluations of training (mean return over the four evaluation
     # manoeuvres; the held-out ones are not among them), the end of training last_model.zip: PPO can still
     # unlearn the clone late (seed 2 of five fell from -68 at 0.5M steps to -197 at the end)
