@@ -10,7 +10,7 @@
 # torques (the history) and from the static sag of the link at rest (the modal coordinates of the
 # first observation).
 #
-# Measured (seed 0, 2 shared CPU cores): the 24 payload plans solve in 331 s cold (sequential min_cost,
+# Measured (seed 0, 2 shared CPU cores): the 24 payload plans solved in 331 s cold one after another (min_cost,
 # 1-48 s each) and load in 2.4 s cached (the whole warm start: 341 s cold, 16-40 s cached); PPO's 3M steps
 # took 279 s. On the payload grid (python -m agents.payload_report --policy RUN, 12 points):
 #
@@ -82,7 +82,7 @@ harness:
     torch_threads: 1
     # payload-aware behaviour cloning: 24 drawn manoeuvres, each on the plant (payload, damping) the training
     # env draws with it, planned by that plant's own min_cost and tracked by that plant's LQR gain; 24 plans
-    # (not ppo.yml's 48) so that they solve in a few minutes cold (sequential min_cost solves); the actor is held
+    # (not ppo.yml's 48) so that they solve in a few minutes cold (now over both cores: min_cost_many); the actor is held
     # for 0.5M steps while the critic fits the clone's returns; the normaliser keeps the demonstrations' statistics
     warm_start: {manoeuvres: 24, rollouts: 16, noise: 0.3, epochs: 30, critic_steps: 500000, payload_plants: true,
                  freeze_normalization: true}
