@@ -76,7 +76,7 @@ def constraint_jacobian(tr: _Transcription) -> "ca.Function":
     # block entries of step k: rows k·S + i, columns z_k (k·S + j) and u_k (base + k), column-major
     i_loc = np.tile(np.arange(S), S + 1)
     c_loc = np.repeat(np.arange(S + 1), S)
-    scale = np.where(c_loc < S, D[np.minimum(c_loc, S - 1)], s.max_torque) / D[i_loc]
+    scale = np.append(D, s.max_torque)[c_loc] / D[i_loc]  # ∂(F_i/D_i)/∂z_j = J_ij·D_j/D_i, ∂/∂u = J_iτ·τ_max/D_i
     ks = np.arange(N)[:, None]
     rows = [(ks * S + i_loc).ravel()]
     cols = [np.where(c_loc < S, ks * S + c_loc, base + ks).ravel()]
@@ -84,9 +84,8 @@ def constraint_jacobian(tr: _Transcription) -> "ca.Function":
     rows.append(np.arange(S * N))
     cols.append(np.arange(S * N) + S)
     tip_scaled = np.asarray(s.link.model.tip, dtype=float) * D[1:n + 1]
-    kt = np.arange(N + 1)[:, None]
-    rows.append((S * N + kt + 0 * np.arange(n)).ravel())
-    cols.append((kt * S + 1 + np.arange(n)).ravel())
+    rows.append(np.repeat(S * N + np.arange(N + 1), n))
+    cols.append((np.arange(N + 1)[:, None] * S + 1 + np.arange(n)).ravel())
     rows, cols = np.concatenate(rows), np.concatenate(cols)
     constants = np.concatenate([-np.ones(S * N), np.tile(tip_scaled, N + 1)])
     order = np.lexsort((rows, cols))  # CasADi's nonzeros are column-major
