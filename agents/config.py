@@ -253,11 +253,16 @@ def policy_class(hp: Mapping[str, Any]):
 
     from .privileged import PrivilegedCriticPolicy
 
+    from flexlink_gym.wrappers import PLANT_ENTRIES
+
     state_size = 2 + 2 * LinkParams.coerce((hp.get("env_kwargs") or {}).get("params")).n_modes
+    plant = AgentSettings.from_hyperparams(hp).critic_plant
+    expected = state_size + (PLANT_ENTRIES if plant else 0)
     given = resolve_policy_kwargs(hp.get("policy_kwargs")).get("critic_inputs")
-    if given != state_size:
-        raise ValueError(f"policy_kwargs.critic_inputs={given!r} is invalid: expected {state_size}, the 2+2n entries of "
-                         f"the true state that {_CRITIC} appends")
+    if given != expected:
+        what = "the 2+2n entries of the true state" + (" and the plant's payload and damping" if plant else "")
+        raise ValueError(f"policy_kwargs.critic_inputs={given!r} is invalid: expected {expected}, {what} that "
+                         f"{_CRITIC} appends")
 
     return PrivilegedCriticPolicy
 
@@ -371,6 +376,7 @@ class AgentSettings:
     history: int | None = None  # k of HistoryObservation: observations (and actions) stacked (None: no history)
     history_actions: bool = True  # HistoryObservation's actions: stack the agent's [-1, 1] actions too
     critic_state: bool = False  # CriticState: the true state appended (for a privileged critic), outermost
+    critic_plant: bool = False  # CriticState's plant: the episode's payload [kg] and damping ratio appended too
     reward_shaping: Mapping[str, float] | None = field(default=None, compare=False)  # training only
 
     def __post_init__(self):
@@ -398,11 +404,12 @@ class AgentSettings:
         for position, (name, kwargs) in enumerate(entries):
             kwargs = dict(kwargs or {})
             if name == _CRITIC:
-                _only(name, kwargs, ())
+                _only(name, kwargs, ("plant",))
                 if position != len(entries) - 1:
                     raise ValueError(f"env_wrapper entry {name!r} is at position {position} of {len(entries)}: "
                                      "expected it last (the critic's true state follows everything the actor sees)")
                 kw["critic_state"] = True
+                kw["critic_plant"] = kwargs.get("plant", False)
             elif name in _HISTORY_NAMES:
                 _only(name, kwargs, ("k", "actions"))
                 if position != last:
@@ -447,8 +454,12 @@ class AgentSettings:
         if history:
             out.append({_HISTORY: history})
         if self.critic_state:
-            out.append({_CRITIC: {}})
+            out.append({_CRITIC: {"plant": True} if self.critic_plant else {}})
         return out
+
+    def critic_kwargs(self) -> dict[str, Any]:
+        """CriticState's kwargs (only non-default ones)."""
+        return {"plant": True} if self.critic_plant else {}
 
     def history_kwargs(self) -> dict[str, Any]:
         """HistoryObservation's kwargs, or {} without a history."""
@@ -486,7 +497,7 @@ class AgentSettings:
         env = wrappers.AgentObservation(env, **obs) if obs else env
         history = self.history_kwargs()
         env = wrappers.HistoryObservation(env, **history) if history else env
-        return wrappers.CriticState(env) if self.critic_state else env
+        return wrappers.CriticState(env, **self.critic_kwargs()) if self.critic_state else env
 
     def wrap_vector_env(self, venv, training: bool = True, residual_window: float = 0.5):
         """The native vector env as the agent sees it, with the episode metrics and (training) the shaping."""
@@ -501,7 +512,7 @@ class AgentSettings:
         venv = wrappers.VectorAgentObservation(venv, **obs) if obs else venv
         history = self.history_kwargs()
         venv = wrappers.VECTOR_FORMS[wrappers.HistoryObservation](venv, **history) if history else venv
-        return wrappers.VECTOR_FORMS[wrappers.CriticState](venv) if self.critic_state else venv
+        return wrappers.VECTOR_FORMS[wrappers.CriticState](venv, **self.critic_kwargs()) if self.critic_state else venv
 
 
 def _wrapper_entries(spec: Any) -> list[tuple[str, Mapping[str, Any] | None]]:

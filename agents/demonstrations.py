@@ -265,7 +265,7 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
     the sensor readings (noise, quantisation and delay included) through the agent's wrappers."""
     from flexlink_gym.lqr import LQRController
     from flexlink_gym.wrappers import (VectorAgentObservation, VectorCriticState, VectorGravityFeedforwardAction,
-                                       VectorHistoryObservation, VectorTorqueRateAction)
+                                       VectorHistoryObservation, VectorTorqueRateAction, critic_plant)
 
     from .vec_env import make_native_vec_env
 
@@ -295,6 +295,7 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
     raw, info = inner.reset(seed=int(seed), options={"theta0": np.array([p.theta0 for p in plans])[plan_of],
                                                      "target": np.array([p.target for p in plans])[plan_of]})
     sensors = task.obs_index is not task.state_index  # the expert reads info["state"], not the observation
+    plant = critic_plant(info)  # each row's payload and damping, for a critic that sees the plant
     every_row = np.arange(B)
     if history is not None:
         history.start(every_row, observe(raw))
@@ -311,7 +312,7 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
         tau = np.clip(tau_plan[:, k] - np.einsum("bs,bs->b", gains, x - x_plan[:, k]), -max_torque, max_torque)
         a = act.action_for(tau, raw)[:, 0]
         view = observe(raw) if history is None else history.view()
-        obs[k] = view if critic is None else critic.append_state(view, info["state"])
+        obs[k] = view if critic is None else critic.append_state(view, info["state"], plant)
         actions[k] = a
         executed = np.clip(a + sigma * rng.standard_normal(B), -1.0, 1.0).astype(np.float32)
         raw, r, terminated, truncated, info = inner.step(executed[:, None])

@@ -63,8 +63,8 @@ class FlexLinkPolicy:
         self.agent = agent if agent is not None else AgentSettings()
         self.observation_space = model.observation_space
         env = outer = self.agent.wrap_env(_make_env(self.env_kwargs))
-        # the critic's true-state entries (CriticState), zero-filled for the actor, which never reads them
-        self._critic_entries = env.state_size if isinstance(env, CriticState) else 0
+        # the critic's entries (CriticState: true state, plant), zero-filled for the actor, which never reads them
+        self._critic_entries = env.critic_size if isinstance(env, CriticState) else 0
         env = env.env if self._critic_entries else env
         self._history_wrapper = env if isinstance(env, HistoryObservation) else None
         if self._history_wrapper is not None:

@@ -2,14 +2,15 @@
 
 `PrivilegedCriticPolicy` is SB3's `ActorCriticPolicy` (separate feature extractors for the actor and
 the critic) on observations whose last `critic_inputs` entries are the true state that
-`flexlink_gym.wrappers.CriticState` appends ([θ, a, θ̇, ȧ], 2+2n entries). The actor's feature
+`flexlink_gym.wrappers.CriticState` appends ([θ, a, θ̇, ȧ], 2+2n entries; with `plant: true` also the
+episode's payload mass [kg] and damping ratio, 2+2n+2). The actor's feature
 extractor multiplies those entries by zero, so its mean action, and the gradient into its weights,
 never depend on them; the critic reads every entry. The critic is used in training only (PPO's
 advantages, the warm start's value fit), so a deployed policy runs from the sensors alone:
 `agents.policy.FlexLinkPolicy` fills the state entries with zeros.
 
 The yml names it with `policy: PrivilegedCriticPolicy`, `critic_inputs` in `policy_kwargs` (checked
-to be 2+2n of the env's link by `agents.config.policy_class`) and `CriticState` last in
+to be CriticState's entries for the env's link by `agents.config.policy_class`) and `CriticState` last in
 `env_wrapper` (asymmetric actor-critic: Pinto et al. 2018, "Asymmetric Actor Critic for Image-Based
 Robot Learning").
 """

@@ -840,6 +840,10 @@ _CRITIC_DOC = """
     | 0 .. D−1     | the wrapped env's observation (D entries)     |
     | D .. D+2n+1  | θ [rad], a_i [m], θ̇ [rad/s], ȧ_i [m/s]        |
 
+    With `plant=True` the episode's plant follows: the tip payload m_p [kg] and the modal damping
+    ratio ξ [-] of `info["payload_mass"]` and `info["damping_ratio"]` at the reset (2 more entries,
+    bounded by the env's randomisation ranges), for a critic that knows what the actor must infer.
+
     It is the outermost wrapper (after `HistoryObservation`): for a privileged critic that sees the
     true state while the actor does not (`agents.privileged.PrivilegedCriticPolicy` zeroes these
     entries on the actor's side). A deployed policy has no true state: what runs the actor fills
@@ -847,75 +851,108 @@ _CRITIC_DOC = """
 """
 
 
+#: entries CriticState(plant=True) appends after the state: payload mass [kg], damping ratio [-]
+PLANT_ENTRIES = 2
+
+
 class _CriticState:
-    def __init__(self, space: spaces.Space, task: FlexLinkTask, wrapper: str):
+    def __init__(self, space: spaces.Space, task: FlexLinkTask, wrapper: str, plant: bool):
         if not isinstance(space, spaces.Box) or len(space.shape) != 1:
             raise ValueError(f"{wrapper}: observation_space={space!r} is invalid: expected a flat Box")
-        self.size = int(task.state_size)
+        if not isinstance(plant, bool):
+            raise ValueError(f"{wrapper}: plant={plant!r} is invalid: expected true or false")
+        self.plant = plant
+        self.size = int(task.state_size) + (PLANT_ENTRIES if plant else 0)
         state = task.state_index.state  # the state entries of the state observation's bounds
-        self.space = spaces.Box(np.concatenate([space.low, task.state_low[state]]).astype(np.float32),
-                                np.concatenate([space.high, task.state_high[state]]).astype(np.float32), dtype=np.float32)
+        low, high = [space.low, task.state_low[state]], [space.high, task.state_high[state]]
+        if plant:
+            p = task.params
+            masses = task.payload_mass_range or (p.payload_mass, p.payload_mass)
+            damping = task.damping_ratio_range or (p.damping_ratio, p.damping_ratio)
+            low.append(np.array([masses[0], damping[0]]))
+            high.append(np.array([masses[1], damping[1]]))
+        self.space = spaces.Box(np.concatenate(low).astype(np.float32), np.concatenate(high).astype(np.float32),
+                                dtype=np.float32)
 
-    def __call__(self, obs: np.ndarray, state: np.ndarray) -> np.ndarray:
-        """obs (D,) or (B, D), state (2+2n,) or (B, 2+2n) -> (D+2+2n,) or (B, D+2+2n) float32."""
-        return np.concatenate([np.asarray(obs, dtype=np.float32), np.asarray(state, dtype=np.float32)], axis=-1)
+    def __call__(self, obs: np.ndarray, state: np.ndarray, plant: np.ndarray | None = None) -> np.ndarray:
+        """obs (D,) or (B, D), state (2+2n,) or (B, 2+2n), plant (2,) or (B, 2) [m_p kg, ξ] when `plant`
+        -> (D+size,) or (B, D+size) float32."""
+        parts = [np.asarray(obs, dtype=np.float32), np.asarray(state, dtype=np.float32)]
+        if self.plant:
+            parts.append(np.asarray(plant, dtype=np.float32))
+        return np.concatenate(parts, axis=-1)
+
+
+def critic_plant(info: Mapping[str, Any]) -> np.ndarray:
+    """[payload_mass kg, damping_ratio] of a reset info: (2,) single, (B, 2) vector."""
+    return np.stack([np.asarray(info["payload_mass"], dtype=np.float64),
+                     np.asarray(info["damping_ratio"], dtype=np.float64)], axis=-1)
 
 
 class CriticState(gym.Wrapper, RecordConstructorArgs):
     __doc__ = "The true state appended to the observation, for a privileged critic (single env).\n" + _CRITIC_DOC
 
-    def __init__(self, env: gym.Env):
-        RecordConstructorArgs.__init__(self)
+    def __init__(self, env: gym.Env, plant: bool = False):
+        RecordConstructorArgs.__init__(self, plant=plant)
         gym.Wrapper.__init__(self, env)
-        self._c = _CriticState(env.observation_space, _flexlink_task(env, type(self).__name__), type(self).__name__)
+        self._c = _CriticState(env.observation_space, _flexlink_task(env, type(self).__name__), type(self).__name__,
+                               plant)
         self.observation_space = self._c.space
-        self.state_size = self._c.size  # the entries appended: 2+2n
+        self.critic_size = self._c.size  # the entries appended: 2+2n (+2 with the plant)
+        self._plant = np.zeros(PLANT_ENTRIES)
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
-        return self._c(obs, info["state"]), info
+        self._plant = critic_plant(info)
+        return self._c(obs, info["state"], self._plant), info
 
     def step(self, action):
         obs, reward, terminated, truncated, info = self.env.step(action)
-        return self._c(obs, info["state"]), reward, terminated, truncated, info
+        return self._c(obs, info["state"], self._plant), reward, terminated, truncated, info
 
 
 class VectorCriticState(VectorWrapper):
     __doc__ = ("The true state appended to the observations, for a privileged critic (vector env; also to "
                "`final_obs`, from `final_info['state']`).\n" + _CRITIC_DOC)
 
-    def __init__(self, env: gym.vector.VectorEnv):
+    def __init__(self, env: gym.vector.VectorEnv, plant: bool = False):
         super().__init__(env)
         task = _flexlink_task(env, type(self).__name__)
-        self._c = _CriticState(env.single_observation_space, task, type(self).__name__)
+        self._c = _CriticState(env.single_observation_space, task, type(self).__name__, plant)
         self.single_observation_space = self._c.space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
-        self._state = np.zeros((self.num_envs, self._c.size))  # the last true state of every row
+        self.critic_size = self._c.size  # the entries appended: 2+2n (+2 with the plant)
+        self._state = np.zeros((self.num_envs, task.state_size))  # the last true state of every row
+        self._plant = np.zeros((self.num_envs, PLANT_ENTRIES))  # every row's plant since its reset
 
-    def append_state(self, obs: np.ndarray, state: np.ndarray) -> np.ndarray:
-        """Observations (B, D) with true states (B, 2+2n) appended: (B, D+2+2n) float32."""
-        return self._c(obs, state)
+    def append_state(self, obs: np.ndarray, state: np.ndarray, plant: np.ndarray | None = None) -> np.ndarray:
+        """Observations (B, D) with true states (B, 2+2n) (and plants (B, 2) [m_p kg, ξ]) appended."""
+        return self._c(obs, state, plant)
 
     def _remember(self, info: Mapping[str, Any]) -> None:
         rows = np.asarray(info.get("_state", np.ones(self.num_envs, dtype=bool)), dtype=bool)
         self._state[rows] = np.asarray(info["state"])[rows]
+        if "payload_mass" in info:  # the rows reset by this call
+            reset = np.asarray(info.get("_payload_mass", np.ones(self.num_envs, dtype=bool)), dtype=bool)
+            self._plant[reset] = critic_plant(info)[reset]
 
     def reset(self, *, seed=None, options=None):
         obs, info = self.env.reset(seed=seed, options=options)
         self._remember(info)  # a partial reset's info holds the reset rows only
-        return self._c(obs, self._state), info
+        return self._c(obs, self._state, self._plant), info
 
     def step(self, actions):
+        plant = self._plant.copy()  # the plant of the episodes that end here (final_obs)
         obs, rewards, terminated, truncated, info = self.env.step(actions)
         if "final_obs" in info:
             final = np.array(info["final_obs"], copy=True)
             states = info["final_info"]["state"]
             for i in np.flatnonzero(info.get("_final_obs", np.ones(self.num_envs, dtype=bool))):
                 if final[i] is not None:
-                    final[i] = self._c(final[i], states[i])
+                    final[i] = self._c(final[i], states[i], plant[i])
             info = {**info, "final_obs": final}
         self._remember(info)
-        return self._c(obs, self._state), rewards, terminated, truncated, info
+        return self._c(obs, self._state, self._plant), rewards, terminated, truncated, info
 
 
 #: the vector form of each single-env wrapper (what the harness applies to the native vector env)

@@ -223,7 +223,7 @@ def test_critic_state_appends_the_true_state_and_the_vector_form_its_final_state
 
     env = CriticState(gym.make("FlexLink-v0", **SENSORS))
     obs, info = env.reset(seed=0)
-    assert env.observation_space.shape == (6 + 6,) and env.state_size == 6  # 6 sensor entries, 6 of the state
+    assert env.observation_space.shape == (6 + 6,) and env.critic_size == 6  # 6 sensor entries, 6 of the state
     np.testing.assert_array_equal(obs[-6:], info["state"].astype(np.float32))
     obs, *_, info = env.step(np.array([20.0], np.float32))
     np.testing.assert_array_equal(obs[-6:], info["state"].astype(np.float32))
@@ -237,6 +237,53 @@ def test_critic_state_appends_the_true_state_and_the_vector_form_its_final_state
         np.testing.assert_array_equal(obs[i, -6:], info["state"][i].astype(np.float32))
     assert not np.allclose(info["final_obs"][0][-6:], obs[0, -6:])
     venv.close()
+
+
+def test_critic_state_with_the_plant_appends_each_episodes_payload_and_damping():
+    from flexlink_gym.wrappers import CriticState, VectorCriticState
+
+    drawn = {"payload_mass_range": [0.0, 0.72], "damping_ratio_range": [0.0, 0.03]}
+    env = CriticState(gym.make("FlexLink-v0", **SENSORS, **drawn), plant=True)
+    assert env.critic_size == 8 and env.observation_space.shape == (6 + 8,)
+    np.testing.assert_allclose(env.observation_space.high[-2:], [0.72, 0.03], rtol=1e-6)  # the drawn ranges
+    obs, info = env.reset(seed=3)
+    plant = np.array([info["payload_mass"], info["damping_ratio"]], np.float32)
+    assert 0.0 < plant[0] < 0.72 and 0.0 < plant[1] < 0.03
+    np.testing.assert_array_equal(obs[-2:], plant)
+    obs, *_, info = env.step(np.array([20.0], np.float32))
+    np.testing.assert_array_equal(obs[-8:-2], info["state"].astype(np.float32))
+    np.testing.assert_array_equal(obs[-2:], plant)  # the plant holds through the episode
+    venv = VectorCriticState(make_native_vec_env(2, {**SENSORS, **drawn, "episode_duration": 0.02}), plant=True)
+    obs, info = venv.reset(seed=3)
+    first = np.stack([info["payload_mass"], info["damping_ratio"]], axis=1).astype(np.float32)
+    np.testing.assert_array_equal(obs[:, -2:], first)
+    for _ in range(4):  # same-step autoreset (SB3's): the 4th step ends the episodes and starts new ones
+        obs, _, _, truncated, info = venv.step(np.full((2, 1), 8.0, np.float32))
+    assert truncated.all()
+    again = np.stack([info["payload_mass"], info["damping_ratio"]], axis=1).astype(np.float32)
+    for i in range(2):
+        np.testing.assert_array_equal(info["final_obs"][i][-2:], first[i])  # the ended episode's plant
+        np.testing.assert_array_equal(obs[i, -2:], again[i])  # the new episode's
+    assert not np.allclose(again, first)
+    venv.close()
+
+
+def test_demonstrations_give_a_plant_aware_critic_the_plant_of_each_rollout():
+    from agents.demonstrations import draw_episodes, rollout_on_plants
+
+    hp = cfg.load_hyperparams(ROOT / "agents" / "hyperparams" / "ppo_payload_privileged.yml")
+    agent = cfg.AgentSettings.from_hyperparams(hp)
+    assert agent.critic_plant and cfg.resolve_policy_kwargs(hp["policy_kwargs"])["critic_inputs"] == 8
+    env_kwargs = {**hp["env_kwargs"], **SHORT}
+    theta0, target, plants = draw_episodes(env_kwargs, 2, seed=0)
+    assert plants[0].payload_mass != plants[1].payload_mass
+    plans = expert_plans(env_kwargs, theta0, target, plants=plants)
+    demo = rollout_on_plants(plans, plants, env_kwargs, agent, rollouts=2, noise=0.0, seed=0)
+    steps = demo.observations.shape[0]
+    for j, params in enumerate(plants):  # rows in plan order, 2 rollouts each, every step its plan's plant
+        np.testing.assert_allclose(demo.observations[:, 2 * j:2 * j + 2, -2:],
+                                   np.broadcast_to([params.payload_mass, params.damping_ratio], (steps, 2, 2)),
+                                   rtol=1e-6)
 
 
 def test_the_privileged_actor_ignores_the_critic_state_and_the_critic_reads_it():
