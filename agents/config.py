@@ -73,6 +73,21 @@ _ACTIVATIONS = {"tanh": "Tanh", "relu": "ReLU", "elu": "ELU", "leaky_relu": "Lea
 _SCHEDULE_KEYS = ("learning_rate", "clip_range", "clip_range_vf")
 
 
+#: the `policy` of a run with an LSTM memory: sb3-contrib's RecurrentPPO (RL Zoo's `--algo ppo_lstm`)
+RECURRENT_POLICY = "MlpLstmPolicy"
+
+
+def algorithm(hp: Mapping[str, Any]):
+    """The SB3 algorithm class of `hp`: sb3-contrib's `RecurrentPPO` for `policy: MlpLstmPolicy`, else `PPO`."""
+    if hp.get("policy") == RECURRENT_POLICY:
+        from sb3_contrib import RecurrentPPO
+
+        return RecurrentPPO
+    from stable_baselines3 import PPO
+
+    return PPO
+
+
 def ppo_argument_names() -> set[str]:
     from stable_baselines3 import PPO
 
@@ -244,16 +259,18 @@ def policy_class(hp: Mapping[str, Any]):
     """The `policy` argument of PPO for `hp`: its name (an SB3 alias such as MlpPolicy), or the class
     `agents.privileged.PrivilegedCriticPolicy` for PRIVILEGED_POLICY (which needs `CriticState`)."""
     name = hp.get("policy", "MlpPolicy")
+    if name == RECURRENT_POLICY and AgentSettings.from_hyperparams(hp).critic_state:
+        raise ValueError(f"policy={name!r} is invalid with {_CRITIC} in env_wrapper: its critic is an LSTM on what the "
+                         f"actor sees (a privileged critic is {PRIVILEGED_POLICY!r}, an MLP)")
     if name != PRIVILEGED_POLICY:
         return name
     if not AgentSettings.from_hyperparams(hp).critic_state:
         raise ValueError(f"policy={name!r} is invalid without {_CRITIC} last in env_wrapper: its critic reads the "
                          "true state appended there")
     from flexlink_gym import LinkParams
+    from flexlink_gym.wrappers import PLANT_ENTRIES
 
     from .privileged import PrivilegedCriticPolicy
-
-    from flexlink_gym.wrappers import PLANT_ENTRIES
 
     state_size = 2 + 2 * LinkParams.coerce((hp.get("env_kwargs") or {}).get("params")).n_modes
     plant = AgentSettings.from_hyperparams(hp).critic_plant

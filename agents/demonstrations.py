@@ -400,33 +400,16 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     for k in range(K - 1, -1, -1):  # Monte Carlo returns; a failed row's return ends at its failure
         following = np.where(demo.alive[k], rewards[k] + gamma * following, 0.0)
         returns[k] = following
-    X = torch.as_tensor(norm_obs[keep])
-    A = torch.as_tensor(demo.actions.reshape(-1)[keep, None])
-    G = torch.as_tensor(returns.reshape(-1)[keep, None], dtype=torch.float32)
     policy = model.policy
-    params = [p for name, p in policy.named_parameters() if name != "log_std"]
-    opt = torch.optim.Adam(params, lr=settings.learning_rate)
     rng = np.random.default_rng(seed)
-    N = X.shape[0]
-    history = []
     policy.set_training_mode(True)
-    for epoch in range(settings.epochs):
-        perm = torch.as_tensor(rng.permutation(N))
-        tot_a = tot_v = 0.0
-        for lo in range(0, N, settings.batch_size):
-            idx = perm[lo:lo + settings.batch_size]
-            mean = policy.get_distribution(X[idx]).distribution.mean
-            value = policy.predict_values(X[idx])
-            loss_a = torch.mean((mean - A[idx]) ** 2)
-            loss_v = torch.mean((value - G[idx]) ** 2)
-            opt.zero_grad()
-            (loss_a + settings.value_weight * loss_v).backward()
-            opt.step()
-            tot_a += float(loss_a.detach()) * idx.numel()
-            tot_v += float(loss_v.detach()) * idx.numel()
-        history.append({"epoch": epoch + 1, "action_mse": tot_a / N, "value_mse": tot_v / N})
-        if verbose > 1 or (verbose and epoch + 1 == settings.epochs):
-            print(f"warm start epoch {epoch + 1}: action mse {tot_a / N:.4g}, value mse {tot_v / N:.4g}", flush=True)
+    if is_recurrent(policy):
+        history = _fit_sequences(policy, norm_obs.reshape(K, B, D), demo.actions, returns, demo.alive, settings, rng,
+                                 verbose)
+    else:
+        history = _fit_samples(policy, norm_obs[keep], demo.actions.reshape(-1)[keep], returns.reshape(-1)[keep],
+                               settings, rng, verbose)
+    N = int(keep.sum())
     policy.set_training_mode(False)
     clean = demo.noise == 0.0
     report = {
@@ -448,9 +431,91 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     return report
 
 
+def is_recurrent(policy) -> bool:
+    """Whether `policy` is sb3-contrib's RecurrentActorCriticPolicy (an LSTM before its heads)."""
+    return hasattr(policy, "lstm_actor")
+
+
+def _log_epoch(history: list, epoch: int, loss_a: float, loss_v: float, settings: WarmStart, verbose: int) -> None:
+    history.append({"epoch": epoch + 1, "action_mse": loss_a, "value_mse": loss_v})
+    if verbose > 1 or (verbose and epoch + 1 == settings.epochs):
+        print(f"warm start epoch {epoch + 1}: action mse {loss_a:.4g}, value mse {loss_v:.4g}", flush=True)
+
+
+def _fit_samples(policy, obs: np.ndarray, actions: np.ndarray, returns: np.ndarray, settings: WarmStart, rng,
+                 verbose: int) -> list:
+    """Fit an MLP policy's mean action and value to (N, D) observations, (N,) actions and returns."""
+    import torch
+
+    X = torch.as_tensor(obs)
+    A = torch.as_tensor(actions[:, None])
+    G = torch.as_tensor(returns[:, None], dtype=torch.float32)
+    opt = torch.optim.Adam([p for name, p in policy.named_parameters() if name != "log_std"], lr=settings.learning_rate)
+    N = X.shape[0]
+    history: list = []
+    for epoch in range(settings.epochs):
+        perm = torch.as_tensor(rng.permutation(N))
+        tot_a = tot_v = 0.0
+        for lo in range(0, N, settings.batch_size):
+            idx = perm[lo:lo + settings.batch_size]
+            mean = policy.get_distribution(X[idx]).distribution.mean
+            value = policy.predict_values(X[idx])
+            loss_a = torch.mean((mean - A[idx]) ** 2)
+            loss_v = torch.mean((value - G[idx]) ** 2)
+            opt.zero_grad()
+            (loss_a + settings.value_weight * loss_v).backward()
+            opt.step()
+            tot_a += float(loss_a.detach()) * idx.numel()
+            tot_v += float(loss_v.detach()) * idx.numel()
+        _log_epoch(history, epoch, tot_a / N, tot_v / N, settings, verbose)
+    return history
+
+
+def _fit_sequences(policy, obs: np.ndarray, actions: np.ndarray, returns: np.ndarray, alive: np.ndarray,
+                   settings: WarmStart, rng, verbose: int) -> list:
+    """Fit an LSTM policy's mean action and value over whole demonstrations: obs (K, B, D), actions,
+    returns and alive (K, B). Each mini-batch holds batch_size/K whole episodes, run from zero LSTM
+    states as an episode starts (RecurrentPPO's own start); steps after a failure are left out."""
+    import torch
+
+    K, B, D = obs.shape
+    X = torch.as_tensor(np.ascontiguousarray(obs.transpose(1, 0, 2)))  # (B, K, D): episode-major, as the LSTM reads
+    A = torch.as_tensor(np.ascontiguousarray(actions.T), dtype=torch.float32)
+    G = torch.as_tensor(np.ascontiguousarray(returns.T), dtype=torch.float32)
+    W = torch.as_tensor(np.ascontiguousarray(alive.T), dtype=torch.float32)
+    opt = torch.optim.Adam([p for name, p in policy.named_parameters() if name != "log_std"], lr=settings.learning_rate)
+    per_batch = max(1, settings.batch_size // K)
+    lstm = policy.lstm_actor
+    history: list = []
+    for epoch in range(settings.epochs):
+        perm = torch.as_tensor(rng.permutation(B))
+        tot_a = tot_v = 0.0
+        for lo in range(0, B, per_batch):
+            idx = perm[lo:lo + per_batch]
+            S = idx.numel()
+            flat = X[idx].reshape(S * K, D)
+            zeros = torch.zeros(lstm.num_layers, S, lstm.hidden_size)
+            starts = torch.zeros(S * K)  # zero states at every episode's first step: nothing to reset
+            dist, _ = policy.get_distribution(flat, (zeros, zeros), starts)
+            value = policy.predict_values(flat, (zeros, zeros), starts)
+            w = W[idx].reshape(-1)
+            n = torch.clamp(w.sum(), min=1.0)
+            loss_a = torch.sum(w * (dist.distribution.mean[:, 0] - A[idx].reshape(-1)) ** 2) / n
+            loss_v = torch.sum(w * (value[:, 0] - G[idx].reshape(-1)) ** 2) / n
+            opt.zero_grad()
+            (loss_a + settings.value_weight * loss_v).backward()
+            opt.step()
+            tot_a += float(loss_a.detach()) * float(n)
+            tot_v += float(loss_v.detach()) * float(n)
+        total = float(W.sum())
+        _log_epoch(history, epoch, tot_a / total, tot_v / total, settings, verbose)
+    return history
+
+
 def actor_parameters(policy) -> list:
-    """The parameters of the policy's mean action (its MLP branch and action head; not log_std)."""
-    return list(policy.mlp_extractor.policy_net.parameters()) + list(policy.action_net.parameters())
+    """The parameters of the policy's mean action (its LSTM if any, its MLP branch and action head; not log_std)."""
+    lstm = list(policy.lstm_actor.parameters()) if is_recurrent(policy) else []
+    return lstm + list(policy.mlp_extractor.policy_net.parameters()) + list(policy.action_net.parameters())
 
 
 def hold_actor_callback(policy, until_steps: int):

@@ -171,15 +171,14 @@ def _data_entries(path: Path) -> dict[str, Any]:
 def custom_objects_for(path: Path, hp: Mapping[str, Any], observation_space, action_space) -> dict[str, Any]:
     """SB3 `custom_objects` that replace every cloudpickled entry of the model's `data` by this
     harness's own object (from the run's hyperparameters and the env's spaces)."""
-    from stable_baselines3 import PPO
-
-    from .config import policy_class, ppo_kwargs
+    from .config import algorithm, policy_class, ppo_kwargs
 
     data = _data_entries(path)
     kw = ppo_kwargs(hp)
     policy = policy_class(hp)
+    algo = algorithm(hp)
     ours = {
-        "policy_class": PPO.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy,
+        "policy_class": algo.policy_aliases.get(policy, policy) if isinstance(policy, str) else policy,
         "policy_kwargs": kw.get("policy_kwargs") or {},
         "learning_rate": kw.get("learning_rate", 3e-4),
         "clip_range": kw.get("clip_range", 0.2),
@@ -194,14 +193,15 @@ def custom_objects_for(path: Path, hp: Mapping[str, Any], observation_space, act
         raise ValueError(f"{str(path)!r} holds pickled entries {unknown} that this harness does not rebuild: load it "
                          "with trusted=True only if you trust who wrote it")
     if isinstance(ours["policy_class"], str):
-        raise ValueError(f"policy={policy!r} is invalid: expected one of {list(PPO.policy_aliases)}")
+        raise ValueError(f"policy={policy!r} is invalid: expected one of {list(algo.policy_aliases)}")
     return {k: ours[k] for k in pickled}
 
 
 def load_model(path: str | Path, hp: Mapping[str, Any], observation_space, action_space, env=None,
                device: str = "cpu", trusted: bool = False):
-    """PPO.load of `path`; unless `trusted`, with nothing from the archive unpickled (see module doc)."""
-    from stable_baselines3 import PPO
+    """PPO.load (RecurrentPPO.load for an LSTM policy) of `path`; unless `trusted`, with nothing from the
+    archive unpickled (see module doc)."""
+    from .config import algorithm
 
     path = Path(path)
     if not path.is_file():
@@ -210,7 +210,7 @@ def load_model(path: str | Path, hp: Mapping[str, Any], observation_space, actio
     if trusted:
         _data_entries(path)
     try:
-        return PPO.load(path, env=env, device=device, custom_objects=custom)
+        return algorithm(hp).load(path, env=env, device=device, custom_objects=custom)
     except (RuntimeError, KeyError, AssertionError) as exc:  # wrong shapes, missing tensors
         raise ValueError(f"{str(path)!r} does not load as this run's PPO model: {exc}") from None
     except pickle.UnpicklingError as exc:

@@ -184,7 +184,6 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
     resolved: the result of `resolve(args)` when the caller has already checked the arguments.
     """
     import torch
-    from stable_baselines3 import PPO
     from stable_baselines3.common.logger import configure
 
     from flexlink_gym.manoeuvres import EVALUATION_MANOEUVRES
@@ -229,7 +228,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
             print(f"resuming {run_dir} from {model_path.relative_to(run_dir)} at {done_steps} steps")
     else:
         venv = make_training_env(n_envs, env_kwargs, seed=seed, normalize=cfg.normalize_kwargs(hp), agent=agent)
-        model = PPO(cfg.policy_class(hp), venv, seed=seed, device="cpu", verbose=0, **cfg.ppo_kwargs(hp))
+        model = cfg.algorithm(hp)(cfg.policy_class(hp), venv, seed=seed, device="cpu", verbose=0, **cfg.ppo_kwargs(hp))
         if warm is not None:
             from .demonstrations import warm_start
 
