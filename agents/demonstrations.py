@@ -400,6 +400,8 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     for k in range(K - 1, -1, -1):  # Monte Carlo returns; a failed row's return ends at its failure
         following = np.where(demo.alive[k], rewards[k] + gamma * following, 0.0)
         returns[k] = following
+    from .policy import is_recurrent
+
     policy = model.policy
     rng = np.random.default_rng(seed)
     policy.set_training_mode(True)
@@ -429,11 +431,6 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
               f"{report['expert_return_mean_noise_free']:.2f} noise-free, {N} samples, "
               f"{report['total_time_s']:.0f} s", flush=True)
     return report
-
-
-def is_recurrent(policy) -> bool:
-    """Whether `policy` is sb3-contrib's RecurrentActorCriticPolicy (an LSTM before its heads)."""
-    return hasattr(policy, "lstm_actor")
 
 
 def _log_epoch(history: list, epoch: int, loss_a: float, loss_v: float, settings: WarmStart, verbose: int) -> None:
@@ -471,6 +468,23 @@ def _fit_samples(policy, obs: np.ndarray, actions: np.ndarray, returns: np.ndarr
     return history
 
 
+def sequence_outputs(policy, obs):
+    """An LSTM policy's mean action and value (S, K) over S whole episodes obs (S, K, D) (a torch tensor),
+    each from zero LSTM states at its first step, as an episode starts in RecurrentPPO."""
+    import torch
+
+    S, K, D = obs.shape
+    lstm = policy.lstm_actor
+    zeros = torch.zeros(lstm.num_layers, S, lstm.hidden_size)
+    starts = torch.zeros(S * K)  # zero states at every episode's first step: nothing to reset within
+    flat = obs.reshape(S * K, D)  # episode-major: the order sb3-contrib's _process_sequence reads
+    dist, _ = policy.get_distribution(flat, (zeros, zeros), starts)
+    critic = policy.lstm_critic if policy.lstm_critic is not None else lstm
+    zeros_vf = torch.zeros(critic.num_layers, S, critic.hidden_size)
+    value = policy.predict_values(flat, (zeros_vf, zeros_vf), starts)
+    return dist.distribution.mean.reshape(S, K), value.reshape(S, K)
+
+
 def _fit_sequences(policy, obs: np.ndarray, actions: np.ndarray, returns: np.ndarray, alive: np.ndarray,
                    settings: WarmStart, rng, verbose: int) -> list:
     """Fit an LSTM policy's mean action and value over whole demonstrations: obs (K, B, D), actions,
@@ -485,23 +499,17 @@ def _fit_sequences(policy, obs: np.ndarray, actions: np.ndarray, returns: np.nda
     W = torch.as_tensor(np.ascontiguousarray(alive.T), dtype=torch.float32)
     opt = torch.optim.Adam([p for name, p in policy.named_parameters() if name != "log_std"], lr=settings.learning_rate)
     per_batch = max(1, settings.batch_size // K)
-    lstm = policy.lstm_actor
     history: list = []
     for epoch in range(settings.epochs):
         perm = torch.as_tensor(rng.permutation(B))
         tot_a = tot_v = 0.0
         for lo in range(0, B, per_batch):
             idx = perm[lo:lo + per_batch]
-            S = idx.numel()
-            flat = X[idx].reshape(S * K, D)
-            zeros = torch.zeros(lstm.num_layers, S, lstm.hidden_size)
-            starts = torch.zeros(S * K)  # zero states at every episode's first step: nothing to reset
-            dist, _ = policy.get_distribution(flat, (zeros, zeros), starts)
-            value = policy.predict_values(flat, (zeros, zeros), starts)
+            mean, value = sequence_outputs(policy, X[idx])
             w = W[idx].reshape(-1)
             n = torch.clamp(w.sum(), min=1.0)
-            loss_a = torch.sum(w * (dist.distribution.mean[:, 0] - A[idx].reshape(-1)) ** 2) / n
-            loss_v = torch.sum(w * (value[:, 0] - G[idx].reshape(-1)) ** 2) / n
+            loss_a = torch.sum(w * (mean.reshape(-1) - A[idx].reshape(-1)) ** 2) / n
+            loss_v = torch.sum(w * (value.reshape(-1) - G[idx].reshape(-1)) ** 2) / n
             opt.zero_grad()
             (loss_a + settings.value_weight * loss_v).backward()
             opt.step()
@@ -514,6 +522,8 @@ def _fit_sequences(policy, obs: np.ndarray, actions: np.ndarray, returns: np.nda
 
 def actor_parameters(policy) -> list:
     """The parameters of the policy's mean action (its LSTM if any, its MLP branch and action head; not log_std)."""
+    from .policy import is_recurrent
+
     lstm = list(policy.lstm_actor.parameters()) if is_recurrent(policy) else []
     return lstm + list(policy.mlp_extractor.policy_net.parameters()) + list(policy.action_net.parameters())
 

@@ -23,6 +23,9 @@ where `episode_start` is True (or when `state` is None), exactly as the training
     torque, state = policy.predict(obs, state=None, episode_start=np.array([True]))
     torque, state = policy.predict(obs, state=state, episode_start=np.array([False]))
 
+A RecurrentPPO run (`policy: MlpLstmPolicy`) has memory too: its `state` is sb3-contrib's LSTM state
+((hidden, cell), each (layers, B, cells)), threaded and reset by `episode_start` the same way.
+
 A run with a privileged critic (`CriticState` last in its `env_wrapper`, `policy:
 PrivilegedCriticPolicy`) trained on observations with the true state appended for its critic; its
 actor never reads those entries, so `predict` fills them with zeros and runs from the raw
@@ -40,6 +43,11 @@ from flexlink_gym.wrappers import AgentObservation, CriticState, HistoryObservat
 
 from .config import AgentSettings
 from .run_dir import RunDir, read_config  # noqa: F401  (read_config: also agents.policy's)
+
+
+def is_recurrent(policy) -> bool:
+    """Whether an SB3 policy network is sb3-contrib's RecurrentActorCriticPolicy (an LSTM before its heads)."""
+    return hasattr(policy, "lstm_actor")
 
 
 class FlexLinkPolicy:
@@ -79,8 +87,9 @@ class FlexLinkPolicy:
 
     @property
     def has_memory(self) -> bool:
-        """True when the agent sees a history: `predict` then needs `state` and `episode_start` threaded."""
-        return self._history_wrapper is not None
+        """True when the agent sees a history or has an LSTM: `predict` then needs `state` and `episode_start`
+        threaded."""
+        return self._history_wrapper is not None or is_recurrent(self.model.policy)
 
     def agent_observation(self, obs: np.ndarray) -> np.ndarray:
         """Raw FlexLink-v0 observation(s) -> the agent's observation (AgentObservation), before any history."""
