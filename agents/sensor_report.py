@@ -25,7 +25,12 @@ true state `info["state"]` of that observation, for k = 0..K−1 (the K control 
 `estimate_rms_theta_dot` [rad/s], RMS over the episode.
 
 **Figure** (`--figure PNG`): the true and the estimated tip deflection v_t of `lqg` (default
-sensors) over the paper manoeuvre, and their difference.
+sensors) over the paper manoeuvre, and their difference; with `--policy RUN`, also the true v_t
+under the learned sensor policy (it keeps no explicit estimate: its memory is its history).
+
+**A learned policy** (`--policy RUN`, e.g. agents/pretrained_sensors): `load_policy(RUN)` runs the
+same episodes as the row `ppo`, through the same loop, in the run's own env kwargs (its sensor
+settings) with randomisation off.
 
 **Step rates** (`--speed`): FlexLink-v0 with the state observation, the sensor observation and
 the sensor observation with the accelerometer, single env (`gym.make`) and native vector env at
@@ -64,7 +69,7 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "lqg_delay_1": {"delay_steps": 1},
 }
 LABELS = {"lqr": "lqr (full state)", "lqg": "lqg", "lqg_accelerometer": "lqg + accelerometer",
-          "lqg_4096_counts": "lqg, 4096 counts", "lqg_delay_1": "lqg, 1 step delay"}
+          "lqg_4096_counts": "lqg, 4096 counts", "lqg_delay_1": "lqg, 1 step delay", "ppo": "ppo (--policy)"}
 ESTIMATE_METRICS = ("estimate_rms_theta", "estimate_rms_tip_deflection", "estimate_rms_theta_dot")
 
 
@@ -121,9 +126,15 @@ def run_controller(name: str, manoeuvre: Manoeuvre, params: LinkParams | None = 
 
 
 def run_all(manoeuvres: Mapping[str, Manoeuvre] = EVALUATION_MANOEUVRES,
-            controllers: tuple[str, ...] = ("lqr",) + tuple(VARIANTS)) -> dict[str, dict[str, SensorRun]]:
-    """{manoeuvre: {controller: SensorRun}} on the nominal link."""
-    return {m: {c: run_controller(c, man) for c in controllers} for m, man in manoeuvres.items()}
+            controllers: tuple[str, ...] = ("lqr",) + tuple(VARIANTS), learned=None) -> dict[str, dict[str, SensorRun]]:
+    """{manoeuvre: {controller: SensorRun}} on the nominal link; `learned` (a `FlexLinkPolicy`, e.g. of a
+    sensor run) adds the row `ppo`, run in its own env kwargs."""
+    out = {}
+    for m, man in manoeuvres.items():
+        out[m] = {c: run_controller(c, man) for c in controllers}
+        if learned is not None:
+            out[m]["ppo"] = SensorRun(rollout(learned, man, learned.env_kwargs))
+    return out
 
 
 def report(runs: Mapping[str, Mapping[str, SensorRun]]) -> dict[str, Any]:
@@ -151,8 +162,10 @@ def table(result: Mapping[str, Any]) -> str:
     return "\n".join(lines)
 
 
-def plot_estimate(run: SensorRun, path: str | Path, title: str = "lqg, default sensors, paper manoeuvre") -> None:
-    """The true and estimated tip deflection v_t [mm] of one lqg run over time, and the error."""
+def plot_estimate(run: SensorRun, path: str | Path, title: str = "lqg, default sensors, paper manoeuvre",
+                  learned: SensorRun | None = None) -> None:
+    """The true and estimated tip deflection v_t [mm] of one lqg run over time, and the error; `learned`: a
+    learned policy's run of the same manoeuvre, its true v_t beside them."""
     import matplotlib
 
     matplotlib.use("Agg")
@@ -163,8 +176,12 @@ def plot_estimate(run: SensorRun, path: str | Path, title: str = "lqg, default s
     k = len(run.estimates)
     true_vt, est_vt = r.tip_deflection[:k] * 1e3, link.tip_deflection(run.estimates) * 1e3
     fig, axes = plt.subplots(2, 1, figsize=(8, 6), sharex=True, gridspec_kw={"height_ratios": [2, 1]})
-    axes[0].plot(r.t[:k], true_vt, color="k", lw=1.5, label="true v_t (info['state'])")
-    axes[0].plot(r.t[:k], est_vt, color="tab:orange", lw=1.0, ls="--", label="Kalman estimate")
+    axes[0].plot(r.t[:k], true_vt, color="k", lw=1.5, label="lqg: true v_t (info['state'])")
+    axes[0].plot(r.t[:k], est_vt, color="tab:orange", lw=1.0, ls="--", label="lqg: Kalman estimate")
+    if learned is not None:
+        lr = learned.rollout
+        axes[0].plot(lr.t, lr.tip_deflection * 1e3, color="tab:blue", lw=1.2,
+                     label="learned sensor policy: true v_t")
     axes[0].set_ylabel("tip deflection v_t [mm]")
     axes[0].legend(fontsize=8)
     axes[1].plot(r.t[:k], est_vt - true_vt, color="tab:red", lw=1.0)
@@ -184,6 +201,8 @@ def main(argv=None) -> int:
     parser.add_argument("--json", type=Path, default=None, help="also write the report as JSON to this file")
     parser.add_argument("--figure", type=Path, default=None,
                         help="write the figure of the true and estimated v_t of lqg on the paper manoeuvre (PNG)")
+    parser.add_argument("--policy", metavar="RUN", default=None,
+                        help="a trained run (e.g. agents/pretrained_sensors) as the row ppo, and in the figure")
     parser.add_argument("--speed", action="store_true", help="also measure the sensor env's step rate against the state env's")
     parser.add_argument("--seconds", type=float, default=0.5, help="--speed: length of one timed window [s] (> 0)")
     parser.add_argument("--repeats", type=int, default=5, help="--speed: timed windows per figure, the best kept (>= 1)")
@@ -197,12 +216,21 @@ def main(argv=None) -> int:
         parser.error(f"--seconds={args.seconds!r} is invalid: expected a number > 0")
     if args.repeats < 1:
         parser.error(f"--repeats={args.repeats!r} is invalid: expected an integer >= 1")
-    runs = run_all()
+    learned = None
+    if args.policy is not None:
+        from .policy import load_policy
+
+        try:
+            learned = load_policy(args.policy)
+        except ValueError as exc:
+            parser.error(f"--policy {args.policy}: {exc}")
+    runs = run_all(learned=learned)
     result = report(runs)
     print(f"variants (sensor settings): {json.dumps(VARIANTS)}\n")
     print(table(result))
     if args.figure is not None:
-        plot_estimate(runs["paper_manoeuvre"]["lqg"], args.figure)
+        plot_estimate(runs["paper_manoeuvre"]["lqg"], args.figure, learned=runs["paper_manoeuvre"].get("ppo"),
+                      title="paper manoeuvre, default sensors: lqg" + (" and the learned sensor policy" if learned else ""))
         print(f"\nfigure: {args.figure}")
     if args.speed:
         result["speed"] = {"n": SPEED_N, "env_steps_per_s": speed(args.seconds, args.repeats)}

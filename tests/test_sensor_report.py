@@ -83,3 +83,23 @@ def test_bad_cli_arguments_are_refused(argv, match, capsys):
 def test_unknown_controller_is_refused():
     with pytest.raises(ValueError, match=r"controller='lqg_fast' is invalid: expected 'lqr' or one of \['lqg'"):
         sensor_report.run_controller("lqg_fast", SHORT)
+
+
+def test_a_learned_sensor_policy_runs_as_the_row_ppo_with_the_shipped_evaluations_numbers(tmp_path):
+    """`--policy agents/pretrained_sensors`: its row on the paper manoeuvre is the one its own evaluation
+    (agents.evaluate, the same loop and reset seed) recorded, and the figure draws it."""
+    import json
+    from pathlib import Path
+
+    from agents.policy import load_policy
+    from flexlink_gym.manoeuvres import PAPER_MANOEUVRE
+
+    run_dir = Path(__file__).resolve().parents[1] / "agents" / "pretrained_sensors"
+    runs = sensor_report.run_all({"paper_manoeuvre": PAPER_MANOEUVRE}, ("lqg",), learned=load_policy(run_dir))
+    got = sensor_report.report(runs)["manoeuvres"]["paper_manoeuvre"]["ppo"]
+    shipped = json.loads((run_dir / "evaluation" / "evaluation.json").read_text())["paper_manoeuvre"]["ppo"]
+    for key in ("return", "settling_time", "residual_tip_amplitude", "final_angle_error", "torque_variation"):
+        assert got[key] == pytest.approx(shipped[key], rel=1e-9, abs=1e-12), key
+    png = tmp_path / "both.png"
+    sensor_report.plot_estimate(runs["paper_manoeuvre"]["lqg"], png, learned=runs["paper_manoeuvre"]["ppo"])
+    assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
