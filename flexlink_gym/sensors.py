@@ -196,57 +196,71 @@ def _quantise(v, step):
     return step * math.floor(v / step + 0.5)
 
 
-@njit(cache=True, inline="always")
-def read_row(x, tau, cf, gain, scfg, noise, exact, readings, dx, Mca, fa):
-    """The sensor readings of one row into `readings` (2 or 3,); see the module docstring.
-
-    x (2+2n,) state, tau [N·m] the torque held over the step that reached it, cf its coefficient
-    row, gain (n,) strain gains, scfg sensor cfg, noise (≥ 2,) standard normals (read only when not
-    exact); exact: no noise, no quantisation, no clipping (the measurement model of a filter).
-    dx (2+2n,), Mca, fa (n,) are scratch.
-    """
-    n = gain.shape[0]
-    th = x[0]
-    strain = 0.0
+@njit(cache=True)
+def tip_acceleration(x, b, tau, cf, scfg, noise, k, exact, dx, Mca, fa):
+    """The accelerometer's reading [m/s²] of row b (see `read_row`: noise[k, 1], scratch dx, Mca, fa)."""
+    n = (x.shape[1] - 2) // 2
+    th = x[b, 0]
+    core.state_derivative(x[b], tau, cf, n, dx, Mca, fa)
+    o_tip = core.vector_offset(core.TIP_VECTOR, n)
+    o_slope = core.vector_offset(core.TIP_SLOPE_VECTOR, n)
+    w = 0.0
+    wd = 0.0
+    wdd = 0.0
+    slope = 0.0
     for i in range(n):
-        strain += gain[i] * x[1 + i]
-    strain += scfg[SC_STRAIN_BIAS]
+        w += cf[o_tip + i] * x[b, 1 + i]
+        wd += cf[o_tip + i] * x[b, n + 2 + i]
+        wdd += cf[o_tip + i] * dx[n + 2 + i]
+        slope += cf[o_slope + i] * x[b, 1 + i]
+    thd = x[b, n + 1]
+    thdd = dx[n + 1]
+    L = scfg[SC_LENGTH]
+    grav = scfg[SC_GRAVITY]
+    f_x = -thd * thd * L - 2.0 * thd * wd - thdd * w + grav * math.sin(th)  # specific force, hub frame [m/s²]
+    f_y = wdd + thdd * L - thd * thd * w + grav * math.cos(th)
+    sin_slope, cos_slope = core.shifted_sincos(0.0, 1.0, slope, slope)  # series for a small slope
+    acc = -sin_slope * f_x + cos_slope * f_y  # along the tip normal
+    if not exact:
+        acc += scfg[SC_ACCEL_NOISE] * noise[k, 1]
+        if scfg[SC_ACCEL_STEP] > 0.0:
+            acc = _quantise(acc, scfg[SC_ACCEL_STEP])
+        acc = min(max(acc, -scfg[SC_ACCEL_RANGE]), scfg[SC_ACCEL_RANGE])
+    return acc
+
+
+@njit(cache=True, inline="always")
+def encoder_and_strain(x, b, gains, g, scfg, noise, k):
+    """(encoder angle [rad], root strain [-]) of row b of x (B, 2+2n) as read: quantised, the strain
+    with its noise (noise[k, 0], a standard normal), bias and ADC; gains (1 or B, n), row g.
+    Scalars, and rows indexed rather than sliced: this is the hot path of the sensor env's step."""
+    strain = scfg[SC_STRAIN_BIAS] + scfg[SC_STRAIN_NOISE] * noise[k, 0]
+    for i in range(gains.shape[1]):
+        strain += gains[g, i] * x[b, 1 + i]
+    code = math.floor(strain / scfg[SC_STRAIN_STEP] + 0.5)
+    code = min(max(code, scfg[SC_STRAIN_CODE_MIN]), scfg[SC_STRAIN_CODE_MAX])
+    return _quantise(x[b, 0], scfg[SC_ENCODER_STEP]), code * scfg[SC_STRAIN_STEP]
+
+
+@njit(cache=True)
+def read_row(x, b, tau, cf, gains, g, scfg, noise, k, exact, readings, dx, Mca, fa):
+    """The sensor readings of row b of x into `readings` (2 or 3,); see the module docstring.
+
+    x (B, 2+2n) states, tau [N·m] the torque held over the step that reached row b, cf its
+    coefficient row, gains (1 or B, n) strain gains (row g), scfg sensor cfg, noise (1 or B, ≥ 2)
+    standard normals (row k, read only when not exact); exact: no noise, no quantisation, no
+    clipping (the measurement model of a filter). dx (2+2n,), Mca, fa (n,) are scratch.
+    """
     if exact:
-        readings[0] = th
+        strain = scfg[SC_STRAIN_BIAS]
+        for i in range(gains.shape[1]):
+            strain += gains[g, i] * x[b, 1 + i]
+        readings[0] = x[b, 0]
         readings[1] = strain
     else:
-        readings[0] = _quantise(th, scfg[SC_ENCODER_STEP])
-        strain += scfg[SC_STRAIN_NOISE] * noise[0]
-        code = math.floor(strain / scfg[SC_STRAIN_STEP] + 0.5)
-        code = min(max(code, scfg[SC_STRAIN_CODE_MIN]), scfg[SC_STRAIN_CODE_MAX])
-        readings[1] = code * scfg[SC_STRAIN_STEP]
+        readings[0], readings[1] = encoder_and_strain(x, b, gains, g, scfg, noise, k)
     if scfg[SC_ACCELEROMETER] != 0.0:
-        core.state_derivative(x, tau, cf, n, dx, Mca, fa)
-        o_tip = core.vector_offset(core.TIP_VECTOR, n)
-        o_slope = core.vector_offset(core.TIP_SLOPE_VECTOR, n)
-        w = 0.0
-        wd = 0.0
-        wdd = 0.0
-        slope = 0.0
-        for i in range(n):
-            w += cf[o_tip + i] * x[1 + i]
-            wd += cf[o_tip + i] * x[n + 2 + i]
-            wdd += cf[o_tip + i] * dx[n + 2 + i]
-            slope += cf[o_slope + i] * x[1 + i]
-        thd = x[n + 1]
-        thdd = dx[n + 1]
-        L = scfg[SC_LENGTH]
-        g = scfg[SC_GRAVITY]
-        f_x = -thd * thd * L - 2.0 * thd * wd - thdd * w + g * math.sin(th)  # specific force, hub frame [m/s²]
-        f_y = wdd + thdd * L - thd * thd * w + g * math.cos(th)
-        sin_slope, cos_slope = core.shifted_sincos(0.0, 1.0, slope, slope)  # series for a small slope
-        acc = -sin_slope * f_x + cos_slope * f_y  # along the tip normal
-        if not exact:
-            acc += scfg[SC_ACCEL_NOISE] * noise[1]
-            if scfg[SC_ACCEL_STEP] > 0.0:
-                acc = _quantise(acc, scfg[SC_ACCEL_STEP])
-            acc = min(max(acc, -scfg[SC_ACCEL_RANGE]), scfg[SC_ACCEL_RANGE])
-        readings[2] = acc
+        readings[2] = tip_acceleration(x, b, tau, cf, scfg, noise, k, exact, dx, Mca, fa)
 
 
 @njit(cache=True)
@@ -258,9 +272,12 @@ def read_rows(x, tau, coef, gains, scfg, noise, exact, out):
     dx = np.empty(S)
     Mca = np.empty(n)
     fa = np.empty(n)
+    readings = np.empty(out.shape[1])
     for b in range(B):
-        read_row(x[b], tau[b], coef[0] if coef.shape[0] == 1 else coef[b], gains[0] if gains.shape[0] == 1
-                 else gains[b], scfg, noise[0] if exact else noise[b], exact, out[b], dx, Mca, fa)
+        read_row(x, b, tau[b], coef[0] if coef.shape[0] == 1 else coef[b], gains, 0 if gains.shape[0] == 1 else b,
+                 scfg, noise, 0 if exact else b, exact, readings, dx, Mca, fa)
+        for i in range(readings.shape[0]):
+            out[b, i] = readings[i]
 
 
 def measure(x: np.ndarray, torque, coef: np.ndarray, gains: np.ndarray, scfg: np.ndarray) -> np.ndarray:

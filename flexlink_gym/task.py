@@ -270,67 +270,79 @@ def _evaluate_rows(x, x_prev, tau, coef, ep, cfg, noise, obs, out):
 
 
 @njit(cache=True, inline="always")
-def _observe_sensors(x, tau, cf, gain, ep, scfg, noise, hist, obs, time, fill, readings, dx, Mca, fa):
-    """Sensor observation of one row (views): readings of x (torque tau held), through the delay
-    buffer hist (D+1, M) (fill: every slot, at a reset), then the task features; float32, clipped."""
-    sensor_model.read_row(x, tau, cf, gain, scfg, noise, False, readings, dx, Mca, fa)
-    M = readings.shape[0]
-    slots = hist.shape[0]
-    step = int(ep[EP_STEP])
+def _observe_sensors(x, b, acc, gains, ep, scfg, noise, hist, obs, time, fill):
+    """Sensor observation of row b: readings of x[b] (acc [m/s²]: its accelerometer reading, when
+    the buffer has that column), through its delay buffer hist[b] (D+1, M) (fill: every slot, at
+    a reset), then the task features; float32, clipped. Rows are indexed, not sliced, and no
+    function is called here: the sensor env's hot path."""
+    g = 0 if gains.shape[0] == 1 else b
+    k = 0 if noise.shape[0] == 1 else b
+    encoder, strain = sensor_model.encoder_and_strain(x, b, gains, g, scfg, noise, k)
+    M = hist.shape[2]
+    slots = hist.shape[1]
+    step = int(ep[b, EP_STEP])
     for s in range(slots):
         if fill or s == step % slots:
-            for i in range(M):
-                hist[s, i] = readings[i]
-    src = hist[(step + 1) % slots]
-    O = obs.shape[0]
+            hist[b, s, 0] = encoder
+            hist[b, s, 1] = strain
+            if M > 2:
+                hist[b, s, 2] = acc
+    src = (step + 1) % slots
     lo = sensor_model.SC_HEAD
-    hi = sensor_model.SC_HEAD + O
+    hi = sensor_model.SC_HEAD + obs.shape[1]
     for i in range(M):
-        obs[i] = min(max(src[i], scfg[lo + i]), scfg[hi + i])
-    obs[M] = ep[EP_TARGET]
-    obs[M + 1] = ep[EP_THETA0]
-    obs[M + 2] = min(time, scfg[hi + M + 2])
-    obs[M + 3] = ep[EP_PREV]
+        obs[b, i] = min(max(hist[b, src, i], scfg[lo + i]), scfg[hi + i])
+    obs[b, M] = ep[b, EP_TARGET]
+    obs[b, M + 1] = ep[b, EP_THETA0]
+    obs[b, M + 2] = min(time, scfg[hi + M + 2])
+    obs[b, M + 3] = ep[b, EP_PREV]
+
+
+@njit(cache=True)
+def _tip_accelerations(x, tau, coef, scfg, noise, rows):
+    """The accelerometer readings (B,) [m/s²] of the rows `rows` (zeros elsewhere, and everywhere without
+    an accelerometer): a pass of its own, since a call in the observation loop slows it ~1.5x."""
+    B, S = x.shape
+    acc = np.zeros(B)
+    if scfg[sensor_model.SC_ACCELEROMETER] == 0.0:
+        return acc
+    n = (S - 2) // 2
+    dx = np.empty(S)
+    Mca = np.empty(n)
+    fa = np.empty(n)
+    for b in rows:
+        acc[b] = sensor_model.tip_acceleration(x, b, tau[b], coef[0] if coef.shape[0] == 1 else coef[b], scfg, noise,
+                                               0 if noise.shape[0] == 1 else b, False, dx, Mca, fa)
+    return acc
 
 
 @njit(cache=True)
 def _evaluate_sensor_rows(x, x_prev, tau, coef, ep, cfg, scfg, gains, noise, hist, obs, out):
     """`_evaluate_rows` with the sensor observation: scfg `sensors.sensor_cfg` with the sensor-layout
     bounds, gains (1 or B, n) strain gains, noise (1 or B, 2) standard normals, hist (B, D+1, M)
-    the delay buffers; the other arguments as in `_evaluate_rows`."""
+    the delay buffers; the other arguments as in `_evaluate_rows`. Every row is scored first, then
+    observed (the accelerometer, if any, between)."""
     B, S = x.shape
     n = (S - 2) // 2
     o_tip = core.vector_offset(core.TIP_VECTOR, n)
     o_slope = core.vector_offset(core.TIP_SLOPE_VECTOR, n)
     o_static = core.vector_offset(core.STATIC_VECTOR, n)
     hi = _CFG_HEAD + (cfg.shape[0] - _CFG_HEAD) // 2
-    readings = np.empty(hist.shape[2])
-    dx = np.empty(S)
-    Mca = np.empty(n)
-    fa = np.empty(n)
     for b in range(B):
         cf = coef[0] if coef.shape[0] == 1 else coef[b]
-        time = _score_row(x, x_prev, tau, cf, ep, cfg, out, b, S, n, hi, o_tip, o_slope, o_static)
-        _observe_sensors(x[b], tau[b], cf, gains[0] if gains.shape[0] == 1 else gains[b], ep[b], scfg,
-                         noise[0] if noise.shape[0] == 1 else noise[b], hist[b], obs[b], time, False, readings, dx,
-                         Mca, fa)
+        _score_row(x, x_prev, tau, cf, ep, cfg, out, b, S, n, hi, o_tip, o_slope, o_static)
+    acc = _tip_accelerations(x, tau, coef, scfg, noise, np.arange(B))
+    for b in range(B):
+        _observe_sensors(x, b, acc[b], gains, ep, scfg, noise, hist, obs, out[b, OUT_TIME], False)
 
 
 @njit(cache=True)
 def _observe_sensor_rows(x, coef, gains, ep, scfg, noise, hist, obs, rows):
     """Sensor observation of the rows `rows` at time 0 (after a reset): the link at rest under the
     holding torque ep[:, EP_PREV]; every delay slot holds these readings."""
-    B, S = x.shape
-    n = (S - 2) // 2
-    readings = np.empty(hist.shape[2])
-    dx = np.empty(S)
-    Mca = np.empty(n)
-    fa = np.empty(n)
+    acc = _tip_accelerations(x, ep[:, EP_PREV].copy(), coef, scfg, noise, rows)
     for b in rows:
-        cf = coef[0] if coef.shape[0] == 1 else coef[b]
-        _observe_sensors(x[b], ep[b, EP_PREV], cf, gains[0] if gains.shape[0] == 1 else gains[b], ep[b], scfg,
-                         noise[0] if noise.shape[0] == 1 else noise[b], hist[b], obs[b], 0.0, True, readings, dx,
-                         Mca, fa)
+        _observe_sensors(x, b, acc[b], gains, ep, scfg, noise, hist, obs, 0.0, True)
 
 
 class TaskBatch:
