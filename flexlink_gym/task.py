@@ -144,6 +144,15 @@ class StepScore(NamedTuple):
 
 
 @njit(cache=True, inline="always")
+def _task_features(obs, b, j, ep, time, time_high):
+    """The task features of row b from column j on: target [rad], θ0 [rad], time [s] (at most time_high), τ_prev [N·m]."""
+    obs[b, j] = ep[b, EP_TARGET]
+    obs[b, j + 1] = ep[b, EP_THETA0]
+    obs[b, j + 2] = min(time, time_high)
+    obs[b, j + 3] = ep[b, EP_PREV]
+
+
+@njit(cache=True, inline="always")
 def _observe(x, ep, cfg, noise, obs, b, S, O, time):
     lo = _CFG_HEAD
     hi = _CFG_HEAD + O
@@ -153,10 +162,7 @@ def _observe(x, ep, cfg, noise, obs, b, S, O, time):
         if std > 0.0:
             v += std * noise[b, i]
         obs[b, i] = min(max(v, cfg[lo + i]), cfg[hi + i])
-    obs[b, S] = ep[b, EP_TARGET]
-    obs[b, S + 1] = ep[b, EP_THETA0]
-    obs[b, S + 2] = min(time, cfg[hi + S + 2])
-    obs[b, S + 3] = ep[b, EP_PREV]
+    _task_features(obs, b, S, ep, time, cfg[hi + S + 2])
 
 
 @njit(cache=True)
@@ -292,10 +298,7 @@ def _observe_sensors(x, b, acc, gains, ep, scfg, noise, hist, obs, time, fill):
     hi = sensor_model.SC_HEAD + obs.shape[1]
     for i in range(M):
         obs[b, i] = min(max(hist[b, src, i], scfg[lo + i]), scfg[hi + i])
-    obs[b, M] = ep[b, EP_TARGET]
-    obs[b, M + 1] = ep[b, EP_THETA0]
-    obs[b, M + 2] = min(time, scfg[hi + M + 2])
-    obs[b, M + 3] = ep[b, EP_PREV]
+    _task_features(obs, b, M, ep, time, scfg[hi + M + 2])
 
 
 @njit(cache=True)
