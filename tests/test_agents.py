@@ -145,6 +145,25 @@ def test_zoo_config_values():
         cfg.validate_hyperparams({"n_stepz": 3})
 
 
+@pytest.mark.parametrize("yml", sorted(p.name for p in (Path(__file__).resolve().parents[1] / "agents" / "hyperparams").glob("*.yml")
+                                        if p.name != "search.yml"))
+def test_every_shipped_config_builds_its_agent_network_and_algorithm(yml):
+    """Each config train.py takes: its agent's env (the one its policy network is built on) and its SB3
+    algorithm and policy, with the network's inputs matching that env's observation (no training)."""
+    import torch
+
+    hp = cfg.load_hyperparams(Path(__file__).resolve().parents[1] / "agents" / "hyperparams" / yml)
+    agent = cfg.AgentSettings.from_hyperparams(hp)
+    venv = make_training_env(2, hp.get("env_kwargs", {}), seed=0, agent=agent)
+    kwargs = {k: v for k, v in cfg.ppo_kwargs(hp).items() if k not in ("n_steps", "batch_size")}
+    model = cfg.algorithm(hp)(cfg.policy_class(hp), venv, n_steps=8, batch_size=16, seed=0, device="cpu", **kwargs)
+    assert type(model).__name__ == ("RecurrentPPO" if hp.get("policy") == cfg.RECURRENT_POLICY else "PPO")
+    obs = torch.as_tensor(venv.reset())
+    assert model.policy.observation_space.shape == obs.shape[1:]
+    assert np.isfinite(model.predict(obs.numpy(), deterministic=True)[0]).all()
+    venv.close()
+
+
 @pytest.mark.parametrize("settings", [
     cfg.AgentSettings(max_torque_rate=15.0, drop=("time",), angle_error=True),
     cfg.AgentSettings(gravity_feedforward=True, scale="typical"),
