@@ -8,6 +8,11 @@
 #       --out sweeps/sensors_payload --cpus-per-trial 1 --quick-eval
 #   python -m agents.payload_report --policy sweeps/sensors_payload/seed_S [--limits]
 #
+# Measured (seeds 0 and 1; the other three were stopped): it fails. 0 of the 12 grid points settle (angle error
+# 0.8-76 mrad, residual 1.1-13 mm), nor does the nominal paper manoeuvre (15 and 22 mrad short). The clone fits the
+# demonstrations (action MSE 0.0093; ppo_sensors.yml's 0.0085) but returns -202 in closed loop on the evaluation
+# manoeuvres (ppo_sensors.yml's clone: -111); PPO's 3M steps took that to -194.
+#
 # Below: ppo_sensors.yml's settings and comments, with env_kwargs (the payload range), warm_start (24 plans on
 # their plants, 16 rollouts each, as ppo_payload.yml) and eval_plants changed.
 FlexLink-v0:
