@@ -6,6 +6,10 @@
 #   python -m agents.sweep --config agents/hyperparams/ppo_payload_privileged.yml --seeds 0 1 --out sweeps/privileged \
 #       --cpus-per-trial 1 --quick-eval
 #
+# Measured (seeds 0 and 1, python -m agents.payload_report --policy sweeps/privileged/seed_S): settles at 12 and 9
+# of the 12 grid points, residual <= 1 mm at 4 and 6, ahead of lqi and adaptive_lqr at 4 and 5 (ppo_payload.yml's
+# seeds 0 and 1: 11 and 12, 3 and 8, 3 and 9); nominal paper manoeuvre 1.91x and 1.80x its frontier.
+#
 # Below: ppo_payload.yml's settings and comments, with policy, policy_kwargs and env_wrapper changed.
 #
 # PPO for FlexLink-v0 carrying a tip payload it is not told: ppo.yml (every setting not named below is the
