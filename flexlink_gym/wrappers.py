@@ -28,7 +28,7 @@ episode metrics' final angle error) reads `info["state"]`, never the observation
 | `PrecisionReward`          | training-only linear pull to rest at the target (reward shaping)    |
 | `AgentObservation`         | the agent's observation: task features dropped, θ − target, scaling |
 | `HistoryObservation`       | the last k observations and actions (`flexlink_gym.history`)        |
-| `CriticState`              | the true state appended, for a privileged critic (training only)    |
+| `CriticState`              | the true state (and the plant) appended, for a privileged critic    |
 
 The vector forms work with both autoreset modes of the native vector env that reset by
 themselves (`NEXT_STEP`, the default, and `SAME_STEP`, where a finished sub-env's last observation is `info["final_obs"]` and
