@@ -9,6 +9,11 @@
 #   python -m rl_zoo3.train --algo ppo_lstm --env FlexLink-v0 --gym-packages flexlink_gym \
 #       --conf-file agents/hyperparams/ppo_payload_lstm.yml
 #
+# Measured (seeds 0 and 1, python -m agents.payload_report --policy sweeps/lstm/seed_S): settles at 12 and 12 of the
+# 12 grid points, residual <= 1 mm at 4 and 4 (worst 1.9 and 2.6 mm; the history's five seeds: 5-10 mm), ahead of
+# lqi and adaptive_lqr at 7 and 9 (ppo_payload.yml's seeds 0 and 1: 3 and 9); nominal paper manoeuvre 2.03x and
+# 2.41x its frontier. PPO took 2908 s for 3M steps (seed 0, the cores shared; ppo_payload.yml: 361 s).
+#
 # Below: ppo_payload.yml's settings and comments, with policy, policy_kwargs and env_wrapper changed.
 #
 # PPO for FlexLink-v0 carrying a tip payload it is not told: ppo.yml (every setting not named below is the
