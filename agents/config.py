@@ -408,6 +408,8 @@ class AgentSettings:
             object.__setattr__(self, "history", check_integer("HistoryObservation.k", self.history, low=1))
         if not isinstance(self.history_actions, bool):
             raise ValueError(f"HistoryObservation.actions={self.history_actions!r} is invalid: expected true or false")
+        if not isinstance(self.critic_plant, bool):
+            raise ValueError(f"CriticState.plant={self.critic_plant!r} is invalid: expected true or false")
         if self.max_torque_rate is not None and (self.gravity_feedforward or self.feedforward_params is not None):
             raise ValueError(f"gravity_feedforward={self.gravity_feedforward!r} is invalid with max_torque_rate="
                              f"{self.max_torque_rate!r}: the torque-rate action adds no holding torque (expected false)")
@@ -471,7 +473,7 @@ class AgentSettings:
         if history:
             out.append({_HISTORY: history})
         if self.critic_state:
-            out.append({_CRITIC: {"plant": True} if self.critic_plant else {}})
+            out.append({_CRITIC: self.critic_kwargs()})
         return out
 
     def critic_kwargs(self) -> dict[str, Any]:

@@ -314,6 +314,8 @@ def test_the_privileged_actor_ignores_the_critic_state_and_the_critic_reads_it()
     ({"policy_kwargs": "dict(log_std_init=-2.0, critic_inputs=10)"}, "critic_inputs=10 is invalid: expected 6"),
     ({"env_wrapper": [{"flexlink_gym.wrappers.CriticState": {}}, {"flexlink_gym.wrappers.HistoryObservation": {"k": 2}}]},
      "expected it last"),
+    ({"env_wrapper": [{"flexlink_gym.wrappers.CriticState": {"plant": "yes"}}]}, "CriticState.plant='yes' is invalid"),
+    ({"env_wrapper": [{"flexlink_gym.wrappers.CriticState": {"plant": True}}]}, "critic_inputs=6 is invalid: expected 8"),
 ])
 def test_a_privileged_config_that_does_not_fit_is_refused(change, message):
     hp = {**cfg.load_hyperparams(SENSORS_YML), **change}
