@@ -15,7 +15,8 @@ states the noise visits, so the clone learns to correct its own errors). Then:
   `freeze_normalization` both stay those through PPO);
 - the policy network's mean action is fitted to the expert's actions (mean squared error) and the
   value network to the Monte Carlo returns of the reward PPO sees (shaped, normalised and
-  discounted as in training), for `epochs` passes with Adam;
+  discounted as in training), for `epochs` passes with Adam (an LSTM policy, RecurrentPPO's, over
+  whole demonstrations from zero LSTM states, `sequence_outputs`; an MLP over shuffled samples);
 - PPO trains from there.
 
 With `payload_plants: true` the demonstrations are payload-aware: each manoeuvre comes with the
