@@ -404,13 +404,14 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     from .policy import is_recurrent
 
     policy = model.policy
+    opt = torch.optim.Adam([p for name, p in policy.named_parameters() if name != "log_std"], lr=settings.learning_rate)
     rng = np.random.default_rng(seed)
     policy.set_training_mode(True)
     if is_recurrent(policy):
-        history = _fit_sequences(policy, norm_obs.reshape(K, B, D), demo.actions, returns, demo.alive, settings, rng,
-                                 verbose)
+        history = _fit_sequences(policy, opt, norm_obs.reshape(K, B, D), demo.actions, returns, demo.alive, settings,
+                                 rng, verbose)
     else:
-        history = _fit_samples(policy, norm_obs[keep], demo.actions.reshape(-1)[keep], returns.reshape(-1)[keep],
+        history = _fit_samples(policy, opt, norm_obs[keep], demo.actions.reshape(-1)[keep], returns.reshape(-1)[keep],
                                settings, rng, verbose)
     N = int(keep.sum())
     policy.set_training_mode(False)
@@ -440,15 +441,14 @@ def _log_epoch(history: list, epoch: int, loss_a: float, loss_v: float, settings
         print(f"warm start epoch {epoch + 1}: action mse {loss_a:.4g}, value mse {loss_v:.4g}", flush=True)
 
 
-def _fit_samples(policy, obs: np.ndarray, actions: np.ndarray, returns: np.ndarray, settings: WarmStart, rng,
+def _fit_samples(policy, opt, obs: np.ndarray, actions: np.ndarray, returns: np.ndarray, settings: WarmStart, rng,
                  verbose: int) -> list:
-    """Fit an MLP policy's mean action and value to (N, D) observations, (N,) actions and returns."""
+    """Fit an MLP policy's mean action and value (optimiser `opt`) to (N, D) observations, (N,) actions and returns."""
     import torch
 
     X = torch.as_tensor(obs)
     A = torch.as_tensor(actions[:, None])
     G = torch.as_tensor(returns[:, None], dtype=torch.float32)
-    opt = torch.optim.Adam([p for name, p in policy.named_parameters() if name != "log_std"], lr=settings.learning_rate)
     N = X.shape[0]
     history: list = []
     for epoch in range(settings.epochs):
@@ -486,9 +486,9 @@ def sequence_outputs(policy, obs):
     return dist.distribution.mean.reshape(S, K), value.reshape(S, K)
 
 
-def _fit_sequences(policy, obs: np.ndarray, actions: np.ndarray, returns: np.ndarray, alive: np.ndarray,
+def _fit_sequences(policy, opt, obs: np.ndarray, actions: np.ndarray, returns: np.ndarray, alive: np.ndarray,
                    settings: WarmStart, rng, verbose: int) -> list:
-    """Fit an LSTM policy's mean action and value over whole demonstrations: obs (K, B, D), actions,
+    """Fit an LSTM policy's mean action and value (optimiser `opt`) over whole demonstrations: obs (K, B, D), actions,
     returns and alive (K, B). Each mini-batch holds batch_size/K whole episodes, run from zero LSTM
     states as an episode starts (RecurrentPPO's own start); steps after a failure are left out."""
     import torch
@@ -498,7 +498,6 @@ def _fit_sequences(policy, obs: np.ndarray, actions: np.ndarray, returns: np.nda
     A = torch.as_tensor(np.ascontiguousarray(actions.T), dtype=torch.float32)
     G = torch.as_tensor(np.ascontiguousarray(returns.T), dtype=torch.float32)
     W = torch.as_tensor(np.ascontiguousarray(alive.T), dtype=torch.float32)
-    opt = torch.optim.Adam([p for name, p in policy.named_parameters() if name != "log_std"], lr=settings.learning_rate)
     per_batch = max(1, settings.batch_size // K)
     history: list = []
     for epoch in range(settings.epochs):

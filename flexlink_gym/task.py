@@ -302,13 +302,10 @@ def _observe_sensors(x, b, acc, gains, ep, scfg, noise, hist, obs, time, fill):
 
 
 @njit(cache=True)
-def _tip_accelerations(x, tau, coef, scfg, noise, rows):
-    """The accelerometer readings (B,) [m/s²] of the rows `rows` (zeros elsewhere, and everywhere without
-    an accelerometer): a pass of its own, since a call in the observation loop slows it ~1.5x."""
-    B, S = x.shape
-    acc = np.zeros(B)
-    if scfg[sensor_model.SC_ACCELEROMETER] == 0.0:
-        return acc
+def _tip_accelerations(x, tau, coef, scfg, noise, rows, acc):
+    """The accelerometer readings [m/s²] of the rows `rows` into acc (B,): a pass of its own, since a call
+    in the observation loop slows that loop ~1.5x even when the accelerometer is off."""
+    S = x.shape[1]
     n = (S - 2) // 2
     dx = np.empty(S)
     Mca = np.empty(n)
@@ -316,7 +313,6 @@ def _tip_accelerations(x, tau, coef, scfg, noise, rows):
     for b in rows:
         acc[b] = sensor_model.tip_acceleration(x, b, tau[b], coef[0] if coef.shape[0] == 1 else coef[b], scfg, noise,
                                                0 if noise.shape[0] == 1 else b, False, dx, Mca, fa)
-    return acc
 
 
 @njit(cache=True)
@@ -334,7 +330,9 @@ def _evaluate_sensor_rows(x, x_prev, tau, coef, ep, cfg, scfg, gains, noise, his
     for b in range(B):
         cf = coef[0] if coef.shape[0] == 1 else coef[b]
         _score_row(x, x_prev, tau, cf, ep, cfg, out, b, S, n, hi, o_tip, o_slope, o_static)
-    acc = _tip_accelerations(x, tau, coef, scfg, noise, np.arange(B))
+    acc = np.zeros(B)  # [m/s²], read only with an accelerometer
+    if hist.shape[2] > 2:
+        _tip_accelerations(x, tau, coef, scfg, noise, np.arange(B), acc)
     for b in range(B):
         _observe_sensors(x, b, acc[b], gains, ep, scfg, noise, hist, obs, out[b, OUT_TIME], False)
 
@@ -343,7 +341,9 @@ def _evaluate_sensor_rows(x, x_prev, tau, coef, ep, cfg, scfg, gains, noise, his
 def _observe_sensor_rows(x, coef, gains, ep, scfg, noise, hist, obs, rows):
     """Sensor observation of the rows `rows` at time 0 (after a reset): the link at rest under the
     holding torque ep[:, EP_PREV]; every delay slot holds these readings."""
-    acc = _tip_accelerations(x, ep[:, EP_PREV].copy(), coef, scfg, noise, rows)
+    acc = np.zeros(x.shape[0])  # [m/s²], read only with an accelerometer
+    if hist.shape[2] > 2:
+        _tip_accelerations(x, ep[:, EP_PREV].copy(), coef, scfg, noise, rows, acc)
     for b in rows:
         _observe_sensors(x, b, acc[b], gains, ep, scfg, noise, hist, obs, 0.0, True)
 
