@@ -80,12 +80,16 @@ harness:
     # target and calm (tip vibration) terms; with gamma 1 an episode's shaping is Φ(end) − Φ(start)
     reward_shaping: {w_progress: 50.0, w_calm: 20.0, gamma: 1.0}
     torch_threads: 1
-    # payload-aware behaviour cloning: 24 drawn manoeuvres, each on the plant (payload, damping) the training
-    # env draws with it, planned by that plant's own min_cost and tracked by that plant's LQR gain; 24 plans
-    # (not ppo.yml's 48) so that they solve in a few minutes cold (now over both cores: min_cost_many); the actor is held
-    # for 0.5M steps while the critic fits the clone's returns; the normaliser keeps the demonstrations' statistics
-    warm_start: {manoeuvres: 24, rollouts: 16, noise: 0.3, epochs: 30, critic_steps: 500000, payload_plants: true,
-                 freeze_normalization: true}
+    # payload-aware behaviour cloning: 192 drawn manoeuvres, each on the plant (payload, damping) the training
+    # env draws with it, planned by that plant's own min_cost and tracked by that plant's LQR gain. The
+    # manoeuvre x payload x damping space needs many plans: on seed 0 the clone alone returned -149 / -164
+    # (nominal / payload eval plants) from 24 plans, -141 / -121 from 96 and -84 / -101 from 192. The plans
+    # are solved with the objective-only Hessian (plan_hessian: objective, ~4x faster than the exact one;
+    # they are demonstrations, not the reported optima): 192 plans and the fit took 218 s cold over both
+    # cores. The actor is held for 0.5M steps while the critic fits the clone's returns; the normaliser
+    # keeps the demonstrations' statistics
+    warm_start: {manoeuvres: 192, plan_hessian: objective, rollouts: 16, noise: 0.3, epochs: 30,
+                 critic_steps: 500000, payload_plants: true, freeze_normalization: true}
     # model.zip is the best of the 12 evaluations of training by the mean return over the four evaluation
     # manoeuvres on the nominal link and on these three payload plants [payload/link mass, damping ratio]
     # (16 episodes an evaluation; the held-out manoeuvres and the report's grid and held-out plants are not
