@@ -10,17 +10,20 @@
 # torques (the history) and from the static sag of the link at rest (the modal coordinates of the
 # first observation).
 #
-# Measured (seed 0, 2 shared CPU cores): the 24 payload plans solved in 331 s cold one after another (min_cost,
-# 1-48 s each) and load in 2.4 s cached (the whole warm start: 341 s cold, 16-40 s cached); PPO's 3M steps
-# took 279 s. On the payload grid (python -m agents.payload_report --policy RUN, 12 points):
+# What carries it is the number of payload-aware plans. Measured on the payload grid (python -m
+# agents.payload_report --policy RUN, 12 points; 3M steps unless said), 2 shared CPU cores:
 #
-#   run (seed 0)                                   settles  final <= 2 mrad  residual <= 1 mm  ahead of lqi and adaptive_lqr
-#   the clone alone (warm start, statistics kept)    9/12        0/12             5/12               5/12
-#   this config, model.zip (best eval, 2.5M steps)  11/12        9/12             3/12               3/12
-#   this config, last_model.zip (3M steps)          10/12        9/12             6/12               6/12
-#   before (lin_3e-4, gae_lambda 0.95, critic 250k,
-#     statistics updated, nominal selection):
-#     model.zip (0.5M) / last_model.zip (5M)        4/12 / 1/12  3/12 / 7/12     0/12 / 0/12        0/12 / 0/12
+#   warm-start plans (seed)               clone's eval return,        settles  final    residual  ahead of lqi and
+#                                         nominal / payload plants             <= 2 mrad <= 1 mm   adaptive_lqr
+#   24, exact Hessian (seed 0)            -149 / -164                 11       9        3         3
+#   24, exact Hessian, 6M steps (seed 0)  -149 / -164                 12       12       6         9
+#   96, objective Hessian (seeds 0, 1)    -141 / -121, -94 / -102     12, 12   12, 12   9, 9      12, 10
+#   192, objective Hessian (seed 0)       -84 / -101                  12       12       10        12
+#
+# The five-seed sweep of this config is in the README (Training: an unknown payload). The 192 plans and the
+# fit took 218 s cold over both cores (90 s with the plans cached); PPO's 3M steps ~5 min.
+#
+# The settings below were chosen with 24 plans:
 #
 # Why PPO unlearned the clone, and what each setting below does about it:
 # - VecNormalize's statistics moved under the held actor (0.2 std of mean shift in 0.5M critic-only steps):
@@ -29,12 +32,12 @@
 #   (shaped -145 -> -169 within 0.45M steps, KL 0.005 an update, explained variance 0.97): with gae_lambda
 #   0.95 (an 18-step window) the advantages lean on a critic that cannot see the payload, over a link whose
 #   first period is ~40 steps. gae_lambda 0.99 (a ~70-step window) is the one change between the run that
-#   unlearned (0/12 at 3M) and this one (eval return, nominal / payload plants: -148.7 / -164.5 for the
-#   clone, -136.3 / -143.2 at 2.5M).
+#   unlearned (0/12 at 3M) and the 24-plan run above (eval return, nominal / payload plants: -148.7 / -164.5
+#   for the clone, -136.3 / -143.2 at 2.5M).
 # - eval_plants: model.zip is chosen over payload plants too (none of them a grid or held-out point).
 FlexLink-v0:
   n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
-  n_timesteps: !!float 3.0e6   # measured at 3M (the best evaluation came at 2.5M)
+  n_timesteps: !!float 3.0e6   # measured at 3M
   policy: MlpPolicy
   normalize: {norm_obs: true, norm_reward: true}   # obs scales span 0.38 .. 140 (bounds); gamma follows PPO's
   n_steps: 128               # rollout 128 x 32 = 4096 steps (~20 episodes of 200 steps)

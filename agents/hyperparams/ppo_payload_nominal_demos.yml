@@ -1,4 +1,5 @@
-# Ablation of ppo_payload.yml: the same config with nominal demonstrations (warm_start.payload_plants: false:
+# Ablation of ppo_payload.yml as it was when measured, with 24 exact-Hessian warm-start plans (it now has
+# 192): the same config with nominal demonstrations (warm_start.payload_plants: false:
 # each plan is the nominal link's min_cost plan, tracked by the nominal LQR gain).
 #
 #   python -m agents.sweep --config agents/hyperparams/ppo_payload_nominal_demos.yml --seeds 0 1 \
