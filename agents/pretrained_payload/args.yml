@@ -1,7 +1,7 @@
 timesteps: null
-seed: 4
+seed: 2
 n_envs: null
-out: sweeps/payload/seed_4
+out: sweeps/payload/seed_2
 resume: null
 config: agents/hyperparams/ppo_payload.yml
 env_kwargs: {}

@@ -1,6 +1,6 @@
 env_id: FlexLink-v0
 algo: ppo
-seed: 4
+seed: 2
 hyperparams:
   n_envs: 32
   n_timesteps: 3000000.0
@@ -53,7 +53,8 @@ hyperparams:
     gamma: 1.0
   torch_threads: 1
   warm_start:
-    manoeuvres: 24
+    manoeuvres: 192
+    plan_hessian: objective
     rollouts: 16
     noise: 0.3
     epochs: 30
