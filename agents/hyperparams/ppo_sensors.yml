@@ -81,8 +81,12 @@ harness:
     torch_threads: 1
     # behaviour cloning before PPO (agents/demonstrations.py) as in ppo.yml, the demonstrations recorded through the
     # sensors; VecNormalize's observation statistics held at the demonstrations' through PPO: with them updated,
-    # the clone's eval return (actor held, the critic-only phase) fell from -108 to -146 within 250k steps
-    warm_start: {manoeuvres: 48, rollouts: 8, noise: 0.3, epochs: 30, critic_steps: 500000, freeze_normalization: true}
+    # the clone's eval return (actor held, the critic-only phase) fell from -108 to -146 within 250k steps.
+    # 192 plans (ppo.yml: 48), solved with the objective-only Hessian (~4x faster; demonstrations, not reported
+    # optima): on seed 0 the clone's eval return went from -111 (48 plans) to -70, and the run's paper-manoeuvre
+    # settling from 0.390 s to 0.260 s; the five-seed sweep is in the README (Sensors)
+    warm_start: {manoeuvres: 192, plan_hessian: objective, rollouts: 8, noise: 0.3, epochs: 30, critic_steps: 500000,
+                 freeze_normalization: true}
     # model.zip is the best of the 20 evaluations of training (mean return over the four evaluation
     # manoeuvres; the held-out ones are not among them), the end of training last_model.zip: PPO can still
     # unlearn the clone late (seed 2 of five fell from -68 at 0.5M steps to -197 at the end)
