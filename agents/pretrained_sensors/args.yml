@@ -1,7 +1,7 @@
 timesteps: null
-seed: 2
+seed: 1
 n_envs: null
-out: sweeps/sensors/seed_2
+out: sweeps/sensors/seed_1
 resume: null
 config: agents/hyperparams/ppo_sensors.yml
 env_kwargs: {}

@@ -1,6 +1,6 @@
 env_id: FlexLink-v0
 algo: ppo
-seed: 2
+seed: 1
 hyperparams:
   n_envs: 32
   n_timesteps: 3000000.0
@@ -52,7 +52,8 @@ hyperparams:
     gamma: 1.0
   torch_threads: 1
   warm_start:
-    manoeuvres: 48
+    manoeuvres: 192
+    plan_hessian: objective
     rollouts: 8
     noise: 0.3
     epochs: 30
