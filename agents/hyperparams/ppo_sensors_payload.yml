@@ -12,6 +12,8 @@
 # 0.8-76 mrad, residual 1.1-13 mm), nor does the nominal paper manoeuvre (15 and 22 mrad short). The clone fits the
 # demonstrations (action MSE 0.0093; ppo_sensors.yml's 0.0085) but returns -202 in closed loop on the evaluation
 # manoeuvres (ppo_sensors.yml's clone: -111); PPO's 3M steps took that to -194.
+# With 192 objective-Hessian plans (seed 0; the README gives the --hyperparams override) the clone settles at 6 of
+# the 12 grid points (3 within 1 mm of residual) and at none of the held-out points; PPO lowered it from there.
 #
 # Below: ppo_sensors.yml's settings and comments, with env_kwargs (the payload range), warm_start (24 plans on
 # their plants, 16 rollouts each, as ppo_payload.yml) and eval_plants changed.
