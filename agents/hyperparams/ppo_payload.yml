@@ -21,7 +21,7 @@
 #   192, objective Hessian (seed 0)       -84 / -101                  12       12       10        12
 #
 # The five-seed sweep of this config is in the README (Training: an unknown payload). The 192 plans and the
-# fit took 218 s cold over both cores (90 s with the plans cached); PPO's 3M steps ~5 min.
+# fit took 218 s cold over both cores (76-90 s with the plans cached); PPO's 3M steps 236-275 s.
 #
 # The settings below were chosen with 24 plans:
 #

@@ -89,5 +89,5 @@ harness:
                  freeze_normalization: true}
     # model.zip is the best of the 20 evaluations of training (mean return over the four evaluation
     # manoeuvres; the held-out ones are not among them), the end of training last_model.zip: PPO can still
-    # unlearn the clone late (seed 2 of five fell from -68 at 0.5M steps to -197 at the end)
+    # unlearn the clone late (in the 48-plan sweep, seed 2 fell from -68 at 0.5M steps to -197 at the end)
     final_model: best
