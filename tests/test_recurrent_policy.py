@@ -34,12 +34,14 @@ def test_ppo_payload_lstm_yml_is_the_payload_config_with_an_lstm_in_place_of_the
     assert cfg.algorithm(lstm) is RecurrentPPO and cfg.algorithm(payload).__name__ == "PPO"
     assert lstm["env_wrapper"] == payload["env_wrapper"][:-1]  # no HistoryObservation
     assert cfg.AgentSettings.from_hyperparams(lstm).history is None
-    same = {k: v for k, v in payload.items() if k not in ("policy", "policy_kwargs", "env_wrapper", "warm_start")}
+    differ = ("policy", "policy_kwargs", "env_wrapper", "warm_start", "n_timesteps")
+    same = {k: v for k, v in payload.items() if k not in differ}
     assert {k: lstm[k] for k in same} == same
-    # the warm start the LSTM was measured with: the payload config's, with its earlier 24 plans (exact Hessian,
-    # the default)
+    # the warm start and the length the LSTM was measured with: the payload config's earlier 24 plans (exact
+    # Hessian, the default) and 3M steps
     earlier = {k: v for k, v in payload["warm_start"].items() if k != "plan_hessian"}
     assert lstm["warm_start"] == {**earlier, "manoeuvres": 24}
+    assert (lstm["n_timesteps"], payload["n_timesteps"]) == (3e6, 6e6)
 
 
 def test_an_lstm_policy_with_a_privileged_critic_is_refused():

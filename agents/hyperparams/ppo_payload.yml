@@ -20,8 +20,12 @@
 #   96, objective Hessian (seeds 0, 1)    -141 / -121, -94 / -102     12, 12   12, 12   9, 9      12, 10
 #   192, objective Hessian (seed 0)       -84 / -101                  12       12       10        12
 #
-# The five-seed sweep of this config is in the README (Training: an unknown payload). The 192 plans and the
-# fit took 218 s cold over both cores (76-90 s with the plans cached); PPO's 3M steps 236-275 s.
+# Then the steps, five seeds each with 192 plans (grid points within 1 mm of residual; ahead of both):
+#   3M: 10, 12, 9, 8, 9 and 12, 12, 11, 9, 9; 6M: 10, 12, 8, 12, 9 and 12, 12, 9, 12, 12, and every
+#   point within 300 N·m of torque variation (3M: two points over it). Both sweeps are in the README
+#   (Training: an unknown payload). The 192 plans and the fit took 218 s cold over both cores (76-90 s
+#   with the plans cached); PPO's 3M steps 236-275 s; its 6M steps 726-1116 s with two or three
+#   trainings sharing the two cores.
 #
 # The settings below were chosen with 24 plans:
 #
@@ -37,7 +41,7 @@
 # - eval_plants: model.zip is chosen over payload plants too (none of them a grid or held-out point).
 FlexLink-v0:
   n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
-  n_timesteps: !!float 3.0e6   # measured at 3M
+  n_timesteps: !!float 6.0e6   # the five-seed sweeps at 3M and 6M: see the top
   policy: MlpPolicy
   normalize: {norm_obs: true, norm_reward: true}   # obs scales span 0.38 .. 140 (bounds); gamma follows PPO's
   n_steps: 128               # rollout 128 x 32 = 4096 steps (~20 episodes of 200 steps)

@@ -1,7 +1,7 @@
-timesteps: null
-seed: 2
+timesteps: 6000000
+seed: 0
 n_envs: null
-out: sweeps/payload/seed_2
+out: sweeps/payload/seed_0
 resume: null
 config: agents/hyperparams/ppo_payload.yml
 env_kwargs: {}

@@ -1,9 +1,9 @@
 env_id: FlexLink-v0
 algo: ppo
-seed: 2
+seed: 0
 hyperparams:
   n_envs: 32
-  n_timesteps: 3000000.0
+  n_timesteps: 6000000
   policy: MlpPolicy
   normalize:
     norm_obs: true
