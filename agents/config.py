@@ -31,6 +31,7 @@ import ast
 import copy
 import inspect
 import math
+import re
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any, Callable, Mapping
@@ -185,6 +186,9 @@ def resolve_policy_kwargs(policy_kwargs: Mapping[str, Any] | str | None) -> dict
         return {}
     if isinstance(policy_kwargs, str):
         policy_kwargs = _parse_dict_string(policy_kwargs)
+    if not isinstance(policy_kwargs, Mapping):
+        raise ValueError(f"policy_kwargs={policy_kwargs!r} is invalid: expected a mapping or a string "
+                         "'dict(net_arch=[64, 64], ...)'")
     out = dict(policy_kwargs)
     act = out.get("activation_fn")
     if isinstance(act, str):
@@ -305,8 +309,11 @@ def normalize_kwargs(hp: Mapping[str, Any]) -> dict[str, Any] | None:
 
 
 def parse_value(text: str) -> Any:
-    """'0,0.5' -> [0.0, 0.5]; '1e-3' -> 0.001; 'true' -> True; 'none' -> None; YAML otherwise."""
+    """'0,0.5' -> [0.0, 0.5]; '1e-3' -> 0.001; 'true' -> True; 'none' -> None; 'dict(a=1, b=2)' stays a
+    string (a zoo-style policy_kwargs); YAML otherwise."""
     text = text.strip()
+    if re.match(r"^[A-Za-z_]\w*\(", text):
+        return text
     if "," in text and not text.startswith(("[", "{", "(")):
         return [parse_value(part) for part in text.split(",")]
     if text.startswith("(") and text.endswith(")"):

@@ -133,12 +133,21 @@ def test_gravity_feedforward_holds_the_link_and_shaping_keeps_the_env_reward():
 
 
 def test_zoo_config_values():
+    from torch import nn
+
     hp = cfg.load_hyperparams()
     kwargs = cfg.ppo_kwargs(hp)
     lr = kwargs["learning_rate"]
     assert callable(lr) and lr(1.0) == 3e-4 and math.isclose(lr(0.25), 7.5e-5, rel_tol=1e-12) and lr(0.0) == 0.0
     assert cfg.parse_value("0,0.5") == [0.0, 0.5] and cfg.parse_value("1e-3") == 1e-3 and cfg.parse_value("none") is None
     assert cfg.parse_assignments(["payload_mass_range=0,0.5"], "--env-kwargs") == {"payload_mass_range": [0.0, 0.5]}
+    # a zoo-style policy_kwargs on the command line keeps its commas, as it does in a yml
+    zoo = "dict(net_arch=dict(pi=[256, 256], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-2.0)"
+    given = cfg.parse_assignments([f"policy_kwargs={zoo}"], "--hyperparams")["policy_kwargs"]
+    assert cfg.resolve_policy_kwargs(given) == {"net_arch": {"pi": [256, 256], "vf": [64, 64]},
+                                                "activation_fn": nn.Tanh, "log_std_init": -2.0}
+    with pytest.raises(ValueError, match=r"policy_kwargs=\['a', 'b'\] is invalid: expected a mapping"):
+        cfg.resolve_policy_kwargs(["a", "b"])
     with pytest.raises(ValueError, match="learning_rate='lin_x'"):
         cfg.parse_schedule("lin_x")
     with pytest.raises(ValueError, match="n_stepz"):
