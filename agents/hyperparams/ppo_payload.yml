@@ -20,12 +20,9 @@
 #   96, objective Hessian (seeds 0, 1)    -141 / -121, -94 / -102     12, 12   12, 12   9, 9      12, 10
 #   192, objective Hessian (seed 0)       -84 / -101                  12       12       10        12
 #
-# Then the steps, five seeds each with 192 plans (grid points within 1 mm of residual; ahead of both):
-#   3M: 10, 12, 9, 8, 9 and 12, 12, 11, 9, 9; 6M: 10, 12, 8, 12, 9 and 12, 12, 9, 12, 12, and every
-#   point within 300 N·m of torque variation (3M: two points over it). Both sweeps are in the README
-#   (Training: an unknown payload). The 192 plans and the fit took 218 s cold over both cores (76-90 s
-#   with the plans cached); PPO's 3M steps 236-275 s; its 6M steps 726-1116 s with two or three
-#   trainings sharing the two cores.
+# Then the length: the five-seed sweeps at 3M and 6M steps (both in the README, Training: an unknown
+# payload) favour 6M on most counts, though not on every seed. The 192 plans and the fit took 218 s cold
+# over both cores (76-90 s with the plans cached); PPO's 6M steps 726-1116 s with other trainings beside it.
 #
 # The settings below were chosen with 24 plans:
 #
