@@ -17,6 +17,11 @@ states the noise visits, so the clone learns to correct its own errors). Then:
   value network to the Monte Carlo returns of the reward PPO sees (shaped, normalised and
   discounted as in training), for `epochs` passes with Adam (an LSTM policy, RecurrentPPO's, over
   whole demonstrations from zero LSTM states, `sequence_outputs`; an MLP over shuffled samples);
+- with `dagger_rounds` > 0, the clone is then rolled out itself, with the same noise, on the same
+  manoeuvres (and plants); the states it visits are labelled with the expert's action there, added to
+  the demonstrations, and the networks are fitted again for `dagger_epochs` passes over all of them,
+  that many times (DAgger, Ross et al. 2011: the clone learns the expert's correction at the states
+  its own errors lead to, which noise on the expert's action does not reach);
 - PPO trains from there.
 
 With `payload_plants: true` the demonstrations are payload-aware: each manoeuvre comes with the
@@ -70,6 +75,9 @@ class WarmStart:
     # resumed runs): updated by the training rollouts, they move the clone's inputs under its frozen actor (payload
     # run: 0.2 std of mean shift in 0.5M critic-only steps took its final angle error from 4-5 to 7-16 mrad)
     freeze_normalization: bool = False
+    # rounds of the clone's own rollouts, labelled by the expert and added to the demonstrations (MLP policies)
+    dagger_rounds: int = 0
+    dagger_epochs: int = 10  # passes over all the demonstrations after each round
 
     @classmethod
     def from_mapping(cls, value: Mapping[str, Any] | None) -> "WarmStart":
@@ -80,7 +88,7 @@ class WarmStart:
             raise ValueError(f"warm_start: unknown key(s) {unknown}; expected some of {list(cls.field_names())}")
         kw = dict(value)
         for name, low in (("manoeuvres", 1), ("rollouts", 1), ("epochs", 1), ("batch_size", 1), ("seed", 0),
-                          ("critic_steps", 0)):
+                          ("critic_steps", 0), ("dagger_rounds", 0), ("dagger_epochs", 1)):
             if name in kw:
                 kw[name] = check_integer(f"warm_start.{name}", kw[name], low)
         for name, low_open in (("noise", False), ("learning_rate", True), ("value_weight", False)):
@@ -257,8 +265,11 @@ class Demonstrations:
 
 
 def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: int, noise: float,
-                   seed: int) -> Demonstrations:
+                   seed: int, learner=None) -> Demonstrations:
     """`rollouts` noisy rollouts of each plan's tracking expert through the agent's training stack.
+
+    learner: a function of the agent's observations (B, D) to actions (B,) in [-1, 1]: it acts (with the
+    same noise) in place of the expert, whose action at the states it visits is still the label (DAgger).
 
     The expert acts on the true state, the recorded observations are what the agent sees: with the
     state observation both are the observation's state entries (float32, as the agent sees them);
@@ -315,7 +326,8 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
         view = observe(raw) if history is None else history.view()
         obs[k] = view if critic is None else critic.append_state(view, info["state"], plant)
         actions[k] = a
-        executed = np.clip(a + sigma * rng.standard_normal(B), -1.0, 1.0).astype(np.float32)
+        acting = a if learner is None else learner(obs[k])
+        executed = np.clip(acting + sigma * rng.standard_normal(B), -1.0, 1.0).astype(np.float32)
         raw, r, terminated, truncated, info = inner.step(executed[:, None])
         if history is not None:
             history.push(every_row, observe(raw), executed[:, None])
@@ -329,10 +341,14 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
 
 
 def rollout_on_plants(plans: list, plants: list, env_kwargs: Mapping[str, Any], agent, rollouts: int,
-                      noise: float, seed: int) -> Demonstrations:
+                      noise: float, seed: int, learner=None) -> Demonstrations:
     """`rollout_expert` of each plan on its own plant (its plan, its LQR gain), rows in plan order."""
-    parts = [rollout_expert([plan], plant_env_kwargs(env_kwargs, params), agent, rollouts, noise, seed + i)
-             for i, (plan, params) in enumerate(zip(plans, plants))]
+    return join_demonstrations([rollout_expert([plan], plant_env_kwargs(env_kwargs, params), agent, rollouts, noise,
+                                               seed + i, learner) for i, (plan, params) in enumerate(zip(plans, plants))])
+
+
+def join_demonstrations(parts: list) -> Demonstrations:
+    """The rows of several Demonstrations of the same length, side by side."""
     return Demonstrations(*(np.concatenate([getattr(p, f.name) for p in parts], axis=1 if getattr(parts[0], f.name).ndim > 1
                                            else 0) for f in dataclasses.fields(Demonstrations)))
 
@@ -365,21 +381,33 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     if record_to is not None:
         save_plans(record_to, plans, env_kwargs, settings)
     t_plans = time.time() - t0
+    from .policy import is_recurrent
+
+    policy = model.policy
+    if settings.dagger_rounds and is_recurrent(policy):
+        raise ValueError(f"warm_start.dagger_rounds={settings.dagger_rounds} is invalid for a recurrent policy: "
+                         "expected 0 (the clone's own rollouts are run for MLP policies only)")
     threads = torch.get_num_threads()
-    if plants is None:
-        demo = rollout_expert(plans, env_kwargs, agent, settings.rollouts, settings.noise, seed)
-    else:
-        demo = rollout_on_plants(plans, plants, env_kwargs, agent, settings.rollouts, settings.noise, seed)
-    # its large batches start numba's OpenMP workers, which reset the OpenMP thread count that torch reads
-    # (1 -> 2 here: the fit and PPO's updates then ran 5x slower)
-    torch.set_num_threads(threads)
+
+    def collect(learner, rollout_seed: int) -> Demonstrations:
+        if plants is None:
+            demo = rollout_expert(plans, env_kwargs, agent, settings.rollouts, settings.noise, rollout_seed, learner)
+        else:
+            demo = rollout_on_plants(plans, plants, env_kwargs, agent, settings.rollouts, settings.noise, rollout_seed,
+                                     learner)
+        # its large batches start numba's OpenMP workers, which reset the OpenMP thread count that torch reads
+        # (1 -> 2 here: the fit and PPO's updates then ran 5x slower)
+        torch.set_num_threads(threads)
+        return demo
+
+    demo = collect(None, seed)
     K, B, D = demo.observations.shape
     keep = demo.alive.reshape(-1)
     flat_obs = demo.observations.reshape(K * B, D)
     vecnorm = find_wrapper(venv, VecNormalize)
     gamma = float(model.gamma)
-    rewards = demo.rewards
-    if vecnorm is not None:  # start VecNormalize's statistics from the demonstrations
+    reward_std = 1.0
+    if vecnorm is not None:  # start VecNormalize's statistics from the (first) demonstrations
         if vecnorm.norm_obs:
             vecnorm.obs_rms.mean = flat_obs[keep].mean(axis=0).astype(np.float64)
             vecnorm.obs_rms.var = flat_obs[keep].var(axis=0).astype(np.float64)
@@ -387,44 +415,70 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
         if vecnorm.norm_reward:
             ret, seen = np.zeros(B), []
             for k in range(K):
-                ret = ret * gamma + rewards[k]
+                ret = ret * gamma + demo.rewards[k]
                 seen.append(ret[demo.alive[k]].copy())
             seen = np.concatenate(seen)
             vecnorm.ret_rms.mean, vecnorm.ret_rms.var, vecnorm.ret_rms.count = float(seen.mean()), float(seen.var()), float(seen.size)
-            rewards = np.clip(rewards / np.sqrt(vecnorm.ret_rms.var + vecnorm.epsilon), -vecnorm.clip_reward,
-                              vecnorm.clip_reward)
-        norm_obs = vecnorm.normalize_obs(flat_obs).astype(np.float32)
-    else:
-        norm_obs = flat_obs
-    returns = np.zeros((K, B))
-    following = np.zeros(B)
-    for k in range(K - 1, -1, -1):  # Monte Carlo returns; a failed row's return ends at its failure
-        following = np.where(demo.alive[k], rewards[k] + gamma * following, 0.0)
-        returns[k] = following
-    from .policy import is_recurrent
+            reward_std = np.sqrt(vecnorm.ret_rms.var + vecnorm.epsilon)
 
-    policy = model.policy
+    def fit(demo: Demonstrations, epochs: int) -> list:
+        K, B, D = demo.observations.shape
+        flat_obs = demo.observations.reshape(K * B, D)
+        norm_obs = vecnorm.normalize_obs(flat_obs).astype(np.float32) if vecnorm is not None and vecnorm.norm_obs else flat_obs
+        rewards = demo.rewards
+        if vecnorm is not None and vecnorm.norm_reward:
+            rewards = np.clip(rewards / reward_std, -vecnorm.clip_reward, vecnorm.clip_reward)
+        returns = np.zeros((K, B))
+        following = np.zeros(B)
+        for k in range(K - 1, -1, -1):  # Monte Carlo returns; a failed row's return ends at its failure
+            following = np.where(demo.alive[k], rewards[k] + gamma * following, 0.0)
+            returns[k] = following
+        keep = demo.alive.reshape(-1)
+        policy.set_training_mode(True)
+        if is_recurrent(policy):
+            return _fit_sequences(policy, opt, norm_obs.reshape(K, B, D), demo.actions, returns, demo.alive, settings,
+                                  epochs, rng, verbose)
+        return _fit_samples(policy, opt, norm_obs[keep], demo.actions.reshape(-1)[keep], returns.reshape(-1)[keep],
+                            settings, epochs, rng, verbose)
+
+    def clone(obs: np.ndarray) -> np.ndarray:  # the clone's mean action, deterministic, on the agent's observations
+        x = vecnorm.normalize_obs(obs) if vecnorm is not None and vecnorm.norm_obs else obs
+        with torch.no_grad():
+            mean = policy.get_distribution(torch.as_tensor(np.asarray(x, dtype=np.float32))).distribution.mean
+        return np.clip(mean.numpy()[:, 0], -1.0, 1.0)
+
     opt = torch.optim.Adam([p for name, p in policy.named_parameters() if name != "log_std"], lr=settings.learning_rate)
     rng = np.random.default_rng(seed)
-    policy.set_training_mode(True)
-    if is_recurrent(policy):
-        history = _fit_sequences(policy, opt, norm_obs.reshape(K, B, D), demo.actions, returns, demo.alive, settings,
-                                 rng, verbose)
-    else:
-        history = _fit_samples(policy, opt, norm_obs[keep], demo.actions.reshape(-1)[keep], returns.reshape(-1)[keep],
-                               settings, rng, verbose)
+    history = fit(demo, settings.epochs)
+    rounds = []
+    first = demo
+    for r in range(settings.dagger_rounds):
+        policy.set_training_mode(False)
+        own = collect(clone, seed + 7919 * (r + 1))
+        demo = join_demonstrations([demo, own])
+        fitted = fit(demo, settings.dagger_epochs)
+        clean = own.noise == 0.0
+        rounds.append({"round": r + 1, "clone_return_mean_noise_free": float(own.env_returns[clean].mean()),
+                       "clone_failures": int((~own.alive[-1]).sum()), "samples": int(demo.alive.sum()),
+                       "final": fitted[-1]})
+        if verbose:
+            print(f"warm start: DAgger round {r + 1}: the clone returned {rounds[-1]['clone_return_mean_noise_free']:.2f} "
+                  f"noise-free ({rounds[-1]['clone_failures']} failures); fitted again on {rounds[-1]['samples']} samples",
+                  flush=True)
+        history += fitted
+    keep = demo.alive.reshape(-1)
     N = int(keep.sum())
     policy.set_training_mode(False)
-    clean = demo.noise == 0.0
+    clean = first.noise == 0.0
     report = {
         "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(settings).items()},
         "samples": int(N), "plans": len(plans),
         "plants": None if plants is None else [{"payload_mass": p.payload_mass, "damping_ratio": p.damping_ratio,
                                                 "hub_inertia": p.hub_inertia} for p in plants],
         "plan_return_mean": float(np.mean([p.ret for p in plans])),
-        "expert_return_mean_noise_free": float(demo.env_returns[clean].mean()),
-        "expert_return_mean_noisy": float(demo.env_returns[~clean].mean()) if (~clean).any() else None,
-        "expert_failures": int((~demo.alive[-1]).sum()),
+        "expert_return_mean_noise_free": float(first.env_returns[clean].mean()),
+        "expert_return_mean_noisy": float(first.env_returns[~clean].mean()) if (~clean).any() else None,
+        "expert_failures": int((~first.alive[-1]).sum()), "dagger": rounds,
         "final": history[-1], "history": history,
         "plans_source": str(recorded) if recorded is not None else "solved", "plans_time_s": t_plans, "total_time_s": time.time() - t0,
     }
@@ -435,15 +489,16 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     return report
 
 
-def _log_epoch(history: list, epoch: int, loss_a: float, loss_v: float, settings: WarmStart, verbose: int) -> None:
+def _log_epoch(history: list, epoch: int, loss_a: float, loss_v: float, epochs: int, verbose: int) -> None:
     history.append({"epoch": epoch + 1, "action_mse": loss_a, "value_mse": loss_v})
-    if verbose > 1 or (verbose and epoch + 1 == settings.epochs):
+    if verbose > 1 or (verbose and epoch + 1 == epochs):
         print(f"warm start epoch {epoch + 1}: action mse {loss_a:.4g}, value mse {loss_v:.4g}", flush=True)
 
 
-def _fit_samples(policy, opt, obs: np.ndarray, actions: np.ndarray, returns: np.ndarray, settings: WarmStart, rng,
-                 verbose: int) -> list:
-    """Fit an MLP policy's mean action and value (optimiser `opt`) to (N, D) observations, (N,) actions and returns."""
+def _fit_samples(policy, opt, obs: np.ndarray, actions: np.ndarray, returns: np.ndarray, settings: WarmStart,
+                 epochs: int, rng, verbose: int) -> list:
+    """Fit an MLP policy's mean action and value (optimiser `opt`) to (N, D) observations, (N,) actions and returns,
+    for `epochs` passes."""
     import torch
 
     X = torch.as_tensor(obs)
@@ -451,7 +506,7 @@ def _fit_samples(policy, opt, obs: np.ndarray, actions: np.ndarray, returns: np.
     G = torch.as_tensor(returns[:, None], dtype=torch.float32)
     N = X.shape[0]
     history: list = []
-    for epoch in range(settings.epochs):
+    for epoch in range(epochs):
         perm = torch.as_tensor(rng.permutation(N))
         tot_a = tot_v = 0.0
         for lo in range(0, N, settings.batch_size):
@@ -465,7 +520,7 @@ def _fit_samples(policy, opt, obs: np.ndarray, actions: np.ndarray, returns: np.
             opt.step()
             tot_a += float(loss_a.detach()) * idx.numel()
             tot_v += float(loss_v.detach()) * idx.numel()
-        _log_epoch(history, epoch, tot_a / N, tot_v / N, settings, verbose)
+        _log_epoch(history, epoch, tot_a / N, tot_v / N, epochs, verbose)
     return history
 
 
@@ -487,7 +542,7 @@ def sequence_outputs(policy, obs):
 
 
 def _fit_sequences(policy, opt, obs: np.ndarray, actions: np.ndarray, returns: np.ndarray, alive: np.ndarray,
-                   settings: WarmStart, rng, verbose: int) -> list:
+                   settings: WarmStart, epochs: int, rng, verbose: int) -> list:
     """Fit an LSTM policy's mean action and value (optimiser `opt`) over whole demonstrations: obs (K, B, D), actions,
     returns and alive (K, B). Each mini-batch holds batch_size/K whole episodes, run from zero LSTM
     states as an episode starts (RecurrentPPO's own start); steps after a failure are left out."""
@@ -500,7 +555,7 @@ def _fit_sequences(policy, opt, obs: np.ndarray, actions: np.ndarray, returns: n
     W = torch.as_tensor(np.ascontiguousarray(alive.T), dtype=torch.float32)
     per_batch = max(1, settings.batch_size // K)
     history: list = []
-    for epoch in range(settings.epochs):
+    for epoch in range(epochs):
         perm = torch.as_tensor(rng.permutation(B))
         tot_a = tot_v = 0.0
         for lo in range(0, B, per_batch):
@@ -516,7 +571,7 @@ def _fit_sequences(policy, opt, obs: np.ndarray, actions: np.ndarray, returns: n
             tot_a += float(loss_a.detach()) * float(n)
             tot_v += float(loss_v.detach()) * float(n)
         total = float(W.sum())
-        _log_epoch(history, epoch, tot_a / total, tot_v / total, settings, verbose)
+        _log_epoch(history, epoch, tot_a / total, tot_v / total, epochs, verbose)
     return history
 
 
