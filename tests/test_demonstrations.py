@@ -96,9 +96,58 @@ def test_warm_start_fits_the_policy_and_sets_the_statistics(plans, monkeypatch):
     model.learn(64)  # PPO trains on from the warm start
 
 
+def test_a_learner_acts_in_place_of_the_expert_which_still_labels_the_states(plans):
+    """DAgger's rollouts: a learner that replays the expert's actions gives the expert's demonstrations bit for
+    bit; a learner that holds still (torque rate 0) visits other states, where the labels are the expert's
+    correction (a move: far from 0), not the learner's action."""
+    agent = AgentSettings(max_torque_rate=10.0, drop=("time",), angle_error=True)
+    expert = rollout_expert(plans, SHORT, agent, rollouts=1, noise=0.0, seed=0)
+    step = iter(range(expert.actions.shape[0]))
+    replay = rollout_expert(plans, SHORT, agent, rollouts=1, noise=0.0, seed=0, learner=lambda obs: expert.actions[next(step)])
+    assert np.array_equal(replay.observations, expert.observations) and np.array_equal(replay.actions, expert.actions)
+    still = rollout_expert(plans, SHORT, agent, rollouts=1, noise=0.0, seed=0, learner=lambda obs: np.zeros(len(obs)))
+    assert np.array_equal(still.observations[0], expert.observations[0])
+    # held at its start, the hub never moves: the angle error (last entry) stays the whole move
+    np.testing.assert_allclose(still.observations[-1, :, -1], still.observations[0, :, -1], atol=2e-3)
+    assert np.abs(still.observations[0, :, -1]).min() > 0.05
+    assert np.all(np.abs(still.actions[:10]).max(axis=0) > 0.5)  # the expert would push hard towards the target
+
+
+def test_dagger_rounds_add_the_clones_own_rollouts_and_fit_again(plans, monkeypatch):
+    from stable_baselines3 import PPO
+
+    from agents.vec_env import make_training_env
+
+    monkeypatch.setattr("agents.demonstrations.expert_plans", lambda *a, **k: plans)
+    agent = AgentSettings(max_torque_rate=10.0, drop=("time",), angle_error=True)
+    venv = make_training_env(4, SHORT, seed=0, normalize={"norm_obs": True, "norm_reward": True}, agent=agent)
+    model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, seed=0, device="cpu")
+    settings = WarmStart(manoeuvres=2, rollouts=8, noise=0.2, epochs=4, dagger_rounds=2, dagger_epochs=3)
+    report = warm_start(model, venv, agent, SHORT, settings, seed=0)
+    first = int(venv.obs_rms.count)  # the statistics stay the expert's demonstrations'
+    rounds = report["dagger"]
+    assert [r["round"] for r in rounds] == [1, 2] and len(report["history"]) == 4 + 2 * 3
+    assert first < rounds[0]["samples"] < rounds[1]["samples"] == report["samples"] <= 3 * first
+    assert all(np.isfinite(r["clone_return_mean_noise_free"]) and r["clone_return_mean_noise_free"] < 0 for r in rounds)
+
+
+def test_dagger_rounds_need_an_mlp_policy(plans, monkeypatch):
+    from sb3_contrib import RecurrentPPO
+
+    from agents.vec_env import make_training_env
+
+    monkeypatch.setattr("agents.demonstrations.expert_plans", lambda *a, **k: plans)
+    agent = AgentSettings(max_torque_rate=10.0, drop=("time",), angle_error=True)
+    venv = make_training_env(2, SHORT, seed=0, normalize={"norm_obs": True, "norm_reward": True}, agent=agent)
+    model = RecurrentPPO("MlpLstmPolicy", venv, n_steps=32, batch_size=64, seed=0, device="cpu")
+    with pytest.raises(ValueError, match="warm_start.dagger_rounds=1 is invalid for a recurrent policy"):
+        warm_start(model, venv, agent, SHORT, WarmStart(manoeuvres=2, rollouts=2, epochs=1, dagger_rounds=1), seed=0)
+
+
 @pytest.mark.parametrize("value, field", [
     ({"manoeuvres": 0}, "manoeuvres"), ({"noise": -0.1}, "noise"), ({"learning_rate": 0}, "learning_rate"),
     ({"plan_starts": []}, "plan_starts"), ({"epoch": 3}, "epoch"), ("yes", "warm_start"),
+    ({"dagger_rounds": -1}, "dagger_rounds"), ({"dagger_epochs": 0}, "dagger_epochs"),
 ])
 def test_warm_start_settings_reject_bad_values(value, field):
     with pytest.raises(ValueError, match=field):
