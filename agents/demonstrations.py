@@ -270,6 +270,8 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
 
     learner: a function of the agent's observations (B, D) to actions (B,) in [-1, 1]: it acts (with the
     same noise) in place of the expert, whose action at the states it visits is still the label (DAgger).
+    The policy sees no time, so at a learner's state the expert tracks the plan's point nearest to it in
+    (θ, θ̇) (each scaled by the plan's move and peak rate) rather than the plan's point at that time.
 
     The expert acts on the true state, the recorded observations are what the agent sees: with the
     state observation both are the observation's state entries (float32, as the agent sees them);
@@ -318,10 +320,21 @@ def rollout_expert(plans: list, env_kwargs: Mapping[str, Any], agent, rollouts: 
     env_returns = np.zeros(B)
     running = np.ones(B, dtype=bool)
     max_torque = float(task.max_torque)
+    if learner is not None:  # the plan's point nearest a state, for the expert's label there
+        w_dot = task.state_index.theta_dot
+        theta_scale = np.maximum(np.abs(x_plan[:, -1, 0] - x_plan[:, 0, 0]), 1e-3)[:, None]  # (B, 1) [rad]
+        rate_scale = np.maximum(np.abs(x_plan[:, :, w_dot]).max(axis=1), 1e-3)[:, None]  # (B, 1) [rad/s]
+        tau_held = np.concatenate([tau_plan, tau_plan[:, -1:]], axis=1)  # (B, K+1): the last torque holds the target
     for k in range(K):
         alive[k] = running
         x = np.asarray(info["state"] if sensors else raw[:, task.state_index.state], dtype=np.float64)
-        tau = np.clip(tau_plan[:, k] - np.einsum("bs,bs->b", gains, x - x_plan[:, k]), -max_torque, max_torque)
+        if learner is None:
+            tau_ref, x_ref = tau_plan[:, k], x_plan[:, k]
+        else:
+            nearest = np.argmin(((x[:, None, 0] - x_plan[:, :, 0]) / theta_scale) ** 2
+                                + ((x[:, None, w_dot] - x_plan[:, :, w_dot]) / rate_scale) ** 2, axis=1)
+            tau_ref, x_ref = tau_held[every_row, nearest], x_plan[every_row, nearest]
+        tau = np.clip(tau_ref - np.einsum("bs,bs->b", gains, x - x_ref), -max_torque, max_torque)
         a = act.action_for(tau, raw)[:, 0]
         view = observe(raw) if history is None else history.view()
         obs[k] = view if critic is None else critic.append_state(view, info["state"], plant)

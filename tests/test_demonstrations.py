@@ -97,14 +97,18 @@ def test_warm_start_fits_the_policy_and_sets_the_statistics(plans, monkeypatch):
 
 
 def test_a_learner_acts_in_place_of_the_expert_which_still_labels_the_states(plans):
-    """DAgger's rollouts: a learner that replays the expert's actions gives the expert's demonstrations bit for
-    bit; a learner that holds still (torque rate 0) visits other states, where the labels are the expert's
-    correction (a move: far from 0), not the learner's action."""
+    """DAgger's rollouts: a learner that replays the expert's actions visits the expert's states bit for bit, and
+    the labels there (the plan's nearest point in (θ, θ̇), not its point at that time) are the expert's own through
+    the move (the plan's points are distinct), within 0.02 of the [-1, 1] action at rest (where they are not);
+    a learner that holds still (torque rate 0) visits other states, where the labels are the expert's correction
+    (a move: far from 0), not the learner's action."""
     agent = AgentSettings(max_torque_rate=10.0, drop=("time",), angle_error=True)
     expert = rollout_expert(plans, SHORT, agent, rollouts=1, noise=0.0, seed=0)
     step = iter(range(expert.actions.shape[0]))
     replay = rollout_expert(plans, SHORT, agent, rollouts=1, noise=0.0, seed=0, learner=lambda obs: expert.actions[next(step)])
-    assert np.array_equal(replay.observations, expert.observations) and np.array_equal(replay.actions, expert.actions)
+    assert np.array_equal(replay.observations, expert.observations)
+    assert np.array_equal(replay.actions[:40], expert.actions[:40])
+    np.testing.assert_allclose(replay.actions, expert.actions, rtol=0, atol=0.02)
     still = rollout_expert(plans, SHORT, agent, rollouts=1, noise=0.0, seed=0, learner=lambda obs: np.zeros(len(obs)))
     assert np.array_equal(still.observations[0], expert.observations[0])
     # held at its start, the hub never moves: the angle error (last entry) stays the whole move
