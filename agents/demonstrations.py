@@ -464,7 +464,7 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     rng = np.random.default_rng(seed)
     history = fit(demo, settings.epochs)
     rounds = []
-    first = demo
+    expert = demo  # the expert's own rollouts
     for r in range(settings.dagger_rounds):
         policy.set_training_mode(False)
         own = collect(clone, seed + 7919 * (r + 1))
@@ -482,16 +482,16 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     keep = demo.alive.reshape(-1)
     N = int(keep.sum())
     policy.set_training_mode(False)
-    clean = first.noise == 0.0
+    clean = expert.noise == 0.0
     report = {
         "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(settings).items()},
         "samples": int(N), "plans": len(plans),
         "plants": None if plants is None else [{"payload_mass": p.payload_mass, "damping_ratio": p.damping_ratio,
                                                 "hub_inertia": p.hub_inertia} for p in plants],
         "plan_return_mean": float(np.mean([p.ret for p in plans])),
-        "expert_return_mean_noise_free": float(first.env_returns[clean].mean()),
-        "expert_return_mean_noisy": float(first.env_returns[~clean].mean()) if (~clean).any() else None,
-        "expert_failures": int((~first.alive[-1]).sum()), "dagger": rounds,
+        "expert_return_mean_noise_free": float(expert.env_returns[clean].mean()),
+        "expert_return_mean_noisy": float(expert.env_returns[~clean].mean()) if (~clean).any() else None,
+        "expert_failures": int((~expert.alive[-1]).sum()), "dagger": rounds,
         "final": history[-1], "history": history,
         "plans_source": str(recorded) if recorded is not None else "solved", "plans_time_s": t_plans, "total_time_s": time.time() - t0,
     }
