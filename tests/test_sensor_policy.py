@@ -51,7 +51,7 @@ def test_ppo_sensors_yml_is_the_default_config_on_the_sensor_observation_with_a_
                                                                    "critic_inputs": 6}
     assert sensors["warm_start"] == {**default["warm_start"], "freeze_normalization": True, "critic_steps": 500000,
                                      "manoeuvres": 192, "plan_hessian": "objective"}
-    assert (sensors["gae_lambda"], sensors["learning_rate"], sensors["n_timesteps"]) == (0.99, "lin_1e-4", 3e6)
+    assert (sensors["gae_lambda"], sensors["learning_rate"], sensors["n_timesteps"]) == (0.99, "lin_1e-4", 6e6)
     differ = ("env_kwargs", "env_wrapper", "policy", "policy_kwargs", "warm_start", "gae_lambda", "learning_rate",
               "n_timesteps")
     same = {k: v for k, v in default.items() if k not in differ}

@@ -17,12 +17,13 @@
 # fall happened with the state observation and a 32-step history (-105 at 250k, -200 at 0.75M), with the
 # statistics frozen and gae_lambda 0.99 alone (-151..-178 from 0.75M to 1.5M). With gae_lambda 0.99, lin_1e-4 and
 # 500k critic-only steps (the settings below) it no longer collapses: eval return -111 (the clone) at 0.5M,
-# -92 to -121 from 1.25M to 3M steps.
+# -92 to -121 from 1.25M to 3M steps. The five-seed sweeps at 3M and 6M steps (192 plans) are in the README
+# (Sensors); 6M is the one closer to the full-state policy's settling.
 #
 # Not RL Zoo-compatible as it stands: the zoo knows no PrivilegedCriticPolicy (agents.privileged).
 FlexLink-v0:
   n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
-  n_timesteps: !!float 3.0e6
+  n_timesteps: !!float 6.0e6   # the five-seed sweeps at 3M and 6M: see the top
   # the critic reads the true state that CriticState appends (critic_inputs = 2+2n = 6 entries); the actor's
   # features zero them (agents.privileged). Without it (MlpPolicy, no CriticState) PPO unlearned the clone within
   # 250k steps of the actor's release (seed 0: eval return -108 -> -199 at 0.5M steps, -201 at 1.25M); with
@@ -87,7 +88,7 @@ harness:
     # settling from 0.390 s to 0.260 s; the five-seed sweep is in the README (Sensors)
     warm_start: {manoeuvres: 192, plan_hessian: objective, rollouts: 8, noise: 0.3, epochs: 30, critic_steps: 500000,
                  freeze_normalization: true}
-    # model.zip is the best of the 20 evaluations of training (mean return over the four evaluation
+    # model.zip is the best of the 24 evaluations of training (mean return over the four evaluation
     # manoeuvres; the held-out ones are not among them), the end of training last_model.zip: PPO can still
     # unlearn the clone late (in the 48-plan sweep, seed 2 fell from -68 at 0.5M steps to -197 at the end)
     final_model: best

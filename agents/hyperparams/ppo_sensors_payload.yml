@@ -15,8 +15,9 @@
 # With 192 objective-Hessian plans (seed 0; the README gives the --hyperparams override) the clone settles at 6 of
 # the 12 grid points (3 within 1 mm of residual) and at none of the held-out points; PPO lowered it from there.
 #
-# Below: ppo_sensors.yml's settings and comments, with env_kwargs (the payload range), warm_start (24 plans on
-# their plants, 16 rollouts each, as ppo_payload.yml) and eval_plants changed.
+# Below: ppo_sensors.yml's settings and comments as they were when measured (3M steps; it now has 6M), with
+# env_kwargs (the payload range), warm_start (24 plans on their plants, 16 rollouts each, as ppo_payload.yml) and
+# eval_plants changed.
 FlexLink-v0:
   n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
   n_timesteps: !!float 3.0e6
