@@ -377,8 +377,13 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     import torch
     from stable_baselines3.common.vec_env import VecNormalize
 
+    from .policy import is_recurrent
     from .vec_env import find_wrapper
 
+    policy = model.policy
+    if settings.dagger_rounds and is_recurrent(policy):  # refused before any plan is solved
+        raise ValueError(f"warm_start.dagger_rounds={settings.dagger_rounds} is invalid for a recurrent policy: "
+                         "expected 0 (the clone's own rollouts are run for MLP policies only)")
     t0 = time.time()
     theta0, target, plants = draw_episodes(env_kwargs, settings.manoeuvres, settings.seed)
     plants = plants if settings.payload_plants else None
@@ -394,12 +399,6 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     if record_to is not None:
         save_plans(record_to, plans, env_kwargs, settings)
     t_plans = time.time() - t0
-    from .policy import is_recurrent
-
-    policy = model.policy
-    if settings.dagger_rounds and is_recurrent(policy):
-        raise ValueError(f"warm_start.dagger_rounds={settings.dagger_rounds} is invalid for a recurrent policy: "
-                         "expected 0 (the clone's own rollouts are run for MLP policies only)")
     threads = torch.get_num_threads()
 
     def collect(learner, rollout_seed: int) -> Demonstrations:
@@ -479,8 +478,7 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
                   f"noise-free ({rounds[-1]['clone_failures']} failures); fitted again on {rounds[-1]['samples']} samples",
                   flush=True)
         history += fitted
-    keep = demo.alive.reshape(-1)
-    N = int(keep.sum())
+    N = int(demo.alive.sum())
     policy.set_training_mode(False)
     clean = expert.noise == 0.0
     report = {
