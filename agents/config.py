@@ -373,6 +373,8 @@ _METRICS = _WRAPPERS + "EpisodeMetrics"
 _HISTORY = _WRAPPERS + "HistoryObservation"
 _HISTORY_NAMES = (_HISTORY, "flexlink_gym.history.HistoryObservation")  # re-exported by flexlink_gym.wrappers
 _CRITIC = _WRAPPERS + "CriticState"
+#: AgentObservation's kwargs that a config may set
+_OBSERVATION_KEYS = ("drop", "angle_error", "scale", "fine_error")
 #: the `policy` of a run whose critic sees the true state (`critic_state`): agents.privileged
 PRIVILEGED_POLICY = "PrivilegedCriticPolicy"
 
@@ -384,7 +386,7 @@ class AgentSettings:
     The agent acts in [-1, 1]: a torque change through `TorqueRateAction(max_torque_rate)` when
     `max_torque_rate` is set, else a torque through `GravityFeedforwardAction(feedforward=
     gravity_feedforward, params=feedforward_params)` (one of the two is always applied by the
-    harness). It sees `AgentObservation(drop=drop, angle_error=angle_error, scale=scale)`, and with
+    harness). It sees `AgentObservation(drop=drop, angle_error=angle_error, scale=scale, fine_error=fine_error)`, and with
     `history=k` the last k of those observations and of its [-1, 1] actions through
     `HistoryObservation(k=history, actions=history_actions)`, the outermost wrapper (the last entry
     of `env_wrapper`): the policy's memory. With `critic_state` the true state is appended after all of
@@ -397,6 +399,7 @@ class AgentSettings:
     drop: tuple[str, ...] = ()  # task features hidden from the agent: any of target, theta0, time, previous_torque
     angle_error: bool = False  # append θ − target [rad] to what the agent sees
     scale: str | None = None  # AgentObservation's scale: None, "bounds" or "typical"
+    fine_error: float | None = None  # AgentObservation's fine_error [rad]: tanh((θ − target) / fine_error) appended
     history: int | None = None  # k of HistoryObservation: observations (and actions) stacked (None: no history)
     history_actions: bool = True  # HistoryObservation's actions: stack the agent's [-1, 1] actions too
     critic_state: bool = False  # CriticState: the true state appended (for a privileged critic), outermost
@@ -453,8 +456,8 @@ class AgentSettings:
                     raise ValueError(f"env_wrapper {name}: max_torque_rate is required (> 0, N·m per control step)")
                 kw["max_torque_rate"] = kwargs["max_torque_rate"]
             elif name == _OBSERVATION:
-                _only(name, kwargs, ("drop", "angle_error", "scale"))
-                kw.update({k: kwargs[k] for k in ("drop", "angle_error", "scale") if k in kwargs})
+                _only(name, kwargs, _OBSERVATION_KEYS)
+                kw.update({k: kwargs[k] for k in _OBSERVATION_KEYS if k in kwargs})
             elif name == _SHAPING:
                 kw["reward_shaping"] = kwargs
             elif name == _METRICS:
@@ -510,6 +513,8 @@ class AgentSettings:
             out["angle_error"] = True
         if self.scale is not None:
             out["scale"] = self.scale
+        if self.fine_error is not None:
+            out["fine_error"] = float(self.fine_error)
         return out
 
     # --- applied to envs ------------------------------------------------------------------

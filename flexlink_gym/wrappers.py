@@ -381,13 +381,14 @@ class _Observation:
     """Columns kept, θ − target appended, optional per-entry scaling; works on (D,) and (B, D)."""
 
     def __init__(self, space: spaces.Box, drop: Sequence[str], angle_error: bool, scale: str | None, task,
-                 wrapper: str):
+                 wrapper: str, fine_error: float | None = None):
         if isinstance(drop, str) or not isinstance(drop, (list, tuple)):
             raise ValueError(f"drop={drop!r} is invalid: expected a list of names among {list(TASK_FEATURES)}")
         unknown = [d for d in drop if d not in TASK_FEATURES]
         if unknown:
             raise ValueError(f"drop={list(drop)!r} is invalid: expected names among {list(TASK_FEATURES)}")
         self.angle_error = _check_bool("angle_error", angle_error)
+        self.fine_error = None if fine_error is None else _check_weight("fine_error", fine_error, positive=True)  # [rad]
         if scale is not None and scale not in OBS_SCALES:
             raise ValueError(f"scale={scale!r} is invalid: expected null or one of {list(OBS_SCALES)}")
         layout = _layout(space, task, wrapper)
@@ -397,17 +398,21 @@ class _Observation:
         gone = {layout.feature(name) for name in drop}
         self.columns = np.array([i for i in range(layout.size) if i not in gone], dtype=np.int64)
         self.theta_index, self.target_index = _angle_index(layout), layout.target
-        self.identity = not gone and not self.angle_error and scale is None
+        self.identity = not gone and not self.angle_error and self.fine_error is None and scale is None
         low, high = space.low[self.columns], space.high[self.columns]
+        span = np.float32(space.high[self.theta_index] + space.high[self.target_index])
         if self.angle_error:
-            span = np.float32(space.high[self.theta_index] + space.high[self.target_index])
             low, high = np.append(low, -span), np.append(high, span)
+        if self.fine_error is not None:
+            low, high = np.append(low, np.float32(-1.0)), np.append(high, np.float32(1.0))
         self.divisor = None
         if scale is not None:
             full = typical_scales(space, task) if scale == "typical" else np.maximum(np.abs(space.low), np.abs(space.high))
             div = full[self.columns]
             if self.angle_error:
                 div = np.append(div, full[self.theta_index] if scale == "typical" else float(span))
+            if self.fine_error is not None:
+                div = np.append(div, 1.0)  # tanh is within [-1, 1] already
             self.divisor = div.astype(np.float32)
             low, high = low / self.divisor, high / self.divisor
         self.space = spaces.Box(low.astype(np.float32), high.astype(np.float32), dtype=np.float32)
@@ -417,9 +422,11 @@ class _Observation:
         if self.identity:
             return obs
         out = obs[..., self.columns]
+        err = obs[..., self.theta_index:self.theta_index + 1] - obs[..., self.target_index:self.target_index + 1]
         if self.angle_error:
-            err = obs[..., self.theta_index:self.theta_index + 1] - obs[..., self.target_index:self.target_index + 1]
             out = np.concatenate([out, err], axis=-1)
+        if self.fine_error is not None:
+            out = np.concatenate([out, np.tanh(err / np.float32(self.fine_error))], axis=-1)
         if self.divisor is not None:
             out = out / self.divisor
         return out
@@ -461,7 +468,8 @@ _OBSERVATION_DOC = """
     |---------|----------------------------------------------|-----------------|----------------|-------|
     | 0..2n+1 | [θ, a, θ̇, ȧ] as in FlexLink-v0 (sensors: the 2 or 3 readings) | as FlexLink-v0 | as FlexLink-v0 | SI |
     | next    | target, θ0, time, τ_prev: those not dropped, in order | as FlexLink-v0 | as FlexLink-v0 | rad, s, N·m |
-    | last    | e = θ − target (only with angle_error)        | -(θ_max+π/2)    | θ_max + π/2    | rad   |
+    | next    | e = θ − target (only with angle_error)        | -(θ_max+π/2)    | θ_max + π/2    | rad   |
+    | last    | tanh(e / fine_error) (only with fine_error)   | -1              | 1              | -     |
 
     With `scale`, every entry (and its bounds) is divided by a fixed scale: "bounds" by the
     larger magnitude of its bounds (so the space is within [-1, 1]), "typical" by
@@ -477,6 +485,10 @@ _OBSERVATION_DOC = """
         angle_error: append e = θ − target [rad], the regulation error, so that a network need
             not form the difference of two separately normalised inputs to the precision the
             final angle needs.
+        fine_error: append tanh(e / fine_error), fine_error [rad] > 0 (None: not): e resolved near the
+            target. Running normalisation scales e by its spread over whole moves (~0.3 rad), so the
+            few mrad of a settling band (1 % of the move: 2.5 mrad for 0.25 rad; 3 counts of an
+            8192-count encoder) are ~0.01 of an input; tanh(e / 5 mrad) is 0.46 there.
         scale: None (SI units), "bounds" or "typical" (the state layout only).
 """
 
@@ -484,11 +496,12 @@ _OBSERVATION_DOC = """
 class AgentObservation(gym.ObservationWrapper, RecordConstructorArgs):
     __doc__ = "The agent's observation of FlexLink-v0 (single env; also transforms (B, D) batches).\n" + _OBSERVATION_DOC
 
-    def __init__(self, env: gym.Env, drop: Sequence[str] = (), angle_error: bool = False, scale: str | None = None):
-        RecordConstructorArgs.__init__(self, drop=list(drop), angle_error=angle_error, scale=scale)
+    def __init__(self, env: gym.Env, drop: Sequence[str] = (), angle_error: bool = False, scale: str | None = None,
+                 fine_error: float | None = None):
+        RecordConstructorArgs.__init__(self, drop=list(drop), angle_error=angle_error, scale=scale, fine_error=fine_error)
         gym.ObservationWrapper.__init__(self, env)
         self._transform = _Observation(env.observation_space, drop, angle_error, scale, _flexlink_task(env, type(self).__name__),
-                                       type(self).__name__)
+                                       type(self).__name__, fine_error)
         self.observation_space = self._transform.space
 
     def observation(self, observation):
@@ -500,10 +513,10 @@ class VectorAgentObservation(VectorWrapper):
                + _OBSERVATION_DOC)
 
     def __init__(self, env: gym.vector.VectorEnv, drop: Sequence[str] = (), angle_error: bool = False,
-                 scale: str | None = None):
+                 scale: str | None = None, fine_error: float | None = None):
         super().__init__(env)
         self._transform = _Observation(env.single_observation_space, drop, angle_error, scale, _flexlink_task(env, type(self).__name__),
-                                       type(self).__name__)
+                                       type(self).__name__, fine_error)
         self.single_observation_space = self._transform.space
         self.observation_space = batch_space(self.single_observation_space, self.num_envs)
 
