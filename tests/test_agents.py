@@ -175,6 +175,7 @@ def test_every_shipped_config_builds_its_agent_network_and_algorithm(yml):
 
 @pytest.mark.parametrize("settings", [
     cfg.AgentSettings(max_torque_rate=15.0, drop=("time",), angle_error=True),
+    cfg.AgentSettings(max_torque_rate=15.0, drop=("time",), angle_error=True, fine_error=0.005),
     cfg.AgentSettings(gravity_feedforward=True, scale="typical"),
     cfg.AgentSettings(feedforward_params={"payload_mass": 0.1}, drop=("time", "theta0")),
 ])

@@ -86,6 +86,29 @@ def test_agent_observation_drops_features_and_appends_the_angle_error():
     assert batch.shape == (2, 10)
 
 
+def test_fine_error_resolves_the_angle_error_near_the_target():
+    """tanh(e / fine_error) after e: 2.5 mrad (the settling band of a 0.25 rad move) with fine_error 5 mrad
+    is tanh(0.5) = 0.462, and a whole move saturates it; the sensor layout differences the encoder."""
+    raw = gym.make("FlexLink-v0")
+    env = AgentObservation(raw, drop=["time"], angle_error=True, fine_error=0.005)
+    assert env.observation_space.shape == (11,)
+    assert env.observation_space.low[10] == -1.0 and env.observation_space.high[10] == 1.0
+    obs, _ = env.reset(seed=1, options={"theta0": 0.2475, "target": 0.25})
+    assert obs[9] == pytest.approx(-0.0025, abs=1e-7)
+    assert obs[10] == pytest.approx(np.tanh(-0.5), rel=1e-5) == pytest.approx(-0.46212, rel=1e-4)
+    far, _ = env.reset(seed=1, options=PAPER)
+    assert far[10] == pytest.approx(-1.0, abs=1e-6) and env.observation_space.contains(far)
+    alone = AgentObservation(gym.make("FlexLink-v0"), fine_error=0.005, scale="bounds")
+    aobs, _ = alone.reset(seed=1, options=PAPER)
+    assert alone.observation_space.shape == (11,) and aobs[10] == pytest.approx(-1.0, abs=1e-6)  # not divided
+    sensors = gym.make("FlexLink-v0", observation="sensors")
+    senv = AgentObservation(sensors, drop=["time"], angle_error=True, fine_error=0.005)
+    sobs, _ = senv.reset(seed=3, options={"theta0": 0.001, "target": 0.0})
+    assert sobs[-1] == pytest.approx(np.tanh(sobs[-2] / 0.005), rel=1e-5)  # from the quantised encoder
+    batch = env.observation(np.stack([raw.unwrapped._batch.obs[0]] * 2))
+    assert batch.shape == (2, 11) and batch[0, 10] == pytest.approx(np.tanh(batch[0, 9] / 0.005), rel=1e-5)
+
+
 def test_scaled_observation_is_within_unit_bounds_and_typical_scales_are_physical():
     env = AgentObservation(gym.make("FlexLink-v0"), scale="bounds")
     assert np.all(env.observation_space.high <= 1.0 + 1e-6) and np.all(env.observation_space.low >= -1.0 - 1e-6)
@@ -105,7 +128,8 @@ def test_scaled_observation_is_within_unit_bounds_and_typical_scales_are_physica
 
 @pytest.mark.parametrize("kwargs, field", [
     ({"drop": ["tme"]}, "drop"), ({"drop": "time"}, "drop"), ({"angle_error": "yes"}, "angle_error"),
-    ({"scale": "unit"}, "scale"),
+    ({"scale": "unit"}, "scale"), ({"fine_error": 0.0}, "fine_error"), ({"fine_error": float("nan")}, "fine_error"),
+    ({"fine_error": True}, "fine_error"),
 ])
 def test_agent_observation_rejects_bad_kwargs(kwargs, field):
     with pytest.raises(ValueError, match=field):
