@@ -486,7 +486,7 @@ _OBSERVATION_DOC = """
             not form the difference of two separately normalised inputs to the precision the
             final angle needs.
         fine_error: append tanh(e / fine_error), fine_error [rad] > 0 (None: not): e resolved near the
-            target. Running normalisation scales e by its spread over whole moves (~0.3 rad), so the
+            target. Running normalisation scales e by its spread over whole moves (0.16-0.26 rad), so the
             few mrad of a settling band (1 % of the move: 2.5 mrad for 0.25 rad; 3 counts of an
             8192-count encoder) are ~0.01 of an input; tanh(e / 5 mrad) is 0.46 there.
         scale: None (SI units), "bounds" or "typical" (the state layout only).
