@@ -378,7 +378,8 @@ class VectorTorqueRateAction(_VectorTorqueActionWrapper):
 
 
 class _Observation:
-    """Columns kept, θ − target appended, optional per-entry scaling; works on (D,) and (B, D)."""
+    """Columns kept, θ − target and tanh((θ − target) / fine_error) appended, optional per-entry scaling; works
+    on (D,) and (B, D)."""
 
     def __init__(self, space: spaces.Box, drop: Sequence[str], angle_error: bool, scale: str | None, task,
                  wrapper: str, fine_error: float | None = None):
