@@ -88,7 +88,7 @@ def test_agent_observation_drops_features_and_appends_the_angle_error():
 
 def test_fine_error_resolves_the_angle_error_near_the_target():
     """tanh(e / fine_error) after e: 2.5 mrad (the settling band of a 0.25 rad move) with fine_error 5 mrad
-    is tanh(0.5) = 0.462, and a whole move saturates it; the sensor layout differences the encoder."""
+    is tanh(0.5) = 0.462, and a whole move saturates it; in the sensor layout e is the quantised encoder's."""
     raw = gym.make("FlexLink-v0")
     env = AgentObservation(raw, drop=["time"], angle_error=True, fine_error=0.005)
     assert env.observation_space.shape == (11,)
