@@ -58,9 +58,9 @@ FlexLink-v0:
     # 15 lets the expert follow every optimum of the demonstrations (10 made it fail on 1-2 large moves of 48)
     - flexlink_gym.wrappers.TorqueRateAction: {max_torque_rate: 15.0}
     # a time-invariant feedback law (the time limit is bootstrapped through) that also sees θ − target
-    # fine_error (tanh((θ − target) / δ) appended), tried on seeds 2 and 4: with δ = 5 mrad small_down came closer
-    # to the full-state policy and the other manoeuvres fell behind it, with 20 mrad nearly all fell behind
-    # (README, Sensors); not used
+    # fine_error (tanh((θ − target) / δ) appended), tried with δ = 5 mrad on five seeds: small_down came closer to
+    # the full-state policy on four, the other manoeuvres fell behind it (10 of 30 within 1.15× against 19); with
+    # 20 mrad (seeds 2 and 4) nearly all fell behind (README, Sensors); not used
     - flexlink_gym.wrappers.AgentObservation: {drop: [time], angle_error: true}
     # memory: the last 32 agent observations and actions (32·6 + 32 = 224 inputs), 160 ms, 1.3 periods of the
     # first flexible mode of the free hub (8.4 Hz, 0.119 s). The sensors give no rates and one strain for two modes: the network
