@@ -423,11 +423,12 @@ class _Observation:
         if self.identity:
             return obs
         out = obs[..., self.columns]
-        err = obs[..., self.theta_index:self.theta_index + 1] - obs[..., self.target_index:self.target_index + 1]
-        if self.angle_error:
-            out = np.concatenate([out, err], axis=-1)
-        if self.fine_error is not None:
-            out = np.concatenate([out, np.tanh(err / np.float32(self.fine_error))], axis=-1)
+        if self.angle_error or self.fine_error is not None:
+            err = obs[..., self.theta_index:self.theta_index + 1] - obs[..., self.target_index:self.target_index + 1]
+            if self.angle_error:
+                out = np.concatenate([out, err], axis=-1)
+            if self.fine_error is not None:
+                out = np.concatenate([out, np.tanh(err / np.float32(self.fine_error))], axis=-1)
         if self.divisor is not None:
             out = out / self.divisor
         return out

@@ -1,7 +1,7 @@
 timesteps: null
 seed: 4
 n_envs: null
-out: /work/main/sweeps/bc3/seed_4
+out: sweeps/bc3/seed_4
 resume: null
 config: null
 env_kwargs: {}
