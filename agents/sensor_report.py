@@ -3,6 +3,7 @@
     python -m agents.sensor_report                          # the table (about 10 s on one core)
     python -m agents.sensor_report --json out/sensors.json --figure agents/reports/lqg_estimate.png
     python -m agents.sensor_report --speed                  # also the sensor env's step rate against the state env's
+    python -m agents.sensor_report --policy agents/pretrained_sensors --noise-draws 20   # settling over noise draws
 
 **Table.** On every evaluation manoeuvre (`flexlink_gym.manoeuvres.EVALUATION_MANOEUVRES`), each
 controller runs one deterministic episode of the manoeuvre's horizon through `agents.rollout.rollout`
@@ -32,6 +33,12 @@ under the learned sensor policy (it keeps no explicit estimate: its memory is it
 same episodes as the row `ppo`, through the same loop, in the run's own env kwargs (its sensor
 settings) with randomisation off.
 
+**Noise draws** (`--noise-draws N`): `lqg` (default sensors) and, with `--policy`, the learned policy on
+every manoeuvre of the evaluation, held-out ones included (`agents.evaluate.suite.ALL_MANOEUVRES`), once for
+each reset seed 0..N−1: each seed draws another sensor noise sequence. The table gives the
+settling time's median and range over the draws, the draws that never settle and the largest residual; the
+row of reset seed 0 is the one of the table above.
+
 **Step rates** (`--speed`): FlexLink-v0 with the state observation, the sensor observation and
 the sensor observation with the accelerometer, single env (`gym.make`) and native vector env at
 N = 1024: `flexlink_gym.bench.sensor_rates` (also printed by `python -m flexlink_gym.bench`).
@@ -58,6 +65,7 @@ from flexlink_gym.bench import sensor_rates as speed
 from flexlink_gym.bench import sensor_table as speed_table
 
 from .baselines import LQGPolicy, LQRPolicy
+from .evaluate.suite import ALL_MANOEUVRES
 from .rollout import Rollout, rollout
 from .run_files import write_json
 
@@ -137,6 +145,37 @@ def run_all(manoeuvres: Mapping[str, Manoeuvre] = EVALUATION_MANOEUVRES,
     return out
 
 
+def noise_draws(draws: int, manoeuvres: Mapping[str, Manoeuvre] = ALL_MANOEUVRES,
+                learned=None) -> dict[str, dict[str, dict[str, list]]]:
+    """{manoeuvre: {controller: {"settling_time": [...], "residual_tip_amplitude": [...]}}}: `lqg` (default
+    sensors) and `learned` (the row `ppo`, in its own env kwargs) at reset seeds 0..draws−1 (each another
+    sensor noise sequence); a settling time is None where the draw never settles."""
+    if isinstance(draws, bool) or not isinstance(draws, (int, np.integer)) or draws < 1:
+        raise ValueError(f"draws={draws!r} is invalid: expected an integer >= 1")
+    controllers = {"lqg": (LQGPolicy(), {"observation": "sensors", "sensors": VARIANTS["lqg"]})}
+    if learned is not None:
+        controllers["ppo"] = (learned, learned.env_kwargs)
+    out = {}
+    for m, man in manoeuvres.items():
+        out[m] = {}
+        for name, (policy, env_kwargs) in controllers.items():
+            metrics = [rollout(policy, man, env_kwargs, seed=seed).metrics for seed in range(int(draws))]
+            out[m][name] = {key: [x[key] for x in metrics] for key in ("settling_time", "residual_tip_amplitude")}
+    return out
+
+
+def noise_table(draws: Mapping[str, Mapping[str, Mapping[str, list]]]) -> str:
+    lines = ["| manoeuvre | controller | draws | settling median [s] | settling min–max [s] | never settle | "
+             "worst residual [mm] |", "|---|---|---|---|---|---|---|"]
+    for man, rows in draws.items():
+        for name, d in rows.items():
+            settled = [t for t in d["settling_time"] if t is not None]
+            span = (f"{np.median(settled):.3f} | {min(settled):.3f}–{max(settled):.3f}" if settled else "never | –")
+            lines.append(f"| {man} | {LABELS.get(name, name)} | {len(d['settling_time'])} | {span} | "
+                         f"{len(d['settling_time']) - len(settled)} | {max(d['residual_tip_amplitude']) * 1e3:.3f} |")
+    return "\n".join(lines)
+
+
 def report(runs: Mapping[str, Mapping[str, SensorRun]]) -> dict[str, Any]:
     """{"manoeuvres": {manoeuvre: {controller: metrics}}, "variants": VARIANTS} of `run_all`'s runs."""
     link = FlexibleLink(LinkParams())
@@ -203,6 +242,9 @@ def main(argv=None) -> int:
                         help="write the figure of the true and estimated v_t of lqg on the paper manoeuvre (PNG)")
     parser.add_argument("--policy", metavar="RUN", default=None,
                         help="a trained run (e.g. agents/pretrained_sensors) as the row ppo, and in the figure")
+    parser.add_argument("--noise-draws", type=int, default=0, metavar="N",
+                        help="also run lqg (and --policy) on every manoeuvre at reset seeds 0..N-1, one sensor "
+                             "noise draw each: the settling time's median and range (>= 1; default 0: off)")
     parser.add_argument("--speed", action="store_true", help="also measure the sensor env's step rate against the state env's")
     parser.add_argument("--seconds", type=float, default=0.5, help="--speed: length of one timed window [s] (> 0)")
     parser.add_argument("--repeats", type=int, default=5, help="--speed: timed windows per figure, the best kept (>= 1)")
@@ -214,6 +256,8 @@ def main(argv=None) -> int:
         parser.error(f"--figure {args.figure}: expected a .png file")
     if not args.seconds > 0:
         parser.error(f"--seconds={args.seconds!r} is invalid: expected a number > 0")
+    if args.noise_draws < 0:
+        parser.error(f"--noise-draws={args.noise_draws!r} is invalid: expected an integer >= 1 (0: off)")
     if args.repeats < 1:
         parser.error(f"--repeats={args.repeats!r} is invalid: expected an integer >= 1")
     learned = None
@@ -232,6 +276,10 @@ def main(argv=None) -> int:
         plot_estimate(runs["paper_manoeuvre"]["lqg"], args.figure, learned=runs["paper_manoeuvre"].get("ppo"),
                       title="paper manoeuvre, default sensors: lqg" + (" and the learned sensor policy" if learned else ""))
         print(f"\nfigure: {args.figure}")
+    if args.noise_draws:
+        result["noise_draws"] = noise_draws(args.noise_draws, learned=learned)
+        print(f"\nOver {args.noise_draws} sensor noise draws (reset seeds 0..{args.noise_draws - 1}):\n")
+        print(noise_table(result["noise_draws"]))
     if args.speed:
         result["speed"] = {"n": SPEED_N, "env_steps_per_s": speed(args.seconds, args.repeats)}
         print("\nStep rates (best of the interleaved windows):\n")

@@ -73,6 +73,7 @@ def test_speed_table_gives_ratios_to_the_state_env():
     (["--figure", "out/estimate.jpg"], "--figure out/estimate.jpg: expected a .png file"),
     (["--speed", "--repeats", "0"], "--repeats=0 is invalid"),
     (["--speed", "--seconds", "-1"], "--seconds=-1.0 is invalid"),
+    (["--noise-draws", "-2"], "--noise-draws=-2 is invalid"),
 ])
 def test_bad_cli_arguments_are_refused(argv, match, capsys):
     with pytest.raises(SystemExit):
@@ -103,3 +104,25 @@ def test_a_learned_sensor_policy_runs_as_the_row_ppo_with_the_shipped_evaluation
     png = tmp_path / "both.png"
     sensor_report.plot_estimate(runs["paper_manoeuvre"]["lqg"], png, learned=runs["paper_manoeuvre"]["ppo"])
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
+
+
+def test_noise_draws_repeat_the_table_at_reset_seed_0_and_differ_after_it():
+    """`noise_draws`: draw 0 is the table's own episode (reset seed 0) bit for bit; the other reset seeds
+    draw other encoder/strain noise, so the residual differs; the table names every draw."""
+    draws = sensor_report.noise_draws(3, {"short": SHORT})
+    d = draws["short"]["lqg"]
+    table_run = sensor_report.run_controller("lqg", SHORT).rollout.metrics
+    assert d["settling_time"][0] == table_run["settling_time"]
+    assert d["residual_tip_amplitude"][0] == table_run["residual_tip_amplitude"]
+    assert len(set(d["residual_tip_amplitude"])) == 3
+    seed2 = rollout(LQGPolicy(), SHORT, {"observation": "sensors", "sensors": {}}, seed=2).metrics
+    assert d["residual_tip_amplitude"][2] == seed2["residual_tip_amplitude"]
+    rows = sensor_report.noise_table(draws).splitlines()
+    assert len(rows) == 3 and rows[2].startswith("| short | lqg | 3 | ")
+    assert rows[2].endswith(f" | {max(d['residual_tip_amplitude']) * 1e3:.3f} |")
+
+
+@pytest.mark.parametrize("draws", [0, -1, 2.5, True])
+def test_bad_noise_draws_are_refused(draws):
+    with pytest.raises(ValueError, match=rf"draws={draws!r} is invalid: expected an integer >= 1"):
+        sensor_report.noise_draws(draws, {"short": SHORT})
