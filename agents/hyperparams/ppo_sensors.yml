@@ -81,8 +81,9 @@ harness:
     stop_on_target: null       # {metric: threshold}: stop once every eval mean is at or below it
     # training-only shaping (flexlink_gym.wrappers.PrecisionReward): potential-based progress towards the
     # target and calm (tip vibration) terms; with gamma 1 an episode's shaping is Φ(end) − Φ(start). With the
-    # settling-band log potential added (w_settle: 2.0, five seeds) every seed was ahead of lqg on every manoeuvre,
-    # but small_down came no closer to the full-state policy and 17 of 30 were within 1.15× (README, Sensors); not used
+    # settling-band log potential added (w_settle: 2.0, five seeds) every seed was ahead of lqg on every manoeuvre
+    # at reset seed 0 (over 20 noise draws: seed 3 alone), but small_down came no closer to the full-state policy
+    # and 17 of 30 were within 1.15× (README, Sensors); not used
     reward_shaping: {w_progress: 50.0, w_calm: 20.0, gamma: 1.0}
     torch_threads: 1
     # behaviour cloning before PPO (agents/demonstrations.py) as in ppo.yml, the demonstrations recorded through the
