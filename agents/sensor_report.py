@@ -36,8 +36,8 @@ settings) with randomisation off.
 **Noise draws** (`--noise-draws N`): `lqg` (default sensors) and, with `--policy`, the learned policy on
 every manoeuvre of the evaluation, held-out ones included (`agents.evaluate.suite.ALL_MANOEUVRES`), once for
 each reset seed 0..N−1: each seed draws another sensor noise sequence. The table gives the
-settling time's median and range over the draws, the draws that never settle and the largest residual; the
-row of reset seed 0 is the one of the table above.
+settling time's median and range over the draws, the draws that never settle and the largest residual. Draw 0
+is the table's own episode on the four manoeuvres both have.
 
 **Step rates** (`--speed`): FlexLink-v0 with the state observation, the sensor observation and
 the sensor observation with the accelerometer, single env (`gym.make`) and native vector env at
