@@ -20,9 +20,11 @@
 #   96, objective Hessian (seeds 0, 1)    -141 / -121, -94 / -102     12, 12   12, 12   9, 9      12, 10
 #   192, objective Hessian (seed 0)       -84 / -101                  12       12       10        12
 #
-# Then the length: the five-seed sweeps at 3M and 6M steps (both in the README, Training: an unknown
-# payload) favour 6M on most counts, though not on every seed. The 192 plans and the fit took 218 s cold
-# over both cores (76-90 s with the plans cached); PPO's 6M steps 726-1116 s with other trainings beside it.
+# Then the length: the five-seed sweeps at 3M, 6M and 9M steps (all in the README, Training: an unknown
+# payload) favour each longer run on most counts, though not on every seed; at 9M every seed is ahead of lqi
+# and adaptive_lqr at all 12 grid points, and its best model comes at 8-9M steps. The 192 plans and the fit
+# took 218 s cold over both cores (76-90 s with the plans cached); PPO's 9M steps 1092-1374 s with one to
+# three other trainings beside it.
 #
 # The settings below were chosen with 24 plans:
 #
@@ -38,7 +40,7 @@
 # - eval_plants: model.zip is chosen over payload plants too (none of them a grid or held-out point).
 FlexLink-v0:
   n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
-  n_timesteps: !!float 6.0e6   # the five-seed sweeps at 3M and 6M: see the top
+  n_timesteps: !!float 9.0e6   # the five-seed sweeps at 3M, 6M and 9M: see the top
   policy: MlpPolicy
   normalize: {norm_obs: true, norm_reward: true}   # obs scales span 0.38 .. 140 (bounds); gamma follows PPO's
   n_steps: 128               # rollout 128 x 32 = 4096 steps (~20 episodes of 200 steps)

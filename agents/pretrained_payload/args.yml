@@ -1,7 +1,7 @@
-timesteps: 6000000
-seed: 0
+timesteps: 9000000
+seed: 4
 n_envs: null
-out: sweeps/payload/seed_0
+out: sweeps/payload/seed_4
 resume: null
 config: agents/hyperparams/ppo_payload.yml
 env_kwargs: {}

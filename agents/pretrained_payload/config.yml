@@ -1,9 +1,9 @@
 env_id: FlexLink-v0
 algo: ppo
-seed: 0
+seed: 4
 hyperparams:
   n_envs: 32
-  n_timesteps: 6000000
+  n_timesteps: 9000000
   policy: MlpPolicy
   normalize:
     norm_obs: true
