@@ -44,6 +44,7 @@ FlexLink-v0 made with `observation="sensors"` and the default sensor settings.
 
 from __future__ import annotations
 
+import dataclasses
 from abc import ABC, abstractmethod
 from typing import Callable
 
@@ -154,28 +155,38 @@ class LQRPolicy(_Policy):
         return out
 
 
-class LQGPolicy:
-    """`lqg`: the LQR of `LQRPolicy` on the estimate of `flexlink_gym.estimation.SensorKalmanFilter`,
-    from the sensor observation (`flexlink_gym.sensors.SensorLayout`) of FlexLink-v0 made with
-    `observation="sensors", sensors=sensors`; one filter and gain per target.
+class EstimatedStatePolicy:
+    """A full-state policy on the sensor observation: `policy` (SB3's `predict` on the state layout
+    `task.ObservationLayout`, e.g. `agents.load_policy` of a full-state run or `LQRPolicy`) is fed
+    the estimate x̂ of `flexlink_gym.estimation.SensorKalmanFilter` (one filter and gain per
+    target, designed on `params`) in place of [θ, a, θ̇, ȧ], with the sensor observation's task
+    features (target, θ0, time, τ_prev) after it: certainty equivalence.
 
-    The recurrent state (SB3's protocol) is the filter state, an array (N, 2+2n+delay_steps); rows
-    with `episode_start` (or every row when `state` is None) start at rest at the θ0 of their
-    observation, the others are corrected with the readings and τ_prev of theirs.
+    FlexLink-v0 must be made with `observation="sensors", sensors=sensors`. The recurrent state
+    (SB3's protocol) is the filter state, an array (N, 2+2n+delay_steps), or the pair (filter
+    state, `policy`'s state) when `policy` has memory (`has_memory`). Rows with `episode_start`
+    (or every row when `state` is None) start at rest at the θ0 of their observation, the others
+    are corrected with the readings and τ_prev of theirs.
     """
 
-    def __init__(self, params: LinkParams | dict | None = None, sensors=None, max_torque: float = MAX_TORQUE,
-                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise=None,
-                 weights: LQRWeights = LQRWeights()):
+    def __init__(self, policy, params: LinkParams | dict | None = None, sensors=None,
+                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise=None):
         from flexlink_gym.estimation import KalmanNoise
         from flexlink_gym.sensors import SensorLayout, SensorSettings
 
+        self.policy = policy
         self.params, self.sensors = LinkParams.coerce(params), SensorSettings.coerce(sensors)
         self.layout = SensorLayout(self.sensors.accelerometer)
-        self.lqr = LQRPolicy(self.params, max_torque, weights)
-        self.max_torque, self.control_dt, self.sim_dt = self.lqr.max_torque, control_dt, sim_dt
+        self.control_dt, self.sim_dt = control_dt, sim_dt
         self.noise = KalmanNoise() if noise is None else noise
+        self.has_memory = bool(getattr(policy, "has_memory", False))
         self._filters: dict = {}
+
+    @property
+    def env_kwargs(self) -> dict:
+        """`policy`'s env kwargs (when it has them) with the sensor observation this policy reads."""
+        return {**dict(getattr(self.policy, "env_kwargs", None) or {}), "observation": "sensors",
+                "sensors": dataclasses.asdict(self.sensors)}
 
     def kalman_filter(self, target: float):
         from flexlink_gym.estimation import SensorKalmanFilter
@@ -185,6 +196,28 @@ class LQGPolicy:
             self._filters[key] = SensorKalmanFilter(self.params, key, self.sensors, self.control_dt, self.sim_dt,
                                                     self.noise)
         return self._filters[key]
+
+    def estimate(self, obs2: np.ndarray, state, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(new filter states (N, S + d), estimates x̂ (N, S)) after the sensor observations obs2 (N, D)."""
+        lay = self.layout
+        N = obs2.shape[0]
+        readings = obs2[:, :len(lay.sensors)]
+        target, theta0 = obs2[:, lay.target], obs2[:, lay.theta0]
+        new_state, x_hat = None, None
+        targets, inverse = np.unique(target, return_inverse=True)
+        for k, tf in enumerate(targets):
+            rows = np.flatnonzero(inverse.ravel() == k)
+            kf = self.kalman_filter(tf)
+            if new_state is None:
+                new_state, x_hat = np.empty((N, kf.state_size + kf.delay)), np.empty((N, kf.state_size))
+            fresh, going = rows[starts[rows]], rows[~starts[rows]]
+            if fresh.size:
+                new_state[fresh] = kf.initial_state(theta0[fresh])
+            if going.size:
+                new_state[going] = kf.update(np.asarray(state)[going], obs2[going, lay.previous_torque],
+                                             readings[going])
+            x_hat[rows] = kf.estimate(new_state[rows])
+        return new_state, x_hat
 
     def predict(self, obs, state=None, episode_start=None, deterministic: bool = True):
         obs = np.asarray(obs, dtype=np.float64)
@@ -196,25 +229,30 @@ class LQGPolicy:
         if not np.all(np.isfinite(obs2)):
             raise ValueError("obs has non-finite entries: expected finite observations")
         N = obs2.shape[0]
-        starts = np.ones(N, bool) if state is None or episode_start is None else np.asarray(episode_start, bool).ravel()
-        readings = obs2[:, :len(lay.sensors)]
-        target, theta0 = obs2[:, lay.target], obs2[:, lay.theta0]
-        new_state, u = None, np.empty(N)
-        targets, inverse = np.unique(target, return_inverse=True)
-        for k, tf in enumerate(targets):
-            rows = np.flatnonzero(inverse.ravel() == k)
-            kf = self.kalman_filter(tf)
-            if new_state is None:
-                new_state = np.empty((N, kf.state_size + kf.delay))
-            fresh, going = rows[starts[rows]], rows[~starts[rows]]
-            if fresh.size:
-                new_state[fresh] = kf.initial_state(theta0[fresh])
-            if going.size:
-                new_state[going] = kf.update(np.asarray(state)[going], obs2[going, lay.previous_torque],
-                                             readings[going])
-            u[rows] = self.lqr.controller(tf)(kf.estimate(new_state[rows]))
-        u = np.clip(u, -self.max_torque, self.max_torque).astype(np.float32)[:, None]
-        return (u[0] if single else u), new_state
+        filter_state, inner_state = (state if self.has_memory and state is not None else (state, None))
+        starts = (np.ones(N, bool) if state is None or episode_start is None
+                  else np.asarray(episode_start, bool).ravel())
+        filter_state, x_hat = self.estimate(obs2, filter_state, starts)
+        state_obs = np.concatenate([x_hat, obs2[:, len(lay.sensors):]], axis=1)  # the state layout, float64
+        starts_in = np.asarray(starts) if self.has_memory else episode_start
+        u, inner_state = self.policy.predict(state_obs[0] if single else state_obs, inner_state, starts_in,
+                                             deterministic)
+        return u, ((filter_state, inner_state) if self.has_memory else filter_state)
+
+
+class LQGPolicy(EstimatedStatePolicy):
+    """`lqg`: the LQR of `LQRPolicy` on the estimate of `flexlink_gym.estimation.SensorKalmanFilter`
+    (`EstimatedStatePolicy` of an `LQRPolicy`), from the sensor observation
+    (`flexlink_gym.sensors.SensorLayout`) of FlexLink-v0 made with `observation="sensors",
+    sensors=sensors`; one filter and gain per target. Its state is the filter state (N, 2+2n+delay_steps).
+    """
+
+    def __init__(self, params: LinkParams | dict | None = None, sensors=None, max_torque: float = MAX_TORQUE,
+                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise=None,
+                 weights: LQRWeights = LQRWeights()):
+        self.lqr = LQRPolicy(params, max_torque, weights)
+        self.max_torque = self.lqr.max_torque
+        super().__init__(self.lqr, params, sensors, control_dt, sim_dt, noise)
 
 
 class PlanPolicy(_Policy):

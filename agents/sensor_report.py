@@ -33,7 +33,14 @@ under the learned sensor policy (it keeps no explicit estimate: its memory is it
 same episodes as the row `ppo`, through the same loop, in the run's own env kwargs (its sensor
 settings) with randomisation off.
 
-**Noise draws** (`--noise-draws N`): `lqg` (default sensors) and, with `--policy`, the learned policy on
+**A full-state policy on the Kalman estimate** (`--on-estimate RUN`, e.g. agents/pretrained): the
+row `ppo_kf` is `load_policy(RUN)` fed `lqg`'s estimate x̂ in place of the state it was trained on
+(`agents.baselines.EstimatedStatePolicy`, certainty equivalence: the same filter as `lqg`, default
+sensors), in the run's env kwargs with the sensor observation. Its settling times are set beside
+those of the same run on the state observation: `--on-estimate` adds the row `ppo_state` too.
+
+**Noise draws** (`--noise-draws N`): `lqg` (default sensors) and, with `--policy` and `--on-estimate`, the
+learned rows on
 every manoeuvre of the evaluation, held-out ones included (`agents.evaluate.suite.ALL_MANOEUVRES`), once for
 each reset seed 0..N−1: each seed draws another sensor noise sequence. The table gives the
 settling time's median and range over the draws, the draws that never settle and the largest residual. Draw 0
@@ -64,7 +71,7 @@ from flexlink_gym.bench import SENSOR_N as SPEED_N
 from flexlink_gym.bench import sensor_rates as speed
 from flexlink_gym.bench import sensor_table as speed_table
 
-from .baselines import LQGPolicy, LQRPolicy
+from .baselines import EstimatedStatePolicy, LQGPolicy, LQRPolicy
 from .evaluate.suite import ALL_MANOEUVRES
 from .rollout import Rollout, rollout
 from .run_files import write_json
@@ -77,7 +84,8 @@ VARIANTS: dict[str, dict[str, Any]] = {
     "lqg_delay_1": {"delay_steps": 1},
 }
 LABELS = {"lqr": "lqr (full state)", "lqg": "lqg", "lqg_accelerometer": "lqg + accelerometer",
-          "lqg_4096_counts": "lqg, 4096 counts", "lqg_delay_1": "lqg, 1 step delay", "ppo": "ppo (--policy)"}
+          "lqg_4096_counts": "lqg, 4096 counts", "lqg_delay_1": "lqg, 1 step delay", "ppo": "ppo (--policy)",
+          "ppo_kf": "ppo on the lqg estimate (--on-estimate)", "ppo_state": "ppo on the state (--on-estimate)"}
 ESTIMATE_METRICS = ("estimate_rms_theta", "estimate_rms_tip_deflection", "estimate_rms_theta_dot")
 
 
@@ -133,28 +141,40 @@ def run_controller(name: str, manoeuvre: Manoeuvre, params: LinkParams | None = 
     return SensorRun(run, np.array(recorder.estimates))
 
 
+def learned_rows(learned=None, estimated: EstimatedStatePolicy | None = None) -> dict[str, Any]:
+    """{row: (policy, env kwargs)} of the learned rows: `ppo` (`learned`, e.g. a sensor run, in its own env
+    kwargs), and for `estimated` `ppo_kf` (it, on the sensors) and `ppo_state` (its full-state policy on the state)."""
+    rows = {}
+    if learned is not None:
+        rows["ppo"] = (learned, learned.env_kwargs)
+    if estimated is not None:
+        rows["ppo_kf"] = (estimated, estimated.env_kwargs)
+        rows["ppo_state"] = (estimated.policy, dict(getattr(estimated.policy, "env_kwargs", None) or {}))
+    return rows
+
+
 def run_all(manoeuvres: Mapping[str, Manoeuvre] = EVALUATION_MANOEUVRES,
-            controllers: tuple[str, ...] = ("lqr",) + tuple(VARIANTS), learned=None) -> dict[str, dict[str, SensorRun]]:
-    """{manoeuvre: {controller: SensorRun}} on the nominal link; `learned` (a `FlexLinkPolicy`, e.g. of a
-    sensor run) adds the row `ppo`, run in its own env kwargs."""
+            controllers: tuple[str, ...] = ("lqr",) + tuple(VARIANTS), learned=None,
+            estimated: EstimatedStatePolicy | None = None) -> dict[str, dict[str, SensorRun]]:
+    """{manoeuvre: {controller: SensorRun}} on the nominal link, with the rows of `learned_rows`."""
     out = {}
+    extra = learned_rows(learned, estimated)
     for m, man in manoeuvres.items():
         out[m] = {c: run_controller(c, man) for c in controllers}
-        if learned is not None:
-            out[m]["ppo"] = SensorRun(rollout(learned, man, learned.env_kwargs))
+        for name, (policy, env_kwargs) in extra.items():
+            out[m][name] = SensorRun(rollout(policy, man, env_kwargs))
     return out
 
 
 def noise_draws(draws: int, manoeuvres: Mapping[str, Manoeuvre] = ALL_MANOEUVRES,
-                learned=None) -> dict[str, dict[str, dict[str, list]]]:
+                learned=None, estimated: EstimatedStatePolicy | None = None) -> dict[str, dict[str, dict[str, list]]]:
     """{manoeuvre: {controller: {"settling_time": [...], "residual_tip_amplitude": [...]}}}: `lqg` (default
-    sensors) and `learned` (the row `ppo`, in its own env kwargs) at reset seeds 0..draws−1 (each another
-    sensor noise sequence); a settling time is None where the draw never settles."""
+    sensors) and the rows of `learned_rows` at reset seeds 0..draws−1 (each another sensor noise sequence;
+    `ppo_state` sees no noise, so its draws repeat); a settling time is None where the draw never settles."""
     if isinstance(draws, bool) or not isinstance(draws, (int, np.integer)) or draws < 1:
         raise ValueError(f"draws={draws!r} is invalid: expected an integer >= 1")
-    controllers = {"lqg": (LQGPolicy(), {"observation": "sensors", "sensors": VARIANTS["lqg"]})}
-    if learned is not None:
-        controllers["ppo"] = (learned, learned.env_kwargs)
+    controllers = {"lqg": (LQGPolicy(), {"observation": "sensors", "sensors": VARIANTS["lqg"]}),
+                   **learned_rows(learned, estimated)}
     out = {}
     for m, man in manoeuvres.items():
         out[m] = {}
@@ -166,14 +186,26 @@ def noise_draws(draws: int, manoeuvres: Mapping[str, Manoeuvre] = ALL_MANOEUVRES
 
 def noise_table(draws: Mapping[str, Mapping[str, Mapping[str, list]]]) -> str:
     lines = ["| manoeuvre | controller | draws | settling median [s] | settling min–max [s] | never settle | "
-             "worst residual [mm] |", "|---|---|---|---|---|---|---|"]
+             "worst residual [mm] | ahead of lqg (draws) |", "|---|---|---|---|---|---|---|---|"]
     for man, rows in draws.items():
         for name, d in rows.items():
             settled = [t for t in d["settling_time"] if t is not None]
             span = (f"{np.median(settled):.3f} | {min(settled):.3f}–{max(settled):.3f}" if settled else "never | –")
+            ahead = "–" if name == "lqg" or "lqg" not in rows else str(ahead_of_lqg(d, rows["lqg"]))
             lines.append(f"| {man} | {LABELS.get(name, name)} | {len(d['settling_time'])} | {span} | "
-                         f"{len(d['settling_time']) - len(settled)} | {max(d['residual_tip_amplitude']) * 1e3:.3f} |")
+                         f"{len(d['settling_time']) - len(settled)} | {max(d['residual_tip_amplitude']) * 1e3:.3f} | "
+                         f"{ahead} |")
     return "\n".join(lines)
+
+
+def ahead_of_lqg(row: Mapping[str, list], lqg: Mapping[str, list]) -> int:
+    """The draws on which `row` settles before `lqg` and leaves less residual than it, draw by draw
+    (a draw that never settles is never ahead; one where lqg never settles is ahead on settling)."""
+    count = 0
+    for t, res, t_lqg, res_lqg in zip(row["settling_time"], row["residual_tip_amplitude"], lqg["settling_time"],
+                                      lqg["residual_tip_amplitude"]):
+        count += int(t is not None and (t_lqg is None or t < t_lqg) and res < res_lqg)
+    return count
 
 
 def report(runs: Mapping[str, Mapping[str, SensorRun]]) -> dict[str, Any]:
@@ -242,6 +274,9 @@ def main(argv=None) -> int:
                         help="write the figure of the true and estimated v_t of lqg on the paper manoeuvre (PNG)")
     parser.add_argument("--policy", metavar="RUN", default=None,
                         help="a trained run (e.g. agents/pretrained_sensors) as the row ppo, and in the figure")
+    parser.add_argument("--on-estimate", metavar="RUN", default=None,
+                        help="a full-state run (e.g. agents/pretrained) fed lqg's Kalman estimate, as the row ppo_kf "
+                             "(and on the state, as ppo_state)")
     parser.add_argument("--noise-draws", type=int, default=0, metavar="N",
                         help="also run lqg (and --policy) on every manoeuvre at reset seeds 0..N-1, one sensor "
                              "noise draw each: the settling time's median and range (>= 1; default 0: off)")
@@ -268,7 +303,19 @@ def main(argv=None) -> int:
             learned = load_policy(args.policy)
         except ValueError as exc:
             parser.error(f"--policy {args.policy}: {exc}")
-    runs = run_all(learned=learned)
+    estimated = None
+    if args.on_estimate is not None:
+        from .policy import load_policy
+
+        try:
+            full_state = load_policy(args.on_estimate)
+        except ValueError as exc:
+            parser.error(f"--on-estimate {args.on_estimate}: {exc}")
+        if full_state.env_kwargs.get("observation", "state") != "state":
+            parser.error(f"--on-estimate {args.on_estimate}: expected a run on the state observation, got "
+                         f"observation={full_state.env_kwargs['observation']!r}")
+        estimated = EstimatedStatePolicy(full_state)
+    runs = run_all(learned=learned, estimated=estimated)
     result = report(runs)
     print(f"variants (sensor settings): {json.dumps(VARIANTS)}\n")
     print(table(result))
@@ -277,7 +324,7 @@ def main(argv=None) -> int:
                       title="paper manoeuvre, default sensors: lqg" + (" and the learned sensor policy" if learned else ""))
         print(f"\nfigure: {args.figure}")
     if args.noise_draws:
-        result["noise_draws"] = noise_draws(args.noise_draws, learned=learned)
+        result["noise_draws"] = noise_draws(args.noise_draws, learned=learned, estimated=estimated)
         print(f"\nOver {args.noise_draws} sensor noise draws (reset seeds 0..{args.noise_draws - 1}):\n")
         print(noise_table(result["noise_draws"]))
     if args.speed:

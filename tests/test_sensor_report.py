@@ -119,7 +119,7 @@ def test_noise_draws_repeat_the_table_at_reset_seed_0_and_differ_after_it():
     assert d["residual_tip_amplitude"][2] == seed2["residual_tip_amplitude"]
     rows = sensor_report.noise_table(draws).splitlines()
     assert len(rows) == 3 and rows[2].startswith("| short | lqg | 3 | ")
-    assert rows[2].endswith(f" | {max(d['residual_tip_amplitude']) * 1e3:.3f} |")
+    assert rows[2].endswith(f" | {max(d['residual_tip_amplitude']) * 1e3:.3f} | – |")
 
 
 @pytest.mark.parametrize("draws", [0, -1, 2.5, True])

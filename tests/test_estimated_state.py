@@ -1,0 +1,110 @@
+"""`EstimatedStatePolicy`: a full-state policy fed the Kalman estimate of the sensor observation (certainty
+equivalence); `lqg` is the LQR on it, and the shipped full-state policy runs on it from the sensors."""
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+import flexlink_gym  # noqa: F401
+from agents import sensor_report
+from agents.baselines import EstimatedStatePolicy, LQGPolicy, LQRPolicy
+from agents.rollout import rollout
+from flexlink_gym.manoeuvres import PAPER_MANOEUVRE, Manoeuvre
+from flexlink_gym.sensors import SensorLayout
+from flexlink_gym.task import ObservationLayout
+
+SHORT = Manoeuvre(theta0=0.0, target=0.2, duration=0.1, horizon=0.3, residual_window=0.1)  # 60 control steps
+SENSORS = {"observation": "sensors", "sensors": {}}
+ROOT = Path(__file__).resolve().parents[1]
+
+
+class Recorder:
+    """A full-state policy that records what it is fed and answers with the LQR's torque."""
+
+    def __init__(self, has_memory: bool):
+        self.lqr, self.has_memory, self.seen = LQRPolicy(), has_memory, []
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        self.seen.append((np.array(obs), state, None if episode_start is None else np.array(episode_start)))
+        u, _ = self.lqr.predict(obs)
+        return u, (len(self.seen) if self.has_memory else state)
+
+
+def test_the_lqr_on_the_estimate_is_lqg_bit_for_bit():
+    """EstimatedStatePolicy(LQRPolicy()) and LQGPolicy() drive the same sensor episode (reset seed 3: the same
+    noise) to the same torques, bit for bit, and end in the same filter state."""
+    ours = rollout(EstimatedStatePolicy(LQRPolicy()), SHORT, SENSORS, seed=3)
+    lqg = rollout(LQGPolicy(), SHORT, SENSORS, seed=3)
+    assert np.array_equal(ours.torque, lqg.torque) and len(ours.torque) == 60
+    assert ours.metrics == lqg.metrics
+
+
+@pytest.mark.parametrize("memory", [False, True])
+def test_the_policy_is_fed_the_estimate_then_the_task_features(memory):
+    """Each call feeds the policy [x̂ (the filter's estimate after this observation), target, θ0, time, τ_prev]
+    in the state layout; a policy with memory gets its own state back in the pair and `episode_start`, and a
+    starting row restarts the filter at rest at its θ0."""
+    inner = Recorder(memory)
+    policy = EstimatedStatePolicy(inner)
+    lay, state_lay = SensorLayout(), ObservationLayout(2)
+    obs = np.array([[0.01, 2e-5, 0.2, 0.0, 0.0, 1.0], [0.3, -1e-5, -0.4, 0.3, 0.0, -2.0]], np.float32)
+    _, state = policy.predict(obs, None, np.array([True, True]))
+    obs2 = obs.copy()
+    obs2[:, lay.time] = 0.005
+    torque, state2 = policy.predict(obs2, state, np.array([False, True]))
+    filter_state = state2[0] if memory else state2
+    fed, inner_state, starts = inner.seen[-1]
+    assert fed.shape == (2, state_lay.size) and torque.shape == (2, 1)
+    for row in range(2):
+        kf = policy.kalman_filter(float(obs2[row, lay.target]))
+        assert np.array_equal(fed[row, state_lay.state], kf.estimate(filter_state[row:row + 1])[0])
+    assert np.array_equal(fed[:, state_lay.target:], obs2[:, lay.target:].astype(np.float64))
+    assert np.array_equal(filter_state[1], policy.kalman_filter(float(obs2[1, lay.target])).initial_state(float(obs2[1, lay.theta0]))[0])  # restarted
+    first = state[0] if memory else state
+    assert not np.array_equal(filter_state[0], first[0])  # corrected by its readings and τ_prev
+    if memory:
+        assert inner_state == 1 and state2[1] == 2 and starts.tolist() == [False, True]
+
+
+def test_bad_observations_are_refused():
+    policy = EstimatedStatePolicy(LQRPolicy())
+    with pytest.raises(ValueError, match=r"obs has shape \(10,\): expected \(6,\) or \(N, 6\)"):
+        policy.predict(np.zeros(10))
+    with pytest.raises(ValueError, match="non-finite"):
+        policy.predict(np.full(6, np.nan))
+
+
+def test_the_shipped_full_state_policy_runs_from_the_sensors():
+    """agents/pretrained on lqg's estimate (default sensors, reset seed 0) settles the paper manoeuvre within
+    1.15x of itself on the state, with less residual than lqg, and ends within the 2 mrad band; on the state its
+    numbers are those of its committed evaluation."""
+    from agents.policy import load_policy
+
+    full_state = load_policy(ROOT / "agents" / "pretrained")
+    policy = EstimatedStatePolicy(full_state)
+    assert policy.env_kwargs["observation"] == "sensors"
+    runs = sensor_report.run_all({"paper_manoeuvre": PAPER_MANOEUVRE}, ("lqg",), estimated=policy)
+    got = sensor_report.report(runs)["manoeuvres"]["paper_manoeuvre"]
+    shipped = json.loads((ROOT / "agents" / "pretrained" / "evaluation" / "evaluation.json").read_text())
+    assert got["ppo_state"]["settling_time"] == pytest.approx(shipped["paper_manoeuvre"]["ppo"]["settling_time"])
+    assert got["ppo_kf"]["settling_time"] <= 1.15 * got["ppo_state"]["settling_time"]
+    assert got["ppo_kf"]["settling_time"] < got["lqg"]["settling_time"]
+    assert got["ppo_kf"]["residual_tip_amplitude"] < got["lqg"]["residual_tip_amplitude"]
+    assert got["ppo_kf"]["final_angle_error"] <= 2e-3
+
+
+def test_ahead_of_lqg_counts_draw_by_draw():
+    """A draw counts when the row settles earlier and leaves less residual on that same draw."""
+    row = {"settling_time": [0.2, 0.3, None, 0.2], "residual_tip_amplitude": [1e-4, 1e-4, 1e-4, 5e-4]}
+    lqg = {"settling_time": [0.4, 0.25, 0.4, None], "residual_tip_amplitude": [2e-4, 2e-4, 2e-4, 4e-4]}
+    assert sensor_report.ahead_of_lqg(row, lqg) == 1  # draw 0; 1 settles later, 2 never, 3 more residual
+    table = sensor_report.noise_table({"m": {"lqg": lqg, "ppo_kf": row}}).splitlines()
+    assert table[2].startswith("| m | lqg | 4 | ") and table[2].endswith(" | 0.400 | – |")
+    assert table[3].endswith(" | 1 | 0.500 | 1 |")  # one draw never settles; worst residual 0.5 mm
+
+
+def test_on_estimate_refuses_a_sensor_run():
+    with pytest.raises(SystemExit):
+        sensor_report.main(["--on-estimate", str(ROOT / "agents" / "pretrained_sensors")])
