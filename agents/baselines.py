@@ -160,21 +160,25 @@ class EstimatedStatePolicy:
     `task.ObservationLayout`, e.g. `agents.load_policy` of a full-state run or `LQRPolicy`) is fed
     the estimate x̂ of `flexlink_gym.estimation.SensorKalmanFilter` (one filter and gain per
     target, designed on `params`) in place of [θ, a, θ̇, ȧ], with the sensor observation's task
-    features (target, θ0, time, τ_prev) after it: certainty equivalence.
+    features (target, θ0, time, τ_prev) after it: certainty equivalence. With `plants` (a link whose
+    payload is unknown) the estimate is that of `estimation.KalmanFilterBank` over those candidates.
 
     FlexLink-v0 must be made with `observation="sensors", sensors=sensors`. The recurrent state
-    (SB3's protocol) is the filter state, an array (N, 2+2n+delay_steps), or the pair (filter
+    (SB3's protocol) is the filter state, an array (N, kalman_filter(target).memory_size), or the pair (filter
     state, `policy`'s state) when `policy` has memory (`has_memory`). Rows with `episode_start`
     (or every row when `state` is None) start at rest at the θ0 of their observation, the others
     are corrected with the readings and τ_prev of theirs.
     """
 
     def __init__(self, policy, params: LinkParams | dict | None = None, sensors=None,
-                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise=None):
+                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise=None, plants=None):
         from flexlink_gym.estimation import KalmanNoise
         from flexlink_gym.sensors import SensorLayout, SensorSettings
 
+        if plants is not None and params is not None:
+            raise ValueError("params and plants are both given: expected one plant (params) or a bank (plants)")
         self.policy = policy
+        self.plants = None if plants is None else tuple(LinkParams.coerce(p) for p in plants)
         self.params, self.sensors = LinkParams.coerce(params), SensorSettings.coerce(sensors)
         self.layout = SensorLayout(self.sensors.accelerometer)
         self.control_dt, self.sim_dt = control_dt, sim_dt
@@ -189,12 +193,16 @@ class EstimatedStatePolicy:
                 "sensors": dataclasses.asdict(self.sensors)}
 
     def kalman_filter(self, target: float):
-        from flexlink_gym.estimation import SensorKalmanFilter
+        """The filter about `target` [rad]: a `SensorKalmanFilter` of `params`, or a `KalmanFilterBank` of `plants`."""
+        from flexlink_gym.estimation import KalmanFilterBank, SensorKalmanFilter
 
         key = float(target)
         if key not in self._filters:
-            self._filters[key] = SensorKalmanFilter(self.params, key, self.sensors, self.control_dt, self.sim_dt,
-                                                    self.noise)
+            if self.plants is None:
+                kf = SensorKalmanFilter(self.params, key, self.sensors, self.control_dt, self.sim_dt, self.noise)
+            else:
+                kf = KalmanFilterBank(self.plants, key, self.sensors, self.control_dt, self.sim_dt, self.noise)
+            self._filters[key] = kf
         return self._filters[key]
 
     def estimate(self, obs2: np.ndarray, state, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -209,7 +217,7 @@ class EstimatedStatePolicy:
             rows = np.flatnonzero(inverse.ravel() == k)
             kf = self.kalman_filter(tf)
             if new_state is None:
-                new_state, x_hat = np.empty((N, kf.state_size + kf.delay)), np.empty((N, kf.state_size))
+                new_state, x_hat = np.empty((N, kf.memory_size)), np.empty((N, kf.state_size))
             fresh, going = rows[starts[rows]], rows[~starts[rows]]
             if fresh.size:
                 new_state[fresh] = kf.initial_state(theta0[fresh])

@@ -102,7 +102,7 @@ class SensorKalmanFilter:
     def initial_state(self, theta0) -> np.ndarray:
         """Filter states (B, S + d) at rest in static equilibrium at θ0 (B,) [rad], held."""
         theta0 = np.atleast_1d(np.asarray(theta0, np.float64))
-        out = np.empty((theta0.size, self.state_size + self.delay))
+        out = np.empty((theta0.size, self.memory_size))
         for b, th in enumerate(theta0):
             out[b, :self.state_size] = self.link.static_state(float(th))
         out[:, self.state_size:] = self.link.holding_torque(theta0)[:, None]
@@ -116,16 +116,103 @@ class SensorKalmanFilter:
             core.step_inplace(x, np.ascontiguousarray(state[:, S + j]), self.control_dt, self.substeps, self.coef)
         return x
 
+    @property
+    def memory_size(self) -> int:
+        """Entries of one row of the filter state: S + d."""
+        return self.state_size + self.delay
+
     def update(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> np.ndarray:
         """New filter states after a step: `torque` (B,) [N·m] was applied since the last update and
         `readings` (B, M) are the sensor entries of the observation that followed."""
+        return self.correct(state, torque, readings)[0]
+
+    def correct(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(`update`'s new filter states, the innovations (B, M): the readings less their prediction)."""
         S = self.state_size
         state = np.array(state, dtype=np.float64)
         history = np.concatenate([state[:, S:], np.asarray(torque, np.float64).reshape(-1, 1)], axis=1)
         tau_then = np.ascontiguousarray(history[:, 0])  # the torque of the step that reached x_{k−d}
         x = np.ascontiguousarray(state[:, :S])
         core.step_inplace(x, tau_then, self.control_dt, self.substeps, self.coef)
-        x += (np.asarray(readings, np.float64) - self.measure(x, tau_then)) @ self.K.T
+        innovation = np.asarray(readings, np.float64) - self.measure(x, tau_then)
+        x += innovation @ self.K.T
         state[:, :S] = x
         state[:, S:] = history[:, 1:]
-        return state
+        return state, innovation
+
+
+class KalmanFilterBank:
+    """Multiple-model estimation over candidate plants (a grid of tip payloads, say) that the link may be.
+
+    One `SensorKalmanFilter` per plant runs on the same readings and torques. Each plant's
+    probability is updated by the Gaussian likelihood of its filter's innovation ν, with the
+    covariance of its steady-state gain, S = C P Cᵀ + R:
+
+        ln p_j += −½ (νᵀ S_j⁻¹ ν + ln det S_j),   then normalised and floored at `floor`
+
+    The floor lets a plant ruled out early come back. The estimate is the probability-weighted
+    mean of the filters' estimates. Every filter starts at rest in its own plant's static
+    equilibrium at θ0, so the first strain readings already weigh the payload by its sag.
+
+    The same interface as `SensorKalmanFilter` (`initial_state`, `update`, `estimate`,
+    `memory_size`). A state row is each filter's state (S + d entries, in plant order), then the
+    J log-probabilities.
+    """
+
+    def __init__(self, plants, target: float, sensors: sensor_model.SensorSettings | dict | None = None,
+                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise: KalmanNoise = KalmanNoise(),
+                 floor: float = 1e-6):
+        plants = list(plants)
+        if not plants:
+            raise ValueError("plants=[] is invalid: expected at least one plant (LinkParams or dict)")
+        self.floor = check_real("floor", floor, 0.0, 1.0 / len(plants), low_open=True)
+        self.filters = [SensorKalmanFilter(p, target, sensors, control_dt, sim_dt, noise) for p in plants]
+        first = self.filters[0]
+        if any(f.link.n != first.link.n for f in self.filters):
+            raise ValueError("plants have different n_modes: expected one number of modes for every plant")
+        self.target, self.state_size, self.delay = first.target, first.state_size, first.delay
+        self.width = first.memory_size
+        self.memory_size = len(plants) * self.width + len(plants)
+        self._inv, self._logdet = [], []
+        for f in self.filters:
+            innovation_cov = f.C @ f.P @ f.C.T + f.R
+            self._inv.append(np.linalg.inv(innovation_cov))
+            self._logdet.append(np.linalg.slogdet(innovation_cov)[1])
+
+    def _parts(self, state: np.ndarray):
+        J, W = len(self.filters), self.width
+        return [state[:, j * W:(j + 1) * W] for j in range(J)], state[:, J * W:]
+
+    def initial_state(self, theta0) -> np.ndarray:
+        """Bank states (B, memory_size) at rest at θ0 (B,) [rad], every plant equally probable."""
+        parts = [f.initial_state(theta0) for f in self.filters]
+        logp = np.full((parts[0].shape[0], len(self.filters)), -np.log(len(self.filters)))
+        return np.concatenate(parts + [logp], axis=1)
+
+    def update(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> np.ndarray:
+        """New bank states after a step (see `SensorKalmanFilter.update`)."""
+        parts, logp = self._parts(np.asarray(state, dtype=np.float64))
+        new, logp = [], np.array(logp, dtype=np.float64)
+        for j, (f, part) in enumerate(zip(self.filters, parts)):
+            corrected, nu = f.correct(part, torque, readings)
+            new.append(corrected)
+            logp[:, j] -= 0.5 * (np.einsum("bi,ij,bj->b", nu, self._inv[j], nu) + self._logdet[j])
+        logp -= _logsumexp(logp)
+        logp = np.maximum(logp, np.log(self.floor))
+        logp -= _logsumexp(logp)
+        return np.concatenate(new + [logp], axis=1)
+
+    def probabilities(self, state: np.ndarray) -> np.ndarray:
+        """Each plant's probability (B, J)."""
+        return np.exp(self._parts(np.asarray(state, dtype=np.float64))[1])
+
+    def estimate(self, state: np.ndarray) -> np.ndarray:
+        """x̂_k (B, S): the probability-weighted mean of the filters' estimates."""
+        parts, _ = self._parts(np.asarray(state, dtype=np.float64))
+        p = self.probabilities(state)
+        return sum(p[:, j:j + 1] * f.estimate(part) for j, (f, part) in enumerate(zip(self.filters, parts)))
+
+
+def _logsumexp(logp: np.ndarray) -> np.ndarray:
+    top = logp.max(axis=1, keepdims=True)
+    return top + np.log(np.exp(logp - top).sum(axis=1, keepdims=True))

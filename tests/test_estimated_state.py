@@ -108,3 +108,91 @@ def test_ahead_of_lqg_counts_draw_by_draw():
 def test_on_estimate_refuses_a_sensor_run():
     with pytest.raises(SystemExit):
         sensor_report.main(["--on-estimate", str(ROOT / "agents" / "pretrained_sensors")])
+
+
+# ---------------------------------------------------------------------------------------------
+# the filter bank over payloads
+
+def _bank_run(bank_ratios, true_ratio, steps=40, seed=0):
+    """Drive a noisy sensor env on the payload plant `true_ratio` with the LQR on the bank's estimate; returns
+    (bank, its state after each observation)."""
+    import gymnasium as gym
+
+    from agents.payload_report import plant
+
+    policy = EstimatedStatePolicy(LQRPolicy(), plants=[plant(r, 0.0) for r in bank_ratios])
+    env = gym.make("FlexLink-v0", observation="sensors", params=plant(true_ratio, 0.0))
+    obs, _ = env.reset(seed=seed, options={"theta0": 0.0, "target": 0.3})
+    states, state = [], None
+    for k in range(steps):
+        torque, state = policy.predict(obs, state, np.array([k == 0]))
+        states.append(state)
+        obs, *_ = env.step(np.asarray(torque, np.float32).reshape(1))
+    return policy.kalman_filter(float(obs[SensorLayout().target])), states
+
+
+def test_the_bank_finds_the_payload_it_holds_from_the_sag():
+    """On a plant whose payload (0.3 of the link's mass) is one of the bank's (0, 0.3, 0.6), the probability of
+    that plant passes 0.99 within 3 steps and stays there: the root strain of the sagging link tells the
+    payloads apart (a tip load of 0.3 of the link's mass adds P·L·h/(2EI) = 6.4e-4 of static root strain,
+    640x the 1 µε noise)."""
+    bank, states = _bank_run((0.0, 0.3, 0.6), 0.3)
+    p = np.array([bank.probabilities(s)[0] for s in states])
+    assert np.allclose(p.sum(axis=1), 1.0)
+    assert np.all(p[3:, 1] > 0.99) and np.allclose(p[0], 1 / 3)
+    x_mid = bank.filters[1].estimate(bank._parts(states[-1])[0][1])
+    assert np.allclose(bank.estimate(states[-1]), x_mid, rtol=0, atol=1e-6 * np.abs(x_mid).max())
+
+
+def test_a_bank_of_one_plant_is_that_plants_filter():
+    from flexlink_gym.estimation import KalmanFilterBank, SensorKalmanFilter
+
+    bank = KalmanFilterBank([None], 0.3)
+    kf = SensorKalmanFilter(None, 0.3)
+    state_b, state_k = bank.initial_state([0.0]), kf.initial_state([0.0])
+    readings = np.array([[0.002, 1e-5]])
+    for torque in (5.0, 3.0, -1.0):
+        state_b, state_k = bank.update(state_b, [torque], readings), kf.update(state_k, [torque], readings)
+    assert np.array_equal(bank.estimate(state_b), kf.estimate(state_k))
+    assert bank.memory_size == kf.memory_size + 1 and bank.probabilities(state_b)[0, 0] == 1.0
+
+
+def test_bad_banks_are_refused():
+    from flexlink_gym.estimation import KalmanFilterBank
+
+    with pytest.raises(ValueError, match=r"plants=\[\] is invalid"):
+        KalmanFilterBank([], 0.3)
+    with pytest.raises(ValueError, match="floor"):
+        KalmanFilterBank([None, None], 0.3, floor=0.6)
+    with pytest.raises(ValueError, match="params and plants are both given"):
+        EstimatedStatePolicy(LQRPolicy(), params={}, plants=[None])
+
+
+def test_the_default_bank_holds_the_nominal_link_and_no_report_payload():
+    from agents import payload_report as pr
+
+    assert pr.bank_ratios(8) == pr.BANK_PAYLOAD_RATIOS and len(pr.BANK_PAYLOAD_RATIOS) == 8
+    report_ratios = (set(pr.GRID_PAYLOAD_RATIOS) | set(pr.HELDOUT_PAYLOAD_RATIOS)) - {0.0}  # 0: the nominal link
+    assert pr.bank_ratios(8)[0] == 0.0
+    for n in (8, 30, 60):
+        assert min(abs(r - q) for r in pr.bank_ratios(n) for q in report_ratios) > 1e-3
+    for bad in (1, 0, 2.5, True):
+        with pytest.raises(ValueError, match=rf"plants={bad!r} is invalid"):
+            pr.bank_ratios(bad)
+    with pytest.raises(SystemExit):
+        pr.main(["--on-estimate", str(ROOT / "agents" / "pretrained_payload"), "--bank-plants", "1"])
+
+
+def test_on_estimate_rows_on_one_payload_point():
+    """payload_report's rows for a full-state policy (here the LQR): ppo_kf_true is built on the point's own plant
+    and equals EstimatedStatePolicy(params=that plant) run directly; ppo_kf runs the bank."""
+    from agents import payload_report as pr
+    from agents.baselines import LQIPolicy, AdaptiveLQRPolicy
+
+    params = pr.plant(0.3, 0.01)
+    rows = pr.estimated_rows(LQRPolicy())
+    policies = {"lqr": LQRPolicy(), "lqi": LQIPolicy(), "adaptive_lqr": AdaptiveLQRPolicy()}
+    got = pr.evaluate_point(params, SHORT, policies, rows)
+    direct = rollout(EstimatedStatePolicy(LQRPolicy(), params=params), SHORT, SENSORS, params).metrics
+    assert got["ppo_kf_true"] == dict(direct)
+    assert set(got) >= {"ppo_kf", "ppo_kf_true", "lqi"} and got["ppo_kf"] != got["ppo_kf_true"]
