@@ -134,8 +134,8 @@ def _bank_run(bank_ratios, true_ratio, steps=40, seed=0):
 def test_the_bank_finds_the_payload_it_holds_from_the_sag():
     """On a plant whose payload (0.3 of the link's mass) is one of the bank's (0, 0.3, 0.6), the probability of
     that plant passes 0.99 within 3 steps and stays there: the root strain of the sagging link tells the
-    payloads apart (a tip load of 0.3 of the link's mass adds P·L·h/(2EI) = 6.4e-4 of static root strain,
-    640x the 1 µε noise)."""
+    payloads apart (a tip load of 0.3 of the link's mass adds P·L·h/(2EI) = 1.3e-4 of static root strain,
+    130x the 1 µε noise)."""
     bank, states = _bank_run((0.0, 0.3, 0.6), 0.3)
     p = np.array([bank.probabilities(s)[0] for s in states])
     assert np.allclose(p.sum(axis=1), 1.0)
