@@ -382,12 +382,9 @@ def main(argv=None) -> int:
         from .policy import load_policy
 
         try:
-            full_state = load_policy(args.on_estimate)
+            full_state = load_policy(args.on_estimate, sensors={}).policy
         except ValueError as exc:
             parser.error(f"--on-estimate {args.on_estimate}: {exc}")
-        if full_state.env_kwargs.get("observation", "state") != "state":
-            parser.error(f"--on-estimate {args.on_estimate}: expected a run on the state observation, got "
-                         f"observation={full_state.env_kwargs['observation']!r}")
         if args.bank_plants < 2:
             parser.error(f"--bank-plants={args.bank_plants!r} is invalid: expected an integer >= 2")
         learned.update(estimated_rows(full_state, args.bank_plants))

@@ -30,6 +30,12 @@ A run with a privileged critic (`CriticState` last in its `env_wrapper`, `policy
 PrivilegedCriticPolicy`) trained on observations with the true state appended for its critic; its
 actor never reads those entries, so `predict` fills them with zeros and runs from the raw
 observation alone (a sensor run: from the sensors alone).
+
+A full-state run also runs from the sensors: `load_policy(run, sensors={})` (or a dict of
+`flexlink_gym.sensors.SensorSettings`) returns it fed the Kalman estimate of the state that `lqg`
+uses (`agents.baselines.EstimatedStatePolicy`: certainty equivalence, the nominal link). Its
+`predict` takes the sensor observation and threads the filter state as SB3's `state`, and its
+`env_kwargs` are the run's with that sensor observation.
 """
 
 from __future__ import annotations
@@ -170,7 +176,7 @@ def _make_env(env_kwargs: Mapping[str, Any]):
 
 
 def load_policy(run_dir: str | Path, model_file: str | None = None, device: str = "cpu",
-                trusted: bool = False) -> FlexLinkPolicy:
+                trusted: bool = False, sensors: Mapping[str, Any] | None = None):
     """The policy of a training run directory (model.zip, vecnormalize.json, config.yml).
 
     model_file: another model of the run, relative to it or by name ("last_model.zip",
@@ -183,6 +189,10 @@ def load_policy(run_dir: str | Path, model_file: str | None = None, device: str 
     torch.load(weights_only=True). A run that holds pickles (*.pkl) is refused unless trusted=True,
     which unpickles its statistics and the model's entries as SB3 and RL Zoo do: only for a run
     directory whose author you trust.
+
+    sensors: None for the run's own observation (a `FlexLinkPolicy`); a dict of sensor settings ({}
+    for the defaults) drives a full-state run from those sensors through the Kalman filter (an
+    `EstimatedStatePolicy` around it; ValueError for a run that observes the sensors itself).
     """
     from .run_files import load_model, load_statistics, refuse_pickles, statistics_venv
 
@@ -209,7 +219,15 @@ def load_policy(run_dir: str | Path, model_file: str | None = None, device: str 
     elif hp.get("normalize"):
         raise ValueError(f"run_dir={str(run_dir)!r} is invalid: the run normalises observations but has no "
                          f"{stats_path.relative_to(run.root)} for {model_path.relative_to(run.root)}")
-    return FlexLinkPolicy(model, vecnormalize, env_kwargs, agent)
+    policy = FlexLinkPolicy(model, vecnormalize, env_kwargs, agent)
+    if sensors is None:
+        return policy
+    if env_kwargs.get("observation", "state") != "state":
+        raise ValueError(f"sensors={dict(sensors)!r} is invalid for run_dir={str(run_dir)!r}: the run observes "
+                         f"observation={env_kwargs['observation']!r}; expected a run on the state observation")
+    from .baselines import EstimatedStatePolicy
+
+    return EstimatedStatePolicy(policy, sensors=sensors)
 
 
 def _unpickle_statistics(path: Path, venv):

@@ -34,8 +34,8 @@ same episodes as the row `ppo`, through the same loop, in the run's own env kwar
 settings) with randomisation off.
 
 **A full-state policy on the Kalman estimate** (`--on-estimate RUN`, e.g. agents/pretrained): the
-row `ppo_kf` is `load_policy(RUN)` fed `lqg`'s estimate x̂ in place of the state it was trained on
-(`agents.baselines.EstimatedStatePolicy`, certainty equivalence: the same filter as `lqg`, default
+row `ppo_kf` is `load_policy(RUN, sensors={})`: the run fed `lqg`'s estimate x̂ in place of the state it was
+trained on (`agents.baselines.EstimatedStatePolicy`, certainty equivalence: the same filter as `lqg`, default
 sensors), in the run's env kwargs with the sensor observation. Its settling times are set beside
 those of the same run on the state observation: `--on-estimate` adds the row `ppo_state` too.
 
@@ -308,13 +308,9 @@ def main(argv=None) -> int:
         from .policy import load_policy
 
         try:
-            full_state = load_policy(args.on_estimate)
+            estimated = load_policy(args.on_estimate, sensors=VARIANTS["lqg"])
         except ValueError as exc:
             parser.error(f"--on-estimate {args.on_estimate}: {exc}")
-        if full_state.env_kwargs.get("observation", "state") != "state":
-            parser.error(f"--on-estimate {args.on_estimate}: expected a run on the state observation, got "
-                         f"observation={full_state.env_kwargs['observation']!r}")
-        estimated = EstimatedStatePolicy(full_state)
     runs = run_all(learned=learned, estimated=estimated)
     result = report(runs)
     print(f"variants (sensor settings): {json.dumps(VARIANTS)}\n")

@@ -82,9 +82,9 @@ def test_the_shipped_full_state_policy_runs_from_the_sensors():
     numbers are those of its committed evaluation."""
     from agents.policy import load_policy
 
-    full_state = load_policy(ROOT / "agents" / "pretrained")
-    policy = EstimatedStatePolicy(full_state)
-    assert policy.env_kwargs["observation"] == "sensors"
+    policy = load_policy(ROOT / "agents" / "pretrained", sensors={})
+    assert isinstance(policy, EstimatedStatePolicy) and not policy.has_memory
+    assert policy.env_kwargs["observation"] == "sensors" and policy.env_kwargs["sensors"]["encoder_counts"] == 8192
     runs = sensor_report.run_all({"paper_manoeuvre": PAPER_MANOEUVRE}, ("lqg",), estimated=policy)
     got = sensor_report.report(runs)["manoeuvres"]["paper_manoeuvre"]
     shipped = json.loads((ROOT / "agents" / "pretrained" / "evaluation" / "evaluation.json").read_text())
@@ -105,9 +105,35 @@ def test_ahead_of_lqg_counts_draw_by_draw():
     assert table[3].endswith(" | 1 | 0.500 | 1 |")  # one draw never settles; worst residual 0.5 mm
 
 
-def test_on_estimate_refuses_a_sensor_run():
+def test_a_sensor_run_is_refused_on_the_estimate():
+    from agents.policy import load_policy
+
+    with pytest.raises(ValueError, match=r"sensors=\{\} is invalid for run_dir=.*observation='sensors'"):
+        load_policy(ROOT / "agents" / "pretrained_sensors", sensors={})
     with pytest.raises(SystemExit):
         sensor_report.main(["--on-estimate", str(ROOT / "agents" / "pretrained_sensors")])
+
+
+def test_a_history_policy_runs_on_the_estimate():
+    """agents/pretrained_payload (a history of 8 steps: memory) from the sensors: its state is the pair (filter
+    state, history), and the episode through `agents.rollout` equals one stepped by hand with that pair."""
+    import gymnasium as gym
+
+    from agents.policy import load_policy
+
+    policy = load_policy(ROOT / "agents" / "pretrained_payload", sensors={})
+    assert policy.has_memory
+    run = rollout(policy, SHORT, policy.env_kwargs)
+    kwargs = {k: v for k, v in policy.env_kwargs.items() if not k.endswith("_range")}
+    env = gym.make("FlexLink-v0", **kwargs, episode_duration=SHORT.horizon)
+    obs, _ = env.reset(seed=0, options={"theta0": SHORT.theta0, "target": SHORT.target})
+    state, torques = None, []
+    for k in range(len(run.torque)):
+        torque, state = policy.predict(obs, state, np.array([k == 0]))
+        assert isinstance(state, tuple) and state[0].shape == (1, 6) and state[1].shape[0] == 1
+        obs, _, terminated, truncated, info = env.step(np.asarray(torque, np.float32).reshape(1))
+        torques.append(info["torque"])
+    assert np.array_equal(np.array(torques), run.torque)
 
 
 # ---------------------------------------------------------------------------------------------
