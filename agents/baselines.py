@@ -160,8 +160,9 @@ class EstimatedStatePolicy:
     `task.ObservationLayout`, e.g. `agents.load_policy` of a full-state run or `LQRPolicy`) is fed
     the estimate x̂ of `flexlink_gym.estimation.SensorKalmanFilter` (one filter and gain per
     target, designed on `params`) in place of [θ, a, θ̇, ȧ], with the sensor observation's task
-    features (target, θ0, time, τ_prev) after it: certainty equivalence. With `plants` (a link whose
-    payload is unknown) the estimate is that of `estimation.KalmanFilterBank` over those candidates.
+    features (target, θ0, time, τ_prev) after it: certainty equivalence. With `identify_payload` (a link
+    whose payload is unknown) the filter is `estimation.PayloadIdentifyingFilter` on `params`: the
+    payload is identified from the static root strain of each episode's first observation.
 
     FlexLink-v0 must be made with `observation="sensors", sensors=sensors`. The recurrent state
     (SB3's protocol) is the filter state, an array (N, kalman_filter(target).memory_size), or the pair (filter
@@ -171,14 +172,13 @@ class EstimatedStatePolicy:
     """
 
     def __init__(self, policy, params: LinkParams | dict | None = None, sensors=None,
-                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise=None, plants=None):
+                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise=None, identify_payload: bool = False):
         from flexlink_gym.estimation import KalmanNoise
         from flexlink_gym.sensors import SensorLayout, SensorSettings
 
-        if plants is not None and params is not None:
-            raise ValueError("params and plants are both given: expected one plant (params) or a bank (plants)")
-        self.policy = policy
-        self.plants = None if plants is None else tuple(LinkParams.coerce(p) for p in plants)
+        if not isinstance(identify_payload, (bool, np.bool_)):
+            raise ValueError(f"identify_payload={identify_payload!r} is invalid: expected True or False")
+        self.policy, self.identify_payload = policy, bool(identify_payload)
         self.params, self.sensors = LinkParams.coerce(params), SensorSettings.coerce(sensors)
         self.layout = SensorLayout(self.sensors.accelerometer)
         self.control_dt, self.sim_dt = control_dt, sim_dt
@@ -193,16 +193,14 @@ class EstimatedStatePolicy:
                 "sensors": dataclasses.asdict(self.sensors)}
 
     def kalman_filter(self, target: float):
-        """The filter about `target` [rad]: a `SensorKalmanFilter` of `params`, or a `KalmanFilterBank` of `plants`."""
-        from flexlink_gym.estimation import KalmanFilterBank, SensorKalmanFilter
+        """The filter about `target` [rad]: a `SensorKalmanFilter` of `params`, or with `identify_payload` a
+        `PayloadIdentifyingFilter` on it."""
+        from flexlink_gym.estimation import PayloadIdentifyingFilter, SensorKalmanFilter
 
         key = float(target)
         if key not in self._filters:
-            if self.plants is None:
-                kf = SensorKalmanFilter(self.params, key, self.sensors, self.control_dt, self.sim_dt, self.noise)
-            else:
-                kf = KalmanFilterBank(self.plants, key, self.sensors, self.control_dt, self.sim_dt, self.noise)
-            self._filters[key] = kf
+            kind = PayloadIdentifyingFilter if self.identify_payload else SensorKalmanFilter
+            self._filters[key] = kind(self.params, key, self.sensors, self.control_dt, self.sim_dt, self.noise)
         return self._filters[key]
 
     def estimate(self, obs2: np.ndarray, state, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -220,7 +218,7 @@ class EstimatedStatePolicy:
                 new_state, x_hat = np.empty((N, kf.memory_size)), np.empty((N, kf.state_size))
             fresh, going = rows[starts[rows]], rows[~starts[rows]]
             if fresh.size:
-                new_state[fresh] = kf.initial_state(theta0[fresh])
+                new_state[fresh] = kf.initial_state(theta0[fresh], readings[fresh])
             if going.size:
                 new_state[going] = kf.update(np.asarray(state)[going], obs2[going, lay.previous_torque],
                                              readings[going])

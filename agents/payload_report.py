@@ -23,10 +23,11 @@ point's plant. `comparison` then counts the points where it is ahead of `lqi` an
 
 **A full-state run from the sensors** (`--on-estimate RUN`, e.g. agents/pretrained_payload): the run is fed
 a Kalman estimate of the state from the default sensors (`agents.baselines.EstimatedStatePolicy`,
-certainty equivalence) on the same points, in two rows. `ppo_kf` estimates with `KalmanFilterBank`
-(`flexlink_gym.estimation`), a multiple-model filter over BANK_PAYLOAD_RATIOS at ξ = BANK_DAMPING: the
-nominal link (0) and none of the report's payload ratios (`--bank-plants N`: N ratios from 0 to 0.6). `ppo_kf_true` estimates with one filter of the point's true plant: it knows the
-payload, so it is a reference, never the row to beat.
+certainty equivalence) on the same points, in two rows. `ppo_kf` identifies the payload from the root
+strain of the episode's first observation, the link at rest, then runs the Kalman filter of that plant
+(`flexlink_gym.estimation.PayloadIdentifyingFilter`), assuming ξ = FILTER_DAMPING. `ppo_kf_true`
+runs the filter of the point's true plant: it knows the payload and the damping, so it is a
+reference, never the row to beat.
 
 **The limits of each grid plant** (`--limits`): that plant's `min_cost` optimum of the paper
 manoeuvre (FlexLink-v0's default reward, disk-cached) gives every controller its `cost_ratio`
@@ -85,10 +86,8 @@ TABLE_METRICS = ("final_angle_error", "residual_tip_amplitude", "settling_time",
                  "torque_variation")
 NEVER = 2.0  # [s] the settling time scored for a run that never settles
 MAX_TORQUE_VARIATION = 300.0  # [N·m] the tuning's constraint (the issue's target)
-#: the candidate plants of `--on-estimate`'s filter bank: payload ratios 0 .. 0.6 in 7 steps of 0.086 (the nominal
-#: link, and no other grid or held-out ratio), at the middle of the payload config's damping range 0 .. 0.03
-BANK_PAYLOAD_RATIOS = tuple(float(r) for r in np.linspace(0.0, 0.6, 8))  # = bank_ratios(8)
-BANK_DAMPING = 0.015
+#: the damping ratio `--on-estimate`'s identifying filter assumes: the middle of the payload config's range 0 .. 0.03
+FILTER_DAMPING = 0.015
 
 
 def plant(ratio: float, damping: float) -> LinkParams:
@@ -108,18 +107,11 @@ class _EstimateRecorder:
         return action, state
 
 
-def bank_ratios(plants: int = len(BANK_PAYLOAD_RATIOS)) -> tuple[float, ...]:
-    """`plants` payload ratios evenly from 0 to 0.6 (BANK_PAYLOAD_RATIOS for 8); ValueError for fewer than 2."""
-    if isinstance(plants, bool) or not isinstance(plants, (int, np.integer)) or plants < 2:
-        raise ValueError(f"plants={plants!r} is invalid: expected an integer >= 2")
-    return tuple(float(r) for r in np.linspace(0.0, 0.6, int(plants)))
-
-
-def estimated_rows(full_state, plants: int = len(BANK_PAYLOAD_RATIOS)) -> dict:
-    """`--on-estimate`'s rows for a full-state policy: `ppo_kf` (the filter bank of `bank_ratios(plants)`) and
-    `ppo_kf_true` (a function of the point's plant: one filter of that plant)."""
-    bank = EstimatedStatePolicy(full_state, plants=[plant(r, BANK_DAMPING) for r in bank_ratios(plants)])
-    return {"ppo_kf": bank, "ppo_kf_true": lambda params: EstimatedStatePolicy(full_state, params=params)}
+def estimated_rows(full_state) -> dict:
+    """`--on-estimate`'s rows for a full-state policy: `ppo_kf` (the payload identified, then its plant's filter)
+    and `ppo_kf_true` (a function of the point's plant: that plant's filter)."""
+    identified = EstimatedStatePolicy(full_state, params=plant(0.0, FILTER_DAMPING), identify_payload=True)
+    return {"ppo_kf": identified, "ppo_kf_true": lambda params: EstimatedStatePolicy(full_state, params=params)}
 
 
 def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict, learned: dict | None = None) -> dict:
@@ -360,11 +352,8 @@ def main(argv=None) -> int:
     parser.add_argument("--model-file", default=None,
                         help="with --policy: another model of the run (last_model.zip, best_model.zip, ...)")
     parser.add_argument("--on-estimate", default=None, metavar="RUN",
-                        help="a full-state run fed a Kalman estimate from the default sensors: rows ppo_kf (a filter "
-                             "bank over payloads) and ppo_kf_true (a filter of the true plant, a reference)")
-    parser.add_argument("--bank-plants", type=int, default=len(BANK_PAYLOAD_RATIOS), metavar="N",
-                        help="with --on-estimate: the bank's candidate payload ratios, N evenly from 0 to 0.6 (>= 2; "
-                             f"default {len(BANK_PAYLOAD_RATIOS)}; an odd N or N - 1 a multiple of 3 puts report points on it)")
+                        help="a full-state run fed a Kalman estimate from the default sensors: rows ppo_kf (the payload "
+                             "identified from the strain at rest) and ppo_kf_true (a filter of the true plant, a reference)")
     parser.add_argument("--limits", action="store_true",
                         help="solve each grid plant's min_cost (and, for --policy, its frontier) for the cost ratios")
     args = parser.parse_args(argv)
@@ -385,9 +374,7 @@ def main(argv=None) -> int:
             full_state = load_policy(args.on_estimate, sensors={}).policy
         except ValueError as exc:
             parser.error(f"--on-estimate {args.on_estimate}: {exc}")
-        if args.bank_plants < 2:
-            parser.error(f"--bank-plants={args.bank_plants!r} is invalid: expected an integer >= 2")
-        learned.update(estimated_rows(full_state, args.bank_plants))
+        learned.update(estimated_rows(full_state))
     if args.json is not None and not (args.json.parent.is_dir() or not args.json.parent.exists()):
         parser.error(f"--json {args.json}: its folder is not a directory")
     if args.tune:

@@ -87,6 +87,8 @@ LABELS = {"lqr": "lqr (full state)", "lqg": "lqg", "lqg_accelerometer": "lqg + a
           "lqg_4096_counts": "lqg, 4096 counts", "lqg_delay_1": "lqg, 1 step delay", "ppo": "ppo (--policy)",
           "ppo_kf": "ppo on the lqg estimate (--on-estimate)", "ppo_state": "ppo on the state (--on-estimate)"}
 ESTIMATE_METRICS = ("estimate_rms_theta", "estimate_rms_tip_deflection", "estimate_rms_theta_dot")
+#: the metrics `noise_draws` keeps of every draw
+DRAW_METRICS = ("settling_time", "residual_tip_amplitude", "final_angle_error", "torque_variation")
 
 
 class EstimateRecorder:
@@ -168,7 +170,7 @@ def run_all(manoeuvres: Mapping[str, Manoeuvre] = EVALUATION_MANOEUVRES,
 
 def noise_draws(draws: int, manoeuvres: Mapping[str, Manoeuvre] = ALL_MANOEUVRES,
                 learned=None, estimated: EstimatedStatePolicy | None = None) -> dict[str, dict[str, dict[str, list]]]:
-    """{manoeuvre: {controller: {"settling_time": [...], "residual_tip_amplitude": [...]}}}: `lqg` (default
+    """{manoeuvre: {controller: {metric: [one value a draw]}}} of DRAW_METRICS: `lqg` (default
     sensors) and the rows of `learned_rows` at reset seeds 0..draws−1 (each another sensor noise sequence;
     `ppo_state` sees no noise, so its draws repeat); a settling time is None where the draw never settles."""
     if isinstance(draws, bool) or not isinstance(draws, (int, np.integer)) or draws < 1:
@@ -180,7 +182,7 @@ def noise_draws(draws: int, manoeuvres: Mapping[str, Manoeuvre] = ALL_MANOEUVRES
         out[m] = {}
         for name, (policy, env_kwargs) in controllers.items():
             metrics = [rollout(policy, man, env_kwargs, seed=seed).metrics for seed in range(int(draws))]
-            out[m][name] = {key: [x[key] for x in metrics] for key in ("settling_time", "residual_tip_amplitude")}
+            out[m][name] = {key: [x[key] for x in metrics] for key in DRAW_METRICS}
     return out
 
 

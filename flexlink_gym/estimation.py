@@ -99,8 +99,8 @@ class SensorKalmanFilter:
         """Noiseless readings (B, M) of states x (B, S) with the torque held over the step that reached them."""
         return sensor_model.measure(x, torque, self.coef, self.gains, self.scfg)
 
-    def initial_state(self, theta0) -> np.ndarray:
-        """Filter states (B, S + d) at rest in static equilibrium at θ0 (B,) [rad], held."""
+    def initial_state(self, theta0, readings=None) -> np.ndarray:
+        """Filter states (B, S + d) at rest in static equilibrium at θ0 (B,) [rad], held (`readings`: unused)."""
         theta0 = np.atleast_1d(np.asarray(theta0, np.float64))
         out = np.empty((theta0.size, self.memory_size))
         for b, th in enumerate(theta0):
@@ -124,95 +124,114 @@ class SensorKalmanFilter:
     def update(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> np.ndarray:
         """New filter states after a step: `torque` (B,) [N·m] was applied since the last update and
         `readings` (B, M) are the sensor entries of the observation that followed."""
-        return self.correct(state, torque, readings)[0]
-
-    def correct(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(`update`'s new filter states, the innovations (B, M): the readings less their prediction)."""
         S = self.state_size
         state = np.array(state, dtype=np.float64)
         history = np.concatenate([state[:, S:], np.asarray(torque, np.float64).reshape(-1, 1)], axis=1)
         tau_then = np.ascontiguousarray(history[:, 0])  # the torque of the step that reached x_{k−d}
         x = np.ascontiguousarray(state[:, :S])
         core.step_inplace(x, tau_then, self.control_dt, self.substeps, self.coef)
-        innovation = np.asarray(readings, np.float64) - self.measure(x, tau_then)
-        x += innovation @ self.K.T
+        x += (np.asarray(readings, np.float64) - self.measure(x, tau_then)) @ self.K.T
         state[:, :S] = x
         state[:, S:] = history[:, 1:]
-        return state, innovation
+        return state
 
 
-class KalmanFilterBank:
-    """Multiple-model estimation over candidate plants (a grid of tip payloads, say) that the link may be.
+class PayloadIdentifyingFilter:
+    """The Kalman filter of a link whose tip payload m_p is unknown: m_p is identified from the first
+    readings of an episode, then the `SensorKalmanFilter` of the plant with that payload runs.
 
-    One `SensorKalmanFilter` per plant runs on the same readings and torques. Each plant's
-    probability is updated by the Gaussian likelihood of its filter's innovation ν, with the
-    covariance of its steady-state gain, S = C P Cᵀ + R:
+    Identification: an episode starts at rest in static equilibrium at θ0, where the root strain is
+    ε_s(m_p, θ0) = (h/2)·φ''(x_g)·cos θ0·q_s(m_p), the static modal coordinates q_s under the link's
+    weight and the payload's. The reading is inverted by the secant through m_p = 0 and
+    `max_payload`, then one secant step from that estimate, clipped to [0, max_payload].
+    With the default sensors the 1 µε noise resolves about 3 g (0.002 of the link's mass) at θ0 = 0.
+    The gauge must feel the weight: near a vertical link (|cos θ0| < 0.05) the payload is not
+    identified and the filter of `params` (payload 0) runs. A strain bias is taken as calibrated
+    (the env's `strain_bias` shifts the estimate by bias / (∂ε_s/∂m_p)).
 
-        ln p_j += −½ (νᵀ S_j⁻¹ ν + ln det S_j),   then normalised and floored at `floor`
-
-    The floor lets a plant ruled out early come back. The estimate is the probability-weighted
-    mean of the filters' estimates. Every filter starts at rest in its own plant's static
-    equilibrium at θ0, so the first strain readings already weigh the payload by its sag.
-
-    The same interface as `SensorKalmanFilter` (`initial_state`, `update`, `estimate`,
-    `memory_size`). A state row is each filter's state (S + d entries, in plant order), then the
-    J log-probabilities.
+    `params` is the link without its payload, with the damping the filters assume. The same
+    interface as `SensorKalmanFilter` (`initial_state(θ0, readings)`, `update`, `estimate`,
+    `memory_size`); a state row is [m̂_p [kg], then that filter's state (S + d)].
     """
 
-    def __init__(self, plants, target: float, sensors: sensor_model.SensorSettings | dict | None = None,
-                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise: KalmanNoise = KalmanNoise(),
-                 floor: float = 1e-6):
-        plants = list(plants)
-        if not plants:
-            raise ValueError("plants=[] is invalid: expected at least one plant (LinkParams or dict)")
-        self.floor = check_real("floor", floor, 0.0, 1.0 / len(plants), low_open=True)
-        self.filters = [SensorKalmanFilter(p, target, sensors, control_dt, sim_dt, noise) for p in plants]
-        first = self.filters[0]
-        if any(f.link.n != first.link.n for f in self.filters):
-            raise ValueError("plants have different n_modes: expected one number of modes for every plant")
-        self.target, self.state_size, self.delay = first.target, first.state_size, first.delay
-        self.width = first.memory_size
-        self.memory_size = len(plants) * self.width + len(plants)
-        self._inv, self._logdet = [], []
-        for f in self.filters:
-            innovation_cov = f.C @ f.P @ f.C.T + f.R
-            self._inv.append(np.linalg.inv(innovation_cov))
-            self._logdet.append(np.linalg.slogdet(innovation_cov)[1])
+    def __init__(self, params: LinkParams | dict | None, target: float,
+                 sensors: sensor_model.SensorSettings | dict | None = None, control_dt: float = CONTROL_DT,
+                 sim_dt: float = SIM_DT, noise: KalmanNoise = KalmanNoise(), max_payload: float | None = None,
+                 resolution: float = 1e-4):
+        self.params = LinkParams.coerce(params).replace(payload_mass=0.0)
+        self.sensors = sensor_model.SensorSettings.coerce(sensors)
+        self.target = check_real("target", target, unit="rad")
+        self.control_dt, self.sim_dt, self.noise = control_dt, sim_dt, noise
+        default = 2.0 * self.params.link_mass  # [kg]: twice the link's mass
+        self.max_payload = check_real("max_payload", default if max_payload is None else max_payload, 0.0,
+                                      low_open=True, unit="kg")
+        self.resolution = check_real("resolution", resolution, 0.0, low_open=True, unit="kg")  # filters cached per step
+        self._filters: dict[float, SensorKalmanFilter] = {}
+        nominal = self.filter_for(0.0)
+        self.state_size, self.delay = nominal.state_size, nominal.delay
+        self.memory_size = 1 + nominal.memory_size
 
-    def _parts(self, state: np.ndarray):
-        J, W = len(self.filters), self.width
-        return [state[:, j * W:(j + 1) * W] for j in range(J)], state[:, J * W:]
+    def filter_for(self, payload_mass: float) -> SensorKalmanFilter:
+        """The filter of the link with `payload_mass` [kg], rounded to `resolution` (cached)."""
+        key = round(round(float(payload_mass) / self.resolution) * self.resolution, 12)
+        if key not in self._filters:
+            self._filters[key] = SensorKalmanFilter(self.params.replace(payload_mass=key), self.target, self.sensors,
+                                                    self.control_dt, self.sim_dt, self.noise)
+        return self._filters[key]
 
-    def initial_state(self, theta0) -> np.ndarray:
-        """Bank states (B, memory_size) at rest at θ0 (B,) [rad], every plant equally probable."""
-        parts = [f.initial_state(theta0) for f in self.filters]
-        logp = np.full((parts[0].shape[0], len(self.filters)), -np.log(len(self.filters)))
-        return np.concatenate(parts + [logp], axis=1)
+    def static_strain(self, payload_mass: float, theta0: float) -> float:
+        """ε_s: the noiseless root strain reading [-] at rest at θ0 [rad] with `payload_mass` [kg]."""
+        link = FlexibleLink(self.params.replace(payload_mass=float(payload_mass)))
+        x = link.static_state(float(theta0))
+        gains = sensor_model.strain_gains(link, self.sensors.gauge_position)[None, :]
+        scfg = sensor_model.sensor_cfg(self.sensors, self.params.length, self.params.gravity, self.control_dt)
+        return float(sensor_model.measure(x, link.holding_torque(float(theta0)), link.coef, gains, scfg)[0, 1])
+
+    def identify(self, theta0, strain) -> np.ndarray:
+        """m̂_p (B,) [kg] from the root strain readings (B,) at rest at θ0 (B,) [rad]; see the class docstring."""
+        theta0, strain = np.atleast_1d(np.asarray(theta0, np.float64)), np.atleast_1d(np.asarray(strain, np.float64))
+        out = np.zeros(theta0.size)
+        top = self.max_payload
+        for b, (th, eps) in enumerate(zip(theta0, strain)):
+            if abs(np.cos(th)) < 0.05:
+                continue
+            e0, e1 = self.static_strain(0.0, th), self.static_strain(top, th)
+            slope = (e1 - e0) / top
+            m = float(np.clip((eps - e0) / slope, 0.0, top))
+            m = float(np.clip(m + (eps - self.static_strain(m, th)) / slope, 0.0, top))
+            out[b] = m
+        return out
+
+    def _groups(self, state: np.ndarray):
+        masses = state[:, 0]
+        for m in np.unique(masses):
+            yield np.flatnonzero(masses == m), self.filter_for(m)
+
+    def initial_state(self, theta0, readings=None) -> np.ndarray:
+        """States (B, memory_size) at rest at θ0 (B,), the payload identified from `readings` (B, M)."""
+        theta0 = np.atleast_1d(np.asarray(theta0, np.float64))
+        if readings is None:
+            raise ValueError("readings=None is invalid: the payload is identified from the first readings (B, M)")
+        masses = self.identify(theta0, np.asarray(readings, np.float64)[:, 1])
+        out = np.empty((theta0.size, self.memory_size))
+        for b, m in enumerate(masses):
+            kf = self.filter_for(m)
+            out[b, 0] = m
+            out[b, 1:] = kf.initial_state(theta0[b:b + 1])[0]
+        return out
 
     def update(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> np.ndarray:
-        """New bank states after a step (see `SensorKalmanFilter.update`)."""
-        parts, logp = self._parts(np.asarray(state, dtype=np.float64))
-        new, logp = [], np.array(logp, dtype=np.float64)
-        for j, (f, part) in enumerate(zip(self.filters, parts)):
-            corrected, nu = f.correct(part, torque, readings)
-            new.append(corrected)
-            logp[:, j] -= 0.5 * (np.einsum("bi,ij,bj->b", nu, self._inv[j], nu) + self._logdet[j])
-        logp -= _logsumexp(logp)
-        logp = np.maximum(logp, np.log(self.floor))
-        logp -= _logsumexp(logp)
-        return np.concatenate(new + [logp], axis=1)
-
-    def probabilities(self, state: np.ndarray) -> np.ndarray:
-        """Each plant's probability (B, J)."""
-        return np.exp(self._parts(np.asarray(state, dtype=np.float64))[1])
+        """New states after a step (see `SensorKalmanFilter.update`), each row by its payload's filter."""
+        state = np.array(state, dtype=np.float64)
+        torque, readings = np.asarray(torque, np.float64).ravel(), np.asarray(readings, np.float64)
+        for rows, kf in self._groups(state):
+            state[rows, 1:] = kf.update(state[rows, 1:], torque[rows], readings[rows])
+        return state
 
     def estimate(self, state: np.ndarray) -> np.ndarray:
-        """x̂_k (B, S): the probability-weighted mean of the filters' estimates."""
-        parts, _ = self._parts(np.asarray(state, dtype=np.float64))
-        p = self.probabilities(state)
-        return sum(p[:, j:j + 1] * f.estimate(part) for j, (f, part) in enumerate(zip(self.filters, parts)))
-
-
-def _logsumexp(logp: np.ndarray) -> np.ndarray:
-    top = logp.max(axis=1, keepdims=True)
-    return top + np.log(np.exp(logp - top).sum(axis=1, keepdims=True))
+        """x̂_k (B, S) of the states, each by its payload's filter."""
+        state = np.asarray(state, dtype=np.float64)
+        out = np.empty((state.shape[0], self.state_size))
+        for rows, kf in self._groups(state):
+            out[rows] = kf.estimate(state[rows, 1:])
+        return out

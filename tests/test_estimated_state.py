@@ -137,83 +137,90 @@ def test_a_history_policy_runs_on_the_estimate():
 
 
 # ---------------------------------------------------------------------------------------------
-# the filter bank over payloads
+# the payload identified from the strain at rest
 
-def _bank_run(bank_ratios, true_ratio, steps=40, seed=0):
-    """Drive a noisy sensor env on the payload plant `true_ratio` with the LQR on the bank's estimate; returns
-    (bank, its state after each observation)."""
+@pytest.mark.parametrize("theta0", [0.0, 0.5, -0.4])
+def test_the_payload_is_identified_from_the_static_root_strain(theta0):
+    """Noiseless readings at rest: m̂_p is the true payload to 0.1 g for payloads of 0, 0.15 and 0.45 of the
+    link's mass. The static strain changes by (h/2)·φ''(0)·cos θ0·∂q_s/∂m_p per kg (negative: the link sags
+    down); the closed form of a cantilever under a tip load, g·L·h·cos θ0/(2EI), holds it to the 2-mode
+    truncation error (4.4 %)."""
     import gymnasium as gym
 
     from agents.payload_report import plant
+    from flexlink_gym.estimation import PayloadIdentifyingFilter
+    from flexlink_gym.sensors import strip_thickness
 
-    policy = EstimatedStatePolicy(LQRPolicy(), plants=[plant(r, 0.0) for r in bank_ratios])
-    env = gym.make("FlexLink-v0", observation="sensors", params=plant(true_ratio, 0.0))
-    obs, _ = env.reset(seed=seed, options={"theta0": 0.0, "target": 0.3})
-    states, state = [], None
-    for k in range(steps):
-        torque, state = policy.predict(obs, state, np.array([k == 0]))
-        states.append(state)
-        obs, *_ = env.step(np.asarray(torque, np.float32).reshape(1))
-    return policy.kalman_filter(float(obs[SensorLayout().target])), states
-
-
-def test_the_bank_finds_the_payload_it_holds_from_the_sag():
-    """On a plant whose payload (0.3 of the link's mass) is one of the bank's (0, 0.3, 0.6), the probability of
-    that plant passes 0.99 within 3 steps and stays there: the root strain of the sagging link tells the
-    payloads apart (a tip load of 0.3 of the link's mass adds P·L·h/(2EI) = 1.3e-4 of static root strain,
-    130x the 1 µε noise)."""
-    bank, states = _bank_run((0.0, 0.3, 0.6), 0.3)
-    p = np.array([bank.probabilities(s)[0] for s in states])
-    assert np.allclose(p.sum(axis=1), 1.0)
-    assert np.all(p[3:, 1] > 0.99) and np.allclose(p[0], 1 / 3)
-    x_mid = bank.filters[1].estimate(bank._parts(states[-1])[0][1])
-    assert np.allclose(bank.estimate(states[-1]), x_mid, rtol=0, atol=1e-6 * np.abs(x_mid).max())
+    fine = {"strain_noise_std": 0.0, "adc_bits": 32}
+    kf = PayloadIdentifyingFilter(None, 0.3, sensors=fine)
+    p = kf.params
+    for ratio in (0.0, 0.15, 0.45):
+        env = gym.make("FlexLink-v0", observation="sensors", sensors=fine, params=plant(ratio, 0.0))
+        obs, _ = env.reset(seed=0, options={"theta0": theta0, "target": 0.3})
+        m_hat = kf.identify(float(obs[SensorLayout().theta0]), float(obs[SensorLayout().root_strain]))[0]
+        assert m_hat == pytest.approx(ratio * p.link_mass, abs=1e-4)
+    slope = kf.static_strain(1.0, theta0) - kf.static_strain(0.0, theta0)
+    closed = p.gravity * p.length * strip_thickness(p.area, p.area_moment) * np.cos(theta0) / (2 * p.flexural_rigidity)
+    assert -slope == pytest.approx(closed, rel=0.05) and abs(-slope / closed - 1) > 0.01  # the truncation error shows
 
 
-def test_a_bank_of_one_plant_is_that_plants_filter():
-    from flexlink_gym.estimation import KalmanFilterBank, SensorKalmanFilter
+def test_under_the_default_noise_the_payload_is_identified_to_a_few_grams():
+    """1 µε of strain noise: over 20 reset seeds, m̂_p of a 0.3-ratio payload (0.434 kg) at θ0 = 0 is within 10 g
+    on every draw; its spread is the noise over the slope (1e-6 / 2.9e-4 per kg = 3.5 g)."""
+    import gymnasium as gym
 
-    bank = KalmanFilterBank([None], 0.3)
-    kf = SensorKalmanFilter(None, 0.3)
-    state_b, state_k = bank.initial_state([0.0]), kf.initial_state([0.0])
-    readings = np.array([[0.002, 1e-5]])
-    for torque in (5.0, 3.0, -1.0):
-        state_b, state_k = bank.update(state_b, [torque], readings), kf.update(state_k, [torque], readings)
-    assert np.array_equal(bank.estimate(state_b), kf.estimate(state_k))
-    assert bank.memory_size == kf.memory_size + 1 and bank.probabilities(state_b)[0, 0] == 1.0
+    from agents.payload_report import plant
+    from flexlink_gym.estimation import PayloadIdentifyingFilter
 
-
-def test_bad_banks_are_refused():
-    from flexlink_gym.estimation import KalmanFilterBank
-
-    with pytest.raises(ValueError, match=r"plants=\[\] is invalid"):
-        KalmanFilterBank([], 0.3)
-    with pytest.raises(ValueError, match="floor"):
-        KalmanFilterBank([None, None], 0.3, floor=0.6)
-    with pytest.raises(ValueError, match="params and plants are both given"):
-        EstimatedStatePolicy(LQRPolicy(), params={}, plants=[None])
+    kf = PayloadIdentifyingFilter(None, 0.3)
+    true = plant(0.3, 0.0)
+    env = gym.make("FlexLink-v0", observation="sensors", params=true)
+    got = []
+    for seed in range(20):
+        obs, _ = env.reset(seed=seed, options={"theta0": 0.0, "target": 0.3})
+        got.append(kf.identify(0.0, float(obs[SensorLayout().root_strain]))[0])
+    err = np.array(got) - true.payload_mass
+    assert np.all(np.abs(err) < 0.01) and 0.001 < np.std(err) < 0.007
 
 
-def test_the_default_bank_holds_the_nominal_link_and_no_report_payload():
-    from agents import payload_report as pr
+def test_the_identified_filter_is_that_plants_filter_and_rows_keep_their_own():
+    """Two rows with different payloads in one batch: each row's state is m̂_p then the SensorKalmanFilter of the
+    plant with that payload, stepped exactly as that filter alone; a row at a vertical link (cos θ0 ≈ 0) keeps
+    payload 0."""
+    from flexlink_gym.estimation import PayloadIdentifyingFilter, SensorKalmanFilter
 
-    assert pr.bank_ratios(8) == pr.BANK_PAYLOAD_RATIOS and len(pr.BANK_PAYLOAD_RATIOS) == 8
-    report_ratios = (set(pr.GRID_PAYLOAD_RATIOS) | set(pr.HELDOUT_PAYLOAD_RATIOS)) - {0.0}  # 0: the nominal link
-    assert pr.bank_ratios(8)[0] == 0.0
-    for n in (8, 30, 60):
-        assert min(abs(r - q) for r in pr.bank_ratios(n) for q in report_ratios) > 1e-3
-    for bad in (1, 0, 2.5, True):
-        with pytest.raises(ValueError, match=rf"plants={bad!r} is invalid"):
-            pr.bank_ratios(bad)
-    with pytest.raises(SystemExit):
-        pr.main(["--on-estimate", str(ROOT / "agents" / "pretrained_payload"), "--bank-plants", "1"])
+    kf = PayloadIdentifyingFilter(None, 0.3)
+    e_light, e_heavy = kf.static_strain(0.1, 0.0), kf.static_strain(0.5, 0.0)
+    readings0 = np.array([[0.0, e_light], [0.0, e_heavy], [np.pi / 2, 0.0]])
+    state = kf.initial_state([0.0, 0.0, np.pi / 2], readings0)
+    assert state[:, 0] == pytest.approx([0.1, 0.5, 0.0], abs=1e-6)
+    readings = np.array([[0.002, e_light], [0.003, e_heavy], [np.pi / 2, 1e-6]])
+    new = kf.update(state, [5.0, 7.0, 1.0], readings)
+    for row in range(3):
+        alone = SensorKalmanFilter(kf.params.replace(payload_mass=kf.filter_for(state[row, 0]).params.payload_mass), 0.3)
+        step = alone.update(state[row:row + 1, 1:], [(5.0, 7.0, 1.0)[row]], readings[row:row + 1])
+        assert np.array_equal(new[row, 1:], step[0]) and new[row, 0] == state[row, 0]
+        assert np.array_equal(kf.estimate(new)[row], alone.estimate(step)[0])
+    assert kf.memory_size == 1 + 6
+
+
+def test_bad_identification_settings_are_refused():
+    from flexlink_gym.estimation import PayloadIdentifyingFilter
+
+    with pytest.raises(ValueError, match="max_payload=0.0 is invalid"):
+        PayloadIdentifyingFilter(None, 0.3, max_payload=0.0)
+    with pytest.raises(ValueError, match="readings=None is invalid"):
+        PayloadIdentifyingFilter(None, 0.3).initial_state([0.0])
+    with pytest.raises(ValueError, match="identify_payload='yes' is invalid"):
+        EstimatedStatePolicy(LQRPolicy(), identify_payload="yes")
 
 
 def test_on_estimate_rows_on_one_payload_point():
     """payload_report's rows for a full-state policy (here the LQR): ppo_kf_true is built on the point's own plant
-    and equals EstimatedStatePolicy(params=that plant) run directly; ppo_kf runs the bank."""
+    and equals EstimatedStatePolicy(params=that plant) run directly; ppo_kf identifies the payload (to 10 g) and
+    then drives the LQR as the true plant's filter does."""
     from agents import payload_report as pr
-    from agents.baselines import LQIPolicy, AdaptiveLQRPolicy
+    from agents.baselines import AdaptiveLQRPolicy, LQIPolicy
 
     params = pr.plant(0.3, 0.01)
     rows = pr.estimated_rows(LQRPolicy())
@@ -221,4 +228,8 @@ def test_on_estimate_rows_on_one_payload_point():
     got = pr.evaluate_point(params, SHORT, policies, rows)
     direct = rollout(EstimatedStatePolicy(LQRPolicy(), params=params), SHORT, SENSORS, params).metrics
     assert got["ppo_kf_true"] == dict(direct)
-    assert set(got) >= {"ppo_kf", "ppo_kf_true", "lqi"} and got["ppo_kf"] != got["ppo_kf_true"]
+    kf = rows["ppo_kf"].kalman_filter(float(np.float32(SHORT.target)))
+    identified = [m for m in kf._filters if m != 0.0]  # the filter of payload 0 is built with the identifier
+    assert len(identified) == 1 and abs(identified[0] - params.payload_mass) < 0.01
+    # the nominal LQR misses the target under the payload either way (~90 mrad): the same miss to 1 %
+    assert got["ppo_kf"]["final_angle_error"] == pytest.approx(got["ppo_kf_true"]["final_angle_error"], rel=0.01)
