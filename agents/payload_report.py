@@ -23,11 +23,11 @@ point's plant. `comparison` then counts the points where it is ahead of `lqi` an
 
 **A full-state run from the sensors** (`--on-estimate RUN`, e.g. agents/pretrained_payload): the run is fed
 a Kalman estimate of the state from the default sensors (`agents.baselines.EstimatedStatePolicy`,
-certainty equivalence) on the same points, in two rows. `ppo_kf` identifies the payload from the root
-strain of the episode's first observation, the link at rest, then runs the Kalman filter of that plant
-(`flexlink_gym.estimation.PayloadIdentifyingFilter`), assuming ξ = FILTER_DAMPING. `ppo_kf_true`
-runs the filter of the point's true plant: it knows the payload and the damping, so it is a
-reference, never the row to beat.
+certainty equivalence) on the same points, in three rows. `ppo_kf` identifies the payload from the
+root strain of the episode's first observation, the link at rest, then runs the Kalman filter of that
+plant (`flexlink_gym.estimation.PayloadIdentifyingFilter`), assuming ξ = FILTER_DAMPING.
+`ppo_kf_nominal` runs `lqg`'s filter of the nominal link. `ppo_kf_true` runs the filter of the point's
+true plant: it knows the payload and the damping, so it is a reference, never the row to beat.
 
 **The limits of each grid plant** (`--limits`): that plant's `min_cost` optimum of the paper
 manoeuvre (FlexLink-v0's default reward, disk-cached) gives every controller its `cost_ratio`
@@ -108,10 +108,12 @@ class _EstimateRecorder:
 
 
 def estimated_rows(full_state) -> dict:
-    """`--on-estimate`'s rows for a full-state policy: `ppo_kf` (the payload identified, then its plant's filter)
-    and `ppo_kf_true` (a function of the point's plant: that plant's filter)."""
+    """`--on-estimate`'s rows for a full-state policy: `ppo_kf` (the payload identified, then its plant's filter),
+    `ppo_kf_nominal` (the nominal link's filter) and `ppo_kf_true` (a function of the point's plant: that plant's
+    filter)."""
     identified = EstimatedStatePolicy(full_state, params=plant(0.0, FILTER_DAMPING), identify_payload=True)
-    return {"ppo_kf": identified, "ppo_kf_true": lambda params: EstimatedStatePolicy(full_state, params=params)}
+    return {"ppo_kf": identified, "ppo_kf_nominal": EstimatedStatePolicy(full_state),
+            "ppo_kf_true": lambda params: EstimatedStatePolicy(full_state, params=params)}
 
 
 def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict, learned: dict | None = None) -> dict:
@@ -353,7 +355,8 @@ def main(argv=None) -> int:
                         help="with --policy: another model of the run (last_model.zip, best_model.zip, ...)")
     parser.add_argument("--on-estimate", default=None, metavar="RUN",
                         help="a full-state run fed a Kalman estimate from the default sensors: rows ppo_kf (the payload "
-                             "identified from the strain at rest) and ppo_kf_true (a filter of the true plant, a reference)")
+                             "identified from the strain at rest), ppo_kf_nominal (the nominal link's filter) and "
+                             "ppo_kf_true (a filter of the true plant, a reference)")
     parser.add_argument("--limits", action="store_true",
                         help="solve each grid plant's min_cost (and, for --policy, its frontier) for the cost ratios")
     args = parser.parse_args(argv)

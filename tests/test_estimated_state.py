@@ -228,6 +228,8 @@ def test_on_estimate_rows_on_one_payload_point():
     got = pr.evaluate_point(params, SHORT, policies, rows)
     direct = rollout(EstimatedStatePolicy(LQRPolicy(), params=params), SHORT, SENSORS, params).metrics
     assert got["ppo_kf_true"] == dict(direct)
+    nominal = rollout(EstimatedStatePolicy(LQRPolicy()), SHORT, SENSORS, params).metrics
+    assert got["ppo_kf_nominal"] == dict(nominal) and nominal != dict(direct)
     kf = rows["ppo_kf"].kalman_filter(float(np.float32(SHORT.target)))
     identified = [m for m in kf._filters if m != 0.0]  # the filter of payload 0 is built with the identifier
     assert len(identified) == 1 and abs(identified[0] - params.payload_mass) < 0.01
