@@ -4,6 +4,8 @@
     python -m agents.payload_report --tune     # redo the tuning that chose the defaults (about 3 min)
     python -m agents.payload_report --json out/payload.json
     python -m agents.payload_report --policy runs/payload_s0   # a trained run's policy as the row `ppo`
+    python -m agents.payload_report --on-estimate runs/payload_s0   # the run from the sensors (rows ppo_kf*)
+    python -m agents.payload_report --tune-filter RUN [RUN ...]    # the identifying filter's damping (tuning set)
 
 **Report.** Each controller runs one deterministic 1 s episode of FlexLink-v0 per point through
 `agents.evaluate.rollout` (the evaluation's own loop: `gym.make("FlexLink-v0", params=...)`,
@@ -86,8 +88,11 @@ TABLE_METRICS = ("final_angle_error", "residual_tip_amplitude", "settling_time",
                  "torque_variation")
 NEVER = 2.0  # [s] the settling time scored for a run that never settles
 MAX_TORQUE_VARIATION = 300.0  # [N·m] the tuning's constraint (the issue's target)
-#: the damping ratio `--on-estimate`'s identifying filter assumes: the middle of the payload config's range 0 .. 0.03
+#: the damping ratio `--on-estimate`'s identifying filter assumes: the middle of the payload config's range 0 .. 0.03.
+#: On the tuning set, over the five seeds of the payload sweep (`--tune-filter`), 0.015 and 0.01 meet the settling,
+#: final-error and residual targets at 43 of 60 cases each, 0.005 / 0.02 at 41 / 39, 0 / 0.03 at 32 / 27
 FILTER_DAMPING = 0.015
+FILTER_DAMPINGS = (0.0, 0.005, 0.01, 0.015, 0.02, 0.03)  # the candidates of `tune_filter_damping`
 
 
 def plant(ratio: float, damping: float) -> LinkParams:
@@ -114,6 +119,27 @@ def estimated_rows(full_state) -> dict:
     identified = EstimatedStatePolicy(full_state, params=plant(0.0, FILTER_DAMPING), identify_payload=True)
     return {"ppo_kf": identified, "ppo_kf_nominal": EstimatedStatePolicy(full_state),
             "ppo_kf_true": lambda params: EstimatedStatePolicy(full_state, params=params)}
+
+
+def tune_filter_damping(full_state_policies: list, dampings=FILTER_DAMPINGS, log=print) -> dict[float, list[int]]:
+    """{assumed ξ: [cases meeting the settling, ≤ 2 mrad and ≤ 1 mm targets, one count per policy]} of the
+    identifying filter (`estimated_rows`' `ppo_kf`) on the tuning set (TUNING_*: no report point), through
+    `agents.rollout` at reset seed 0."""
+    out = {}
+    for xi in dampings:
+        counts = []
+        for full_state in full_state_policies:
+            policy = EstimatedStatePolicy(full_state, params=plant(0.0, xi), identify_payload=True)
+            met = 0
+            for params, _, man in _tuning_cases():
+                m = rollout(policy, man, policy.env_kwargs, params).metrics
+                met += (m["settling_time"] is not None and m["final_angle_error"] <= 2e-3
+                        and m["residual_tip_amplitude"] <= 1e-3)
+            counts.append(met)
+        out[xi] = counts
+        n = len(counts) * len(TUNING_PAYLOAD_RATIOS) * len(TUNING_DAMPING_RATIOS) * len(TUNING_MANOEUVRES)
+        log(f"  filter damping {xi}: {sum(counts)}/{n} cases meet the targets ({', '.join(map(str, counts))} by run)")
+    return out
 
 
 def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict, learned: dict | None = None) -> dict:
@@ -357,6 +383,8 @@ def main(argv=None) -> int:
                         help="a full-state run fed a Kalman estimate from the default sensors: rows ppo_kf (the payload "
                              "identified from the strain at rest), ppo_kf_nominal (the nominal link's filter) and "
                              "ppo_kf_true (a filter of the true plant, a reference)")
+    parser.add_argument("--tune-filter", nargs="+", default=None, metavar="RUN",
+                        help="choose the identifying filter's damping on the tuning set over these full-state runs")
     parser.add_argument("--limits", action="store_true",
                         help="solve each grid plant's min_cost (and, for --policy, its frontier) for the cost ratios")
     args = parser.parse_args(argv)
@@ -382,6 +410,15 @@ def main(argv=None) -> int:
         parser.error(f"--json {args.json}: its folder is not a directory")
     if args.tune:
         tune()
+        return 0
+    if args.tune_filter is not None:
+        from .policy import load_policy
+
+        try:
+            runs = [load_policy(run, sensors={}).policy for run in args.tune_filter]
+        except ValueError as exc:
+            parser.error(f"--tune-filter: {exc}")
+        tune_filter_damping(runs)
         return 0
     result = report(learned)
     print(f"settings: {json.dumps(result['settings'])}\n")

@@ -235,3 +235,15 @@ def test_on_estimate_rows_on_one_payload_point():
     assert len(identified) == 1 and abs(identified[0] - params.payload_mass) < 0.01
     # the nominal LQR misses the target under the payload either way (~90 mrad): the same miss to 1 %
     assert got["ppo_kf"]["final_angle_error"] == pytest.approx(got["ppo_kf_true"]["final_angle_error"], rel=0.01)
+
+
+def test_the_filter_damping_tuning_counts_the_cases_meeting_the_targets():
+    """The nominal LQR on the identified plant's estimate still misses the 2 mrad target at every tuning case (its
+    gain knows no payload), so it counts 0 of 12; a sensor run is refused by the CLI."""
+    from agents import payload_report as pr
+
+    lines = []
+    assert pr.tune_filter_damping([LQRPolicy()], dampings=(0.015,), log=lines.append) == {0.015: [0]}
+    assert lines == ["  filter damping 0.015: 0/12 cases meet the targets (0 by run)"]
+    with pytest.raises(SystemExit):
+        pr.main(["--tune-filter", str(ROOT / "agents" / "pretrained_sensors")])
