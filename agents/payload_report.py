@@ -124,21 +124,23 @@ def estimated_rows(full_state) -> dict:
 def tune_filter_damping(full_state_policies: list, dampings=FILTER_DAMPINGS, log=print) -> dict[float, list[int]]:
     """{assumed ξ: [cases meeting the settling, ≤ 2 mrad and ≤ 1 mm targets, one count per policy]} of the
     identifying filter (`estimated_rows`' `ppo_kf`) on the tuning set (TUNING_*: no report point), through
-    `agents.rollout` at reset seed 0."""
+    `agents.rollout` at reset seed 0; under the key None the same counts of the policies on the true state."""
     out = {}
-    for xi in dampings:
+    for xi in (None, *dampings):
         counts = []
         for full_state in full_state_policies:
-            policy = EstimatedStatePolicy(full_state, params=plant(0.0, xi), identify_payload=True)
+            policy = (full_state if xi is None else
+                      EstimatedStatePolicy(full_state, params=plant(0.0, xi), identify_payload=True))
             met = 0
             for params, _, man in _tuning_cases():
-                m = rollout(policy, man, policy.env_kwargs, params).metrics
+                m = rollout(policy, man, getattr(policy, "env_kwargs", {}), params).metrics
                 met += (m["settling_time"] is not None and m["final_angle_error"] <= 2e-3
                         and m["residual_tip_amplitude"] <= 1e-3)
             counts.append(met)
         out[xi] = counts
         n = len(counts) * len(TUNING_PAYLOAD_RATIOS) * len(TUNING_DAMPING_RATIOS) * len(TUNING_MANOEUVRES)
-        log(f"  filter damping {xi}: {sum(counts)}/{n} cases meet the targets ({', '.join(map(str, counts))} by run)")
+        label = "on the true state" if xi is None else f"filter damping {xi}"
+        log(f"  {label}: {sum(counts)}/{n} cases meet the targets ({', '.join(map(str, counts))} by run)")
     return out
 
 

@@ -238,12 +238,13 @@ def test_on_estimate_rows_on_one_payload_point():
 
 
 def test_the_filter_damping_tuning_counts_the_cases_meeting_the_targets():
-    """The nominal LQR on the identified plant's estimate still misses the 2 mrad target at every tuning case (its
-    gain knows no payload), so it counts 0 of 12; a sensor run is refused by the CLI."""
+    """The nominal LQR, on the true state and on the identified plant's estimate, misses the 2 mrad target at every
+    tuning case (its gain knows no payload), so it counts 0 of 12 both ways; a sensor run is refused by the CLI."""
     from agents import payload_report as pr
 
     lines = []
-    assert pr.tune_filter_damping([LQRPolicy()], dampings=(0.015,), log=lines.append) == {0.015: [0]}
-    assert lines == ["  filter damping 0.015: 0/12 cases meet the targets (0 by run)"]
+    assert pr.tune_filter_damping([LQRPolicy()], dampings=(0.015,), log=lines.append) == {None: [0], 0.015: [0]}
+    assert lines == ["  on the true state: 0/12 cases meet the targets (0 by run)",
+                     "  filter damping 0.015: 0/12 cases meet the targets (0 by run)"]
     with pytest.raises(SystemExit):
         pr.main(["--tune-filter", str(ROOT / "agents" / "pretrained_sensors")])
