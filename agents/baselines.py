@@ -204,7 +204,7 @@ class EstimatedStatePolicy:
         return self._filters[key]
 
     def estimate(self, obs2: np.ndarray, state, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """(new filter states (N, S + d), estimates x̂ (N, S)) after the sensor observations obs2 (N, D)."""
+        """(new filter states (N, memory_size), estimates x̂ (N, S)) after the sensor observations obs2 (N, D)."""
         lay = self.layout
         N = obs2.shape[0]
         readings = obs2[:, :len(lay.sensors)]

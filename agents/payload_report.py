@@ -121,7 +121,7 @@ def estimated_rows(full_state) -> dict:
             "ppo_kf_true": lambda params: EstimatedStatePolicy(full_state, params=params)}
 
 
-def tune_filter_damping(full_state_policies: list, dampings=FILTER_DAMPINGS, log=print) -> dict[float, list[int]]:
+def tune_filter_damping(full_state_policies: list, dampings=FILTER_DAMPINGS, log=print) -> dict[float | None, list[int]]:
     """{assumed ξ: [cases meeting the settling, ≤ 2 mrad and ≤ 1 mm targets, one count per policy]} of the
     identifying filter (`estimated_rows`' `ppo_kf`) on the tuning set (TUNING_*: no report point), through
     `agents.rollout` at reset seed 0; under the key None the same counts of the policies on the true state."""

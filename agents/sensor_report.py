@@ -43,7 +43,8 @@ those of the same run on the state observation: `--on-estimate` adds the row `pp
 learned rows on
 every manoeuvre of the evaluation, held-out ones included (`agents.evaluate.suite.ALL_MANOEUVRES`), once for
 each reset seed 0..N−1: each seed draws another sensor noise sequence. The table gives the
-settling time's median and range over the draws, the draws that never settle and the largest residual. Draw 0
+settling time's median and range over the draws, the draws that never settle, the largest residual and, for a
+learned row, the draws on which it is ahead of `lqg` on both settling and residual (`ahead_of_lqg`). Draw 0
 is the table's own episode on the four manoeuvres both have.
 
 **Step rates** (`--speed`): FlexLink-v0 with the state observation, the sensor observation and
@@ -280,7 +281,7 @@ def main(argv=None) -> int:
                         help="a full-state run (e.g. agents/pretrained) fed lqg's Kalman estimate, as the row ppo_kf "
                              "(and on the state, as ppo_state)")
     parser.add_argument("--noise-draws", type=int, default=0, metavar="N",
-                        help="also run lqg (and --policy) on every manoeuvre at reset seeds 0..N-1, one sensor "
+                        help="also run lqg (and --policy, --on-estimate) on every manoeuvre at reset seeds 0..N-1, one sensor "
                              "noise draw each: the settling time's median and range (>= 1; default 0: off)")
     parser.add_argument("--speed", action="store_true", help="also measure the sensor env's step rate against the state env's")
     parser.add_argument("--seconds", type=float, default=0.5, help="--speed: length of one timed window [s] (> 0)")

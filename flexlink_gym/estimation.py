@@ -1,4 +1,6 @@
-"""State estimation from the sensor observation: the Kalman filter of the `lqg` baseline.
+"""State estimation from the sensor observation: the Kalman filter of the `lqg` baseline, and
+`PayloadIdentifyingFilter` for a link whose tip payload is unknown (the payload read off the root
+strain at rest, then the Kalman filter of that plant; see its docstring).
 
 `SensorKalmanFilter` estimates the state x = [θ, a, θ̇, ȧ] of FlexLink-v0 from the readings of
 `flexlink_gym.sensors` (encoder, root strain, optional tip accelerometer, optional delay):
@@ -144,7 +146,7 @@ class PayloadIdentifyingFilter:
     ε_s(m_p, θ0) = (h/2)·φ''(x_g)·cos θ0·q_s(m_p), the static modal coordinates q_s under the link's
     weight and the payload's. The reading is inverted by the secant through m_p = 0 and
     `max_payload`, then one secant step from that estimate, clipped to [0, max_payload].
-    With the default sensors the 1 µε noise resolves about 3 g (0.002 of the link's mass) at θ0 = 0.
+    With the default sensors the 1 µε noise resolves about 3.6 g (0.0025 of the link's mass) at θ0 = 0.
     The gauge must feel the weight: near a vertical link (|cos θ0| < 0.05) the payload is not
     identified and the filter of `params` (payload 0) runs. A strain bias is taken as calibrated
     (the env's `strain_bias` shifts the estimate by bias / (∂ε_s/∂m_p)).
