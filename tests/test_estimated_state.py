@@ -166,7 +166,7 @@ def test_the_payload_is_identified_from_the_static_root_strain(theta0):
 
 def test_under_the_default_noise_the_payload_is_identified_to_a_few_grams():
     """1 µε of strain noise: over 20 reset seeds, m̂_p of a 0.3-ratio payload (0.434 kg) at θ0 = 0 is within 10 g
-    on every draw; its spread is the noise over the slope (1e-6 / 2.9e-4 per kg = 3.5 g)."""
+    on every draw; its spread is the noise over the slope (1e-6 / 2.8e-4 per kg = 3.6 g)."""
     import gymnasium as gym
 
     from agents.payload_report import plant
