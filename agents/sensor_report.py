@@ -37,7 +37,9 @@ settings) with randomisation off.
 row `ppo_kf` is `load_policy(RUN, sensors={})`: the run fed `lqg`'s estimate x̂ in place of the state it was
 trained on (`agents.baselines.EstimatedStatePolicy`, certainty equivalence: the same filter as `lqg`, default
 sensors), in the run's env kwargs with the sensor observation. Its settling times are set beside
-those of the same run on the state observation: `--on-estimate` adds the row `ppo_state` too.
+those of the same run on the state observation: `--on-estimate` adds the row `ppo_state` too. The table
+also runs it on the estimate of each further lqg variant, with those sensors (`ppo_kf_accelerometer`,
+`ppo_kf_4096_counts`, `ppo_kf_delay_1`); the noise draws run `ppo_kf` alone.
 
 **Noise draws** (`--noise-draws N`): `lqg` (default sensors) and, with `--policy` and `--on-estimate`, the
 learned rows on
@@ -86,7 +88,9 @@ VARIANTS: dict[str, dict[str, Any]] = {
 }
 LABELS = {"lqr": "lqr (full state)", "lqg": "lqg", "lqg_accelerometer": "lqg + accelerometer",
           "lqg_4096_counts": "lqg, 4096 counts", "lqg_delay_1": "lqg, 1 step delay", "ppo": "ppo (--policy)",
-          "ppo_kf": "ppo on the lqg estimate (--on-estimate)", "ppo_state": "ppo on the state (--on-estimate)"}
+          "ppo_kf": "ppo on the lqg estimate (--on-estimate)", "ppo_state": "ppo on the state (--on-estimate)",
+          "ppo_kf_accelerometer": "ppo on the lqg + accelerometer estimate", "ppo_kf_4096_counts":
+          "ppo on the lqg, 4096 counts estimate", "ppo_kf_delay_1": "ppo on the lqg, 1 step delay estimate"}
 ESTIMATE_METRICS = ("estimate_rms_theta", "estimate_rms_tip_deflection", "estimate_rms_theta_dot")
 #: the metrics `noise_draws` keeps of every draw
 DRAW_METRICS = ("settling_time", "residual_tip_amplitude", "final_angle_error", "torque_variation")
@@ -144,14 +148,20 @@ def run_controller(name: str, manoeuvre: Manoeuvre, params: LinkParams | None = 
     return SensorRun(run, np.array(recorder.estimates))
 
 
-def learned_rows(learned=None, estimated: EstimatedStatePolicy | None = None) -> dict[str, Any]:
+def learned_rows(learned=None, estimated: EstimatedStatePolicy | None = None, variants: bool = False) -> dict[str, Any]:
     """{row: (policy, env kwargs)} of the learned rows: `ppo` (`learned`, e.g. a sensor run, in its own env
-    kwargs), and for `estimated` `ppo_kf` (it, on the sensors) and `ppo_state` (its full-state policy on the state)."""
+    kwargs), and for `estimated` `ppo_kf` (it, on the sensors), with `variants` also `ppo_kf_<variant>` (its
+    full-state policy on the estimate of each further lqg variant of VARIANTS, with those sensors), and
+    `ppo_state` (its full-state policy on the state)."""
     rows = {}
     if learned is not None:
         rows["ppo"] = (learned, learned.env_kwargs)
     if estimated is not None:
         rows["ppo_kf"] = (estimated, estimated.env_kwargs)
+        for name, sensors in VARIANTS.items():
+            if variants and name != "lqg":
+                policy = EstimatedStatePolicy(estimated.policy, sensors=sensors)
+                rows["ppo_kf" + name[len("lqg"):]] = (policy, policy.env_kwargs)
         rows["ppo_state"] = (estimated.policy, dict(getattr(estimated.policy, "env_kwargs", None) or {}))
     return rows
 
@@ -159,9 +169,9 @@ def learned_rows(learned=None, estimated: EstimatedStatePolicy | None = None) ->
 def run_all(manoeuvres: Mapping[str, Manoeuvre] = EVALUATION_MANOEUVRES,
             controllers: tuple[str, ...] = ("lqr",) + tuple(VARIANTS), learned=None,
             estimated: EstimatedStatePolicy | None = None) -> dict[str, dict[str, SensorRun]]:
-    """{manoeuvre: {controller: SensorRun}} on the nominal link, with the rows of `learned_rows`."""
+    """{manoeuvre: {controller: SensorRun}} on the nominal link, with the rows of `learned_rows` (its variants too)."""
     out = {}
-    extra = learned_rows(learned, estimated)
+    extra = learned_rows(learned, estimated, variants=True)
     for m, man in manoeuvres.items():
         out[m] = {c: run_controller(c, man) for c in controllers}
         for name, (policy, env_kwargs) in extra.items():

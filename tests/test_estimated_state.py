@@ -248,3 +248,15 @@ def test_the_filter_damping_tuning_counts_the_cases_meeting_the_targets():
                      "  filter damping 0.015: 0/12 cases meet the targets (0 by run)"]
     with pytest.raises(SystemExit):
         pr.main(["--tune-filter", str(ROOT / "agents" / "pretrained_sensors")])
+
+
+def test_the_table_runs_the_estimate_of_every_lqg_variant():
+    """`learned_rows(variants=True)`: ppo_kf on the default sensors, one row per further lqg variant with that
+    variant's sensors in both its filter and its env, and ppo_state on the state; the noise draws run ppo_kf alone."""
+    rows = sensor_report.learned_rows(estimated=EstimatedStatePolicy(LQRPolicy()), variants=True)
+    assert list(rows) == ["ppo_kf", "ppo_kf_accelerometer", "ppo_kf_4096_counts", "ppo_kf_delay_1", "ppo_state"]
+    policy, kwargs = rows["ppo_kf_delay_1"]
+    assert policy.sensors.delay_steps == 1 and kwargs["sensors"]["delay_steps"] == 1 and kwargs["observation"] == "sensors"
+    assert rows["ppo_state"][1] == {} and set(sensor_report.learned_rows(estimated=policy)) == {"ppo_kf", "ppo_state"}
+    m = rollout(policy, SHORT, kwargs).metrics
+    assert m == rollout(LQGPolicy(sensors={"delay_steps": 1}), SHORT, kwargs).metrics  # the LQR on it is lqg_delay_1
