@@ -34,7 +34,7 @@ class Recorder:
 
 def test_the_lqr_on_the_estimate_is_lqg_bit_for_bit():
     """EstimatedStatePolicy(LQRPolicy()) and LQGPolicy() drive the same sensor episode (reset seed 3: the same
-    noise) to the same torques, bit for bit, and end in the same filter state."""
+    noise) to the same torques and metrics, bit for bit."""
     ours = rollout(EstimatedStatePolicy(LQRPolicy()), SHORT, SENSORS, seed=3)
     lqg = rollout(LQGPolicy(), SHORT, SENSORS, seed=3)
     assert np.array_equal(ours.torque, lqg.torque) and len(ours.torque) == 60
@@ -61,7 +61,8 @@ def test_the_policy_is_fed_the_estimate_then_the_task_features(memory):
         kf = policy.kalman_filter(float(obs2[row, lay.target]))
         assert np.array_equal(fed[row, state_lay.state], kf.estimate(filter_state[row:row + 1])[0])
     assert np.array_equal(fed[:, state_lay.target:], obs2[:, lay.target:].astype(np.float64))
-    assert np.array_equal(filter_state[1], policy.kalman_filter(float(obs2[1, lay.target])).initial_state(float(obs2[1, lay.theta0]))[0])  # restarted
+    restarted = policy.kalman_filter(float(obs2[1, lay.target])).initial_state(float(obs2[1, lay.theta0]))[0]
+    assert np.array_equal(filter_state[1], restarted)
     first = state[0] if memory else state
     assert not np.array_equal(filter_state[0], first[0])  # corrected by its readings and τ_prev
     if memory:
@@ -197,7 +198,8 @@ def test_the_identified_filter_is_that_plants_filter_and_rows_keep_their_own():
     readings = np.array([[0.002, e_light], [0.003, e_heavy], [np.pi / 2, 1e-6]])
     new = kf.update(state, [5.0, 7.0, 1.0], readings)
     for row in range(3):
-        alone = SensorKalmanFilter(kf.params.replace(payload_mass=kf.filter_for(state[row, 0]).params.payload_mass), 0.3)
+        payload = kf.filter_for(state[row, 0]).params.payload_mass  # m̂_p rounded to the filters' 0.1 g
+        alone = SensorKalmanFilter(kf.params.replace(payload_mass=payload), 0.3)
         step = alone.update(state[row:row + 1, 1:], [(5.0, 7.0, 1.0)[row]], readings[row:row + 1])
         assert np.array_equal(new[row, 1:], step[0]) and new[row, 0] == state[row, 0]
         assert np.array_equal(kf.estimate(new)[row], alone.estimate(step)[0])
