@@ -262,3 +262,23 @@ def test_the_table_runs_the_estimate_of_every_lqg_variant():
     assert rows["ppo_state"][1] == {} and set(sensor_report.learned_rows(estimated=policy)) == {"ppo_kf", "ppo_state"}
     m = rollout(policy, SHORT, kwargs).metrics
     assert m == rollout(LQGPolicy(sensors={"delay_steps": 1}), SHORT, kwargs).metrics  # the LQR on it is lqg_delay_1
+
+
+def test_the_shipped_payload_policy_runs_from_the_sensors_with_the_payload_identified():
+    """agents/pretrained_payload on the identifying filter's estimate (default sensors, reset seed 0) at the grid
+    point m_p/m 0.3, ξ 0.01: it settles within 2 mrad and 1 mm, ahead of lqi and adaptive_lqr on settling and
+    residual, as the README's payload-from-sensors table says for seed 4; on the nominal filter it does not settle."""
+    from agents import payload_report as pr
+    from agents.baselines import AdaptiveLQRPolicy, LQIPolicy
+    from agents.policy import load_policy
+
+    rows = pr.estimated_rows(load_policy(ROOT / "agents" / "pretrained_payload", sensors={}).policy)
+    policies = {"lqr": LQRPolicy(), "lqi": LQIPolicy(), "adaptive_lqr": AdaptiveLQRPolicy()}
+    learned = {k: rows[k] for k in ("ppo_kf", "ppo_kf_nominal")}
+    got = pr.evaluate_point(pr.plant(0.3, 0.01), PAPER_MANOEUVRE, policies, learned)
+    kf = got["ppo_kf"]
+    assert kf["settling_time"] is not None and kf["final_angle_error"] <= 2e-3 and kf["residual_tip_amplitude"] <= 1e-3
+    for rival in ("lqi", "adaptive_lqr"):
+        assert kf["settling_time"] < got[rival]["settling_time"]
+        assert kf["residual_tip_amplitude"] < got[rival]["residual_tip_amplitude"]
+    assert got["ppo_kf_nominal"]["settling_time"] is None
