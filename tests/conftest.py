@@ -5,6 +5,9 @@ before anything solves), and every test and every subprocess a test starts (trai
 RL Zoo) shares it: a move solved once in a run is read back by the others, and no test reads or
 writes the user's ~/.cache/flexlink, so the suite's cost does not depend on what that machine
 solved before. The folder is removed when the run ends.
+
+It also gives the fixture `committed`: the tolerance to which a rerun matches a result committed in a
+shipped run directory.
 """
 
 from __future__ import annotations
@@ -12,6 +15,8 @@ from __future__ import annotations
 import os
 import shutil
 import tempfile
+
+import pytest
 
 _CACHE_ENV = "FLEXLINK_CACHE_DIR"
 _previous: str | None = None
@@ -32,3 +37,12 @@ def pytest_unconfigure(config):
         os.environ.pop(_CACHE_ENV, None)
     else:
         os.environ[_CACHE_ENV] = _previous
+
+
+@pytest.fixture
+def committed():
+    """`committed(value)`: pytest.approx to a committed metric. A rerun on the CPU that wrote it is bit for
+    bit; another CPU rounds the policy's and the physics' floating point differently (measured between an
+    Intel Xeon and an AMD EPYC: 1e-5 relative on the payload run's grid metrics, 2e-7 rad on the sensor
+    run's 0.27 mrad final angle error), so the bound is 1e-3 relative or 1e-6 absolute (rad, m)."""
+    return lambda value: pytest.approx(value, rel=1e-3, abs=1e-6)

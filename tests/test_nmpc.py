@@ -90,10 +90,14 @@ def test_observer_recovers_an_injected_torque_offset():
         c = NMPCController({"episode_duration": 1.0}, horizon=20, disturbance_observer=observer, observer_gain=0.3)
         x = c.link.static_state(target)
         prev = c.link.holding_torque(target)
+        errors = []
         for _ in range(150):
             prev = c(x, target, target, prev)
             x = _plant_step(c, x, prev + d_true)
-        finals[observer] = (abs(x[0] - target), c.disturbance)
+            errors.append(abs(x[0] - target))
+        # the worst angle error over the last 50 steps: without the observer the link keeps swinging about
+        # the target (its error at any one step can pass near 0)
+        finals[observer] = (max(errors[-50:]), c.disturbance)
     err_plain, _ = finals[False]
     err_obs, d_hat = finals[True]
     assert d_hat == pytest.approx(d_true, abs=0.02)

@@ -31,7 +31,7 @@ def test_the_payload_run_loads_safely_with_its_history_as_state():
 
 
 @pytest.mark.parametrize("ratio, damping", [(0.3, 0.01), (0.45, 0.03)])
-def test_the_payload_run_reproduces_its_committed_grid_points(ratio, damping):
+def test_the_payload_run_reproduces_its_committed_grid_points(ratio, damping, committed):
     from agents import load_policy
     from agents.payload_report import plant
     from agents.rollout import rollout
@@ -42,5 +42,5 @@ def test_the_payload_run_reproduces_its_committed_grid_points(ratio, damping):
     metrics = rollout(policy, PAPER_MANOEUVRE, policy.env_kwargs, plant(ratio, damping)).metrics
     want = point["controllers"]["ppo"]
     for name in ("final_angle_error", "residual_tip_amplitude", "max_tip_deflection", "return", "torque_variation"):
-        assert metrics[name] == pytest.approx(want[name], rel=1e-9, abs=1e-12), name
+        assert metrics[name] == committed(want[name]), name
     assert metrics["settling_time"] == want["settling_time"]

@@ -30,7 +30,7 @@ def test_the_sensor_run_loads_safely_and_reads_the_sensor_observation():
     assert np.isfinite(action).all() and state is not None
 
 
-def test_the_sensor_run_reproduces_its_committed_paper_manoeuvre():
+def test_the_sensor_run_reproduces_its_committed_paper_manoeuvre(committed):
     from agents import load_policy
     from agents.rollout import rollout
 
@@ -38,5 +38,5 @@ def test_the_sensor_run_reproduces_its_committed_paper_manoeuvre():
     policy = load_policy(RUN)
     got = rollout(policy, PAPER_MANOEUVRE, policy.env_kwargs).metrics
     for name in ("final_angle_error", "residual_tip_amplitude", "max_tip_deflection", "return", "torque_variation"):
-        assert got[name] == pytest.approx(want[name], rel=1e-9, abs=1e-12), name
+        assert got[name] == committed(want[name]), name
     assert got["settling_time"] == want["settling_time"]

@@ -301,11 +301,11 @@ def test_the_privileged_actor_ignores_the_critic_state_and_the_critic_reads_it()
     obs = torch.as_tensor(np.stack([venv.reset()[0]] * 2))
     changed = obs.clone()
     changed[1, -6:] += torch.tensor([0.3, 0.02, -0.01, 2.0, 0.5, -0.4])  # another true state, the same sensor history
-    with torch.no_grad():
-        mean = model.policy.get_distribution(changed).distribution.mean
-        value = model.policy.predict_values(changed)
-    assert mean[0, 0] == mean[1, 0]  # the actor never reads the true state
-    assert abs(float(value[0, 0] - value[1, 0])) > 1e-4  # the critic does
+    with torch.no_grad():  # one row a call: a batched product may round each row differently on some CPUs
+        mean = [model.policy.get_distribution(changed[i:i + 1]).distribution.mean for i in range(2)]
+        value = [model.policy.predict_values(changed[i:i + 1]) for i in range(2)]
+    assert torch.equal(mean[0], mean[1])  # the actor never reads the true state
+    assert abs(float(value[0][0, 0] - value[1][0, 0])) > 1e-4  # the critic does
     model.learn(64)  # PPO trains with it
     venv.close()
 

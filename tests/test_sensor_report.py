@@ -86,7 +86,7 @@ def test_unknown_controller_is_refused():
         sensor_report.run_controller("lqg_fast", SHORT)
 
 
-def test_a_learned_sensor_policy_runs_as_the_row_ppo_with_the_shipped_evaluations_numbers(tmp_path):
+def test_a_learned_sensor_policy_runs_as_the_row_ppo_with_the_shipped_evaluations_numbers(tmp_path, committed):
     """`--policy agents/pretrained_sensors`: its row on the paper manoeuvre is the one its own evaluation
     (agents.evaluate, the same loop and reset seed) recorded, and the figure draws it."""
     import json
@@ -100,7 +100,7 @@ def test_a_learned_sensor_policy_runs_as_the_row_ppo_with_the_shipped_evaluation
     got = sensor_report.report(runs)["manoeuvres"]["paper_manoeuvre"]["ppo"]
     shipped = json.loads((run_dir / "evaluation" / "evaluation.json").read_text())["paper_manoeuvre"]["ppo"]
     for key in ("return", "settling_time", "residual_tip_amplitude", "final_angle_error", "torque_variation"):
-        assert got[key] == pytest.approx(shipped[key], rel=1e-9, abs=1e-12), key
+        assert got[key] == committed(shipped[key]), key
     png = tmp_path / "both.png"
     sensor_report.plot_estimate(runs["paper_manoeuvre"]["lqg"], png, learned=runs["paper_manoeuvre"]["ppo"])
     assert png.read_bytes()[:8] == b"\x89PNG\r\n\x1a\n"
