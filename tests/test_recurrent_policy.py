@@ -41,7 +41,7 @@ def test_ppo_payload_lstm_yml_is_the_payload_config_with_an_lstm_in_place_of_the
     # Hessian, the default) and 3M steps
     earlier = {k: v for k, v in payload["warm_start"].items() if k != "plan_hessian"}
     assert lstm["warm_start"] == {**earlier, "manoeuvres": 24}
-    assert (lstm["n_timesteps"], payload["n_timesteps"]) == (3e6, 9e6)
+    assert (lstm["n_timesteps"], payload["n_timesteps"]) == (3e6, 12e6)
 
 
 def test_an_lstm_policy_with_a_privileged_critic_is_refused():

@@ -40,7 +40,7 @@
 # - eval_plants: model.zip is chosen over payload plants too (none of them a grid or held-out point).
 FlexLink-v0:
   n_envs: 32                 # 32 links per vector step: 4096-step rollouts with n_steps=128
-  n_timesteps: !!float 9.0e6   # the five-seed sweeps at 3M, 6M and 9M: see the top
+  n_timesteps: !!float 12.0e6  # the five-seed sweeps at 3M, 6M, 9M and 12M: see the top
   policy: MlpPolicy
   normalize: {norm_obs: true, norm_reward: true}   # obs scales span 0.38 .. 140 (bounds); gamma follows PPO's
   n_steps: 128               # rollout 128 x 32 = 4096 steps (~20 episodes of 200 steps)
