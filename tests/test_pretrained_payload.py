@@ -1,5 +1,5 @@
-"""The shipped payload run, agents/pretrained_payload (the median seed of the committed five-seed sweep
-of agents/hyperparams/ppo_payload.yml): it loads without unpickling, keeps its history as SB3's
+"""The shipped payload run, agents/pretrained_payload (seed 4 of the committed five-seed sweep of
+agents/hyperparams/ppo_payload.yml): it loads without unpickling, keeps its history as SB3's
 recurrent state, and reproduces its committed payload report (`payload_report.json`, written by
 `python -m agents.payload_report --policy agents/pretrained_payload --json ...`) point for point."""
 

@@ -20,11 +20,12 @@
 #   96, objective Hessian (seeds 0, 1)    -141 / -121, -94 / -102     12, 12   12, 12   9, 9      12, 10
 #   192, objective Hessian (seed 0)       -84 / -101                  12       12       10        12
 #
-# Then the length: the five-seed sweeps at 3M, 6M and 9M steps (all in the README, Training: an unknown
-# payload) favour each longer run on most counts, though not on every seed; at 9M every seed is ahead of lqi
-# and adaptive_lqr at all 12 grid points, and its best model comes at 8-9M steps. The 192 plans and the fit
-# took 218 s cold over both cores (76-90 s with the plans cached); PPO's 9M steps 1092-1374 s with one to
-# three other trainings beside it.
+# Then the length: the five-seed sweeps at 3M, 6M, 9M and 12M steps (all in the README, Training: an unknown
+# payload) favour each longer run on most counts, though not on every seed; at 12M every seed meets the settling,
+# 2 mrad and 1 mm targets and is ahead of lqi and adaptive_lqr at all 12 grid points, and its best model comes at
+# 10-12M steps. The 192 plans and the fit took 218 s cold over both cores on an Intel Xeon (76-90 s with the plans
+# cached), 320 s on an AMD EPYC; PPO's 12M steps 869-993 s two at a time on the first, 1624 s beside two others
+# on the second.
 #
 # The settings below were chosen with 24 plans:
 #

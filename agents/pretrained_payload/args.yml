@@ -1,7 +1,7 @@
-timesteps: 9000000
+timesteps: null
 seed: 4
 n_envs: null
-out: sweeps/payload/seed_4
+out: runs/solo_seed4
 resume: null
 config: agents/hyperparams/ppo_payload.yml
 env_kwargs: {}

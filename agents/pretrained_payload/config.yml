@@ -3,7 +3,7 @@ algo: ppo
 seed: 4
 hyperparams:
   n_envs: 32
-  n_timesteps: 9000000
+  n_timesteps: 12000000.0
   policy: MlpPolicy
   normalize:
     norm_obs: true
