@@ -162,7 +162,9 @@ class EstimatedStatePolicy:
     target, designed on `params`) in place of [θ, a, θ̇, ȧ], with the sensor observation's task
     features (target, θ0, time, τ_prev) after it: certainty equivalence. With `identify_payload` (a link
     whose payload is unknown) the filter is `estimation.PayloadIdentifyingFilter` on `params`: the
-    payload is identified from the static root strain of each episode's first observation.
+    payload is identified from the static root strain of each episode's first observation, and with
+    `damping_ratios` too the damping is weighed online by a bank of filters over those ratios
+    (`estimation.MultipleModelFilter`).
 
     FlexLink-v0 must be made with `observation="sensors", sensors=sensors`. The recurrent state
     (SB3's protocol) is the filter state, an array (N, kalman_filter(target).memory_size), or the pair (filter
@@ -172,13 +174,17 @@ class EstimatedStatePolicy:
     """
 
     def __init__(self, policy, params: LinkParams | dict | None = None, sensors=None,
-                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise=None, identify_payload: bool = False):
+                 control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise=None, identify_payload: bool = False,
+                 damping_ratios=None):
         from flexlink_gym.estimation import KalmanNoise
         from flexlink_gym.sensors import SensorLayout, SensorSettings
 
         if not isinstance(identify_payload, (bool, np.bool_)):
             raise ValueError(f"identify_payload={identify_payload!r} is invalid: expected True or False")
+        if damping_ratios is not None and not identify_payload:
+            raise ValueError(f"damping_ratios={damping_ratios!r} is invalid without identify_payload=True")
         self.policy, self.identify_payload = policy, bool(identify_payload)
+        self.damping_ratios = None if damping_ratios is None else tuple(damping_ratios)
         self.params, self.sensors = LinkParams.coerce(params), SensorSettings.coerce(sensors)
         self.layout = SensorLayout(self.sensors.accelerometer)
         self.control_dt, self.sim_dt = control_dt, sim_dt
@@ -199,8 +205,9 @@ class EstimatedStatePolicy:
 
         key = float(target)
         if key not in self._filters:
-            kind = PayloadIdentifyingFilter if self.identify_payload else SensorKalmanFilter
-            self._filters[key] = kind(self.params, key, self.sensors, self.control_dt, self.sim_dt, self.noise)
+            args = (self.params, key, self.sensors, self.control_dt, self.sim_dt, self.noise)
+            self._filters[key] = (PayloadIdentifyingFilter(*args, damping_ratios=self.damping_ratios)
+                                  if self.identify_payload else SensorKalmanFilter(*args))
         return self._filters[key]
 
     def estimate(self, obs2: np.ndarray, state, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

@@ -25,10 +25,11 @@ point's plant. `comparison` then counts the points where it is ahead of `lqi` an
 
 **A full-state run from the sensors** (`--on-estimate RUN`, e.g. agents/pretrained_payload): the run is fed
 a Kalman estimate of the state from the default sensors (`agents.baselines.EstimatedStatePolicy`,
-certainty equivalence) on the same points, in three rows. `ppo_kf` identifies the payload from the
-root strain of the episode's first observation, the link at rest, then runs the Kalman filter of that
-plant (`flexlink_gym.estimation.PayloadIdentifyingFilter`), assuming ξ = FILTER_DAMPING.
-`ppo_kf_nominal` runs `lqg`'s filter of the nominal link. `ppo_kf_true` runs the filter of the point's
+certainty equivalence) on the same points, in four rows. `ppo_kf` identifies the payload from the
+root strain of the episode's first observation, the link at rest, then runs a bank of Kalman filters of
+that plant at the damping ratios FILTER_BANK, weighed by the likelihood of their innovations
+(`flexlink_gym.estimation.PayloadIdentifyingFilter` with `damping_ratios`). `ppo_kf_fixed` runs the
+one filter of that plant with ξ = FILTER_DAMPING. `ppo_kf_nominal` runs `lqg`'s filter of the nominal link. `ppo_kf_true` runs the filter of the point's
 true plant: it knows the payload and the damping, so it is a reference, never the row to beat.
 
 **The limits of each grid plant** (`--limits`): that plant's `min_cost` optimum of the paper
@@ -88,11 +89,13 @@ TABLE_METRICS = ("final_angle_error", "residual_tip_amplitude", "settling_time",
                  "torque_variation")
 NEVER = 2.0  # [s] the settling time scored for a run that never settles
 MAX_TORQUE_VARIATION = 300.0  # [N·m] the tuning's constraint (the issue's target)
-#: the damping ratio `--on-estimate`'s identifying filter assumes: the middle of the payload config's range 0 .. 0.03.
-#: On the tuning set, over the five seeds of the payload sweep (`--tune-filter`), 0.015 and 0.01 meet the settling,
-#: final-error and residual targets at 43 of 60 cases each, 0.005 / 0.02 at 41 / 39, 0 / 0.03 at 32 / 27
+#: the damping ratio `ppo_kf_fixed`'s identifying filter assumes: the middle of the payload config's range 0 .. 0.03,
+#: the best single value on the tuning set (`--tune-filter`; see the README)
 FILTER_DAMPING = 0.015
-FILTER_DAMPINGS = (0.0, 0.005, 0.01, 0.015, 0.02, 0.03)  # the candidates of `tune_filter_damping`
+FILTER_DAMPINGS = (0.0, 0.005, 0.01, 0.015, 0.02, 0.03)  # the fixed candidates of `tune_filter_damping`
+#: the damping ratios `ppo_kf`'s bank of filters weighs (`flexlink_gym.estimation.MultipleModelFilter`): the payload
+#: config's range 0 .. 0.03 in steps of 0.01
+FILTER_BANK = (0.0, 0.01, 0.02, 0.03)
 
 
 def plant(ratio: float, damping: float) -> LinkParams:
@@ -112,25 +115,35 @@ class _EstimateRecorder:
         return action, state
 
 
+def identified(full_state, damping) -> EstimatedStatePolicy:
+    """`full_state` on the identifying filter: assuming ξ = `damping`, or weighing the ratios of `damping` (a tuple)
+    by a bank of filters."""
+    if isinstance(damping, tuple):
+        return EstimatedStatePolicy(full_state, params=plant(0.0, FILTER_DAMPING), identify_payload=True,
+                                    damping_ratios=damping)
+    return EstimatedStatePolicy(full_state, params=plant(0.0, damping), identify_payload=True)
+
+
 def estimated_rows(full_state) -> dict:
-    """`--on-estimate`'s rows for a full-state policy: `ppo_kf` (the payload identified, then its plant's filter),
+    """`--on-estimate`'s rows for a full-state policy: `ppo_kf` (the payload identified, the damping weighed by the
+    FILTER_BANK filters of that payload), `ppo_kf_fixed` (the payload identified, ξ = FILTER_DAMPING assumed),
     `ppo_kf_nominal` (the nominal link's filter) and `ppo_kf_true` (a function of the point's plant: that plant's
     filter)."""
-    identified = EstimatedStatePolicy(full_state, params=plant(0.0, FILTER_DAMPING), identify_payload=True)
-    return {"ppo_kf": identified, "ppo_kf_nominal": EstimatedStatePolicy(full_state),
+    return {"ppo_kf": identified(full_state, FILTER_BANK), "ppo_kf_fixed": identified(full_state, FILTER_DAMPING),
+            "ppo_kf_nominal": EstimatedStatePolicy(full_state),
             "ppo_kf_true": lambda params: EstimatedStatePolicy(full_state, params=params)}
 
 
-def tune_filter_damping(full_state_policies: list, dampings=FILTER_DAMPINGS, log=print) -> dict[float | None, list[int]]:
-    """{assumed ξ: [cases meeting the settling, ≤ 2 mrad and ≤ 1 mm targets, one count per policy]} of the
-    identifying filter (`estimated_rows`' `ppo_kf`) on the tuning set (TUNING_*: no report point), through
-    `agents.rollout` at reset seed 0; under the key None the same counts of the policies on the true state."""
+def tune_filter_damping(full_state_policies: list, dampings=(*FILTER_DAMPINGS, FILTER_BANK),
+                        log=print) -> dict[float | tuple | None, list[int]]:
+    """{assumed ξ, or a tuple of ratios for a bank: [cases meeting the settling, ≤ 2 mrad and ≤ 1 mm targets, one
+    count per policy]} of the identifying filter (`identified`) on the tuning set (TUNING_*: no report point),
+    through `agents.rollout` at reset seed 0; under the key None the same counts of the policies on the true state."""
     out = {}
     for xi in (None, *dampings):
         counts = []
         for full_state in full_state_policies:
-            policy = (full_state if xi is None else
-                      EstimatedStatePolicy(full_state, params=plant(0.0, xi), identify_payload=True))
+            policy = full_state if xi is None else identified(full_state, xi)
             met = 0
             for params, _, man in _tuning_cases():
                 m = rollout(policy, man, getattr(policy, "env_kwargs", {}), params).metrics
@@ -139,7 +152,8 @@ def tune_filter_damping(full_state_policies: list, dampings=FILTER_DAMPINGS, log
             counts.append(met)
         out[xi] = counts
         n = len(counts) * len(TUNING_PAYLOAD_RATIOS) * len(TUNING_DAMPING_RATIOS) * len(TUNING_MANOEUVRES)
-        label = "on the true state" if xi is None else f"filter damping {xi}"
+        label = ("on the true state" if xi is None else f"a bank of filters at damping {xi}" if isinstance(xi, tuple)
+                 else f"filter damping {xi}")
         log(f"  {label}: {sum(counts)}/{n} cases meet the targets ({', '.join(map(str, counts))} by run)")
     return out
 
@@ -383,10 +397,12 @@ def main(argv=None) -> int:
                         help="with --policy: another model of the run (last_model.zip, best_model.zip, ...)")
     parser.add_argument("--on-estimate", default=None, metavar="RUN",
                         help="a full-state run fed a Kalman estimate from the default sensors: rows ppo_kf (the payload "
-                             "identified from the strain at rest), ppo_kf_nominal (the nominal link's filter) and "
+                             "identified from the strain at rest, the damping weighed by a bank of filters), ppo_kf_fixed "
+                             "(the payload identified, the damping assumed), ppo_kf_nominal (the nominal link's filter) and "
                              "ppo_kf_true (a filter of the true plant, a reference)")
     parser.add_argument("--tune-filter", nargs="+", default=None, metavar="RUN",
-                        help="choose the identifying filter's damping on the tuning set over these full-state runs")
+                        help="compare the identifying filter's damping (each fixed candidate and the bank) on the tuning "
+                             "set over these full-state runs")
     parser.add_argument("--limits", action="store_true",
                         help="solve each grid plant's min_cost (and, for --policy, its frontier) for the cost ratios")
     args = parser.parse_args(argv)

@@ -84,7 +84,8 @@ class SensorKalmanFilter:
         self.Q = noise.torque_std**2 * (self.Bd @ self.Bd.T) + noise.state_std**2 * np.eye(S)
         P = solve_discrete_are(self.Ad.T, self.C.T, self.Q, self.R)  # a-priori steady-state covariance
         self.P = P
-        self.K = P @ self.C.T @ np.linalg.inv(self.C @ P @ self.C.T + self.R)  # (S, M) Kalman gain
+        self.innovation_cov = self.C @ P @ self.C.T + self.R  # (M, M) steady-state covariance of the innovations
+        self.K = P @ self.C.T @ np.linalg.inv(self.innovation_cov)  # (S, M) Kalman gain
 
     def _jacobian(self, x_eq: np.ndarray, torque_eq: float) -> np.ndarray:
         """∂h/∂x (M, S) of the exact sensor model at x_eq, by central differences (step 1e-6 of each scale)."""
@@ -126,16 +127,93 @@ class SensorKalmanFilter:
     def update(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> np.ndarray:
         """New filter states after a step: `torque` (B,) [N·m] was applied since the last update and
         `readings` (B, M) are the sensor entries of the observation that followed."""
+        return self.correct(state, torque, readings)[0]
+
+    def correct(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(new filter states (B, S + d), innovations (B, M): the readings less their prediction) of `update`."""
         S = self.state_size
         state = np.array(state, dtype=np.float64)
         history = np.concatenate([state[:, S:], np.asarray(torque, np.float64).reshape(-1, 1)], axis=1)
         tau_then = np.ascontiguousarray(history[:, 0])  # the torque of the step that reached x_{k−d}
         x = np.ascontiguousarray(state[:, :S])
         core.step_inplace(x, tau_then, self.control_dt, self.substeps, self.coef)
-        x += (np.asarray(readings, np.float64) - self.measure(x, tau_then)) @ self.K.T
+        innovation = np.asarray(readings, np.float64) - self.measure(x, tau_then)
+        x += innovation @ self.K.T
         state[:, :S] = x
         state[:, S:] = history[:, 1:]
+        return state, innovation
+
+
+class MultipleModelFilter:
+    """A bank of `SensorKalmanFilter`s of one link at several modal damping ratios ξ_j, run on the
+    same readings (multiple-model adaptive estimation). Each filter's weight is the Gaussian
+    likelihood of its innovations ν (covariance Σ = C P Cᵀ + R of its steady state), accumulated
+    over the episode: the posterior p_j ∝ w_j·exp(−½ νᵀ Σ_j⁻¹ ν − ½ log det Σ_j), then
+    w_j = floor + (1 − J·floor)·p_j, so that no model is lost for good and a model can win back
+    its weight. The estimate is the weighted mean of the bank's.
+
+    `params`: the link (payload included); its damping ratio is replaced by each of `damping_ratios`.
+    The same interface as `SensorKalmanFilter`; a state row is [log w_1..log w_J, then the J
+    filters' states (S + d each)].
+    """
+
+    def __init__(self, params: LinkParams | dict | None, target: float, damping_ratios,
+                 sensors: sensor_model.SensorSettings | dict | None = None, control_dt: float = CONTROL_DT,
+                 sim_dt: float = SIM_DT, noise: KalmanNoise = KalmanNoise(), floor: float = 1e-3):
+        ratios = tuple(float(check_real("damping_ratios", xi, 0.0, 1.0, high_open=True)) for xi in damping_ratios)
+        if len(ratios) < 2 or len(set(ratios)) != len(ratios):
+            raise ValueError(f"damping_ratios={damping_ratios!r} is invalid: expected two or more distinct values "
+                             "in [0, 1)")
+        self.damping_ratios = ratios
+        self.floor = check_real("floor", floor, 0.0, 1.0 / len(ratios), low_open=True, high_open=True)
+        params = LinkParams.coerce(params)
+        self.filters = [SensorKalmanFilter(params.replace(damping_ratio=xi), target, sensors, control_dt, sim_dt, noise)
+                        for xi in ratios]
+        first = self.filters[0]
+        self.state_size, self.delay, self.target = first.state_size, first.delay, first.target
+        self._row = first.memory_size  # entries of one filter's state
+        self.memory_size = len(ratios) * (1 + self._row)
+        self._inv_cov = [np.linalg.inv(kf.innovation_cov) for kf in self.filters]
+        self._log_det = [float(np.linalg.slogdet(kf.innovation_cov)[1]) for kf in self.filters]
+
+    def _split(self, state: np.ndarray, j: int) -> np.ndarray:
+        J = len(self.filters)
+        return state[:, J + j * self._row:J + (j + 1) * self._row]
+
+    def weights(self, state: np.ndarray) -> np.ndarray:
+        """The models' weights (B, J), summing to 1."""
+        w = np.exp(np.asarray(state, np.float64)[:, :len(self.filters)])
+        return w / w.sum(axis=1, keepdims=True)
+
+    def initial_state(self, theta0, readings=None) -> np.ndarray:
+        """States (B, memory_size) at rest at θ0 (B,) [rad], every model weighted alike."""
+        theta0 = np.atleast_1d(np.asarray(theta0, np.float64))
+        J = len(self.filters)
+        out = np.empty((theta0.size, self.memory_size))
+        out[:, :J] = -np.log(J)
+        for j, kf in enumerate(self.filters):
+            self._split(out, j)[:] = kf.initial_state(theta0, readings)
+        return out
+
+    def update(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> np.ndarray:
+        """New states after a step: every filter corrected, the weights by its innovation's likelihood."""
+        state = np.array(state, dtype=np.float64)
+        J = len(self.filters)
+        log_w = state[:, :J]
+        for j, kf in enumerate(self.filters):
+            new, nu = kf.correct(self._split(state, j), torque, readings)
+            self._split(state, j)[:] = new
+            log_w[:, j] -= 0.5 * (np.einsum("bi,ij,bj->b", nu, self._inv_cov[j], nu) + self._log_det[j])
+        posterior = np.exp(log_w - log_w.max(axis=1, keepdims=True))
+        posterior /= posterior.sum(axis=1, keepdims=True)
+        state[:, :J] = np.log(self.floor + (1.0 - J * self.floor) * posterior)
         return state
+
+    def estimate(self, state: np.ndarray) -> np.ndarray:
+        """x̂_k (B, S): the weighted mean of the bank's estimates."""
+        state = np.asarray(state, dtype=np.float64)
+        w = self.weights(state)
+        return sum(w[:, j:j + 1] * kf.estimate(self._split(state, j)) for j, kf in enumerate(self.filters))
 
 
 class PayloadIdentifyingFilter:
@@ -151,7 +229,9 @@ class PayloadIdentifyingFilter:
     identified and the filter of `params` (payload 0) runs. A strain bias is taken as calibrated
     (the env's `strain_bias` shifts the estimate by bias / (∂ε_s/∂m_p)).
 
-    `params` is the link without its payload, with the damping the filters assume. The same
+    `params` is the link without its payload, with the damping the filters assume; with
+    `damping_ratios` the damping is not assumed but weighed by a `MultipleModelFilter` over those
+    ratios, on the identified payload. The same
     interface as `SensorKalmanFilter` (`initial_state(θ0, readings)`, `update`, `estimate`,
     `memory_size`); a state row is [m̂_p [kg], then that filter's state (S + d)].
     """
@@ -159,8 +239,9 @@ class PayloadIdentifyingFilter:
     def __init__(self, params: LinkParams | dict | None, target: float,
                  sensors: sensor_model.SensorSettings | dict | None = None, control_dt: float = CONTROL_DT,
                  sim_dt: float = SIM_DT, noise: KalmanNoise = KalmanNoise(), max_payload: float | None = None,
-                 resolution: float = 1e-4):
+                 resolution: float = 1e-4, damping_ratios=None):
         self.params = LinkParams.coerce(params).replace(payload_mass=0.0)
+        self.damping_ratios = None if damping_ratios is None else tuple(damping_ratios)
         self.sensors = sensor_model.SensorSettings.coerce(sensors)
         self.target = check_real("target", target, unit="rad")
         self.control_dt, self.sim_dt, self.noise = control_dt, sim_dt, noise
@@ -173,12 +254,15 @@ class PayloadIdentifyingFilter:
         self.state_size, self.delay = nominal.state_size, nominal.delay
         self.memory_size = 1 + nominal.memory_size
 
-    def filter_for(self, payload_mass: float) -> SensorKalmanFilter:
-        """The filter of the link with `payload_mass` [kg], rounded to `resolution` (cached)."""
+    def filter_for(self, payload_mass: float) -> SensorKalmanFilter | MultipleModelFilter:
+        """The filter of the link with `payload_mass` [kg], rounded to `resolution` (cached): with
+        `damping_ratios` the `MultipleModelFilter` over them."""
         key = round(round(float(payload_mass) / self.resolution) * self.resolution, 12)
         if key not in self._filters:
-            self._filters[key] = SensorKalmanFilter(self.params.replace(payload_mass=key), self.target, self.sensors,
-                                                    self.control_dt, self.sim_dt, self.noise)
+            params = self.params.replace(payload_mass=key)
+            args = (self.sensors, self.control_dt, self.sim_dt, self.noise)
+            self._filters[key] = (SensorKalmanFilter(params, self.target, *args) if self.damping_ratios is None
+                                  else MultipleModelFilter(params, self.target, self.damping_ratios, *args))
         return self._filters[key]
 
     def static_strain(self, payload_mass: float, theta0: float) -> float:

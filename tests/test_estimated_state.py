@@ -219,8 +219,9 @@ def test_bad_identification_settings_are_refused():
 
 def test_on_estimate_rows_on_one_payload_point():
     """payload_report's rows for a full-state policy (here the LQR): ppo_kf_true is built on the point's own plant
-    and equals EstimatedStatePolicy(params=that plant) run directly; ppo_kf identifies the payload (to 10 g) and
-    then drives the LQR as the true plant's filter does."""
+    and equals EstimatedStatePolicy(params=that plant) run directly; ppo_kf (a bank over the damping) and
+    ppo_kf_fixed (one assumed damping) identify the payload (to 10 g) and then drive the LQR as the true plant's
+    filter does."""
     from agents import payload_report as pr
     from agents.baselines import AdaptiveLQRPolicy, LQIPolicy
 
@@ -232,11 +233,13 @@ def test_on_estimate_rows_on_one_payload_point():
     assert got["ppo_kf_true"] == dict(direct)
     nominal = rollout(EstimatedStatePolicy(LQRPolicy()), SHORT, SENSORS, params).metrics
     assert got["ppo_kf_nominal"] == dict(nominal) and nominal != dict(direct)
-    kf = rows["ppo_kf"].kalman_filter(float(np.float32(SHORT.target)))
-    identified = [m for m in kf._filters if m != 0.0]  # the filter of payload 0 is built with the identifier
-    assert len(identified) == 1 and abs(identified[0] - params.payload_mass) < 0.01
-    # the nominal LQR misses the target under the payload either way (~90 mrad): the same miss to 1 %
-    assert got["ppo_kf"]["final_angle_error"] == pytest.approx(got["ppo_kf_true"]["final_angle_error"], rel=0.01)
+    assert rows["ppo_kf"].damping_ratios == pr.FILTER_BANK and rows["ppo_kf_fixed"].damping_ratios is None
+    for name in ("ppo_kf", "ppo_kf_fixed"):
+        kf = rows[name].kalman_filter(float(np.float32(SHORT.target)))
+        identified = [m for m in kf._filters if m != 0.0]  # the filter of payload 0 is built with the identifier
+        assert len(identified) == 1 and abs(identified[0] - params.payload_mass) < 0.01
+        # the nominal LQR misses the target under the payload either way (~90 mrad): the same miss to 1 %
+        assert got[name]["final_angle_error"] == pytest.approx(got["ppo_kf_true"]["final_angle_error"], rel=0.01)
 
 
 def test_the_filter_damping_tuning_counts_the_cases_meeting_the_targets():
@@ -282,3 +285,92 @@ def test_the_shipped_payload_policy_runs_from_the_sensors_with_the_payload_ident
         assert kf["settling_time"] < got[rival]["settling_time"]
         assert kf["residual_tip_amplitude"] < got[rival]["residual_tip_amplitude"]
     assert got["ppo_kf_nominal"]["settling_time"] is None
+
+
+# ---------------------------------------------------------------------------------------------
+# the damping weighed by a bank of filters (multiple-model estimation)
+
+class StateRecorder:
+    """Passes predict() through and keeps the recurrent state after each observation."""
+
+    def __init__(self, policy):
+        self.policy, self.states, self.env_kwargs = policy, [], policy.env_kwargs
+
+    def predict(self, obs, state=None, episode_start=None, deterministic=True):
+        action, state = self.policy.predict(obs, state, episode_start, deterministic)
+        self.states.append(np.array(state))
+        return action, state
+
+
+def _estimation_run(true_damping: float, assumed_damping: float = 0.015, damping_ratios=None):
+    """The LQR on the identifying filter (assuming `assumed_damping`, or weighing `damping_ratios`), on the paper
+    manoeuvre of the 0.3-payload plant with `true_damping`, reset seed 0: (the filter about the target, its
+    states after each observation, the RMS error of its hub rate estimate [rad/s])."""
+    from agents import payload_report as pr
+
+    policy = EstimatedStatePolicy(LQRPolicy(), params=pr.plant(0.0, assumed_damping), identify_payload=True,
+                                  damping_ratios=damping_ratios)
+    rec = StateRecorder(policy)
+    run = rollout(rec, PAPER_MANOEUVRE, policy.env_kwargs, pr.plant(0.3, true_damping), seed=0)
+    kf = policy.kalman_filter(PAPER_MANOEUVRE.target)
+    rate = ObservationLayout(2).theta_dot
+    x_hat = np.concatenate([kf.estimate(s) for s in rec.states])
+    return kf, rec.states, float(np.sqrt(np.mean((x_hat[:, rate] - run.state[:-1, rate]) ** 2)))
+
+
+@pytest.mark.parametrize("true_damping, right", [(0.0, 0), (0.03, 1)])
+def test_the_bank_weighs_the_true_damping_within_the_move(true_damping, right):
+    """A bank of two models, ξ = 0 and 0.03, on a plant with one of them: the likelihood of the innovations puts
+    more than 0.9 of the weight on the true model at every step from 0.1 s to 0.5 s of the move (the weights are
+    a probability: each at least the floor 1e-3, summing to 1). Its hub rate estimate is then as good as the true
+    model's own filter (RMS within 10 %), while the other model's filter errs by more than 10 %."""
+    kf, states, rms_bank = _estimation_run(true_damping, damping_ratios=(0.0, 0.03))
+    weights = np.concatenate([kf.filter_for(s[0, 0]).weights(s[:, 1:]) for s in states])
+    assert np.all(weights[20:100, right] > 0.9)
+    assert np.all(weights >= 1e-3 * (1 - 1e-12)) and np.allclose(weights.sum(axis=1), 1.0)
+    rms_true = _estimation_run(true_damping, assumed_damping=true_damping)[2]
+    rms_wrong = _estimation_run(true_damping, assumed_damping=0.03 - true_damping)[2]
+    assert rms_bank <= 1.1 * rms_true and rms_wrong > 1.1 * rms_true
+
+
+def test_the_bank_is_its_filters_weighed():
+    """One update of a two-model bank: each model's rows step exactly as that model's SensorKalmanFilter alone,
+    the weights are the floor 1e-3 plus (1 − 2e-3) × the posterior (the prior weights times each innovation's
+    Gaussian likelihood exp(−½(νᵀΣ⁻¹ν + log det Σ)), normalised), and the estimate is the weighted mean of the two filters' estimates."""
+    from flexlink_gym.estimation import MultipleModelFilter, SensorKalmanFilter
+    from agents import payload_report as pr
+
+    bank = MultipleModelFilter(pr.plant(0.2, 0.0), 0.3, (0.0, 0.03))
+    state = bank.initial_state([0.0, 0.1])
+    assert state.shape == (2, bank.memory_size) and bank.memory_size == 2 * (1 + 6)
+    torque, readings = np.array([4.0, 6.0]), np.array([[0.001, -3e-4], [0.102, -2e-4]])
+    new = bank.update(state, torque, readings)
+    log_w = np.log([0.5, 0.5]) * np.ones((2, 1))
+    for j, xi in enumerate((0.0, 0.03)):
+        alone = SensorKalmanFilter(pr.plant(0.2, xi), 0.3)
+        step, nu = alone.correct(state[:, 2 + 6 * j:2 + 6 * (j + 1)], torque, readings)
+        assert np.array_equal(new[:, 2 + 6 * j:2 + 6 * (j + 1)], step)
+        inv = np.linalg.inv(alone.innovation_cov)
+        log_w[:, j] += -0.5 * (np.einsum("bi,ij,bj->b", nu, inv, nu) + np.linalg.slogdet(alone.innovation_cov)[1])
+    w = np.exp(log_w - log_w.max(axis=1, keepdims=True))
+    w = 1e-3 + (1 - 2e-3) * w / w.sum(axis=1, keepdims=True)
+    assert bank.weights(new) == pytest.approx(w, rel=1e-9)
+    mean = sum(w[:, j:j + 1] * bank.filters[j].estimate(new[:, 2 + 6 * j:2 + 6 * (j + 1)]) for j in range(2))
+    assert bank.estimate(new) == pytest.approx(mean, rel=1e-12, abs=1e-15)
+
+
+def test_bad_bank_settings_are_refused():
+    from flexlink_gym.estimation import MultipleModelFilter
+
+    with pytest.raises(ValueError, match="damping_ratios=.0.01,. is invalid"):
+        MultipleModelFilter(None, 0.3, (0.01,))
+    with pytest.raises(ValueError, match="damping_ratios=.0.01, 0.01. is invalid"):
+        MultipleModelFilter(None, 0.3, (0.01, 0.01))
+    with pytest.raises(ValueError, match="damping_ratios=-0.1 is invalid"):
+        MultipleModelFilter(None, 0.3, (-0.1, 0.01))
+    with pytest.raises(ValueError, match="floor=0.0 is invalid"):
+        MultipleModelFilter(None, 0.3, (0.0, 0.01), floor=0.0)
+    with pytest.raises(ValueError, match=r"floor=0.5 is invalid: expected a finite number in \(0(\.0)?, 0.5\)"):
+        MultipleModelFilter(None, 0.3, (0.0, 0.01), floor=0.5)  # below 1/J
+    with pytest.raises(ValueError, match="damping_ratios=.0.0, 0.01. is invalid without identify_payload=True"):
+        EstimatedStatePolicy(LQRPolicy(), damping_ratios=(0.0, 0.01))
