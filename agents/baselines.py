@@ -155,6 +155,17 @@ class LQRPolicy(_Policy):
         return out
 
 
+#: models in the damping bank of a run driven from the sensors whose damping was randomised (`damping_bank`)
+DAMPING_BANK_SIZE = 4
+
+
+def damping_bank(damping_range, size: int = DAMPING_BANK_SIZE) -> tuple[float, ...]:
+    """`size` damping ratios evenly over damping_range (low, high) for `estimation.MultipleModelFilter`:
+    (0, 0.03) gives (0, 0.01, 0.02, 0.03)."""
+    low, high = (float(v) for v in damping_range)
+    return tuple(round(float(xi), 12) for xi in np.linspace(low, high, size))
+
+
 class EstimatedStatePolicy:
     """A full-state policy on the sensor observation: `policy` (SB3's `predict` on the state layout
     `task.ObservationLayout`, e.g. `agents.load_policy` of a full-state run or `LQRPolicy`) is fed
@@ -191,6 +202,22 @@ class EstimatedStatePolicy:
         self.noise = KalmanNoise() if noise is None else noise
         self.has_memory = bool(getattr(policy, "has_memory", False))
         self._filters: dict = {}
+
+    @classmethod
+    def for_run(cls, policy, sensors=None) -> "EstimatedStatePolicy":
+        """`policy` (a full-state run's, with its training `env_kwargs`) on the filter its training calls for. A run
+        whose payload was randomised (payload_mass_range above 0) identifies the payload at rest, and weighs
+        `damping_bank(damping_ratio_range)` when its damping was randomised too; any other run gets `lqg`'s filter
+        of the run's link."""
+        kwargs = dict(getattr(policy, "env_kwargs", None) or {})
+        params = LinkParams.coerce(kwargs.get("params"))
+        payload, damping = kwargs.get("payload_mass_range"), kwargs.get("damping_ratio_range")
+        if payload is None or float(max(payload)) <= 0.0:
+            return cls(policy, params, sensors)
+        if damping is None or float(damping[0]) == float(damping[1]):
+            params = params if damping is None else params.replace(damping_ratio=float(damping[0]))
+            return cls(policy, params, sensors, identify_payload=True)
+        return cls(policy, params, sensors, identify_payload=True, damping_ratios=damping_bank(damping))
 
     @property
     def env_kwargs(self) -> dict:

@@ -72,7 +72,7 @@ from flexlink_gym.metrics import trajectory_metrics
 from flexlink_gym.payload_control import (LQI_WEIGHTS, PAYLOAD_LQR_WEIGHTS, AdaptiveLQRController, LQIController,
                                           LQISettings, RLSSettings, convergence_time, feedback)
 
-from .baselines import AdaptiveLQRPolicy, EstimatedStatePolicy, LQIPolicy, LQRPolicy, OracleLQRPolicy
+from .baselines import AdaptiveLQRPolicy, EstimatedStatePolicy, LQIPolicy, LQRPolicy, OracleLQRPolicy, damping_bank
 from .rollout import rollout
 from .evaluate.suite import DAMPING_RATIOS as GRID_DAMPING_RATIOS
 from .evaluate.suite import PAYLOAD_RATIOS as GRID_PAYLOAD_RATIOS
@@ -94,8 +94,8 @@ MAX_TORQUE_VARIATION = 300.0  # [N·m] the tuning's constraint (the issue's targ
 FILTER_DAMPING = 0.015
 FILTER_DAMPINGS = (0.0, 0.005, 0.01, 0.015, 0.02, 0.03)  # the fixed candidates of `tune_filter_damping`
 #: the damping ratios `ppo_kf`'s bank of filters weighs (`flexlink_gym.estimation.MultipleModelFilter`): the payload
-#: config's range 0 .. 0.03 in steps of 0.01
-FILTER_BANK = (0.0, 0.01, 0.02, 0.03)
+#: config's range 0 .. 0.03, as `load_policy(run, sensors=...)` builds it for a run of that config
+FILTER_BANK = damping_bank((0.0, 0.03))
 
 
 def plant(ratio: float, damping: float) -> LinkParams:

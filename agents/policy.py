@@ -32,8 +32,11 @@ actor never reads those entries, so `predict` fills them with zeros and runs fro
 observation alone (a sensor run: from the sensors alone).
 
 A full-state run also runs from the sensors: `load_policy(run, sensors={})` (or a dict of
-`flexlink_gym.sensors.SensorSettings`) returns it fed the Kalman estimate of the state that `lqg`
-uses (`agents.baselines.EstimatedStatePolicy`: certainty equivalence, the nominal link). Its
+`flexlink_gym.sensors.SensorSettings`) returns it fed a Kalman estimate of the state
+(`agents.baselines.EstimatedStatePolicy.for_run`: certainty equivalence). A run trained on its
+nominal link gets the filter `lqg` uses. A run whose payload was randomised gets the payload read
+off the root strain at rest, and with its damping randomised too a bank of filters over that
+range, weighed by their innovations (`flexlink_gym.estimation.MultipleModelFilter`). Its
 `predict` takes the sensor observation and threads the filter state as SB3's `state`, and its
 `env_kwargs` are the run's with that sensor observation.
 """
@@ -191,8 +194,8 @@ def load_policy(run_dir: str | Path, model_file: str | None = None, device: str 
     directory whose author you trust.
 
     sensors: None for the run's own observation (a `FlexLinkPolicy`); a dict of sensor settings ({}
-    for the defaults) drives a full-state run from those sensors through the Kalman filter (an
-    `EstimatedStatePolicy` around it; ValueError for a run that observes the sensors itself).
+    for the defaults) drives a full-state run from those sensors through the Kalman filter its training
+    calls for (`EstimatedStatePolicy.for_run`; ValueError for a run that observes the sensors itself).
     """
     from .run_files import load_model, load_statistics, refuse_pickles, statistics_venv
 
@@ -227,7 +230,7 @@ def load_policy(run_dir: str | Path, model_file: str | None = None, device: str 
                          f"observation={env_kwargs['observation']!r}; expected a run on the state observation")
     from .baselines import EstimatedStatePolicy
 
-    return EstimatedStatePolicy(policy, sensors=sensors)
+    return EstimatedStatePolicy.for_run(policy, sensors=sensors)
 
 
 def _unpickle_statistics(path: Path, venv):

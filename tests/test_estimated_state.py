@@ -124,6 +124,13 @@ def test_a_history_policy_runs_on_the_estimate():
 
     policy = load_policy(ROOT / "agents" / "pretrained_payload", sensors={})
     assert policy.has_memory
+    # the run randomised the payload (0-0.72 kg) and the damping (0-0.03): the payload is identified at rest and a
+    # bank weighs four dampings over that range; the nominal run gets lqg's filter
+    assert policy.identify_payload and policy.damping_ratios == (0.0, 0.01, 0.02, 0.03)
+    nominal = load_policy(ROOT / "agents" / "pretrained", sensors={})
+    assert not nominal.identify_payload and nominal.damping_ratios is None
+    memory = policy.kalman_filter(float(np.float32(SHORT.target))).memory_size
+    assert memory == 1 + 4 * (1 + 6)
     run = rollout(policy, SHORT, policy.env_kwargs)
     kwargs = {k: v for k, v in policy.env_kwargs.items() if not k.endswith("_range")}
     env = gym.make("FlexLink-v0", **kwargs, episode_duration=SHORT.horizon)
@@ -131,7 +138,7 @@ def test_a_history_policy_runs_on_the_estimate():
     state, torques = None, []
     for k in range(len(run.torque)):
         torque, state = policy.predict(obs, state, np.array([k == 0]))
-        assert isinstance(state, tuple) and state[0].shape == (1, 6) and state[1].shape[0] == 1
+        assert isinstance(state, tuple) and state[0].shape == (1, memory) and state[1].shape[0] == 1
         obs, _, terminated, truncated, info = env.step(np.asarray(torque, np.float32).reshape(1))
         torques.append(info["torque"])
     assert np.array_equal(np.array(torques), run.torque)
@@ -374,3 +381,26 @@ def test_bad_bank_settings_are_refused():
         MultipleModelFilter(None, 0.3, (0.0, 0.01), floor=0.5)  # below 1/J
     with pytest.raises(ValueError, match="damping_ratios=.0.0, 0.01. is invalid without identify_payload=True"):
         EstimatedStatePolicy(LQRPolicy(), damping_ratios=(0.0, 0.01))
+
+
+@pytest.mark.parametrize("ranges, identify, bank, damping", [
+    ({}, False, None, None),
+    ({"payload_mass_range": [0.0, 0.0], "damping_ratio_range": [0.0, 0.03]}, False, None, None),
+    ({"payload_mass_range": [0.0, 0.5]}, True, None, None),
+    ({"payload_mass_range": [0.0, 0.5], "damping_ratio_range": [0.01, 0.01]}, True, None, 0.01),
+    ({"payload_mass_range": [0.1, 0.5], "damping_ratio_range": [0.0, 0.06]}, True, (0.0, 0.02, 0.04, 0.06), None),
+])
+def test_a_run_gets_the_filter_its_training_calls_for(ranges, identify, bank, damping):
+    """`EstimatedStatePolicy.for_run` reads the run's training ranges: no payload randomised, lqg's filter of the run's
+    link; a payload, identified at rest, with one damping assumed (a fixed range) or a bank of four over its range."""
+    from flexlink_gym import LinkParams
+
+    inner = Recorder(False)
+    inner.env_kwargs = {"params": {"length": 0.9}, **ranges}
+    policy = EstimatedStatePolicy.for_run(inner, sensors={})
+    assert policy.identify_payload == identify and policy.damping_ratios == bank
+    assert policy.params.length == 0.9
+    if damping is not None:
+        assert policy.params.damping_ratio == damping
+    else:
+        assert policy.params.damping_ratio == LinkParams().damping_ratio
