@@ -29,8 +29,9 @@ certainty equivalence) on the same points, in four rows. `ppo_kf` identifies the
 root strain of the episode's first observation, the link at rest, then runs a bank of Kalman filters of
 that plant at the damping ratios FILTER_BANK, weighed by the likelihood of their innovations
 (`flexlink_gym.estimation.PayloadIdentifyingFilter` with `damping_ratios`). `ppo_kf_fixed` runs the
-one filter of that plant with ξ = FILTER_DAMPING. `ppo_kf_nominal` runs `lqg`'s filter of the nominal link. `ppo_kf_true` runs the filter of the point's
-true plant: it knows the payload and the damping, so it is a reference, never the row to beat.
+one filter of that plant with ξ = FILTER_DAMPING. `ppo_kf_nominal` runs `lqg`'s filter of the
+nominal link. `ppo_kf_true` runs the filter of the point's true plant: it knows the payload and the
+damping, so it is a reference, never the row to beat.
 
 **The limits of each grid plant** (`--limits`): that plant's `min_cost` optimum of the paper
 manoeuvre (FlexLink-v0's default reward, disk-cached) gives every controller its `cost_ratio`
