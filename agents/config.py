@@ -388,7 +388,7 @@ class AgentSettings:
     gravity_feedforward, params=feedforward_params)` (one of the two is always applied by the
     harness). It sees `AgentObservation(drop=drop, angle_error=angle_error, scale=scale, fine_error=fine_error)`, and with
     `history=k` the last k of those observations and of its [-1, 1] actions through
-    `HistoryObservation(k=history, actions=history_actions)`, the outermost wrapper (the last entry
+    `HistoryObservation(k=history, actions=history_actions, first=history_first)`, the outermost wrapper (the last entry
     of `env_wrapper`): the policy's memory. With `critic_state` the true state is appended after all of
     them (`CriticState`, then the very last entry) for a privileged critic (`policy: PrivilegedCriticPolicy`).
     """
@@ -402,6 +402,7 @@ class AgentSettings:
     fine_error: float | None = None  # AgentObservation's fine_error [rad]: tanh((θ − target) / fine_error) appended
     history: int | None = None  # k of HistoryObservation: observations (and actions) stacked (None: no history)
     history_actions: bool = True  # HistoryObservation's actions: stack the agent's [-1, 1] actions too
+    history_first: bool = False  # HistoryObservation's first: the episode's first observation ahead of the history
     critic_state: bool = False  # CriticState: the true state appended (for a privileged critic), outermost
     critic_plant: bool = False  # CriticState's plant: the episode's payload [kg] and damping ratio appended too
     reward_shaping: Mapping[str, float] | None = field(default=None, compare=False)  # training only
@@ -418,6 +419,8 @@ class AgentSettings:
             object.__setattr__(self, "history", check_integer("HistoryObservation.k", self.history, low=1))
         if not isinstance(self.history_actions, bool):
             raise ValueError(f"HistoryObservation.actions={self.history_actions!r} is invalid: expected true or false")
+        if not isinstance(self.history_first, bool):
+            raise ValueError(f"HistoryObservation.first={self.history_first!r} is invalid: expected true or false")
         if not isinstance(self.critic_plant, bool):
             raise ValueError(f"CriticState.plant={self.critic_plant!r} is invalid: expected true or false")
         if self.max_torque_rate is not None and (self.gravity_feedforward or self.feedforward_params is not None):
@@ -440,12 +443,13 @@ class AgentSettings:
                 kw["critic_state"] = True
                 kw["critic_plant"] = kwargs.get("plant", False)
             elif name in _HISTORY_NAMES:
-                _only(name, kwargs, ("k", "actions"))
+                _only(name, kwargs, ("k", "actions", "first"))
                 if position != last:
                     raise ValueError(f"env_wrapper entry {name!r} is at position {position} of {len(entries)}: "
                                      "expected it last (the history stacks what the agent sees and does)")
                 kw["history"] = kwargs.get("k", 4)
                 kw["history_actions"] = kwargs.get("actions", True)
+                kw["history_first"] = kwargs.get("first", False)
             elif name == _FEEDFORWARD:
                 _only(name, kwargs, ("feedforward", "params"))
                 kw["gravity_feedforward"] = kwargs.get("feedforward", True)
@@ -494,7 +498,12 @@ class AgentSettings:
         """HistoryObservation's kwargs, or {} without a history."""
         if self.history is None:
             return {}
-        return {"k": int(self.history)} if self.history_actions else {"k": int(self.history), "actions": False}
+        out: dict[str, Any] = {"k": int(self.history)}
+        if not self.history_actions:
+            out["actions"] = False
+        if self.history_first:
+            out["first"] = True
+        return out
 
     def action_wrapper(self) -> tuple[str, dict[str, Any]]:
         """(name in flexlink_gym.wrappers, kwargs) of the action wrapper; only non-default kwargs."""

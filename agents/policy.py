@@ -68,7 +68,7 @@ class FlexLinkPolicy:
     With a history its state is HISTORY_STATE (module docstring).
     """
 
-    #: state of a history policy, per row: [the k·D + k·A entries the network saw last (HistoryObservation's
+    #: state of a history policy, per row: [the ([D +] k·D + k·A) entries the network saw last (HistoryObservation's
     #: layout), the [-1, 1] action (A,) it took then]; None for a memoryless policy
     HISTORY_STATE = "history view, last action"
 
@@ -146,7 +146,7 @@ class FlexLinkPolicy:
         view_size = buffer.space.shape[0]
         width = view_size + buffer.act_size
         history = type(buffer)(self._history_wrapper.env.observation_space, self._history_wrapper.env.action_space,
-                               buffer.k, rows, buffer.actions, type(self).__name__)
+                               buffer.k, rows, buffer.actions, type(self).__name__, buffer.first)
         if state is None:
             fresh = np.ones(rows, dtype=bool)
             last = np.zeros((rows, buffer.act_size), dtype=np.float32)
@@ -155,8 +155,7 @@ class FlexLinkPolicy:
             if state.shape != (rows, width):
                 raise ValueError(f"state has shape {state.shape}: expected ({rows}, {width}) ({self.HISTORY_STATE}) "
                                  "or None")
-            history.obs[:] = state[:, :buffer.k * buffer.obs_size].reshape(rows, buffer.k, buffer.obs_size)
-            history.act[:] = state[:, buffer.k * buffer.obs_size:view_size].reshape(rows, buffer.k, buffer.act_size)
+            history.load(state[:, :view_size])
             last = state[:, view_size:]
             fresh = np.zeros(rows, dtype=bool) if episode_start is None else np.asarray(
                 np.broadcast_to(np.asarray(episode_start, dtype=bool).ravel(), (rows,)))

@@ -18,6 +18,10 @@ a the action passed to `step` (A,), before any clipping by the env:
 | 0 .. k·D−1          | o_{t−k+1}, …, o_t: oldest first, the newest last |
 | k·D .. k·D+k·A−1    | a_{t−k}, …, a_{t−1}: oldest first; a_{t−1} led to o_t |
 
+With `first=True` the episode's first observation o_0 (D entries) comes ahead of them all, for the
+whole episode: what the plant looked like at rest (for FlexLink-v0, the static sag and the holding
+torque that a payload sets) stays in view after it has left the last k.
+
 The bounds are the wrapped spaces' bounds, tiled. **At reset** (and for the rows of a vector env
 that reset) the history is filled with the reset observation repeated k times and with zero
 actions (for FlexLink-v0 a zero action is zero torque: the padding says "no torque was applied",
@@ -56,19 +60,22 @@ class HistoryBuffer:
     """The last k observations (B, k, D) and actions (B, k, A) of B rows; `view()` flattens them (B, k·D + k·A)."""
 
     def __init__(self, observation_space: spaces.Box, action_space: spaces.Box, k: int, rows: int, actions: bool,
-                 wrapper: str):
+                 wrapper: str, first: bool = False):
         obs_space = _flat_box(observation_space, "observation_space", wrapper)
         act_space = _flat_box(action_space, "action_space", wrapper)
-        if not isinstance(actions, (bool, np.bool_)):
-            raise ValueError(f"actions={actions!r} is invalid: expected true or false")
+        for name, value in (("actions", actions), ("first", first)):
+            if not isinstance(value, (bool, np.bool_)):
+                raise ValueError(f"{name}={value!r} is invalid: expected true or false")
         self.k = check_integer("k", k, low=1)
-        self.actions = bool(actions)
+        self.actions, self.first = bool(actions), bool(first)
         self.obs_size = int(np.prod(obs_space.shape))
         self.act_size = int(np.prod(act_space.shape)) if self.actions else 0
+        self.initial = np.zeros((rows, self.obs_size if self.first else 0), dtype=np.float32)  # o_0 of each row
         self.obs = np.zeros((rows, self.k, self.obs_size), dtype=np.float32)
         self.act = np.zeros((rows, self.k, self.act_size), dtype=np.float32)
-        low = [np.tile(obs_space.low.ravel(), self.k)]
-        high = [np.tile(obs_space.high.ravel(), self.k)]
+        copies = self.k + int(self.first)
+        low = [np.tile(obs_space.low.ravel(), copies)]
+        high = [np.tile(obs_space.high.ravel(), copies)]
         if self.actions:
             low.append(np.tile(act_space.low.ravel(), self.k))
             high.append(np.tile(act_space.high.ravel(), self.k))
@@ -79,6 +86,8 @@ class HistoryBuffer:
         """Rows `rows` (index or mask) begin an episode at observations obs (len(rows), D)."""
         self.obs[rows] = np.asarray(obs, dtype=np.float32).reshape(-1, 1, self.obs_size)
         self.act[rows] = 0.0
+        if self.first:
+            self.initial[rows] = np.asarray(obs, dtype=np.float32).reshape(-1, self.obs_size)
 
     def push(self, rows, obs, actions) -> None:
         """Rows `rows` took `actions` (len(rows), A) and now observe obs (len(rows), D)."""
@@ -89,9 +98,19 @@ class HistoryBuffer:
                 [self.act[rows, 1:], np.asarray(actions, dtype=np.float32).reshape(-1, 1, self.act_size)], axis=1)
 
     def view(self, rows=slice(None)) -> np.ndarray:
-        """The stacked observations of `rows`, (len(rows), k·D + k·A) float32."""
+        """The stacked observations of `rows`, (len(rows), [D +] k·D + k·A) float32."""
         obs, act = self.obs[rows], self.act[rows]
-        return np.concatenate([obs.reshape(obs.shape[0], -1), act.reshape(act.shape[0], -1)], axis=1)
+        return np.concatenate([self.initial[rows], obs.reshape(obs.shape[0], -1), act.reshape(act.shape[0], -1)],
+                              axis=1)
+
+    def load(self, views: np.ndarray) -> None:
+        """Every row's history from its view (rows, [D +] k·D + k·A): the inverse of `view()`."""
+        views = np.asarray(views, dtype=np.float32)
+        rows, first = self.obs.shape[0], self.initial.shape[1]
+        stacked = self.k * self.obs_size
+        self.initial[:] = views[:, :first]
+        self.obs[:] = views[:, first:first + stacked].reshape(rows, self.k, self.obs_size)
+        self.act[:] = views[:, first + stacked:].reshape(rows, self.k, self.act_size)
 
 
 class HistoryObservation(gym.ObservationWrapper, RecordConstructorArgs):
@@ -100,12 +119,14 @@ class HistoryObservation(gym.ObservationWrapper, RecordConstructorArgs):
     Args:
         k: how many observations (and actions) are stacked, >= 1.
         actions: stack the actions too (default True).
+        first: put the episode's first observation ahead of them (default False).
     """
 
-    def __init__(self, env: gym.Env, k: int = 4, actions: bool = True):
-        RecordConstructorArgs.__init__(self, k=k, actions=actions)
+    def __init__(self, env: gym.Env, k: int = 4, actions: bool = True, first: bool = False):
+        RecordConstructorArgs.__init__(self, k=k, actions=actions, first=first)
         gym.ObservationWrapper.__init__(self, env)
-        self.history = HistoryBuffer(env.observation_space, env.action_space, k, 1, actions, type(self).__name__)
+        self.history = HistoryBuffer(env.observation_space, env.action_space, k, 1, actions, type(self).__name__,
+                                     first)
         self.observation_space = self.history.space
 
     def reset(self, *, seed: int | None = None, options: dict[str, Any] | None = None):
@@ -122,16 +143,16 @@ class HistoryObservation(gym.ObservationWrapper, RecordConstructorArgs):
         """The stacked history, with `observation` as the newest entry (the wrapper's own state is not changed)."""
         obs = self.history.obs[0].copy()
         obs[-1] = np.asarray(observation, dtype=np.float32).ravel()
-        return np.concatenate([obs.ravel(), self.history.act[0].ravel()])
+        return np.concatenate([self.history.initial[0], obs.ravel(), self.history.act[0].ravel()])
 
 
 class VectorHistoryObservation(VectorWrapper):
     """The last k observations and actions of each sub-env of a vector env (module docstring)."""
 
-    def __init__(self, env: gym.vector.VectorEnv, k: int = 4, actions: bool = True):
+    def __init__(self, env: gym.vector.VectorEnv, k: int = 4, actions: bool = True, first: bool = False):
         super().__init__(env)
         self.history = HistoryBuffer(env.single_observation_space, env.single_action_space, k, self.num_envs,
-                                     actions, type(self).__name__)
+                                     actions, type(self).__name__, first)
         mode = env.metadata.get("autoreset_mode", AutoresetMode.NEXT_STEP)
         self._mode = AutoresetMode(mode) if isinstance(mode, str) else mode
         self._pending = np.zeros(self.num_envs, dtype=bool)  # NEXT_STEP: rows whose next step is a reset

@@ -27,7 +27,7 @@ episode metrics' final angle error) reads `info["state"]`, never the observation
 | `EpisodeMetrics`           | `info["flexlink"]` at each episode's end: residual vibration, ...   |
 | `PrecisionReward`          | training-only linear pull to rest at the target (reward shaping)    |
 | `AgentObservation`         | the agent's observation: task features dropped, θ − target, scaling |
-| `HistoryObservation`       | the last k observations and actions (`flexlink_gym.history`)        |
+| `HistoryObservation`       | the last k observations and actions, optionally the first one too (`flexlink_gym.history`) |
 | `CriticState`              | the true state (and the plant) appended, for a privileged critic    |
 
 The vector forms work with both autoreset modes of the native vector env that reset by

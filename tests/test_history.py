@@ -68,7 +68,7 @@ def test_history_passes_gymnasium_check_env():
     check_env(HistoryObservation(gym.make("FlexLink-v0"), k=4), skip_render_check=True)
 
 
-@pytest.mark.parametrize("bad", [{"k": 0}, {"k": 2.0}, {"actions": "yes"}])
+@pytest.mark.parametrize("bad", [{"k": 0}, {"k": 2.0}, {"actions": "yes"}, {"first": 1}])
 def test_bad_arguments_name_the_field(bad):
     name = next(iter(bad))
     with pytest.raises(ValueError, match=name):
@@ -152,3 +152,60 @@ def test_single_equals_vector_of_one_across_autoresets():
 def test_history_passes_sb3_check_env():
     sb3_checker = pytest.importorskip("stable_baselines3.common.env_checker")
     sb3_checker.check_env(HistoryObservation(gym.make("FlexLink-v0"), k=2), warn=False)
+
+
+def test_the_first_observation_stays_ahead_of_the_history():
+    """first=True, k = 2: every view is [o0 | o_{t−1}, o_t | a_{t−2}, a_{t−1}], o0 the episode's first observation for
+    the whole episode, bounds one more copy of the observation's; check_env passes; an autoreset row of the vector
+    form takes its new episode's first observation, and the single env equals the vector env of one."""
+    raw = gym.make("FlexLink-v0")
+    env = HistoryObservation(gym.make("FlexLink-v0"), k=2, first=True)
+    assert env.observation_space.shape == (3 * D + 2,)
+    np.testing.assert_array_equal(env.observation_space.low[:3 * D], np.tile(raw.observation_space.low, 3))
+    o0, _ = raw.reset(seed=5, options={"theta0": 0.2, "target": -0.3})
+    h, _ = env.reset(seed=5, options={"theta0": 0.2, "target": -0.3})
+    np.testing.assert_array_equal(h, np.concatenate([o0, o0, o0, np.zeros(2, np.float32)]))
+    prev, actions = o0, [np.array([a], np.float32) for a in (12.0, -3.0, 6.0)]
+    for i, a in enumerate(actions):
+        o = raw.step(a)[0]
+        h = env.step(a)[0]
+        before = actions[i - 1] if i else np.zeros(1, np.float32)
+        np.testing.assert_array_equal(h, np.concatenate([o0, prev, o, before, a]))
+        prev = o
+    check_env(HistoryObservation(gym.make("FlexLink-v0"), k=3, first=True), skip_render_check=True)
+
+    single = HistoryObservation(gym.make("FlexLink-v0", **SHORT), k=2, first=True)
+    vector = VectorHistoryObservation(make_vec(1, AutoresetMode.NEXT_STEP, **SHORT), k=2, first=True)
+    hs, _ = single.reset(seed=4)
+    hv, _ = vector.reset(seed=4)
+    np.testing.assert_array_equal(hv[0], hs)
+    done, starts = False, 1
+    for a in np.linspace(-15, 15, 11, dtype=np.float32):
+        if done:
+            (hs, _), done = single.reset(), False
+            starts += 1
+            np.testing.assert_array_equal(hs[:D], hs[D:2 * D])  # the new episode's first observation
+        else:
+            hs, _, term, trunc, _ = single.step(np.array([a]))
+            done = term or trunc
+        hv = vector.step(np.array([[a]]))[0]
+        np.testing.assert_array_equal(hv[0], hs)
+    assert starts >= 2
+
+
+def test_the_buffer_loads_its_own_view():
+    """`HistoryBuffer.load` inverts `view` (with and without the first observation), so a policy can keep its
+    history as a plain state array."""
+    from flexlink_gym.history import HistoryBuffer
+
+    space = gym.make("FlexLink-v0").observation_space
+    act_space = gym.make("FlexLink-v0").action_space
+    rng = np.random.default_rng(0)
+    for first in (False, True):
+        a = HistoryBuffer(space, act_space, 3, 2, True, "test", first)
+        a.start([0, 1], rng.normal(size=(2, D)))
+        a.push([0, 1], rng.normal(size=(2, D)), rng.normal(size=(2, 1)))
+        b = HistoryBuffer(space, act_space, 3, 2, True, "test", first)
+        b.load(a.view())
+        np.testing.assert_array_equal(b.view(), a.view())
+        assert np.array_equal(b.initial, a.initial) and b.initial.shape == (2, D if first else 0)

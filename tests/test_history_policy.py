@@ -27,13 +27,15 @@ WRAPPERS = [
 SHORT = Manoeuvre(theta0=0.1, target=0.4, duration=0.1, horizon=0.15)  # 30 control steps
 
 
-@pytest.fixture(scope="module")
-def history_policy():
+@pytest.fixture(scope="module", params=[False, True], ids=["last_k", "first_and_last_k"])
+def history_policy(request):
+    """A PPO model on the history of WRAPPERS, with the episode's first observation ahead of it or not."""
     import torch
     from stable_baselines3 import PPO
     from stable_baselines3.common.vec_env import VecNormalize
 
-    agent = cfg.AgentSettings.from_hyperparams({"env_wrapper": WRAPPERS})
+    entries = WRAPPERS[:2] + [{"flexlink_gym.wrappers.HistoryObservation": {"k": 3, "first": request.param}}]
+    agent = cfg.AgentSettings.from_hyperparams({"env_wrapper": entries})
     venv = make_training_env(2, ENV_KWARGS, seed=0, normalize={"norm_obs": True, "norm_reward": False}, agent=agent)
     torch.manual_seed(0)
     model = PPO("MlpPolicy", venv, n_steps=16, batch_size=32, seed=0, device="cpu",
@@ -61,6 +63,13 @@ def test_history_in_the_zoo_list_is_the_outermost_wrapper_and_round_trips():
     venv = agent.wrap_vector_env(make_native_vec_env(2, {}))
     assert venv.single_observation_space.shape == (33,)
     venv.close()
+    # with the episode's first observation ahead of the history: 10 + 33 entries, and the flag round-trips
+    first = cfg.AgentSettings.from_hyperparams({"env_wrapper": WRAPPERS[:2] + [
+        {"flexlink_gym.wrappers.HistoryObservation": {"k": 3, "first": True}}]})
+    assert first.history_first and first.env_wrapper()[-1] == {
+        "flexlink_gym.wrappers.HistoryObservation": {"k": 3, "first": True}}
+    assert cfg.AgentSettings.from_hyperparams({"env_wrapper": first.env_wrapper()}) == first
+    assert first.wrap_env(__import__("gymnasium").make("FlexLink-v0")).observation_space.shape == (43,)
 
 
 @pytest.mark.parametrize("entries, message", [
