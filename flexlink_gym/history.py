@@ -57,7 +57,8 @@ def _flat_box(space: spaces.Space, name: str, wrapper: str) -> spaces.Box:
 
 
 class HistoryBuffer:
-    """The last k observations (B, k, D) and actions (B, k, A) of B rows; `view()` flattens them (B, k·D + k·A)."""
+    """The last k observations (B, k, D) and actions (B, k, A) of B rows, with `first` each row's first observation
+    (B, D) too; `view()` flattens them (B, [D +] k·D + k·A)."""
 
     def __init__(self, observation_space: spaces.Box, action_space: spaces.Box, k: int, rows: int, actions: bool,
                  wrapper: str, first: bool = False):
