@@ -173,7 +173,8 @@ class EstimatedStatePolicy:
     target, designed on `params`) in place of [θ, a, θ̇, ȧ], with the sensor observation's task
     features (target, θ0, time, τ_prev) after it: certainty equivalence. With `identify_payload` (a link
     whose payload is unknown) the filter is `estimation.PayloadIdentifyingFilter` on `params`: the
-    payload is identified from the static root strain of each episode's first observation, and with
+    payload is identified from the static root strain of each episode's first observation (with
+    `refine_at_rest`, refined by every later reading taken at rest near the target), and with
     `damping_ratios` too the damping is weighed online by a bank of filters over those ratios
     (`estimation.MultipleModelFilter`).
 
@@ -186,7 +187,7 @@ class EstimatedStatePolicy:
 
     def __init__(self, policy, params: LinkParams | dict | None = None, sensors=None,
                  control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise=None, identify_payload: bool = False,
-                 damping_ratios=None):
+                 damping_ratios=None, refine_at_rest: bool = False):
         from flexlink_gym.estimation import KalmanNoise
         from flexlink_gym.sensors import SensorLayout, SensorSettings
 
@@ -194,6 +195,9 @@ class EstimatedStatePolicy:
             raise ValueError(f"identify_payload={identify_payload!r} is invalid: expected True or False")
         if damping_ratios is not None and not identify_payload:
             raise ValueError(f"damping_ratios={damping_ratios!r} is invalid without identify_payload=True")
+        if refine_at_rest and not identify_payload:
+            raise ValueError(f"refine_at_rest={refine_at_rest!r} is invalid without identify_payload=True")
+        self.refine_at_rest = refine_at_rest
         self.policy, self.identify_payload = policy, bool(identify_payload)
         self.damping_ratios = None if damping_ratios is None else tuple(damping_ratios)
         self.params, self.sensors = LinkParams.coerce(params), SensorSettings.coerce(sensors)
@@ -206,7 +210,8 @@ class EstimatedStatePolicy:
     @classmethod
     def for_run(cls, policy, sensors=None) -> "EstimatedStatePolicy":
         """`policy` (a full-state run's, with its training `env_kwargs`) on the filter its training calls for. A run
-        whose payload was randomised (payload_mass_range above 0) identifies the payload at rest, and weighs
+        whose payload was randomised (payload_mass_range above 0) identifies the payload at rest (refined at rest
+        near the target too), and weighs
         `damping_bank(damping_ratio_range)` when its damping was randomised too; any other run gets `lqg`'s filter
         of the run's link."""
         kwargs = dict(getattr(policy, "env_kwargs", None) or {})
@@ -216,8 +221,9 @@ class EstimatedStatePolicy:
             return cls(policy, params, sensors)
         if damping is None or float(damping[0]) == float(damping[1]):
             params = params if damping is None else params.replace(damping_ratio=float(damping[0]))
-            return cls(policy, params, sensors, identify_payload=True)
-        return cls(policy, params, sensors, identify_payload=True, damping_ratios=damping_bank(damping))
+            return cls(policy, params, sensors, identify_payload=True, refine_at_rest=True)
+        return cls(policy, params, sensors, identify_payload=True, damping_ratios=damping_bank(damping),
+                   refine_at_rest=True)
 
     @property
     def env_kwargs(self) -> dict:
@@ -233,7 +239,8 @@ class EstimatedStatePolicy:
         key = float(target)
         if key not in self._filters:
             args = (self.params, key, self.sensors, self.control_dt, self.sim_dt, self.noise)
-            self._filters[key] = (PayloadIdentifyingFilter(*args, damping_ratios=self.damping_ratios)
+            self._filters[key] = (PayloadIdentifyingFilter(*args, damping_ratios=self.damping_ratios,
+                                                           refine_at_rest=self.refine_at_rest)
                                   if self.identify_payload else SensorKalmanFilter(*args))
         return self._filters[key]
 

@@ -25,11 +25,14 @@ point's plant. `comparison` then counts the points where it is ahead of `lqi` an
 
 **A full-state run from the sensors** (`--on-estimate RUN`, e.g. agents/pretrained_payload): the run is fed
 a Kalman estimate of the state from the default sensors (`agents.baselines.EstimatedStatePolicy`,
-certainty equivalence) on the same points, in four rows. `ppo_kf` identifies the payload from the
-root strain of the episode's first observation, the link at rest, then runs a bank of Kalman filters of
-that plant at the damping ratios FILTER_BANK, weighed by the likelihood of their innovations
-(`flexlink_gym.estimation.PayloadIdentifyingFilter` with `damping_ratios`). `ppo_kf_fixed` runs the
-one filter of that plant with ξ = FILTER_DAMPING. `ppo_kf_nominal` runs `lqg`'s filter of the
+certainty equivalence) on the same points, in five rows. `ppo_kf` identifies the payload from the
+root strain of the episode's first observation, the link at rest, refines it with every later reading
+taken at rest near the target, and runs a bank of Kalman filters of that plant at the damping ratios
+FILTER_BANK, weighed by the likelihood of their innovations
+(`flexlink_gym.estimation.PayloadIdentifyingFilter` with `damping_ratios` and `refine_at_rest`).
+`ppo_kf_once` is the same without the refinement: the payload of the first reading throughout.
+`ppo_kf_fixed` refines the payload too but runs the one filter of that plant with ξ = FILTER_DAMPING.
+`ppo_kf_nominal` runs `lqg`'s filter of the
 nominal link. `ppo_kf_true` runs the filter of the point's true plant: it knows the payload and the
 damping, so it is a reference, never the row to beat.
 
@@ -105,56 +108,65 @@ def plant(ratio: float, damping: float) -> LinkParams:
 
 
 class _EstimateRecorder:
-    """Passes predict() through and records the payload estimate (state[:, 0]) of each step."""
+    """Passes predict() through and records the payload estimate (state[:, 0], or the filter state's with a pair)
+    of each step."""
 
     def __init__(self, policy):
         self.policy, self.estimates = policy, []
+        self.env_kwargs = getattr(policy, "env_kwargs", {})
 
     def predict(self, obs, state=None, episode_start=None, deterministic=True):
         action, state = self.policy.predict(obs, state, episode_start, deterministic)
-        self.estimates.append(float(np.asarray(state)[0, 0]))
+        payload_state = state[0] if isinstance(state, tuple) else state
+        self.estimates.append(float(np.asarray(payload_state)[0, 0]))
         return action, state
 
 
-def identified(full_state, damping) -> EstimatedStatePolicy:
+def identified(full_state, damping, refine_at_rest: bool = True) -> EstimatedStatePolicy:
     """`full_state` on the identifying filter: assuming ξ = `damping`, or weighing the ratios of `damping` (a tuple)
-    by a bank of filters."""
+    by a bank of filters; the payload refined at rest unless `refine_at_rest` is False."""
     if isinstance(damping, tuple):
         return EstimatedStatePolicy(full_state, params=plant(0.0, FILTER_DAMPING), identify_payload=True,
-                                    damping_ratios=damping)
-    return EstimatedStatePolicy(full_state, params=plant(0.0, damping), identify_payload=True)
+                                    damping_ratios=damping, refine_at_rest=refine_at_rest)
+    return EstimatedStatePolicy(full_state, params=plant(0.0, damping), identify_payload=True,
+                                refine_at_rest=refine_at_rest)
 
 
 def estimated_rows(full_state) -> dict:
-    """`--on-estimate`'s rows for a full-state policy: `ppo_kf` (the payload identified, the damping weighed by the
-    FILTER_BANK filters of that payload), `ppo_kf_fixed` (the payload identified, ξ = FILTER_DAMPING assumed),
+    """`--on-estimate`'s rows for a full-state policy: `ppo_kf` (the payload identified and refined at rest, the
+    damping weighed by the FILTER_BANK filters of that payload), `ppo_kf_once` (the same, the payload of the first
+    reading throughout), `ppo_kf_fixed` (the payload identified and refined, ξ = FILTER_DAMPING assumed),
     `ppo_kf_nominal` (the nominal link's filter) and `ppo_kf_true` (a function of the point's plant: that plant's
     filter)."""
-    return {"ppo_kf": identified(full_state, FILTER_BANK), "ppo_kf_fixed": identified(full_state, FILTER_DAMPING),
+    return {"ppo_kf": identified(full_state, FILTER_BANK),
+            "ppo_kf_once": identified(full_state, FILTER_BANK, refine_at_rest=False),
+            "ppo_kf_fixed": identified(full_state, FILTER_DAMPING),
             "ppo_kf_nominal": EstimatedStatePolicy(full_state),
             "ppo_kf_true": lambda params: EstimatedStatePolicy(full_state, params=params)}
 
 
 def tune_filter_damping(full_state_policies: list, dampings=(*FILTER_DAMPINGS, FILTER_BANK),
+                        refine_at_rest: bool = True, true_state: bool = True, reset_seeds=(0,),
                         log=print) -> dict[float | tuple | None, list[int]]:
     """{assumed ξ, or a tuple of ratios for a bank: [cases meeting the settling, ≤ 2 mrad and ≤ 1 mm targets, one
-    count per policy]} of the identifying filter (`identified`) on the tuning set (TUNING_*: no report point),
-    through `agents.rollout` at reset seed 0; under the key None the same counts of the policies on the true state."""
+    count per policy]} of the identifying filter (`identified`, with `refine_at_rest`) on the tuning set (TUNING_*:
+    no report point), through `agents.rollout` at each of `reset_seeds` (the sensor noise draws); with
+    `true_state`, under the key None the same counts of the policies on the true state."""
     out = {}
-    for xi in (None, *dampings):
+    for xi in ((None,) if true_state else ()) + tuple(dampings):
         counts = []
         for full_state in full_state_policies:
-            policy = full_state if xi is None else identified(full_state, xi)
+            policy = full_state if xi is None else identified(full_state, xi, refine_at_rest)
             met = 0
-            for params, _, man in _tuning_cases():
-                m = rollout(policy, man, getattr(policy, "env_kwargs", {}), params).metrics
+            for (params, _, man), seed in itertools.product(_tuning_cases(), reset_seeds):
+                m = rollout(policy, man, getattr(policy, "env_kwargs", {}), params, seed=seed).metrics
                 met += (m["settling_time"] is not None and m["final_angle_error"] <= 2e-3
                         and m["residual_tip_amplitude"] <= 1e-3)
             counts.append(met)
         out[xi] = counts
-        n = len(counts) * len(TUNING_PAYLOAD_RATIOS) * len(TUNING_DAMPING_RATIOS) * len(TUNING_MANOEUVRES)
+        n = len(counts) * len(TUNING_PAYLOAD_RATIOS) * len(TUNING_DAMPING_RATIOS) * len(TUNING_MANOEUVRES) * len(reset_seeds)
         label = ("on the true state" if xi is None else f"a bank of filters at damping {xi}" if isinstance(xi, tuple)
-                 else f"filter damping {xi}")
+                 else f"filter damping {xi}") + ("" if xi is None or refine_at_rest else ", the payload identified once")
         log(f"  {label}: {sum(counts)}/{n} cases meet the targets ({', '.join(map(str, counts))} by run)")
     return out
 
@@ -162,12 +174,18 @@ def tune_filter_damping(full_state_policies: list, dampings=(*FILTER_DAMPINGS, F
 def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict, learned: dict | None = None) -> dict:
     """{controller: metrics} of one plant and manoeuvre; `policies` holds the nominal lqr, lqi, adaptive_lqr;
     `learned` maps further names to policies of trained runs (`FlexLinkPolicy`), run in their own env kwargs,
-    or to functions of the plant that return one."""
+    or to functions of the plant that return one. A row that identifies the payload also gets its `final_estimate`
+    [kg], at the episode's last step."""
     out = {}
     for name, policy in (learned or {}).items():
         if not hasattr(policy, "predict"):
             policy = policy(params)
+        identifies = getattr(policy, "identify_payload", False)
+        if identifies:
+            policy = _EstimateRecorder(policy)
         out[name] = dict(rollout(policy, manoeuvre, policy.env_kwargs, params).metrics)
+        if identifies:
+            out[name]["final_estimate"] = policy.estimates[-1]
     for name in CONTROLLERS:
         policy = OracleLQRPolicy(params) if name == "oracle_lqr" else policies[name]
         if name == "adaptive_lqr":
@@ -239,11 +257,13 @@ def _fmt(value, scale: float = 1.0, digits: int = 2) -> str:
 
 def table(points: list[dict]) -> str:
     lines = ["| manoeuvre | m_p/m | ξ | controller | final error [mrad] | residual [mm] | settling [s] | "
-             "max tip [mm] | torque variation [N·m] | estimate within 10 % [s] |",
-             "|---|---|---|---|---|---|---|---|---|---|"]
+             "max tip [mm] | torque variation [N·m] | estimate within 10 % [s] | payload estimate error at the end [g] |",
+             "|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in points:
+        true_payload = plant(p["payload_ratio"], p["damping_ratio"]).payload_mass  # [kg]
         for name, m in p["controllers"].items():
             est = _fmt(m["estimate_time"], 1, 3) if "estimate_time" in m else ""
+            est += " | " + (f"{1e3 * (m['final_estimate'] - true_payload):+.1f}" if "final_estimate" in m else "")
             lines.append(f"| {p['manoeuvre']} | {p['payload_ratio']} | {p['damping_ratio']} | {name} | "
                          f"{_fmt(m['final_angle_error'], 1e3)} | {_fmt(m['residual_tip_amplitude'], 1e3)} | "
                          f"{_fmt(m['settling_time'], 1, 3)} | {_fmt(m['max_tip_deflection'], 1e3, 1)} | "
@@ -398,12 +418,16 @@ def main(argv=None) -> int:
                         help="with --policy: another model of the run (last_model.zip, best_model.zip, ...)")
     parser.add_argument("--on-estimate", default=None, metavar="RUN",
                         help="a full-state run fed a Kalman estimate from the default sensors: rows ppo_kf (the payload "
-                             "identified from the strain at rest, the damping weighed by a bank of filters), ppo_kf_fixed "
-                             "(the payload identified, the damping assumed), ppo_kf_nominal (the nominal link's filter) and "
-                             "ppo_kf_true (a filter of the true plant, a reference)")
+                             "identified from the strain at rest and refined at rest, the damping weighed by a bank of "
+                             "filters), ppo_kf_once (the payload of the first reading only), ppo_kf_fixed (the damping "
+                             "assumed), ppo_kf_nominal (the nominal link's filter) and ppo_kf_true (a filter of the true "
+                             "plant, a reference)")
     parser.add_argument("--tune-filter", nargs="+", default=None, metavar="RUN",
-                        help="compare the identifying filter's damping (each fixed candidate and the bank) on the tuning "
-                             "set over these full-state runs")
+                        help="compare the identifying filter's damping (each fixed candidate and the bank, the payload "
+                             "refined at rest; then the bank with the payload identified once) on the tuning set over "
+                             "these full-state runs")
+    parser.add_argument("--reset-seeds", nargs="+", type=int, default=None, metavar="SEED",
+                        help="with --tune-filter: the reset seeds (sensor noise draws) of each tuning case (default 0)")
     parser.add_argument("--limits", action="store_true",
                         help="solve each grid plant's min_cost (and, for --policy, its frontier) for the cost ratios")
     args = parser.parse_args(argv)
@@ -427,17 +451,22 @@ def main(argv=None) -> int:
         learned.update(estimated_rows(full_state))
     if args.json is not None and not (args.json.parent.is_dir() or not args.json.parent.exists()):
         parser.error(f"--json {args.json}: its folder is not a directory")
+    if args.reset_seeds is not None and (args.tune_filter is None or min(args.reset_seeds) < 0):
+        parser.error(f"--reset-seeds={args.reset_seeds} is invalid: expected seeds >= 0, with --tune-filter")
     if args.tune:
         tune()
         return 0
     if args.tune_filter is not None:
+        reset_seeds = tuple(args.reset_seeds or (0,))
         from .policy import load_policy
 
         try:
             runs = [load_policy(run, sensors={}).policy for run in args.tune_filter]
         except ValueError as exc:
             parser.error(f"--tune-filter: {exc}")
-        tune_filter_damping(runs)
+        tune_filter_damping(runs, reset_seeds=reset_seeds)
+        tune_filter_damping(runs, dampings=(FILTER_BANK,), refine_at_rest=False, true_state=False,
+                            reset_seeds=reset_seeds)
         return 0
     result = report(learned)
     print(f"settings: {json.dumps(result['settings'])}\n")

@@ -198,17 +198,24 @@ class MultipleModelFilter:
 
     def update(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> np.ndarray:
         """New states after a step: every filter corrected, the weights by its innovation's likelihood."""
+        return self.correct(state, torque, readings)[0]
+
+    def correct(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(new states, innovations (B, M): the bank's, weighted by the new weights) of `update`."""
         state = np.array(state, dtype=np.float64)
         J = len(self.filters)
         log_w = state[:, :J]
+        innovations = []
         for j, kf in enumerate(self.filters):
             new, nu = kf.correct(self._split(state, j), torque, readings)
             self._split(state, j)[:] = new
+            innovations.append(nu)
             log_w[:, j] -= 0.5 * (np.einsum("bi,ij,bj->b", nu, self._inv_cov[j], nu) + self._log_det[j])
         posterior = np.exp(log_w - log_w.max(axis=1, keepdims=True))
         posterior /= posterior.sum(axis=1, keepdims=True)
         state[:, :J] = np.log(self.floor + (1.0 - J * self.floor) * posterior)
-        return state
+        w = self.weights(state)
+        return state, sum(w[:, j:j + 1] * nu for j, nu in enumerate(innovations))
 
     def estimate(self, state: np.ndarray) -> np.ndarray:
         """x̂_k (B, S): the weighted mean of the bank's estimates."""
@@ -226,21 +233,33 @@ class PayloadIdentifyingFilter:
     weight and the payload's. The reading is inverted by the secant through m_p = 0 and
     `max_payload`, then one secant step from that estimate, clipped to [0, max_payload].
     With the default sensors the 1 µε noise resolves about 3.6 g (0.0025 of the link's mass) at θ0 = 0.
-    The gauge must feel the weight: near a vertical link (|cos θ0| < 0.05) the payload is not
+    The gauge must feel the weight: near a vertical link (|cos θ0| < `MIN_COS`) the payload is not
     identified and the filter of `params` (payload 0) runs. A strain bias is taken as calibrated
     (the env's `strain_bias` shifts the estimate by bias / (∂ε_s/∂m_p)).
+
+    With `refine_at_rest`, every later reading taken at rest near the target refines m̂_p by recursive
+    least squares on the strain innovation ν (reading less the filter's prediction):
+    m̂_p += s·ν / I, I += s², where s = ∂ε_s/∂m_p at the estimated angle and I starts at the first
+    reading's s² (0 if it was not identified). "At rest": the estimate within `REST_ANGLE` of the
+    target, its hub rate within `REST_RATE`, |cos θ̂| ≥ `MIN_COS`, and |ν| within `REST_GATE` of the
+    innovation's standard deviation (a reading taken in motion is left out). The filter follows m̂_p.
 
     `params` is the link without its payload, with the damping the filters assume; with
     `damping_ratios` the damping is not assumed but weighed by a `MultipleModelFilter` over those
     ratios, on the identified payload. The same
     interface as `SensorKalmanFilter` (`initial_state(θ0, readings)`, `update`, `estimate`,
-    `memory_size`); a state row is [m̂_p [kg], then that filter's state (S + d)].
+    `memory_size`); a state row is [m̂_p [kg], I [kg⁻²], then that filter's state (S + d)].
     """
+
+    REST_ANGLE = 0.01  # [rad]: |θ̂ − target| of a reading taken at rest
+    REST_RATE = 0.05  # [rad/s]: |θ̂̇| of a reading taken at rest
+    REST_GATE = 3.0  # [-]: |ν| / std of the strain innovation of a reading taken at rest
+    MIN_COS = 0.05  # [-]: |cos θ| below which the gauge does not feel the weight enough to read the payload
 
     def __init__(self, params: LinkParams | dict | None, target: float,
                  sensors: sensor_model.SensorSettings | dict | None = None, control_dt: float = CONTROL_DT,
                  sim_dt: float = SIM_DT, noise: KalmanNoise = KalmanNoise(), max_payload: float | None = None,
-                 resolution: float = 1e-4, damping_ratios=None):
+                 resolution: float = 1e-4, damping_ratios=None, refine_at_rest: bool = False):
         self.params = LinkParams.coerce(params).replace(payload_mass=0.0)
         self.damping_ratios = None if damping_ratios is None else tuple(damping_ratios)
         self.sensors = sensor_model.SensorSettings.coerce(sensors)
@@ -250,21 +269,30 @@ class PayloadIdentifyingFilter:
         self.max_payload = check_real("max_payload", default if max_payload is None else max_payload, 0.0,
                                       low_open=True, unit="kg")
         self.resolution = check_real("resolution", resolution, 0.0, low_open=True, unit="kg")  # filters cached per step
+        if not isinstance(refine_at_rest, (bool, np.bool_)):
+            raise ValueError(f"refine_at_rest={refine_at_rest!r} is invalid: expected True or False")
+        self.refine_at_rest = bool(refine_at_rest)
         self._filters: dict[float, SensorKalmanFilter] = {}
         nominal = self.filter_for(0.0)
         self.state_size, self.delay = nominal.state_size, nominal.delay
-        self.memory_size = 1 + nominal.memory_size
+        self.memory_size = 2 + nominal.memory_size
+        self._slope = self.static_strain(1.0, 0.0) - self.static_strain(0.0, 0.0)  # ∂ε_s/∂m_p at θ = 0 [1/kg]
+        first = nominal.filters[0] if isinstance(nominal, MultipleModelFilter) else nominal
+        self._gate = self.REST_GATE * float(np.sqrt(first.innovation_cov[1, 1]))  # [-] strain
 
     def filter_for(self, payload_mass: float) -> SensorKalmanFilter | MultipleModelFilter:
         """The filter of the link with `payload_mass` [kg], rounded to `resolution` (cached): with
         `damping_ratios` the `MultipleModelFilter` over them."""
-        key = round(round(float(payload_mass) / self.resolution) * self.resolution, 12)
+        key = self._key(payload_mass)
         if key not in self._filters:
             params = self.params.replace(payload_mass=key)
             args = (self.sensors, self.control_dt, self.sim_dt, self.noise)
             self._filters[key] = (SensorKalmanFilter(params, self.target, *args) if self.damping_ratios is None
                                   else MultipleModelFilter(params, self.target, self.damping_ratios, *args))
         return self._filters[key]
+
+    def _key(self, payload_mass) -> float:
+        return round(round(float(payload_mass) / self.resolution) * self.resolution, 12)
 
     def static_strain(self, payload_mass: float, theta0: float) -> float:
         """ε_s: the noiseless root strain reading [-] at rest at θ0 [rad] with `payload_mass` [kg]."""
@@ -280,7 +308,7 @@ class PayloadIdentifyingFilter:
         out = np.zeros(theta0.size)
         top = self.max_payload
         for b, (th, eps) in enumerate(zip(theta0, strain)):
-            if abs(np.cos(th)) < 0.05:
+            if abs(np.cos(th)) < self.MIN_COS:
                 continue
             e0, e1 = self.static_strain(0.0, th), self.static_strain(top, th)
             slope = (e1 - e0) / top
@@ -290,9 +318,9 @@ class PayloadIdentifyingFilter:
         return out
 
     def _groups(self, state: np.ndarray):
-        masses = state[:, 0]
-        for m in np.unique(masses):
-            yield np.flatnonzero(masses == m), self.filter_for(m)
+        keys = np.array([self._key(m) for m in state[:, 0]])
+        for key in np.unique(keys):
+            yield np.flatnonzero(keys == key), self.filter_for(key)
 
     def initial_state(self, theta0, readings=None) -> np.ndarray:
         """States (B, memory_size) at rest at θ0 (B,), the payload identified from `readings` (B, M)."""
@@ -301,18 +329,32 @@ class PayloadIdentifyingFilter:
             raise ValueError("readings=None is invalid: the payload is identified from the first readings (B, M)")
         masses = self.identify(theta0, np.asarray(readings, np.float64)[:, 1])
         out = np.empty((theta0.size, self.memory_size))
-        for b, m in enumerate(masses):
+        for b, (m, th) in enumerate(zip(masses, theta0)):
             kf = self.filter_for(m)
             out[b, 0] = m
-            out[b, 1:] = kf.initial_state(theta0[b:b + 1])[0]
+            out[b, 1] = (self._slope * np.cos(th)) ** 2 if abs(np.cos(th)) >= self.MIN_COS else 0.0
+            out[b, 2:] = kf.initial_state(theta0[b:b + 1])[0]
         return out
 
     def update(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> np.ndarray:
         """New states after a step (see `SensorKalmanFilter.update`), each row by its payload's filter."""
         state = np.array(state, dtype=np.float64)
         torque, readings = np.asarray(torque, np.float64).ravel(), np.asarray(readings, np.float64)
+        half = self.state_size // 2  # index of θ̇ in x
         for rows, kf in self._groups(state):
-            state[rows, 1:] = kf.update(state[rows, 1:], torque[rows], readings[rows])
+            new, nu = kf.correct(state[rows, 2:], torque[rows], readings[rows])
+            state[rows, 2:] = new
+            if not self.refine_at_rest:
+                continue
+            x = kf.estimate(new)
+            cos = np.cos(x[:, 0])
+            rest = ((np.abs(x[:, 0] - self.target) <= self.REST_ANGLE) & (np.abs(x[:, half]) <= self.REST_RATE)
+                    & (np.abs(cos) >= self.MIN_COS) & (np.abs(nu[:, 1]) <= self._gate))
+            s = np.where(rest, self._slope * cos, 0.0)
+            info = state[rows, 1] + s**2
+            step = np.divide(s * nu[:, 1], info, out=np.zeros_like(info), where=rest)
+            state[rows, 1] = info
+            state[rows, 0] = np.clip(state[rows, 0] + step, 0.0, self.max_payload)
         return state
 
     def estimate(self, state: np.ndarray) -> np.ndarray:
@@ -320,5 +362,5 @@ class PayloadIdentifyingFilter:
         state = np.asarray(state, dtype=np.float64)
         out = np.empty((state.shape[0], self.state_size))
         for rows, kf in self._groups(state):
-            out[rows] = kf.estimate(state[rows, 1:])
+            out[rows] = kf.estimate(state[rows, 2:])
         return out

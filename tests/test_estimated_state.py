@@ -126,11 +126,11 @@ def test_a_history_policy_runs_on_the_estimate():
     assert policy.has_memory
     # the run randomised the payload (0-0.72 kg) and the damping (0-0.03): the payload is identified at rest and a
     # bank weighs four dampings over that range; the nominal run gets lqg's filter
-    assert policy.identify_payload and policy.damping_ratios == (0.0, 0.01, 0.02, 0.03)
+    assert policy.identify_payload and policy.refine_at_rest and policy.damping_ratios == (0.0, 0.01, 0.02, 0.03)
     nominal = load_policy(ROOT / "agents" / "pretrained", sensors={})
     assert not nominal.identify_payload and nominal.damping_ratios is None
     memory = policy.kalman_filter(float(np.float32(SHORT.target))).memory_size
-    assert memory == 1 + 4 * (1 + 6)
+    assert memory == 2 + 4 * (1 + 6)
     run = rollout(policy, SHORT, policy.env_kwargs)
     kwargs = {k: v for k, v in policy.env_kwargs.items() if not k.endswith("_range")}
     env = gym.make("FlexLink-v0", **kwargs, episode_duration=SHORT.horizon)
@@ -192,25 +192,73 @@ def test_under_the_default_noise_the_payload_is_identified_to_a_few_grams():
 
 
 def test_the_identified_filter_is_that_plants_filter_and_rows_keep_their_own():
-    """Two rows with different payloads in one batch: each row's state is m̂_p then the SensorKalmanFilter of the
-    plant with that payload, stepped exactly as that filter alone; a row at a vertical link (cos θ0 ≈ 0) keeps
-    payload 0."""
+    """Two rows with different payloads in one batch: each row's state is m̂_p, the information I = s² of its
+    reading, then the SensorKalmanFilter of the plant with that payload, stepped exactly as that filter alone; a
+    row at a vertical link (cos θ0 ≈ 0) keeps payload 0 and I = 0. Far from the target, refining at rest leaves
+    m̂_p and I as they are."""
     from flexlink_gym.estimation import PayloadIdentifyingFilter, SensorKalmanFilter
 
-    kf = PayloadIdentifyingFilter(None, 0.3)
+    kf = PayloadIdentifyingFilter(None, 0.3, refine_at_rest=True)
     e_light, e_heavy = kf.static_strain(0.1, 0.0), kf.static_strain(0.5, 0.0)
     readings0 = np.array([[0.0, e_light], [0.0, e_heavy], [np.pi / 2, 0.0]])
     state = kf.initial_state([0.0, 0.0, np.pi / 2], readings0)
     assert state[:, 0] == pytest.approx([0.1, 0.5, 0.0], abs=1e-6)
+    slope = kf.static_strain(1.0, 0.0) - kf.static_strain(0.0, 0.0)
+    assert state[:, 1] == pytest.approx([slope**2, slope**2, 0.0], rel=1e-9)
     readings = np.array([[0.002, e_light], [0.003, e_heavy], [np.pi / 2, 1e-6]])
     new = kf.update(state, [5.0, 7.0, 1.0], readings)
     for row in range(3):
         payload = kf.filter_for(state[row, 0]).params.payload_mass  # m̂_p rounded to the filters' 0.1 g
         alone = SensorKalmanFilter(kf.params.replace(payload_mass=payload), 0.3)
-        step = alone.update(state[row:row + 1, 1:], [(5.0, 7.0, 1.0)[row]], readings[row:row + 1])
-        assert np.array_equal(new[row, 1:], step[0]) and new[row, 0] == state[row, 0]
+        step = alone.update(state[row:row + 1, 2:], [(5.0, 7.0, 1.0)[row]], readings[row:row + 1])
+        assert np.array_equal(new[row, 2:], step[0]) and np.array_equal(new[row, :2], state[row, :2])
         assert np.array_equal(kf.estimate(new)[row], alone.estimate(step)[0])
-    assert kf.memory_size == 1 + 6
+    assert kf.memory_size == 2 + 6
+
+
+def test_at_rest_each_reading_refines_the_payload_by_recursive_least_squares():
+    """At rest at the target, one update moves m̂_p by s·ν/I with I += s² (s = ∂ε_s/∂m_p = slope(0)·cos θ̂, ν the
+    strain innovation of the payload's filter). Held at rest for 200 steps (1 s) under the default 1 µε of noise,
+    the refined m̂_p of a 0.3-ratio payload is within 1.5 g of the truth on each of 5 reset seeds, where the first
+    reading alone leaves a spread of 3.6 g; without refining, m̂_p stays the first reading's."""
+    import gymnasium as gym
+
+    from agents.payload_report import plant
+    from flexlink_gym.estimation import PayloadIdentifyingFilter
+    from flexlink_gym.physics.link import FlexibleLink
+
+    target = 0.3
+    kf = PayloadIdentifyingFilter(None, target, refine_at_rest=True)
+    once = PayloadIdentifyingFilter(None, target)
+    true = plant(0.3, 0.0)
+    hold = float(FlexibleLink(true).holding_torque(target))
+    env = gym.make("FlexLink-v0", observation="sensors", params=true)
+    layout = SensorLayout()
+    readings_of = lambda obs: np.array([[obs[layout.encoder_angle], obs[layout.root_strain]]])
+    first_errors, errors = [], []
+    for seed in range(5):
+        obs, _ = env.reset(seed=seed, options={"theta0": target, "target": target})
+        state = kf.initial_state([target], readings_of(obs))
+        fixed = once.initial_state([target], readings_of(obs))
+        first = state[0, 0]
+        first_errors.append(first - true.payload_mass)
+        for k in range(200):
+            obs, *_ = env.step(np.array([hold], np.float32))
+            if k == 0:  # one step against the closed form
+                inner = kf.filter_for(state[0, 0])
+                _, nu = inner.correct(state[:, 2:], [hold], readings_of(obs))
+                x = inner.estimate(inner.update(state[:, 2:], [hold], readings_of(obs)))
+                s = kf._slope * np.cos(x[0, 0])
+                new = kf.update(state, [hold], readings_of(obs))
+                assert new[0, 1] == pytest.approx(state[0, 1] + s**2, rel=1e-12)
+                assert new[0, 0] == pytest.approx(state[0, 0] + s * nu[0, 1] / new[0, 1], abs=1e-12)
+                state = new
+            else:
+                state = kf.update(state, [hold], readings_of(obs))
+            fixed = once.update(fixed, [hold], readings_of(obs))
+        errors.append(state[0, 0] - true.payload_mass)
+        assert fixed[0, 0] == first
+    assert np.max(np.abs(errors)) < 1.5e-3 < np.max(np.abs(first_errors))
 
 
 def test_bad_identification_settings_are_refused():
@@ -220,15 +268,20 @@ def test_bad_identification_settings_are_refused():
         PayloadIdentifyingFilter(None, 0.3, max_payload=0.0)
     with pytest.raises(ValueError, match="readings=None is invalid"):
         PayloadIdentifyingFilter(None, 0.3).initial_state([0.0])
+    with pytest.raises(ValueError, match="refine_at_rest=1 is invalid"):
+        PayloadIdentifyingFilter(None, 0.3, refine_at_rest=1)
+    with pytest.raises(ValueError, match="refine_at_rest=True is invalid without identify_payload"):
+        EstimatedStatePolicy(LQRPolicy(), refine_at_rest=True)
     with pytest.raises(ValueError, match="identify_payload='yes' is invalid"):
         EstimatedStatePolicy(LQRPolicy(), identify_payload="yes")
 
 
 def test_on_estimate_rows_on_one_payload_point():
     """payload_report's rows for a full-state policy (here the LQR): ppo_kf_true is built on the point's own plant
-    and equals EstimatedStatePolicy(params=that plant) run directly; ppo_kf (a bank over the damping) and
-    ppo_kf_fixed (one assumed damping) identify the payload (to 10 g) and then drive the LQR as the true plant's
-    filter does."""
+    and equals EstimatedStatePolicy(params=that plant) run directly; ppo_kf (a bank over the damping, the payload
+    refined at rest), ppo_kf_once (the same bank, the payload identified once) and ppo_kf_fixed (one assumed
+    damping) identify the payload (to 10 g) and then drive the LQR as the true plant's filter does. The nominal
+    LQR stops ~90 mrad short of the target, never at rest near it, so no reading refines the payload."""
     from agents import payload_report as pr
     from agents.baselines import AdaptiveLQRPolicy, LQIPolicy
 
@@ -237,14 +290,20 @@ def test_on_estimate_rows_on_one_payload_point():
     policies = {"lqr": LQRPolicy(), "lqi": LQIPolicy(), "adaptive_lqr": AdaptiveLQRPolicy()}
     got = pr.evaluate_point(params, SHORT, policies, rows)
     direct = rollout(EstimatedStatePolicy(LQRPolicy(), params=params), SHORT, SENSORS, params).metrics
-    assert got["ppo_kf_true"] == dict(direct)
+    assert got["ppo_kf_true"] == dict(direct)  # no payload estimate: it knows the payload
+    assert "| payload estimate error at the end [g] |" in pr.table([{"payload_ratio": 0.3, "damping_ratio": 0.01,
+                                                                       "manoeuvre": "short", "controllers": got}])
     nominal = rollout(EstimatedStatePolicy(LQRPolicy()), SHORT, SENSORS, params).metrics
     assert got["ppo_kf_nominal"] == dict(nominal) and nominal != dict(direct)
-    assert rows["ppo_kf"].damping_ratios == pr.FILTER_BANK and rows["ppo_kf_fixed"].damping_ratios is None
-    for name in ("ppo_kf", "ppo_kf_fixed"):
+    assert rows["ppo_kf"].damping_ratios == rows["ppo_kf_once"].damping_ratios == pr.FILTER_BANK
+    assert rows["ppo_kf_fixed"].damping_ratios is None
+    assert rows["ppo_kf"].refine_at_rest and rows["ppo_kf_fixed"].refine_at_rest and not rows["ppo_kf_once"].refine_at_rest
+    for name in ("ppo_kf", "ppo_kf_once", "ppo_kf_fixed"):
         kf = rows[name].kalman_filter(float(np.float32(SHORT.target)))
         identified = [m for m in kf._filters if m != 0.0]  # the filter of payload 0 is built with the identifier
         assert len(identified) == 1 and abs(identified[0] - params.payload_mass) < 0.01
+        # the row's payload estimate at the last step [kg]; its filter is that of m̂_p rounded to 0.1 g
+        assert got[name]["final_estimate"] == pytest.approx(identified[0], abs=0.5e-4)
         # the nominal LQR misses the target under the payload either way (~90 mrad): the same miss to 1 %
         assert got[name]["final_angle_error"] == pytest.approx(got["ppo_kf_true"]["final_angle_error"], rel=0.01)
 
@@ -260,6 +319,13 @@ def test_the_filter_damping_tuning_counts_the_cases_meeting_the_targets():
                      "  filter damping 0.015: 0/12 cases meet the targets (0 by run)"]
     with pytest.raises(SystemExit):
         pr.main(["--tune-filter", str(ROOT / "agents" / "pretrained_sensors")])
+    with pytest.raises(SystemExit):
+        pr.main(["--reset-seeds", "1"])
+    lines.clear()
+    assert pr.tune_filter_damping([LQRPolicy()], dampings=(pr.FILTER_BANK,), refine_at_rest=False, true_state=False,
+                                  reset_seeds=(0, 1), log=lines.append) == {pr.FILTER_BANK: [0]}
+    assert lines == ["  a bank of filters at damping (0.0, 0.01, 0.02, 0.03), the payload identified once: 0/24 cases "
+                     "meet the targets (0 by run)"]
 
 
 def test_the_table_runs_the_estimate_of_every_lqg_variant():
@@ -332,7 +398,7 @@ def test_the_bank_weighs_the_true_damping_within_the_move(true_damping, right):
     a probability: each at least the floor 1e-3, summing to 1). Its hub rate estimate is then as good as the true
     model's own filter (RMS within 10 %), while the other model's filter errs by more than 10 %."""
     kf, states, rms_bank = _estimation_run(true_damping, damping_ratios=(0.0, 0.03))
-    weights = np.concatenate([kf.filter_for(s[0, 0]).weights(s[:, 1:]) for s in states])
+    weights = np.concatenate([kf.filter_for(s[0, 0]).weights(s[:, 2:]) for s in states])
     assert np.all(weights[20:100, right] > 0.9)
     assert np.all(weights >= 1e-3 * (1 - 1e-12)) and np.allclose(weights.sum(axis=1), 1.0)
     rms_true = _estimation_run(true_damping, assumed_damping=true_damping)[2]
@@ -392,13 +458,14 @@ def test_bad_bank_settings_are_refused():
 ])
 def test_a_run_gets_the_filter_its_training_calls_for(ranges, identify, bank, damping):
     """`EstimatedStatePolicy.for_run` reads the run's training ranges: no payload randomised, lqg's filter of the run's
-    link; a payload, identified at rest, with one damping assumed (a fixed range) or a bank of four over its range."""
+    link; a payload, identified and refined at rest, with one damping assumed (a fixed range) or a bank of four over
+    its range."""
     from flexlink_gym import LinkParams
 
     inner = Recorder(False)
     inner.env_kwargs = {"params": {"length": 0.9}, **ranges}
     policy = EstimatedStatePolicy.for_run(inner, sensors={})
-    assert policy.identify_payload == identify and policy.damping_ratios == bank
+    assert policy.identify_payload == identify and policy.refine_at_rest == identify and policy.damping_ratios == bank
     assert policy.params.length == 0.9
     if damping is not None:
         assert policy.params.damping_ratio == damping
