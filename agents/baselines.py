@@ -195,9 +195,11 @@ class EstimatedStatePolicy:
             raise ValueError(f"identify_payload={identify_payload!r} is invalid: expected True or False")
         if damping_ratios is not None and not identify_payload:
             raise ValueError(f"damping_ratios={damping_ratios!r} is invalid without identify_payload=True")
+        if not isinstance(refine_at_rest, (bool, np.bool_)):
+            raise ValueError(f"refine_at_rest={refine_at_rest!r} is invalid: expected True or False")
         if refine_at_rest and not identify_payload:
             raise ValueError(f"refine_at_rest={refine_at_rest!r} is invalid without identify_payload=True")
-        self.refine_at_rest = refine_at_rest
+        self.refine_at_rest = bool(refine_at_rest)
         self.policy, self.identify_payload = policy, bool(identify_payload)
         self.damping_ratios = None if damping_ratios is None else tuple(damping_ratios)
         self.params, self.sensors = LinkParams.coerce(params), SensorSettings.coerce(sensors)

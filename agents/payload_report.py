@@ -164,9 +164,10 @@ def tune_filter_damping(full_state_policies: list, dampings=(*FILTER_DAMPINGS, F
                         and m["residual_tip_amplitude"] <= 1e-3)
             counts.append(met)
         out[xi] = counts
-        n = len(counts) * len(TUNING_PAYLOAD_RATIOS) * len(TUNING_DAMPING_RATIOS) * len(TUNING_MANOEUVRES) * len(reset_seeds)
+        n = len(counts) * len(list(_tuning_cases())) * len(reset_seeds)
         label = ("on the true state" if xi is None else f"a bank of filters at damping {xi}" if isinstance(xi, tuple)
-                 else f"filter damping {xi}") + ("" if xi is None or refine_at_rest else ", the payload identified once")
+                 else f"filter damping {xi}")
+        label += "" if xi is None or refine_at_rest else ", the payload identified once"
         log(f"  {label}: {sum(counts)}/{n} cases meet the targets ({', '.join(map(str, counts))} by run)")
     return out
 
@@ -257,7 +258,8 @@ def _fmt(value, scale: float = 1.0, digits: int = 2) -> str:
 
 def table(points: list[dict]) -> str:
     lines = ["| manoeuvre | m_p/m | ξ | controller | final error [mrad] | residual [mm] | settling [s] | "
-             "max tip [mm] | torque variation [N·m] | estimate within 10 % [s] | payload estimate error at the end [g] |",
+             "max tip [mm] | torque variation [N·m] | estimate within 10 % [s] | "
+             "payload estimate error at the end [g] |",
              "|---|---|---|---|---|---|---|---|---|---|---|"]
     for p in points:
         true_payload = plant(p["payload_ratio"], p["damping_ratio"]).payload_mass  # [kg]

@@ -1,6 +1,7 @@
 """State estimation from the sensor observation: the Kalman filter of the `lqg` baseline,
 `PayloadIdentifyingFilter` for a link whose tip payload is unknown (the payload read off the root
-strain at rest, then the Kalman filter of that plant; see its docstring), and `MultipleModelFilter`,
+strain at rest, optionally refined whenever the link rests near the target, then the Kalman filter of
+that plant; see its docstring), and `MultipleModelFilter`,
 a bank of those filters over the damping ratio, weighed by the likelihood of their innovations.
 
 `SensorKalmanFilter` estimates the state x = [θ, a, θ̇, ȧ] of FlexLink-v0 from the readings of

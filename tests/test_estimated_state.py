@@ -272,6 +272,8 @@ def test_bad_identification_settings_are_refused():
         PayloadIdentifyingFilter(None, 0.3, refine_at_rest=1)
     with pytest.raises(ValueError, match="refine_at_rest=True is invalid without identify_payload"):
         EstimatedStatePolicy(LQRPolicy(), refine_at_rest=True)
+    with pytest.raises(ValueError, match="refine_at_rest='yes' is invalid: expected True or False"):
+        EstimatedStatePolicy(LQRPolicy(), identify_payload=True, refine_at_rest="yes")
     with pytest.raises(ValueError, match="identify_payload='yes' is invalid"):
         EstimatedStatePolicy(LQRPolicy(), identify_payload="yes")
 
