@@ -212,20 +212,19 @@ class EstimatedStatePolicy:
     @classmethod
     def for_run(cls, policy, sensors=None) -> "EstimatedStatePolicy":
         """`policy` (a full-state run's, with its training `env_kwargs`) on the filter its training calls for. A run
-        whose payload was randomised (payload_mass_range above 0) identifies the payload at rest (refined at rest
-        near the target too), and weighs
-        `damping_bank(damping_ratio_range)` when its damping was randomised too; any other run gets `lqg`'s filter
-        of the run's link."""
+        whose payload was randomised (payload_mass_range above 0) identifies the payload at rest and refines it at
+        rest near the target, and weighs `damping_bank(damping_ratio_range)` when its damping was randomised too;
+        any other run gets `lqg`'s filter of the run's link."""
         kwargs = dict(getattr(policy, "env_kwargs", None) or {})
         params = LinkParams.coerce(kwargs.get("params"))
         payload, damping = kwargs.get("payload_mass_range"), kwargs.get("damping_ratio_range")
         if payload is None or float(max(payload)) <= 0.0:
             return cls(policy, params, sensors)
+        identifying = {"identify_payload": True, "refine_at_rest": True}
         if damping is None or float(damping[0]) == float(damping[1]):
             params = params if damping is None else params.replace(damping_ratio=float(damping[0]))
-            return cls(policy, params, sensors, identify_payload=True, refine_at_rest=True)
-        return cls(policy, params, sensors, identify_payload=True, damping_ratios=damping_bank(damping),
-                   refine_at_rest=True)
+            return cls(policy, params, sensors, **identifying)
+        return cls(policy, params, sensors, damping_ratios=damping_bank(damping), **identifying)
 
     @property
     def env_kwargs(self) -> dict:
