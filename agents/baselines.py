@@ -174,7 +174,7 @@ class EstimatedStatePolicy:
     features (target, θ0, time, τ_prev) after it: certainty equivalence. With `identify_payload` (a link
     whose payload is unknown) the filter is `estimation.PayloadIdentifyingFilter` on `params`: the
     payload is identified from the static root strain of each episode's first observation (with
-    `refine_at_rest`, refined by every later reading taken at rest near the target), and with
+    `refine_payload`, refined by every later reading, in motion as at rest), and with
     `damping_ratios` too the damping is weighed online by a bank of filters over those ratios
     (`estimation.MultipleModelFilter`).
 
@@ -187,7 +187,7 @@ class EstimatedStatePolicy:
 
     def __init__(self, policy, params: LinkParams | dict | None = None, sensors=None,
                  control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise=None, identify_payload: bool = False,
-                 damping_ratios=None, refine_at_rest: bool = False):
+                 damping_ratios=None, refine_payload: bool = False):
         from flexlink_gym.estimation import KalmanNoise
         from flexlink_gym.sensors import SensorLayout, SensorSettings
 
@@ -195,11 +195,11 @@ class EstimatedStatePolicy:
             raise ValueError(f"identify_payload={identify_payload!r} is invalid: expected True or False")
         if damping_ratios is not None and not identify_payload:
             raise ValueError(f"damping_ratios={damping_ratios!r} is invalid without identify_payload=True")
-        if not isinstance(refine_at_rest, (bool, np.bool_)):
-            raise ValueError(f"refine_at_rest={refine_at_rest!r} is invalid: expected True or False")
-        if refine_at_rest and not identify_payload:
-            raise ValueError(f"refine_at_rest={refine_at_rest!r} is invalid without identify_payload=True")
-        self.refine_at_rest = bool(refine_at_rest)
+        if not isinstance(refine_payload, (bool, np.bool_)):
+            raise ValueError(f"refine_payload={refine_payload!r} is invalid: expected True or False")
+        if refine_payload and not identify_payload:
+            raise ValueError(f"refine_payload={refine_payload!r} is invalid without identify_payload=True")
+        self.refine_payload = bool(refine_payload)
         self.policy, self.identify_payload = policy, bool(identify_payload)
         self.damping_ratios = None if damping_ratios is None else tuple(damping_ratios)
         self.params, self.sensors = LinkParams.coerce(params), SensorSettings.coerce(sensors)
@@ -212,15 +212,15 @@ class EstimatedStatePolicy:
     @classmethod
     def for_run(cls, policy, sensors=None) -> "EstimatedStatePolicy":
         """`policy` (a full-state run's, with its training `env_kwargs`) on the filter its training calls for. A run
-        whose payload was randomised (payload_mass_range above 0) identifies the payload at rest and refines it at
-        rest near the target, and weighs `damping_bank(damping_ratio_range)` when its damping was randomised too;
+        whose payload was randomised (payload_mass_range above 0) identifies the payload at rest and refines it
+        with every later reading, and weighs `damping_bank(damping_ratio_range)` when its damping was randomised too;
         any other run gets `lqg`'s filter of the run's link."""
         kwargs = dict(getattr(policy, "env_kwargs", None) or {})
         params = LinkParams.coerce(kwargs.get("params"))
         payload, damping = kwargs.get("payload_mass_range"), kwargs.get("damping_ratio_range")
         if payload is None or float(max(payload)) <= 0.0:
             return cls(policy, params, sensors)
-        identifying = {"identify_payload": True, "refine_at_rest": True}
+        identifying = {"identify_payload": True, "refine_payload": True}
         if damping is None or float(damping[0]) == float(damping[1]):
             params = params if damping is None else params.replace(damping_ratio=float(damping[0]))
             return cls(policy, params, sensors, **identifying)
@@ -241,7 +241,7 @@ class EstimatedStatePolicy:
         if key not in self._filters:
             args = (self.params, key, self.sensors, self.control_dt, self.sim_dt, self.noise)
             self._filters[key] = (PayloadIdentifyingFilter(*args, damping_ratios=self.damping_ratios,
-                                                           refine_at_rest=self.refine_at_rest)
+                                                           refine_payload=self.refine_payload)
                                   if self.identify_payload else SensorKalmanFilter(*args))
         return self._filters[key]
 

@@ -26,10 +26,10 @@ point's plant. `comparison` then counts the points where it is ahead of `lqi` an
 **A full-state run from the sensors** (`--on-estimate RUN`, e.g. agents/pretrained_payload): the run is fed
 a Kalman estimate of the state from the default sensors (`agents.baselines.EstimatedStatePolicy`,
 certainty equivalence) on the same points, in five rows. `ppo_kf` identifies the payload from the
-root strain of the episode's first observation, the link at rest, refines it with every later reading
-taken at rest near the target, and runs a bank of Kalman filters of that plant at the damping ratios
+root strain of the episode's first observation, the link at rest, refines it with every later reading,
+in motion as at rest (recursive prediction-error identification), and runs a bank of Kalman filters of that plant at the damping ratios
 FILTER_BANK, weighed by the likelihood of their innovations
-(`flexlink_gym.estimation.PayloadIdentifyingFilter` with `damping_ratios` and `refine_at_rest`).
+(`flexlink_gym.estimation.PayloadIdentifyingFilter` with `damping_ratios` and `refine_payload`).
 `ppo_kf_once` is the same without the refinement: the payload of the first reading throughout.
 `ppo_kf_fixed` refines the payload too but runs the one filter of that plant with ξ = FILTER_DAMPING.
 `ppo_kf_nominal` runs `lqg`'s filter of the
@@ -122,41 +122,41 @@ class _EstimateRecorder:
         return action, state
 
 
-def identified(full_state, damping, refine_at_rest: bool = True) -> EstimatedStatePolicy:
+def identified(full_state, damping, refine_payload: bool = True) -> EstimatedStatePolicy:
     """`full_state` on the identifying filter: assuming ξ = `damping`, or weighing the ratios of `damping` (a tuple)
-    by a bank of filters; the payload refined at rest unless `refine_at_rest` is False."""
+    by a bank of filters; the payload refined by every reading unless `refine_payload` is False."""
     if isinstance(damping, tuple):
         return EstimatedStatePolicy(full_state, params=plant(0.0, FILTER_DAMPING), identify_payload=True,
-                                    damping_ratios=damping, refine_at_rest=refine_at_rest)
+                                    damping_ratios=damping, refine_payload=refine_payload)
     return EstimatedStatePolicy(full_state, params=plant(0.0, damping), identify_payload=True,
-                                refine_at_rest=refine_at_rest)
+                                refine_payload=refine_payload)
 
 
 def estimated_rows(full_state) -> dict:
-    """`--on-estimate`'s rows for a full-state policy: `ppo_kf` (the payload identified and refined at rest, the
+    """`--on-estimate`'s rows for a full-state policy: `ppo_kf` (the payload identified and refined by every reading, the
     damping weighed by the FILTER_BANK filters of that payload), `ppo_kf_once` (the same, the payload of the first
     reading throughout), `ppo_kf_fixed` (the payload identified and refined, ξ = FILTER_DAMPING assumed),
     `ppo_kf_nominal` (the nominal link's filter) and `ppo_kf_true` (a function of the point's plant: that plant's
     filter)."""
     return {"ppo_kf": identified(full_state, FILTER_BANK),
-            "ppo_kf_once": identified(full_state, FILTER_BANK, refine_at_rest=False),
+            "ppo_kf_once": identified(full_state, FILTER_BANK, refine_payload=False),
             "ppo_kf_fixed": identified(full_state, FILTER_DAMPING),
             "ppo_kf_nominal": EstimatedStatePolicy(full_state),
             "ppo_kf_true": lambda params: EstimatedStatePolicy(full_state, params=params)}
 
 
 def tune_filter_damping(full_state_policies: list, dampings=(*FILTER_DAMPINGS, FILTER_BANK),
-                        refine_at_rest: bool = True, true_state: bool = True, reset_seeds=(0,),
+                        refine_payload: bool = True, true_state: bool = True, reset_seeds=(0,),
                         log=print) -> dict[float | tuple | None, list[int]]:
     """{assumed ξ, or a tuple of ratios for a bank: [cases meeting the settling, ≤ 2 mrad and ≤ 1 mm targets, one
-    count per policy]} of the identifying filter (`identified`, with `refine_at_rest`) on the tuning set (TUNING_*:
+    count per policy]} of the identifying filter (`identified`, with `refine_payload`) on the tuning set (TUNING_*:
     no report point), through `agents.rollout` at each of `reset_seeds` (the sensor noise draws); with
     `true_state`, under the key None the same counts of the policies on the true state."""
     out = {}
     for xi in ((None,) if true_state else ()) + tuple(dampings):
         counts = []
         for full_state in full_state_policies:
-            policy = full_state if xi is None else identified(full_state, xi, refine_at_rest)
+            policy = full_state if xi is None else identified(full_state, xi, refine_payload)
             met = 0
             for (params, _, man), seed in itertools.product(_tuning_cases(), reset_seeds):
                 m = rollout(policy, man, getattr(policy, "env_kwargs", {}), params, seed=seed).metrics
@@ -167,7 +167,7 @@ def tune_filter_damping(full_state_policies: list, dampings=(*FILTER_DAMPINGS, F
         n = len(counts) * len(list(_tuning_cases())) * len(reset_seeds)
         label = ("on the true state" if xi is None else f"a bank of filters at damping {xi}" if isinstance(xi, tuple)
                  else f"filter damping {xi}")
-        label += "" if xi is None or refine_at_rest else ", the payload identified once"
+        label += "" if xi is None or refine_payload else ", the payload identified once"
         log(f"  {label}: {sum(counts)}/{n} cases meet the targets ({', '.join(map(str, counts))} by run)")
     return out
 
@@ -420,13 +420,13 @@ def main(argv=None) -> int:
                         help="with --policy: another model of the run (last_model.zip, best_model.zip, ...)")
     parser.add_argument("--on-estimate", default=None, metavar="RUN",
                         help="a full-state run fed a Kalman estimate from the default sensors: rows ppo_kf (the payload "
-                             "identified from the strain at rest and refined at rest, the damping weighed by a bank of "
+                             "identified from the strain at rest and refined by every reading, the damping weighed by a bank of "
                              "filters), ppo_kf_once (the payload of the first reading only), ppo_kf_fixed (the damping "
                              "assumed), ppo_kf_nominal (the nominal link's filter) and ppo_kf_true (a filter of the true "
                              "plant, a reference)")
     parser.add_argument("--tune-filter", nargs="+", default=None, metavar="RUN",
                         help="compare the identifying filter's damping (each fixed candidate and the bank, the payload "
-                             "refined at rest; then the bank with the payload identified once) on the tuning set over "
+                             "refined; then the bank with the payload identified once) on the tuning set over "
                              "these full-state runs")
     parser.add_argument("--reset-seeds", nargs="+", type=int, default=None, metavar="SEED",
                         help="with --tune-filter: the reset seeds (sensor noise draws) of each tuning case (default 0)")
@@ -467,7 +467,7 @@ def main(argv=None) -> int:
         except ValueError as exc:
             parser.error(f"--tune-filter: {exc}")
         tune_filter_damping(runs, reset_seeds=reset_seeds)
-        tune_filter_damping(runs, dampings=(FILTER_BANK,), refine_at_rest=False, true_state=False,
+        tune_filter_damping(runs, dampings=(FILTER_BANK,), refine_payload=False, true_state=False,
                             reset_seeds=reset_seeds)
         return 0
     result = report(learned)

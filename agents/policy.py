@@ -35,7 +35,7 @@ A full-state run also runs from the sensors: `load_policy(run, sensors={})` (or 
 `flexlink_gym.sensors.SensorSettings`) returns it fed a Kalman estimate of the state
 (`agents.baselines.EstimatedStatePolicy.for_run`: certainty equivalence). A run trained on its
 nominal link gets the filter `lqg` uses. A run whose payload was randomised gets the payload read
-off the root strain at rest and refined at rest near the target, and with its damping randomised
+off the root strain at rest and refined by every later reading, and with its damping randomised
 too a bank of filters over that range, weighed by their innovations
 (`flexlink_gym.estimation.MultipleModelFilter`). Its
 `predict` takes the sensor observation and threads the filter state as SB3's `state`, and its

@@ -1,7 +1,7 @@
 """State estimation from the sensor observation: the Kalman filter of the `lqg` baseline,
 `PayloadIdentifyingFilter` for a link whose tip payload is unknown (the payload read off the root
-strain at rest, optionally refined whenever the link rests near the target, then the Kalman filter of
-that plant; see its docstring), and `MultipleModelFilter`,
+strain at rest, optionally refined by every later reading, then the Kalman filter of that plant; see its
+docstring), and `MultipleModelFilter`,
 a bank of those filters over the damping ratio, weighed by the likelihood of their innovations.
 
 `SensorKalmanFilter` estimates the state x = [θ, a, θ̇, ȧ] of FlexLink-v0 from the readings of
@@ -87,7 +87,9 @@ class SensorKalmanFilter:
         P = solve_discrete_are(self.Ad.T, self.C.T, self.Q, self.R)  # a-priori steady-state covariance
         self.P = P
         self.innovation_cov = self.C @ P @ self.C.T + self.R  # (M, M) steady-state covariance of the innovations
-        self.K = P @ self.C.T @ np.linalg.inv(self.innovation_cov)  # (S, M) Kalman gain
+        self._inv_innovation_cov = np.linalg.inv(self.innovation_cov)
+        self._inv_payload_cov = np.linalg.inv(self.innovation_cov[1:, 1:])  # of the readings after the encoder
+        self.K = P @ self.C.T @ self._inv_innovation_cov  # (S, M) Kalman gain
 
     def _jacobian(self, x_eq: np.ndarray, torque_eq: float) -> np.ndarray:
         """∂h/∂x (M, S) of the exact sensor model at x_eq, by central differences (step 1e-6 of each scale)."""
@@ -133,17 +135,51 @@ class SensorKalmanFilter:
 
     def correct(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(new filter states (B, S + d), innovations (B, M): the readings less their prediction) of `update`."""
+        x, history = self._predict(state, torque)
+        innovation = np.asarray(readings, np.float64) - self.measure(x, history[:, 0])
+        return self._corrected(x, history, innovation), innovation
+
+    def correct_payload(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray, sensitivity: np.ndarray,
+                        perturbed: "SensorKalmanFilter", step: float):
+        """`correct`, with the sensitivity ψ = ∂x̂_{k−d}/∂m_p (B, S) of the estimate to the payload carried along:
+        (new filter states, innovations ν (B, M), new ψ, score gᵀΣ⁻¹ν (B,), information gᵀΣ⁻¹g (B,)), where
+        g = ∂ŷ/∂m_p is the sensitivity of the predicted readings and Σ the innovations' covariance, both over the
+        readings after the encoder (the strain, and the accelerometer when fitted). The encoder is left out: its
+        quantisation error is a deterministic function of the angle, constant at rest, not the white noise the
+        filter assumes, and read as payload it biased the estimate. `perturbed` is the filter of the payload
+        `step` [kg] heavier; the derivatives are its prediction from x̂ + step·ψ less this one's, over step. The
+        gain's own dependence on m_p is neglected (recursive prediction-error identification)."""
+        x, history = self._predict(state, torque)
+        shifted = np.array(state, dtype=np.float64)
+        shifted[:, :self.state_size] += step * np.asarray(sensitivity, np.float64)
+        x_up, _ = perturbed._predict(shifted, torque)
+        tau = history[:, 0]
+        predicted = self.measure(x, tau)
+        g = (perturbed.measure(x_up, tau) - predicted) / step
+        innovation = np.asarray(readings, np.float64) - predicted
+        new_sensitivity = (x_up - x) / step - g @ self.K.T
+        g, nu = g[:, 1:], innovation[:, 1:]  # the encoder left out (see the docstring)
+        weighted = g @ self._inv_payload_cov
+        return (self._corrected(x, history, innovation), innovation, new_sensitivity,
+                np.einsum("bi,bi->b", weighted, nu), np.einsum("bi,bi->b", weighted, g))
+
+    def _predict(self, state: np.ndarray, torque: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """(x_{k−d} predicted from the filter state (B, S), the torques τ_{k−d}..τ_k (B, d + 1))."""
         S = self.state_size
-        state = np.array(state, dtype=np.float64)
+        state = np.asarray(state, dtype=np.float64)
         history = np.concatenate([state[:, S:], np.asarray(torque, np.float64).reshape(-1, 1)], axis=1)
-        tau_then = np.ascontiguousarray(history[:, 0])  # the torque of the step that reached x_{k−d}
-        x = np.ascontiguousarray(state[:, :S])
-        core.step_inplace(x, tau_then, self.control_dt, self.substeps, self.coef)
-        innovation = np.asarray(readings, np.float64) - self.measure(x, tau_then)
-        x += innovation @ self.K.T
-        state[:, :S] = x
-        state[:, S:] = history[:, 1:]
-        return state, innovation
+        x = np.array(state[:, :S], dtype=np.float64, order="C")
+        core.step_inplace(x, np.ascontiguousarray(history[:, 0]), self.control_dt, self.substeps, self.coef)
+        return x, history
+
+    def _corrected(self, x: np.ndarray, history: np.ndarray, innovation: np.ndarray) -> np.ndarray:
+        """The filter states (B, S + d): x corrected by the gain, then the torques applied since."""
+        return np.concatenate([x + innovation @ self.K.T, history[:, 1:]], axis=1)
+
+    @property
+    def sensitivity_size(self) -> int:
+        """Entries of the payload sensitivity ψ of one row (`correct_payload`): S."""
+        return self.state_size
 
 
 class MultipleModelFilter:
@@ -175,7 +211,6 @@ class MultipleModelFilter:
         self.state_size, self.delay, self.target = first.state_size, first.delay, first.target
         self._row = first.memory_size  # entries of one filter's state
         self.memory_size = len(ratios) * (1 + self._row)
-        self._inv_cov = [np.linalg.inv(kf.innovation_cov) for kf in self.filters]
         self._log_det = [float(np.linalg.slogdet(kf.innovation_cov)[1]) for kf in self.filters]
 
     def _split(self, state: np.ndarray, j: int) -> np.ndarray:
@@ -204,19 +239,49 @@ class MultipleModelFilter:
     def correct(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(new states, innovations (B, M): the bank's, weighted by the new weights) of `update`."""
         state = np.array(state, dtype=np.float64)
-        J = len(self.filters)
-        log_w = state[:, :J]
         innovations = []
         for j, kf in enumerate(self.filters):
             new, nu = kf.correct(self._split(state, j), torque, readings)
             self._split(state, j)[:] = new
             innovations.append(nu)
-            log_w[:, j] -= 0.5 * (np.einsum("bi,ij,bj->b", nu, self._inv_cov[j], nu) + self._log_det[j])
+        w = self._reweigh(state, innovations)
+        return state, sum(w[:, j:j + 1] * nu for j, nu in enumerate(innovations))
+
+    def correct_payload(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray, sensitivity: np.ndarray,
+                        perturbed: "MultipleModelFilter", step: float):
+        """`SensorKalmanFilter.correct_payload` of each filter (ψ (B, J·S): the filters' sensitivities in turn),
+        the innovations, score and information the weighted means of the filters' by the new weights."""
+        state = np.array(state, dtype=np.float64)
+        S = self.state_size
+        sensitivity = np.array(sensitivity, dtype=np.float64)
+        innovations, scores, infos = [], [], []
+        for j, (kf, up) in enumerate(zip(self.filters, perturbed.filters)):
+            new, nu, sensitivity[:, j * S:(j + 1) * S], score, info = kf.correct_payload(
+                self._split(state, j), torque, readings, sensitivity[:, j * S:(j + 1) * S], up, step)
+            self._split(state, j)[:] = new
+            innovations.append(nu)
+            scores.append(score)
+            infos.append(info)
+        w = self._reweigh(state, innovations)
+        return (state, sum(w[:, j:j + 1] * nu for j, nu in enumerate(innovations)), sensitivity,
+                sum(w[:, j] * v for j, v in enumerate(scores)),
+                sum(w[:, j] * v for j, v in enumerate(infos)))
+
+    def _reweigh(self, state: np.ndarray, innovations: list) -> np.ndarray:
+        """Weigh the models in `state` (in place) by the likelihood of their innovations; the new weights (B, J)."""
+        J = len(self.filters)
+        log_w = state[:, :J]
+        for j, (kf, nu) in enumerate(zip(self.filters, innovations)):
+            log_w[:, j] -= 0.5 * (np.einsum("bi,ij,bj->b", nu, kf._inv_innovation_cov, nu) + self._log_det[j])
         posterior = np.exp(log_w - log_w.max(axis=1, keepdims=True))
         posterior /= posterior.sum(axis=1, keepdims=True)
         state[:, :J] = np.log(self.floor + (1.0 - J * self.floor) * posterior)
-        w = self.weights(state)
-        return state, sum(w[:, j:j + 1] * nu for j, nu in enumerate(innovations))
+        return self.weights(state)
+
+    @property
+    def sensitivity_size(self) -> int:
+        """Entries of the payload sensitivities of one row: J·S."""
+        return len(self.filters) * self.state_size
 
     def estimate(self, state: np.ndarray) -> np.ndarray:
         """x̂_k (B, S): the weighted mean of the bank's estimates."""
@@ -238,29 +303,31 @@ class PayloadIdentifyingFilter:
     identified and the filter of `params` (payload 0) runs. A strain bias is taken as calibrated
     (the env's `strain_bias` shifts the estimate by bias / (∂ε_s/∂m_p)).
 
-    With `refine_at_rest`, every later reading taken at rest near the target refines m̂_p by recursive
-    least squares on the strain innovation ν (reading less the filter's prediction):
-    m̂_p += s·ν / I, I += s², where s = ∂ε_s/∂m_p at the estimated angle and I starts at the first
-    reading's s² (0 if it was not identified). "At rest": the estimate within `REST_ANGLE` of the
-    target, its hub rate within `REST_RATE`, |cos θ̂| ≥ `MIN_COS`, and |ν| within `REST_GATE` of the
-    innovation's standard deviation (a reading taken in motion is left out). The filter follows m̂_p.
+    With `refine_payload`, every later reading refines m̂_p, in motion as at rest, by recursive
+    prediction-error identification: the filter carries ψ = ∂x̂/∂m_p, the sensitivity of its estimate to the
+    payload (`SensorKalmanFilter.correct_payload`), and with g = ∂ŷ/∂m_p the sensitivity of the predicted
+    readings and ν the innovations (covariance Σ), over the readings after the encoder (its
+    quantisation error is no white noise), m̂_p += gᵀΣ⁻¹ν / I, I += gᵀΣ⁻¹g. I starts at the first
+    reading's information (∂ε_s/∂m_p)²/R_ε (0 if it was not identified) and ψ at ∂x_s/∂m_p, the static
+    state's. Readings in motion inform it too: the root strain under the hub's acceleration bends with
+    the payload's inertia. The derivatives are finite differences over `SENSITIVITY_STEP`, and
+    the filter follows m̂_p.
 
     `params` is the link without its payload, with the damping the filters assume; with
     `damping_ratios` the damping is not assumed but weighed by a `MultipleModelFilter` over those
     ratios, on the identified payload. The same
     interface as `SensorKalmanFilter` (`initial_state(θ0, readings)`, `update`, `estimate`,
-    `memory_size`); a state row is [m̂_p [kg], I [kg⁻²], then that filter's state (S + d)].
+    `memory_size`); a state row is [m̂_p [kg], I [kg⁻²], ψ (`sensitivity_size` of that filter), then that
+    filter's state].
     """
 
-    REST_ANGLE = 0.01  # [rad]: |θ̂ − target| of a reading taken at rest
-    REST_RATE = 0.05  # [rad/s]: |θ̂̇| of a reading taken at rest
-    REST_GATE = 3.0  # [-]: |ν| / std of the strain innovation of a reading taken at rest
     MIN_COS = 0.05  # [-]: |cos θ| below which the gauge does not feel the weight enough to read the payload
+    SENSITIVITY_STEP = 5e-3  # [kg]: the payload step of the finite-difference sensitivities
 
     def __init__(self, params: LinkParams | dict | None, target: float,
                  sensors: sensor_model.SensorSettings | dict | None = None, control_dt: float = CONTROL_DT,
                  sim_dt: float = SIM_DT, noise: KalmanNoise = KalmanNoise(), max_payload: float | None = None,
-                 resolution: float = 1e-4, damping_ratios=None, refine_at_rest: bool = False):
+                 resolution: float = 1e-4, damping_ratios=None, refine_payload: bool = False):
         self.params = LinkParams.coerce(params).replace(payload_mass=0.0)
         self.damping_ratios = None if damping_ratios is None else tuple(damping_ratios)
         self.sensors = sensor_model.SensorSettings.coerce(sensors)
@@ -270,16 +337,17 @@ class PayloadIdentifyingFilter:
         self.max_payload = check_real("max_payload", default if max_payload is None else max_payload, 0.0,
                                       low_open=True, unit="kg")
         self.resolution = check_real("resolution", resolution, 0.0, low_open=True, unit="kg")  # filters cached per step
-        if not isinstance(refine_at_rest, (bool, np.bool_)):
-            raise ValueError(f"refine_at_rest={refine_at_rest!r} is invalid: expected True or False")
-        self.refine_at_rest = bool(refine_at_rest)
+        if not isinstance(refine_payload, (bool, np.bool_)):
+            raise ValueError(f"refine_payload={refine_payload!r} is invalid: expected True or False")
+        self.refine_payload = bool(refine_payload)
         self._filters: dict[float, SensorKalmanFilter] = {}
         nominal = self.filter_for(0.0)
         self.state_size, self.delay = nominal.state_size, nominal.delay
-        self.memory_size = 2 + nominal.memory_size
+        self.sensitivity_size = nominal.sensitivity_size
+        self.memory_size = 2 + self.sensitivity_size + nominal.memory_size
         self._slope = self.static_strain(1.0, 0.0) - self.static_strain(0.0, 0.0)  # ∂ε_s/∂m_p at θ = 0 [1/kg]
         first = nominal.filters[0] if isinstance(nominal, MultipleModelFilter) else nominal
-        self._gate = self.REST_GATE * float(np.sqrt(first.innovation_cov[1, 1]))  # [-] strain
+        self._strain_variance = float(first.R[1, 1])  # R_ε of a reading at rest
 
     def filter_for(self, payload_mass: float) -> SensorKalmanFilter | MultipleModelFilter:
         """The filter of the link with `payload_mass` [kg], rounded to `resolution` (cached): with
@@ -302,6 +370,13 @@ class PayloadIdentifyingFilter:
         gains = sensor_model.strain_gains(link, self.sensors.gauge_position)[None, :]
         scfg = sensor_model.sensor_cfg(self.sensors, self.params.length, self.params.gravity, self.control_dt)
         return float(sensor_model.measure(x, link.holding_torque(float(theta0)), link.coef, gains, scfg)[0, 1])
+
+    def static_sensitivity(self, payload_mass: float, theta0: float) -> np.ndarray:
+        """∂x_s/∂m_p (S,): the static state's at θ0 [rad], over SENSITIVITY_STEP above `payload_mass` [kg]."""
+        step = self.SENSITIVITY_STEP
+        rest = [FlexibleLink(self.params.replace(payload_mass=float(m))).static_state(float(theta0))
+                for m in (payload_mass, payload_mass + step)]
+        return (rest[1] - rest[0]) / step
 
     def identify(self, theta0, strain) -> np.ndarray:
         """m̂_p (B,) [kg] from the root strain readings (B,) at rest at θ0 (B,) [rad]; see the class docstring."""
@@ -329,33 +404,35 @@ class PayloadIdentifyingFilter:
         if readings is None:
             raise ValueError("readings=None is invalid: the payload is identified from the first readings (B, M)")
         masses = self.identify(theta0, np.asarray(readings, np.float64)[:, 1])
+        P = self.sensitivity_size
         out = np.empty((theta0.size, self.memory_size))
         for b, (m, th) in enumerate(zip(masses, theta0)):
             kf = self.filter_for(m)
+            seen = abs(np.cos(th)) >= self.MIN_COS
             out[b, 0] = m
-            out[b, 1] = (self._slope * np.cos(th)) ** 2 if abs(np.cos(th)) >= self.MIN_COS else 0.0
-            out[b, 2:] = kf.initial_state(theta0[b:b + 1])[0]
+            out[b, 1] = (self._slope * np.cos(th)) ** 2 / self._strain_variance if seen else 0.0
+            out[b, 2:2 + P] = np.tile(self.static_sensitivity(m, th), P // self.state_size)
+            out[b, 2 + P:] = kf.initial_state(theta0[b:b + 1])[0]
         return out
 
     def update(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> np.ndarray:
         """New states after a step (see `SensorKalmanFilter.update`), each row by its payload's filter."""
         state = np.array(state, dtype=np.float64)
         torque, readings = np.asarray(torque, np.float64).ravel(), np.asarray(readings, np.float64)
-        half = self.state_size // 2  # index of θ̇ in x
+        P = self.sensitivity_size
         for rows, kf in self._groups(state):
-            new, nu = kf.correct(state[rows, 2:], torque[rows], readings[rows])
-            state[rows, 2:] = new
-            if not self.refine_at_rest:
+            if not self.refine_payload:
+                state[rows, 2 + P:] = kf.update(state[rows, 2 + P:], torque[rows], readings[rows])
                 continue
-            x = kf.estimate(new)
-            cos = np.cos(x[:, 0])
-            rest = ((np.abs(x[:, 0] - self.target) <= self.REST_ANGLE) & (np.abs(x[:, half]) <= self.REST_RATE)
-                    & (np.abs(cos) >= self.MIN_COS) & (np.abs(nu[:, 1]) <= self._gate))
-            s = np.where(rest, self._slope * cos, 0.0)
-            info = state[rows, 1] + s**2
-            step = np.divide(s * nu[:, 1], info, out=np.zeros_like(info), where=rest)
-            state[rows, 1] = info
-            state[rows, 0] = np.clip(state[rows, 0] + step, 0.0, self.max_payload)
+            key = self._key(state[rows[0], 0])
+            step = self._key(key + self.SENSITIVITY_STEP) - key
+            new, _, sensitivity, score, info = kf.correct_payload(
+                state[rows, 2 + P:], torque[rows], readings[rows], state[rows, 2:2 + P],
+                self.filter_for(key + step), step)
+            total = state[rows, 1] + info
+            change = np.divide(score, total, out=np.zeros_like(total), where=total > 0)
+            state[rows, 2 + P:], state[rows, 2:2 + P], state[rows, 1] = new, sensitivity, total
+            state[rows, 0] = np.clip(state[rows, 0] + change, 0.0, self.max_payload)
         return state
 
     def estimate(self, state: np.ndarray) -> np.ndarray:
@@ -363,5 +440,5 @@ class PayloadIdentifyingFilter:
         state = np.asarray(state, dtype=np.float64)
         out = np.empty((state.shape[0], self.state_size))
         for rows, kf in self._groups(state):
-            out[rows] = kf.estimate(state[rows, 2:])
+            out[rows] = kf.estimate(state[rows, 2 + self.sensitivity_size:])
         return out

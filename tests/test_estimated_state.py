@@ -124,13 +124,13 @@ def test_a_history_policy_runs_on_the_estimate():
 
     policy = load_policy(ROOT / "agents" / "pretrained_payload", sensors={})
     assert policy.has_memory
-    # the run randomised the payload (0-0.72 kg) and the damping (0-0.03): the payload is identified at rest and a
-    # bank weighs four dampings over that range; the nominal run gets lqg's filter
-    assert policy.identify_payload and policy.refine_at_rest and policy.damping_ratios == (0.0, 0.01, 0.02, 0.03)
+    # the run randomised the payload (0-0.72 kg) and the damping (0-0.03): the payload is identified at rest, then
+    # refined, and a bank weighs four dampings over that range; the nominal run gets lqg's filter
+    assert policy.identify_payload and policy.refine_payload and policy.damping_ratios == (0.0, 0.01, 0.02, 0.03)
     nominal = load_policy(ROOT / "agents" / "pretrained", sensors={})
     assert not nominal.identify_payload and nominal.damping_ratios is None
     memory = policy.kalman_filter(float(np.float32(SHORT.target))).memory_size
-    assert memory == 2 + 4 * (1 + 6)
+    assert memory == 2 + 4 * 6 + 4 * (1 + 6)  # [m̂_p, I, the four filters' ψ, the bank's weights and states]
     run = rollout(policy, SHORT, policy.env_kwargs)
     kwargs = {k: v for k, v in policy.env_kwargs.items() if not k.endswith("_range")}
     env = gym.make("FlexLink-v0", **kwargs, episode_duration=SHORT.horizon)
@@ -192,73 +192,116 @@ def test_under_the_default_noise_the_payload_is_identified_to_a_few_grams():
 
 
 def test_the_identified_filter_is_that_plants_filter_and_rows_keep_their_own():
-    """Two rows with different payloads in one batch: each row's state is m̂_p, the information I = s² of its
-    reading, then the SensorKalmanFilter of the plant with that payload, stepped exactly as that filter alone; a
-    row at a vertical link (cos θ0 ≈ 0) keeps payload 0 and I = 0. Far from the target, refining at rest leaves
-    m̂_p and I as they are."""
+    """Two rows with different payloads in one batch: each row's state is m̂_p, the information I = s²/R_ε of its
+    reading, the sensitivity ψ = ∂x_s/∂m_p of the static state, then the SensorKalmanFilter of the plant with that
+    payload, stepped exactly as that filter alone; a row at a vertical link (cos θ0 ≈ 0) keeps payload 0 and
+    I = 0. Without refining, m̂_p, I and ψ stay as they are."""
     from flexlink_gym.estimation import PayloadIdentifyingFilter, SensorKalmanFilter
+    from flexlink_gym.physics.link import FlexibleLink
 
-    kf = PayloadIdentifyingFilter(None, 0.3, refine_at_rest=True)
+    kf = PayloadIdentifyingFilter(None, 0.3)
     e_light, e_heavy = kf.static_strain(0.1, 0.0), kf.static_strain(0.5, 0.0)
     readings0 = np.array([[0.0, e_light], [0.0, e_heavy], [np.pi / 2, 0.0]])
     state = kf.initial_state([0.0, 0.0, np.pi / 2], readings0)
     assert state[:, 0] == pytest.approx([0.1, 0.5, 0.0], abs=1e-6)
     slope = kf.static_strain(1.0, 0.0) - kf.static_strain(0.0, 0.0)
-    assert state[:, 1] == pytest.approx([slope**2, slope**2, 0.0], rel=1e-9)
+    variance = 1e-6**2 + (2 * 3e-3 / 2**16) ** 2 / 12  # the default 1 µε of noise and the 16-bit ADC's step
+    assert state[:, 1] == pytest.approx([slope**2 / variance, slope**2 / variance, 0.0], rel=1e-9)
+    sag = lambda m: FlexibleLink(kf.params.replace(payload_mass=m)).static_state(0.0)
+    assert state[0, 2:8] == pytest.approx((sag(0.1 + 5e-3) - sag(0.1)) / 5e-3, rel=1e-9)
+    assert state[0, 3] < 0  # a heavier payload sags the first mode further
     readings = np.array([[0.002, e_light], [0.003, e_heavy], [np.pi / 2, 1e-6]])
     new = kf.update(state, [5.0, 7.0, 1.0], readings)
     for row in range(3):
         payload = kf.filter_for(state[row, 0]).params.payload_mass  # m̂_p rounded to the filters' 0.1 g
         alone = SensorKalmanFilter(kf.params.replace(payload_mass=payload), 0.3)
-        step = alone.update(state[row:row + 1, 2:], [(5.0, 7.0, 1.0)[row]], readings[row:row + 1])
-        assert np.array_equal(new[row, 2:], step[0]) and np.array_equal(new[row, :2], state[row, :2])
+        step = alone.update(state[row:row + 1, 8:], [(5.0, 7.0, 1.0)[row]], readings[row:row + 1])
+        assert np.array_equal(new[row, 8:], step[0]) and np.array_equal(new[row, :8], state[row, :8])
         assert np.array_equal(kf.estimate(new)[row], alone.estimate(step)[0])
-    assert kf.memory_size == 2 + 6
+    assert kf.memory_size == 2 + 6 + 6
 
 
-def test_at_rest_each_reading_refines_the_payload_by_recursive_least_squares():
-    """At rest at the target, one update moves m̂_p by s·ν/I with I += s² (s = ∂ε_s/∂m_p = slope(0)·cos θ̂, ν the
-    strain innovation of the payload's filter). Held at rest for 200 steps (1 s) under the default 1 µε of noise,
-    the refined m̂_p of a 0.3-ratio payload is within 1.5 g of the truth on each of 5 reset seeds, where the first
-    reading alone leaves a spread of 3.6 g; without refining, m̂_p stays the first reading's."""
+def _oracle_move(true, target: float, seed: int, filters: list, steps: int = 200) -> list:
+    """The LQR of the true plant from rest at θ0 = 0 to `target` [rad], on the true state, under the default
+    sensors; each of `filters` (with `initial_state(θ0, readings)` and `update`) runs on the readings. Returns the
+    filters' states after each step."""
     import gymnasium as gym
 
+    lqr, layout = LQRPolicy(true), SensorLayout()
+    env = gym.make("FlexLink-v0", observation="sensors", params=true)
+    obs, info = env.reset(seed=seed, options={"theta0": 0.0, "target": target})
+    states, record = [f.initial_state([0.0], obs[None, :2]) for f in filters], []
+    for _ in range(steps):
+        state_obs = np.concatenate([info["state"], obs[layout.target:]]).astype(np.float32)
+        obs, *_, info = env.step(np.asarray(lqr.predict(state_obs)[0], np.float32).reshape(1))
+        states = [f.update(s, [obs[layout.previous_torque]], obs[None, :2]) for f, s in zip(filters, states)]
+        record.append(states)
+    return record
+
+
+def test_the_payload_sensitivity_is_the_derivative_of_the_filters_estimate():
+    """ψ = ∂x̂/∂m_p carried by `correct_payload` over a 1 s move of the 0.3-ratio link is the finite difference of
+    the estimates of two filters, of that payload and 5 g heavier, run on the same readings, to 2 % of its largest
+    entry at every step (the gain's own change with m_p is what it neglects), and the information it adds up is
+    Σ gᵀΣ⁻¹g of the two filters' predicted strains to 2 %."""
+    from agents.payload_report import plant
+    from flexlink_gym.estimation import PayloadIdentifyingFilter, SensorKalmanFilter
+
+    true, target, step = plant(0.3, 0.0), 0.5, 5e-3
+    kf = SensorKalmanFilter(true, target)
+    up = SensorKalmanFilter(true.replace(payload_mass=true.payload_mass + step), target)
+    sensitivity = PayloadIdentifyingFilter(None, target).static_sensitivity(true.payload_mass, 0.0)[None, :]
+
+    class Carried:  # the filter of the true payload, carrying [information, ψ, filter state]
+        def initial_state(self, theta0, readings):
+            return np.concatenate([[[0.0]], sensitivity, kf.initial_state(theta0)], axis=1)
+
+        def update(self, state, torque, readings):
+            new, _, psi, _, info = kf.correct_payload(state[:, 7:], torque, readings, state[:, 1:7], up, step)
+            return np.concatenate([state[:, :1] + info, psi, new], axis=1)
+
+    class Fixed:  # the filter of one payload, carrying [its predicted strain, filter state]
+        def __init__(self, f):
+            self.f = f
+
+        def initial_state(self, theta0, readings):
+            return np.concatenate([[[0.0]], self.f.initial_state(theta0)], axis=1)
+
+        def update(self, state, torque, readings):
+            x, history = self.f._predict(state[:, 1:], torque)
+            new, _ = self.f.correct(state[:, 1:], torque, readings)
+            return np.concatenate([self.f.measure(x, history[:, 0])[:, 1:2], new], axis=1)
+
+    record = _oracle_move(true, target, 0, [Carried(), Fixed(kf), Fixed(up)])
+    information = 0.0
+    for carried, low, high in record:
+        difference = (high[0, 1:7] - low[0, 1:7]) / step
+        assert np.max(np.abs(carried[0, 1:7] - difference)) <= 0.02 * np.max(np.abs(difference))
+        information += ((high[0, 0] - low[0, 0]) / step) ** 2 / kf.innovation_cov[1, 1]
+    assert record[-1][0][0, 0] == pytest.approx(information, rel=0.02)
+
+
+def test_every_reading_refines_the_payload():
+    """The 0.3-ratio link (0.434 kg payload) moved from 0 to 0.5 rad by its own LQR, on 5 reset seeds: the first
+    reading alone leaves the payload up to 6 g off (its σ: 3.6 g); refined by every reading for 1 s it is within 2 g
+    on every seed. The information I has grown twentyfold by the end of the move (0.3 s), and to σ = 1/√I < 0.6 g
+    by the end. Without refining, m̂_p stays the first reading's."""
     from agents.payload_report import plant
     from flexlink_gym.estimation import PayloadIdentifyingFilter
-    from flexlink_gym.physics.link import FlexibleLink
 
-    target = 0.3
-    kf = PayloadIdentifyingFilter(None, target, refine_at_rest=True)
+    true, target = plant(0.3, 0.0), 0.5
+    refined = PayloadIdentifyingFilter(None, target, refine_payload=True)
     once = PayloadIdentifyingFilter(None, target)
-    true = plant(0.3, 0.0)
-    hold = float(FlexibleLink(true).holding_torque(target))
-    env = gym.make("FlexLink-v0", observation="sensors", params=true)
-    layout = SensorLayout()
-    readings_of = lambda obs: np.array([[obs[layout.encoder_angle], obs[layout.root_strain]]])
+    first_information = refined.initial_state([0.0], np.array([[0.0, refined.static_strain(0.4, 0.0)]]))[0, 1]
     first_errors, errors = [], []
     for seed in range(5):
-        obs, _ = env.reset(seed=seed, options={"theta0": target, "target": target})
-        state = kf.initial_state([target], readings_of(obs))
-        fixed = once.initial_state([target], readings_of(obs))
-        first = state[0, 0]
-        first_errors.append(first - true.payload_mass)
-        for k in range(200):
-            obs, *_ = env.step(np.array([hold], np.float32))
-            if k == 0:  # one step against the closed form
-                inner = kf.filter_for(state[0, 0])
-                _, nu = inner.correct(state[:, 2:], [hold], readings_of(obs))
-                x = inner.estimate(inner.update(state[:, 2:], [hold], readings_of(obs)))
-                s = kf._slope * np.cos(x[0, 0])
-                new = kf.update(state, [hold], readings_of(obs))
-                assert new[0, 1] == pytest.approx(state[0, 1] + s**2, rel=1e-12)
-                assert new[0, 0] == pytest.approx(state[0, 0] + s * nu[0, 1] / new[0, 1], abs=1e-12)
-                state = new
-            else:
-                state = kf.update(state, [hold], readings_of(obs))
-            fixed = once.update(fixed, [hold], readings_of(obs))
+        record = _oracle_move(true, target, seed, [refined, once])
+        (state, fixed), (after_move, _) = record[-1], record[59]
+        first_errors.append(fixed[0, 0] - true.payload_mass)
         errors.append(state[0, 0] - true.payload_mass)
-        assert fixed[0, 0] == first
-    assert np.max(np.abs(errors)) < 1.5e-3 < np.max(np.abs(first_errors))
+        assert after_move[0, 1] > 20 * first_information and 1.0 / np.sqrt(state[0, 1]) < 0.6e-3
+        assert fixed[0, 0] == record[0][1][0, 0]
+    assert np.max(np.abs(errors)) < 2e-3 < np.max(np.abs(first_errors))
 
 
 def test_bad_identification_settings_are_refused():
@@ -268,12 +311,12 @@ def test_bad_identification_settings_are_refused():
         PayloadIdentifyingFilter(None, 0.3, max_payload=0.0)
     with pytest.raises(ValueError, match="readings=None is invalid"):
         PayloadIdentifyingFilter(None, 0.3).initial_state([0.0])
-    with pytest.raises(ValueError, match="refine_at_rest=1 is invalid"):
-        PayloadIdentifyingFilter(None, 0.3, refine_at_rest=1)
-    with pytest.raises(ValueError, match="refine_at_rest=True is invalid without identify_payload"):
-        EstimatedStatePolicy(LQRPolicy(), refine_at_rest=True)
-    with pytest.raises(ValueError, match="refine_at_rest='yes' is invalid: expected True or False"):
-        EstimatedStatePolicy(LQRPolicy(), identify_payload=True, refine_at_rest="yes")
+    with pytest.raises(ValueError, match="refine_payload=1 is invalid"):
+        PayloadIdentifyingFilter(None, 0.3, refine_payload=1)
+    with pytest.raises(ValueError, match="refine_payload=True is invalid without identify_payload"):
+        EstimatedStatePolicy(LQRPolicy(), refine_payload=True)
+    with pytest.raises(ValueError, match="refine_payload='yes' is invalid: expected True or False"):
+        EstimatedStatePolicy(LQRPolicy(), identify_payload=True, refine_payload="yes")
     with pytest.raises(ValueError, match="identify_payload='yes' is invalid"):
         EstimatedStatePolicy(LQRPolicy(), identify_payload="yes")
 
@@ -281,9 +324,9 @@ def test_bad_identification_settings_are_refused():
 def test_on_estimate_rows_on_one_payload_point():
     """payload_report's rows for a full-state policy (here the LQR): ppo_kf_true is built on the point's own plant
     and equals EstimatedStatePolicy(params=that plant) run directly; ppo_kf (a bank over the damping, the payload
-    refined at rest), ppo_kf_once (the same bank, the payload identified once) and ppo_kf_fixed (one assumed
-    damping) identify the payload (to 10 g) and then drive the LQR as the true plant's filter does. The nominal
-    LQR stops ~90 mrad short of the target, never at rest near it, so no reading refines the payload."""
+    refined by every reading), ppo_kf_once (the same bank, the payload identified once: to 10 g) and ppo_kf_fixed
+    (one assumed damping, refined) identify the payload and then drive the LQR as the true plant's filter does.
+    Refined, the payload is within 2 g at the end."""
     from agents import payload_report as pr
     from agents.baselines import AdaptiveLQRPolicy, LQIPolicy
 
@@ -299,13 +342,14 @@ def test_on_estimate_rows_on_one_payload_point():
     assert got["ppo_kf_nominal"] == dict(nominal) and nominal != dict(direct)
     assert rows["ppo_kf"].damping_ratios == rows["ppo_kf_once"].damping_ratios == pr.FILTER_BANK
     assert rows["ppo_kf_fixed"].damping_ratios is None
-    assert rows["ppo_kf"].refine_at_rest and rows["ppo_kf_fixed"].refine_at_rest and not rows["ppo_kf_once"].refine_at_rest
+    assert rows["ppo_kf"].refine_payload and rows["ppo_kf_fixed"].refine_payload and not rows["ppo_kf_once"].refine_payload
+    kf = rows["ppo_kf_once"].kalman_filter(float(np.float32(SHORT.target)))
+    identified = [m for m in kf._filters if m != 0.0]  # the filter of payload 0 is built with the identifier
+    assert len(identified) == 1 and abs(identified[0] - params.payload_mass) < 0.01
+    assert got["ppo_kf_once"]["final_estimate"] == pytest.approx(identified[0], abs=0.5e-4)  # its filter's, to 0.1 g
+    for name in ("ppo_kf", "ppo_kf_fixed"):  # the row's payload estimate at the last step [kg]
+        assert got[name]["final_estimate"] == pytest.approx(params.payload_mass, abs=2e-3)
     for name in ("ppo_kf", "ppo_kf_once", "ppo_kf_fixed"):
-        kf = rows[name].kalman_filter(float(np.float32(SHORT.target)))
-        identified = [m for m in kf._filters if m != 0.0]  # the filter of payload 0 is built with the identifier
-        assert len(identified) == 1 and abs(identified[0] - params.payload_mass) < 0.01
-        # the row's payload estimate at the last step [kg]; its filter is that of m̂_p rounded to 0.1 g
-        assert got[name]["final_estimate"] == pytest.approx(identified[0], abs=0.5e-4)
         # the nominal LQR misses the target under the payload either way (~90 mrad): the same miss to 1 %
         assert got[name]["final_angle_error"] == pytest.approx(got["ppo_kf_true"]["final_angle_error"], rel=0.01)
 
@@ -324,7 +368,7 @@ def test_the_filter_damping_tuning_counts_the_cases_meeting_the_targets():
     with pytest.raises(SystemExit):
         pr.main(["--reset-seeds", "1"])
     lines.clear()
-    assert pr.tune_filter_damping([LQRPolicy()], dampings=(pr.FILTER_BANK,), refine_at_rest=False, true_state=False,
+    assert pr.tune_filter_damping([LQRPolicy()], dampings=(pr.FILTER_BANK,), refine_payload=False, true_state=False,
                                   reset_seeds=(0, 1), log=lines.append) == {pr.FILTER_BANK: [0]}
     assert lines == ["  a bank of filters at damping (0.0, 0.01, 0.02, 0.03), the payload identified once: 0/24 cases "
                      "meet the targets (0 by run)"]
@@ -400,7 +444,7 @@ def test_the_bank_weighs_the_true_damping_within_the_move(true_damping, right):
     a probability: each at least the floor 1e-3, summing to 1). Its hub rate estimate is then as good as the true
     model's own filter (RMS within 10 %), while the other model's filter errs by more than 10 %."""
     kf, states, rms_bank = _estimation_run(true_damping, damping_ratios=(0.0, 0.03))
-    weights = np.concatenate([kf.filter_for(s[0, 0]).weights(s[:, 2:]) for s in states])
+    weights = np.concatenate([kf.filter_for(s[0, 0]).weights(s[:, 2 + kf.sensitivity_size:]) for s in states])
     assert np.all(weights[20:100, right] > 0.9)
     assert np.all(weights >= 1e-3 * (1 - 1e-12)) and np.allclose(weights.sum(axis=1), 1.0)
     rms_true = _estimation_run(true_damping, assumed_damping=true_damping)[2]
@@ -467,7 +511,7 @@ def test_a_run_gets_the_filter_its_training_calls_for(ranges, identify, bank, da
     inner = Recorder(False)
     inner.env_kwargs = {"params": {"length": 0.9}, **ranges}
     policy = EstimatedStatePolicy.for_run(inner, sensors={})
-    assert policy.identify_payload == identify and policy.refine_at_rest == identify and policy.damping_ratios == bank
+    assert policy.identify_payload == identify and policy.refine_payload == identify and policy.damping_ratios == bank
     assert policy.params.length == 0.9
     if damping is not None:
         assert policy.params.damping_ratio == damping
