@@ -25,6 +25,7 @@ small floor on every state.
 
 from __future__ import annotations
 
+import copy
 from dataclasses import dataclass
 
 import numpy as np
@@ -34,7 +35,7 @@ from . import sensors as sensor_model
 from .defaults import CONTROL_DT, SIM_DT
 from .physics import core
 from .physics.checks import check_real
-from .physics.link import FlexibleLink
+from .physics.link import FlexibleLink, LinkFamily
 from .physics.params import LinkParams
 
 
@@ -127,6 +128,14 @@ class SensorKalmanFilter:
     def memory_size(self) -> int:
         """Entries of one row of the filter state: S + d."""
         return self.state_size + self.delay
+
+    def on_rows(self, coef: np.ndarray, link: FlexibleLink | None = None) -> "SensorKalmanFilter":
+        """This filter's gain on another model: `coef` the core's coefficient rows (one per state row, or one),
+        `link` the link whose rest `initial_state` starts at (this filter's by default)."""
+        view = copy.copy(self)
+        view.coef = coef
+        view.link = self.link if link is None else link
+        return view
 
     def update(self, state: np.ndarray, torque: np.ndarray, readings: np.ndarray) -> np.ndarray:
         """New filter states after a step: `torque` (B,) [N·m] was applied since the last update and
@@ -283,6 +292,12 @@ class MultipleModelFilter:
         """Entries of the payload sensitivities of one row: J·S."""
         return len(self.filters) * self.state_size
 
+    def on_rows(self, coefs: list, link: FlexibleLink | None = None) -> "MultipleModelFilter":
+        """The bank on other models: `coefs` the coefficient rows of each filter in turn (`SensorKalmanFilter.on_rows`)."""
+        view = copy.copy(self)
+        view.filters = [kf.on_rows(coef, link) for kf, coef in zip(self.filters, coefs)]
+        return view
+
     def estimate(self, state: np.ndarray) -> np.ndarray:
         """x̂_k (B, S): the weighted mean of the bank's estimates."""
         state = np.asarray(state, dtype=np.float64)
@@ -292,7 +307,8 @@ class MultipleModelFilter:
 
 class PayloadIdentifyingFilter:
     """The Kalman filter of a link whose tip payload m_p is unknown: m_p is identified from the first
-    readings of an episode, then the `SensorKalmanFilter` of the plant with that payload runs.
+    readings of an episode, then the `SensorKalmanFilter` of the plant with that payload runs: its model that
+    plant's, its gain that of the payload rounded to `resolution` (10 g, over which the gain changes by 0.4 %).
 
     Identification: an episode starts at rest in static equilibrium at θ0, where the root strain is
     ε_s(m_p, θ0) = (h/2)·φ''(x_g)·cos θ0·q_s(m_p), the static modal coordinates q_s under the link's
@@ -327,7 +343,7 @@ class PayloadIdentifyingFilter:
     def __init__(self, params: LinkParams | dict | None, target: float,
                  sensors: sensor_model.SensorSettings | dict | None = None, control_dt: float = CONTROL_DT,
                  sim_dt: float = SIM_DT, noise: KalmanNoise = KalmanNoise(), max_payload: float | None = None,
-                 resolution: float = 1e-4, damping_ratios=None, refine_payload: bool = False):
+                 resolution: float = 0.01, damping_ratios=None, refine_payload: bool = False):
         self.params = LinkParams.coerce(params).replace(payload_mass=0.0)
         self.damping_ratios = None if damping_ratios is None else tuple(damping_ratios)
         self.sensors = sensor_model.SensorSettings.coerce(sensors)
@@ -336,11 +352,16 @@ class PayloadIdentifyingFilter:
         default = 2.0 * self.params.link_mass  # [kg]: twice the link's mass
         self.max_payload = check_real("max_payload", default if max_payload is None else max_payload, 0.0,
                                       low_open=True, unit="kg")
-        self.resolution = check_real("resolution", resolution, 0.0, low_open=True, unit="kg")  # filters cached per step
+        self.resolution = check_real("resolution", resolution, 0.0, low_open=True, unit="kg")  # the gains' grid
         if not isinstance(refine_payload, (bool, np.bool_)):
             raise ValueError(f"refine_payload={refine_payload!r} is invalid: expected True or False")
         self.refine_payload = bool(refine_payload)
         self._filters: dict[float, SensorKalmanFilter] = {}
+        self._family = LinkFamily(self.params)  # the model's coefficient rows at any payload
+        n = self.params.n_modes
+        self._model_damping = (np.array([np.full(n, xi) for xi in self.damping_ratios]) if self.damping_ratios
+                               else np.broadcast_to(np.asarray(self.params.damping_ratios(), np.float64), (1, n)))
+        self._rows_memo: dict[bytes, list] = {}
         nominal = self.filter_for(0.0)
         self.state_size, self.delay = nominal.state_size, nominal.delay
         self.sensitivity_size = nominal.sensitivity_size
@@ -350,8 +371,9 @@ class PayloadIdentifyingFilter:
         self._strain_variance = float(first.R[1, 1])  # R_ε of a reading at rest
 
     def filter_for(self, payload_mass: float) -> SensorKalmanFilter | MultipleModelFilter:
-        """The filter of the link with `payload_mass` [kg], rounded to `resolution` (cached): with
-        `damping_ratios` the `MultipleModelFilter` over them."""
+        """The filter of the link with `payload_mass` [kg] rounded to `resolution` (cached): with
+        `damping_ratios` the `MultipleModelFilter` over them. Its gain serves every payload that rounds to it
+        (over 10 g the gain changes by 0.4 %); `on_payload` gives it the model of the payload itself."""
         key = self._key(payload_mass)
         if key not in self._filters:
             params = self.params.replace(payload_mass=key)
@@ -362,6 +384,26 @@ class PayloadIdentifyingFilter:
 
     def _key(self, payload_mass) -> float:
         return round(round(float(payload_mass) / self.resolution) * self.resolution, 12)
+
+    def on_payload(self, payload_mass, link: FlexibleLink | None = None) -> SensorKalmanFilter | MultipleModelFilter:
+        """The filter of `payload_mass` (B,) [kg] rounded to `resolution`, on the model of each row's payload
+        itself (`LinkFamily` rows: no quadrature); `link` the link whose rest it starts at."""
+        masses = np.atleast_1d(np.asarray(payload_mass, np.float64))
+        return self.filter_for(float(masses[0])).on_rows(self._model_rows(masses), link)
+
+    def _model_rows(self, masses: np.ndarray):
+        """The core's coefficient rows (B, P) of the payloads `masses` (B,) [kg]: one array, or with `damping_ratios`
+        a list of one per filter of the bank."""
+        key = masses.tobytes()
+        if key not in self._rows_memo:  # the last few payloads' rows: `estimate` follows `update` on the same
+            if len(self._rows_memo) >= 8:
+                self._rows_memo.pop(next(iter(self._rows_memo)))
+            B, damping = masses.size, self._model_damping
+            rows = self._family.rows(self.params.hub_inertia, np.tile(masses, len(damping)),
+                                     np.repeat(damping, B, axis=0))  # every model's rows in one call
+            self._rows_memo[key] = [rows[j * B:(j + 1) * B] for j in range(len(damping))]
+        rows = self._rows_memo[key]
+        return rows[0] if self.damping_ratios is None else rows
 
     def static_strain(self, payload_mass: float, theta0: float) -> float:
         """ε_s: the noiseless root strain reading [-] at rest at θ0 [rad] with `payload_mass` [kg]."""
@@ -394,9 +436,11 @@ class PayloadIdentifyingFilter:
         return out
 
     def _groups(self, state: np.ndarray):
+        """(rows, the filter of their payloads) for each group of rows whose payloads round alike."""
         keys = np.array([self._key(m) for m in state[:, 0]])
         for key in np.unique(keys):
-            yield np.flatnonzero(keys == key), self.filter_for(key)
+            rows = np.flatnonzero(keys == key)
+            yield rows, self.on_payload(state[rows, 0])
 
     def initial_state(self, theta0, readings=None) -> np.ndarray:
         """States (B, memory_size) at rest at θ0 (B,), the payload identified from `readings` (B, M)."""
@@ -407,7 +451,7 @@ class PayloadIdentifyingFilter:
         P = self.sensitivity_size
         out = np.empty((theta0.size, self.memory_size))
         for b, (m, th) in enumerate(zip(masses, theta0)):
-            kf = self.filter_for(m)
+            kf = self.on_payload(m, FlexibleLink(self.params.replace(payload_mass=float(m))))
             seen = abs(np.cos(th)) >= self.MIN_COS
             out[b, 0] = m
             out[b, 1] = (self._slope * np.cos(th)) ** 2 / self._strain_variance if seen else 0.0
@@ -424,11 +468,10 @@ class PayloadIdentifyingFilter:
             if not self.refine_payload:
                 state[rows, 2 + P:] = kf.update(state[rows, 2 + P:], torque[rows], readings[rows])
                 continue
-            key = self._key(state[rows[0], 0])
-            step = self._key(key + self.SENSITIVITY_STEP) - key
+            step = self.SENSITIVITY_STEP
+            heavier = kf.on_rows(self._model_rows(state[rows, 0] + step))  # the same gain
             new, _, sensitivity, score, info = kf.correct_payload(
-                state[rows, 2 + P:], torque[rows], readings[rows], state[rows, 2:2 + P],
-                self.filter_for(key + step), step)
+                state[rows, 2 + P:], torque[rows], readings[rows], state[rows, 2:2 + P], heavier, step)
             total = state[rows, 1] + info
             change = np.divide(score, total, out=np.zeros_like(total), where=total > 0)
             state[rows, 2 + P:], state[rows, 2:2 + P], state[rows, 1] = new, sensitivity, total

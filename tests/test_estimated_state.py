@@ -193,9 +193,10 @@ def test_under_the_default_noise_the_payload_is_identified_to_a_few_grams():
 
 def test_the_identified_filter_is_that_plants_filter_and_rows_keep_their_own():
     """Two rows with different payloads in one batch: each row's state is m̂_p, the information I = s²/R_ε of its
-    reading, the sensitivity ψ = ∂x_s/∂m_p of the static state, then the SensorKalmanFilter of the plant with that
-    payload, stepped exactly as that filter alone; a row at a vertical link (cos θ0 ≈ 0) keeps payload 0 and
-    I = 0. Without refining, m̂_p, I and ψ stay as they are."""
+    reading, the sensitivity ψ = ∂x_s/∂m_p of the static state, then the state of a SensorKalmanFilter: the gain of
+    the plant with the payload rounded to 10 g, on the model of the plant with the payload itself, stepped exactly
+    as that filter alone; a row at a vertical link (cos θ0 ≈ 0) keeps payload 0 and I = 0. Without refining, m̂_p,
+    I and ψ stay as they are."""
     from flexlink_gym.estimation import PayloadIdentifyingFilter, SensorKalmanFilter
     from flexlink_gym.physics.link import FlexibleLink
 
@@ -213,8 +214,11 @@ def test_the_identified_filter_is_that_plants_filter_and_rows_keep_their_own():
     readings = np.array([[0.002, e_light], [0.003, e_heavy], [np.pi / 2, 1e-6]])
     new = kf.update(state, [5.0, 7.0, 1.0], readings)
     for row in range(3):
-        payload = kf.filter_for(state[row, 0]).params.payload_mass  # m̂_p rounded to the filters' 0.1 g
-        alone = SensorKalmanFilter(kf.params.replace(payload_mass=payload), 0.3)
+        grid = kf.filter_for(state[row, 0]).params.payload_mass  # m̂_p rounded to the gains' 10 g
+        assert grid == pytest.approx(round(state[row, 0] / 0.01) * 0.01, abs=1e-12)
+        model = FlexibleLink(kf.params.replace(payload_mass=state[row, 0]))
+        alone = SensorKalmanFilter(kf.params.replace(payload_mass=grid), 0.3).on_rows(model.coef, model)
+        assert np.array_equal(state[row, 8:], alone.initial_state([readings0[row, 0]])[0])
         step = alone.update(state[row:row + 1, 8:], [(5.0, 7.0, 1.0)[row]], readings[row:row + 1])
         assert np.array_equal(new[row, 8:], step[0]) and np.array_equal(new[row, :8], state[row, :8])
         assert np.array_equal(kf.estimate(new)[row], alone.estimate(step)[0])
@@ -344,9 +348,9 @@ def test_on_estimate_rows_on_one_payload_point():
     assert rows["ppo_kf_fixed"].damping_ratios is None
     assert rows["ppo_kf"].refine_payload and rows["ppo_kf_fixed"].refine_payload and not rows["ppo_kf_once"].refine_payload
     kf = rows["ppo_kf_once"].kalman_filter(float(np.float32(SHORT.target)))
-    identified = [m for m in kf._filters if m != 0.0]  # the filter of payload 0 is built with the identifier
-    assert len(identified) == 1 and abs(identified[0] - params.payload_mass) < 0.01
-    assert got["ppo_kf_once"]["final_estimate"] == pytest.approx(identified[0], abs=0.5e-4)  # its filter's, to 0.1 g
+    identified = [m for m in kf._filters if m != 0.0]  # the gains of payload 0 are built with the identifier
+    once = got["ppo_kf_once"]["final_estimate"]  # the first reading's payload throughout
+    assert len(identified) == 1 and abs(identified[0] - once) <= 0.005 and abs(once - params.payload_mass) < 0.01
     for name in ("ppo_kf", "ppo_kf_fixed"):  # the row's payload estimate at the last step [kg]
         assert got[name]["final_estimate"] == pytest.approx(params.payload_mass, abs=2e-3)
     for name in ("ppo_kf", "ppo_kf_once", "ppo_kf_fixed"):
