@@ -2,6 +2,7 @@
 
     python -m flexlink_gym.bench [--seconds 0.5] [--repeats 5] [--no-threads]
     python -m flexlink_gym.bench --optimal [--workers N] [--compiled-only]
+    python -m flexlink_gym.bench --estimation [--repeats 5]
 
 Rows:
 
@@ -31,6 +32,15 @@ one bounded time-optimal move and a whole frontier (search="bisect" with the exa
 solves of earlier versions, against the defaults "descend" and "objective"), and the warm start's
 48-plan batch (measured fast, estimated for the reference from its start times). It prints the
 returns and durations beside the timings, so that a reader sees where they match.
+`--estimation` times the state estimators of `flexlink_gym.estimation`, one filter step (`update`
+then `estimate`, one row) each, replaying the readings and torques of one recorded episode: the
+paper manoeuvre of the 0.3-ratio payload plant (ξ 0.01) under its own LQR on the true state, the
+default sensors. Rows: `lqg`'s filter of that plant, and the identifying filter (payload unknown)
+with one assumed damping or a bank of four, the payload identified once or refined by every
+reading. Each row gives the mean and the worst step of the replays after the first (the filters
+cached), the worst step of the first replay (cold: gains built as the estimate moves), the mean
+against a Pendulum-v1 step (`gym.make`) timed in the same run, and the mean as a share of the
+5 ms control step, a lab's budget for the whole controller.
 `--optimal --compiled-only` prints instead `min_cost` uncompiled (the reference) against
 `min_cost(compiled=True)` on the check manoeuvres and two payload plants, all served by ONE
 compiled library, whose one-time compile is timed on its own row; each row lists every start's
@@ -388,6 +398,66 @@ def compiled_rows() -> list[str]:
     return lines
 
 
+def _recorded_episode(params, manoeuvre) -> tuple[np.ndarray, list, list]:
+    """(θ0, [(torque (1,), readings (1, 2))] of each step, the first readings (1, 2)) of `manoeuvre` on `params`
+    under its own LQR on the true state, default sensors."""
+    from .lqr import LQRController
+    from .sensors import SensorLayout
+
+    env = gym.make("FlexLink-v0", observation="sensors", params=params)
+    layout, lqr = SensorLayout(), LQRController(params, manoeuvre.target)
+    obs, info = env.reset(seed=0, options={"theta0": manoeuvre.theta0, "target": manoeuvre.target})
+    first, steps, done = obs[None, :2].astype(np.float64), [], False
+    while not done:
+        torque = float(lqr(np.asarray(info["state"])))  # clipped to the env's limit
+        obs, _, terminated, truncated, info = env.step(np.array([torque], np.float32))
+        steps.append((np.array([obs[layout.previous_torque]], np.float64), obs[None, :2].astype(np.float64)))
+        done = terminated or truncated
+    return np.array([manoeuvre.theta0]), steps, first
+
+
+def estimation_rows(repeats: int = 5) -> list[str]:
+    """The `--estimation` table (see the module docstring)."""
+    from .estimation import PayloadIdentifyingFilter, SensorKalmanFilter
+    from .manoeuvres import PAPER_MANOEUVRE
+    from .physics.params import LinkParams
+
+    true = LinkParams()
+    true = true.replace(payload_mass=0.3 * true.link_mass, damping_ratio=0.01)
+    theta0, steps, first = _recorded_episode(true, PAPER_MANOEUVRE)
+    target, bank = PAPER_MANOEUVRE.target, (0.0, 0.01, 0.02, 0.03)
+    unknown = true.replace(payload_mass=0.0, damping_ratio=0.015)  # what the identifying filters are told
+    cases = {
+        "`lqg`'s filter (knows the plant)": lambda: SensorKalmanFilter(true, target),
+        "payload identified once, ξ 0.015 assumed": lambda: PayloadIdentifyingFilter(unknown, target),
+        "payload refined, ξ 0.015 assumed": lambda: PayloadIdentifyingFilter(unknown, target, refine_payload=True),
+        "payload identified once, a bank of four ξ": lambda: PayloadIdentifyingFilter(unknown, target,
+                                                                                    damping_ratios=bank),
+        "payload refined, a bank of four ξ": lambda: PayloadIdentifyingFilter(unknown, target, damping_ratios=bank,
+                                                                            refine_payload=True),
+    }
+    pendulum = single_rate(gym.make("Pendulum-v1"), 0.5, repeats)  # env-steps/s
+    lines = [f"Filter steps on one recorded episode ({len(steps)} steps); Pendulum-v1: {1e6 / pendulum:.0f} µs a step",
+             "", "| estimator | mean [µs] | worst, cached [µs] | worst, cold [µs] | mean / Pendulum-v1 step | "
+             "mean / 5 ms control step |", "|---|---:|---:|---:|---:|---:|"]
+    for label, make in cases.items():
+        kf = make()
+        times = []
+        for _ in range(1 + repeats):
+            state, per_step = kf.initial_state(theta0, first), []
+            for torque, readings in steps:
+                start = time.perf_counter()
+                state = kf.update(state, torque, readings)
+                kf.estimate(state)
+                per_step.append(time.perf_counter() - start)
+            times.append(per_step)
+        cold, warm = np.array(times[0]), np.array(times[1:])
+        mean = float(np.mean(warm))
+        lines.append(f"| {label} | {1e6 * mean:,.0f} | {1e6 * warm.max():,.0f} | {1e6 * cold.max():,.0f} | "
+                     f"{mean * pendulum:.1f} | {mean / 5e-3:.2f} |")
+    return lines
+
+
 def main(argv: list[str] | None = None) -> None:
     parser = argparse.ArgumentParser(prog="python -m flexlink_gym.bench", description=__doc__.splitlines()[0])
     parser.add_argument("--seconds", type=float, default=0.5, help="length of one timed window [s] (> 0)")
@@ -398,6 +468,8 @@ def main(argv: list[str] | None = None) -> None:
                         help="time the optimal-control solves instead (reference and fast, side by side)")
     parser.add_argument("--workers", type=int, default=None,
                         help="processes of the parallel optimal-control rows (default: the machine's cores)")
+    parser.add_argument("--estimation", action="store_true",
+                        help="time the state estimators' filter steps instead (one recorded episode, replayed)")
     parser.add_argument("--compiled-only", action="store_true",
                         help="with --optimal: only the uncompiled-against-compiled min_cost rows")
     args = parser.parse_args(argv)
@@ -405,13 +477,16 @@ def main(argv: list[str] | None = None) -> None:
         parser.error(f"--workers={args.workers!r} is invalid: expected an integer >= 1")
     if args.compiled_only and not args.optimal:
         parser.error("--compiled-only is invalid without --optimal")
+    if args.repeats < 1:
+        parser.error(f"--repeats={args.repeats!r} is invalid: expected an integer >= 1")
+    if args.estimation:
+        print("\n".join(estimation_rows(args.repeats)), flush=True)
+        return
     if args.optimal:
         print("\n".join(compiled_rows() if args.compiled_only else optimal_rows(args.workers)), flush=True)
         return
     if not args.seconds > 0:
         parser.error(f"--seconds={args.seconds!r} is invalid: expected a number > 0")
-    if args.repeats < 1:
-        parser.error(f"--repeats={args.repeats!r} is invalid: expected an integer >= 1")
     print(table(run(args.seconds, args.repeats, threads=not args.no_threads)))
 
 

@@ -521,3 +521,22 @@ def test_a_run_gets_the_filter_its_training_calls_for(ranges, identify, bank, da
         assert policy.params.damping_ratio == damping
     else:
         assert policy.params.damping_ratio == LinkParams().damping_ratio
+
+
+def test_the_estimation_bench_times_every_estimator_on_one_recorded_episode():
+    """`python -m flexlink_gym.bench --estimation`: the recorded episode is the paper manoeuvre's 200 steps under
+    the plant's LQR (the payload plant's LQR settles it: the last torque holds the link near 0.5 rad against the
+    payload's weight), and the table has one row of five positive timings per estimator."""
+    from flexlink_gym import bench
+    from flexlink_gym.physics.params import LinkParams
+
+    true = LinkParams().replace(payload_mass=0.3 * LinkParams().link_mass, damping_ratio=0.01)
+    theta0, steps, first = bench._recorded_episode(true, PAPER_MANOEUVRE)
+    assert len(steps) == 200 and theta0.tolist() == [PAPER_MANOEUVRE.theta0] and first.shape == (1, 2)
+    assert abs(steps[-1][1][0, 0] - PAPER_MANOEUVRE.target) < 2e-3  # the encoder reads the target
+    lines = bench.estimation_rows(repeats=1)
+    rows = [line for line in lines if line.startswith("| ") and not line.startswith("| estimator")]
+    assert len(rows) == 5 and "a bank of four" in rows[-1]
+    for row in rows:
+        values = [float(v.replace(",", "")) for v in row.strip("|").split("|")[1:]]
+        assert len(values) == 5 and all(v > 0 for v in values)
