@@ -27,8 +27,8 @@ point's plant. `comparison` then counts the points where it is ahead of `lqi` an
 a Kalman estimate of the state from the default sensors (`agents.baselines.EstimatedStatePolicy`,
 certainty equivalence) on the same points, in five rows. `ppo_kf` identifies the payload from the
 root strain of the episode's first observation, the link at rest, refines it with every later reading,
-in motion as at rest (recursive prediction-error identification), and runs a bank of Kalman filters of that plant at the damping ratios
-FILTER_BANK, weighed by the likelihood of their innovations
+in motion as at rest (recursive prediction-error identification), and runs a bank of Kalman filters of
+that plant at the damping ratios FILTER_BANK, weighed by the likelihood of their innovations
 (`flexlink_gym.estimation.PayloadIdentifyingFilter` with `damping_ratios` and `refine_payload`).
 `ppo_kf_once` is the same without the refinement: the payload of the first reading throughout.
 `ppo_kf_fixed` refines the payload too but runs the one filter of that plant with ξ = FILTER_DAMPING.
@@ -133,8 +133,8 @@ def identified(full_state, damping, refine_payload: bool = True) -> EstimatedSta
 
 
 def estimated_rows(full_state) -> dict:
-    """`--on-estimate`'s rows for a full-state policy: `ppo_kf` (the payload identified and refined by every reading, the
-    damping weighed by the FILTER_BANK filters of that payload), `ppo_kf_once` (the same, the payload of the first
+    """`--on-estimate`'s rows for a full-state policy: `ppo_kf` (the payload identified and refined by every reading,
+    the damping weighed by the FILTER_BANK filters of that payload), `ppo_kf_once` (the same, the payload of the first
     reading throughout), `ppo_kf_fixed` (the payload identified and refined, ξ = FILTER_DAMPING assumed),
     `ppo_kf_nominal` (the nominal link's filter) and `ppo_kf_true` (a function of the point's plant: that plant's
     filter)."""
@@ -420,10 +420,10 @@ def main(argv=None) -> int:
                         help="with --policy: another model of the run (last_model.zip, best_model.zip, ...)")
     parser.add_argument("--on-estimate", default=None, metavar="RUN",
                         help="a full-state run fed a Kalman estimate from the default sensors: rows ppo_kf (the payload "
-                             "identified from the strain at rest and refined by every reading, the damping weighed by a bank of "
-                             "filters), ppo_kf_once (the payload of the first reading only), ppo_kf_fixed (the damping "
-                             "assumed), ppo_kf_nominal (the nominal link's filter) and ppo_kf_true (a filter of the true "
-                             "plant, a reference)")
+                             "identified from the strain at rest and refined by every reading, the damping weighed "
+                             "by a bank of filters), ppo_kf_once (the payload of the first reading only), ppo_kf_fixed "
+                             "(the damping assumed), ppo_kf_nominal (the nominal link's filter) and ppo_kf_true (a "
+                             "filter of the true plant, a reference)")
     parser.add_argument("--tune-filter", nargs="+", default=None, metavar="RUN",
                         help="compare the identifying filter's damping (each fixed candidate and the bank, the payload "
                              "refined; then the bank with the payload identified once) on the tuning set over "

@@ -293,7 +293,8 @@ class MultipleModelFilter:
         return len(self.filters) * self.state_size
 
     def on_rows(self, coefs: list, link: FlexibleLink | None = None) -> "MultipleModelFilter":
-        """The bank on other models: `coefs` the coefficient rows of each filter in turn (`SensorKalmanFilter.on_rows`)."""
+        """The bank on other models: `coefs` the coefficient rows of each filter in turn
+        (`SensorKalmanFilter.on_rows`)."""
         view = copy.copy(self)
         view.filters = [kf.on_rows(coef, link) for kf, coef in zip(self.filters, coefs)]
         return view

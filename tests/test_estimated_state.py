@@ -346,7 +346,8 @@ def test_on_estimate_rows_on_one_payload_point():
     assert got["ppo_kf_nominal"] == dict(nominal) and nominal != dict(direct)
     assert rows["ppo_kf"].damping_ratios == rows["ppo_kf_once"].damping_ratios == pr.FILTER_BANK
     assert rows["ppo_kf_fixed"].damping_ratios is None
-    assert rows["ppo_kf"].refine_payload and rows["ppo_kf_fixed"].refine_payload and not rows["ppo_kf_once"].refine_payload
+    assert rows["ppo_kf"].refine_payload and rows["ppo_kf_fixed"].refine_payload
+    assert not rows["ppo_kf_once"].refine_payload
     kf = rows["ppo_kf_once"].kalman_filter(float(np.float32(SHORT.target)))
     identified = [m for m in kf._filters if m != 0.0]  # the gains of payload 0 are built with the identifier
     once = got["ppo_kf_once"]["final_estimate"]  # the first reading's payload throughout
