@@ -37,7 +37,8 @@ then `estimate`, one row) each, replaying the readings and torques of one record
 paper manoeuvre of the 0.3-ratio payload plant (ξ 0.01) under its own LQR on the true state, the
 default sensors. Rows: `lqg`'s filter of that plant, and the identifying filter (payload unknown)
 with one assumed damping or a bank of four, the payload identified once or refined by every
-reading. Each row gives the mean and the worst step of the replays after the first (the filters
+reading; the last row is the refined bank with its gains built ahead (`prepare`) over the
+training range of the payload policy. Each row gives the mean and the worst step of the replays after the first (the filters
 cached), the worst step of the first replay (cold: gains built as the estimate moves), the mean
 against a Pendulum-v1 step (`gym.make`) timed in the same run, and the mean as a share of the
 5 ms control step, a lab's budget for the whole controller.
@@ -416,6 +417,12 @@ def _recorded_episode(params, manoeuvre) -> tuple[np.ndarray, list, list]:
     return np.array([manoeuvre.theta0]), steps, first
 
 
+def _prepared(identifying_filter, high: float):
+    """`identifying_filter` with the gains of the payloads [0, high] [kg] built (`prepare`), untimed."""
+    identifying_filter.prepare(0.0, high)
+    return identifying_filter
+
+
 def estimation_rows(repeats: int = 5) -> list[str]:
     """The `--estimation` table (see the module docstring)."""
     from .estimation import PayloadIdentifyingFilter, SensorKalmanFilter
@@ -435,6 +442,8 @@ def estimation_rows(repeats: int = 5) -> list[str]:
                                                                                     damping_ratios=bank),
         "payload refined, a bank of four ξ": lambda: PayloadIdentifyingFilter(unknown, target, damping_ratios=bank,
                                                                             refine_payload=True),
+        "the same, its gains built ahead over m_p/m 0–0.5": lambda: _prepared(
+            PayloadIdentifyingFilter(unknown, target, damping_ratios=bank, refine_payload=True), 0.5 * true.link_mass),
     }
     pendulum = single_rate(gym.make("Pendulum-v1"), 0.5, repeats)  # env-steps/s
     lines = [f"Filter steps on one recorded episode ({len(steps)} steps); Pendulum-v1: {1e6 / pendulum:.0f} µs a step",
@@ -454,7 +463,7 @@ def estimation_rows(repeats: int = 5) -> list[str]:
         cold, warm = np.array(times[0]), np.array(times[1:])
         mean = float(np.mean(warm))
         lines.append(f"| {label} | {1e6 * mean:,.0f} | {1e6 * warm.max():,.0f} | {1e6 * cold.max():,.0f} | "
-                     f"{mean * pendulum:.1f} | {mean / 5e-3:.2f} |")
+                     f"{mean * pendulum:.1f} | {mean / 5e-3:.3f} |")
     return lines
 
 

@@ -386,6 +386,19 @@ class PayloadIdentifyingFilter:
     def _key(self, payload_mass) -> float:
         return round(round(float(payload_mass) / self.resolution) * self.resolution, 12)
 
+    def prepare(self, low: float = 0.0, high: float | None = None) -> int:
+        """Build the filters of every `resolution` cell of the payloads [low, high] [kg] (high: `max_payload`) now, so
+        that no step of a run builds one (the first step into a new cell otherwise solves a Riccati equation for each
+        filter of the bank). Returns how many cells were built."""
+        high = self.max_payload if high is None else high
+        check_real("low", low, 0.0, self.max_payload, unit="kg")
+        check_real("high", high, low, self.max_payload, unit="kg")
+        keys = {self._key(m) for m in np.arange(low, high + self.resolution, self.resolution) if m <= high + 1e-12}
+        built = [key for key in sorted(keys | {self._key(high)}) if key not in self._filters]
+        for key in built:
+            self.filter_for(key)
+        return len(built)
+
     def on_payload(self, payload_mass, link: FlexibleLink | None = None) -> SensorKalmanFilter | MultipleModelFilter:
         """The filter of `payload_mass` (B,) [kg] rounded to `resolution`, on the model of each row's payload
         itself (`LinkFamily` rows: no quadrature); `link` the link whose rest it starts at."""

@@ -308,6 +308,21 @@ def test_every_reading_refines_the_payload():
     assert np.max(np.abs(errors)) < 2e-3 < np.max(np.abs(first_errors))
 
 
+def test_prepare_builds_every_gain_cell_of_a_payload_range_ahead():
+    """`prepare(0, 0.05)` builds the gains of the six 10 g cells 0, 0.01, .., 0.05 kg (the payload 0's is built with
+    the filter), after which a payload in that range builds none; a second call builds nothing; a reversed range
+    is refused."""
+    from flexlink_gym.estimation import PayloadIdentifyingFilter
+
+    kf = PayloadIdentifyingFilter(None, 0.3, refine_payload=True)
+    assert sorted(kf._filters) == [0.0] and kf.prepare(0.0, 0.05) == 5
+    assert sorted(kf._filters) == pytest.approx([0.0, 0.01, 0.02, 0.03, 0.04, 0.05])
+    kf.on_payload([0.033, 0.047])
+    assert len(kf._filters) == 6 and kf.prepare(0.0, 0.05) == 0
+    with pytest.raises(ValueError, match="high=0.01 is invalid"):
+        kf.prepare(0.02, 0.01)
+
+
 def test_bad_identification_settings_are_refused():
     from flexlink_gym.estimation import PayloadIdentifyingFilter
 
@@ -537,7 +552,7 @@ def test_the_estimation_bench_times_every_estimator_on_one_recorded_episode():
     assert abs(steps[-1][1][0, 0] - PAPER_MANOEUVRE.target) < 2e-3  # the encoder reads the target
     lines = bench.estimation_rows(repeats=1)
     rows = [line for line in lines if line.startswith("| ") and not line.startswith("| estimator")]
-    assert len(rows) == 5 and "a bank of four" in rows[-1]
+    assert len(rows) == 6 and "built ahead" in rows[-1]
     for row in rows:
         values = [float(v.replace(",", "")) for v in row.strip("|").split("|")[1:]]
         assert len(values) == 5 and all(v > 0 for v in values)
