@@ -393,8 +393,8 @@ class PayloadIdentifyingFilter:
         high = self.max_payload if high is None else high
         check_real("low", low, 0.0, self.max_payload, unit="kg")
         check_real("high", high, low, self.max_payload, unit="kg")
-        keys = {self._key(m) for m in np.arange(low, high + self.resolution, self.resolution) if m <= high + 1e-12}
-        built = [key for key in sorted(keys | {self._key(high)}) if key not in self._filters]
+        cells = range(round(low / self.resolution), round(high / self.resolution) + 1)
+        built = [key for key in (self._key(i * self.resolution) for i in cells) if key not in self._filters]
         for key in built:
             self.filter_for(key)
         return len(built)
@@ -409,7 +409,7 @@ class PayloadIdentifyingFilter:
         """The core's coefficient rows (B, P) of the payloads `masses` (B,) [kg]: one array, or with `damping_ratios`
         a list of one per filter of the bank."""
         key = masses.tobytes()
-        if key not in self._rows_memo:  # the last few payloads' rows: `estimate` follows `update` on the same
+        if key not in self._rows_memo:  # the last few payloads' rows: the next `update` reuses `estimate`'s
             if len(self._rows_memo) >= 8:
                 self._rows_memo.pop(next(iter(self._rows_memo)))
             B, damping = masses.size, self._model_damping
