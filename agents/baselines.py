@@ -176,7 +176,9 @@ class EstimatedStatePolicy:
     payload is identified from the static root strain of each episode's first observation (with
     `refine_payload`, refined by every later reading, in motion as at rest), and with
     `damping_ratios` too the damping is weighed online by a bank of filters over those ratios
-    (`estimation.MultipleModelFilter`).
+    (`estimation.MultipleModelFilter`). With `payload_range` (low, high) [kg] each target's identifying filter
+    builds the gains of those payloads when it is made (`PayloadIdentifyingFilter.prepare`, about 1 s), so that no
+    step of a move solves a Riccati equation; `prepare(targets)` makes the filters of known targets ahead of a run.
 
     FlexLink-v0 must be made with `observation="sensors", sensors=sensors`. The recurrent state
     (SB3's protocol) is the filter state, an array (N, kalman_filter(target).memory_size), or the pair (filter
@@ -187,7 +189,7 @@ class EstimatedStatePolicy:
 
     def __init__(self, policy, params: LinkParams | dict | None = None, sensors=None,
                  control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, noise=None, identify_payload: bool = False,
-                 damping_ratios=None, refine_payload: bool = False):
+                 damping_ratios=None, refine_payload: bool = False, payload_range=None):
         from flexlink_gym.estimation import KalmanNoise
         from flexlink_gym.sensors import SensorLayout, SensorSettings
 
@@ -199,6 +201,14 @@ class EstimatedStatePolicy:
             raise ValueError(f"refine_payload={refine_payload!r} is invalid: expected True or False")
         if refine_payload and not identify_payload:
             raise ValueError(f"refine_payload={refine_payload!r} is invalid without identify_payload=True")
+        if payload_range is not None and not identify_payload:
+            raise ValueError(f"payload_range={payload_range!r} is invalid without identify_payload=True")
+        if payload_range is not None:
+            if np.ndim(payload_range) != 1 or len(payload_range) != 2:
+                raise ValueError(f"payload_range={payload_range!r} is invalid: expected (low, high) [kg]")
+            low = check_real("payload_range[0]", payload_range[0], 0.0, unit="kg")
+            payload_range = (low, check_real("payload_range[1]", payload_range[1], low, unit="kg"))
+        self.payload_range = payload_range
         self.refine_payload = bool(refine_payload)
         self.policy, self.identify_payload = policy, bool(identify_payload)
         self.damping_ratios = None if damping_ratios is None else tuple(damping_ratios)
@@ -220,7 +230,8 @@ class EstimatedStatePolicy:
         payload, damping = kwargs.get("payload_mass_range"), kwargs.get("damping_ratio_range")
         if payload is None or float(max(payload)) <= 0.0:
             return cls(policy, params, sensors)
-        identifying = {"identify_payload": True, "refine_payload": True}
+        identifying = {"identify_payload": True, "refine_payload": True,
+                       "payload_range": (float(min(payload)), float(max(payload)))}
         if damping is None or float(damping[0]) == float(damping[1]):
             params = params if damping is None else params.replace(damping_ratio=float(damping[0]))
             return cls(policy, params, sensors, **identifying)
@@ -240,10 +251,20 @@ class EstimatedStatePolicy:
         key = float(target)
         if key not in self._filters:
             args = (self.params, key, self.sensors, self.control_dt, self.sim_dt, self.noise)
-            self._filters[key] = (PayloadIdentifyingFilter(*args, damping_ratios=self.damping_ratios,
-                                                           refine_payload=self.refine_payload)
-                                  if self.identify_payload else SensorKalmanFilter(*args))
+            if not self.identify_payload:
+                self._filters[key] = SensorKalmanFilter(*args)
+            else:
+                kf = PayloadIdentifyingFilter(*args, damping_ratios=self.damping_ratios,
+                                              refine_payload=self.refine_payload)
+                if self.payload_range is not None:
+                    kf.prepare(min(self.payload_range[0], kf.max_payload), min(self.payload_range[1], kf.max_payload))
+                self._filters[key] = kf
         return self._filters[key]
+
+    def prepare(self, targets) -> None:
+        """Make the filters of `targets` [rad] now (with `payload_range`, their gains too), ahead of a run."""
+        for target in np.atleast_1d(np.asarray(targets, dtype=np.float64)):
+            self.kalman_filter(target)
 
     def estimate(self, obs2: np.ndarray, state, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(new filter states (N, memory_size), estimates x̂ (N, S)) after the sensor observations obs2 (N, D)."""

@@ -323,6 +323,30 @@ def test_prepare_builds_every_gain_cell_of_a_payload_range_ahead():
         kf.prepare(0.02, 0.01)
 
 
+def test_a_payload_range_builds_the_gains_before_the_move_and_changes_no_torque():
+    """With `payload_range` (0, 0.1) kg, `prepare(target)` makes the target's identifying filter with the gains of all
+    eleven 10 g cells, and the move on a 50 g payload builds no more; its torques equal, bit for bit, those of the
+    same policy whose gains are built as the estimate reaches them."""
+    from flexlink_gym import LinkParams
+
+    plant = LinkParams().replace(payload_mass=0.05)
+    kwargs = {"identify_payload": True, "refine_payload": True}
+    ahead = EstimatedStatePolicy(LQRPolicy(), **kwargs, payload_range=(0.0, 0.1))
+    ahead.prepare(SHORT.target)
+    cells = ahead.kalman_filter(SHORT.target)._filters
+    assert sorted(cells) == pytest.approx(np.linspace(0.0, 0.1, 11).tolist())
+    lazy = EstimatedStatePolicy(LQRPolicy(), **kwargs)
+    run = rollout(ahead, SHORT, SENSORS, plant, seed=2)
+    assert len(cells) == 11 and len(lazy.kalman_filter(SHORT.target)._filters) == 1
+    assert np.array_equal(run.torque, rollout(lazy, SHORT, SENSORS, plant, seed=2).torque)
+    with pytest.raises(ValueError, match="payload_range=.* is invalid without identify_payload"):
+        EstimatedStatePolicy(LQRPolicy(), payload_range=(0.0, 0.1))
+    with pytest.raises(ValueError, match=r"payload_range\[1\]=0.1 is invalid"):
+        EstimatedStatePolicy(LQRPolicy(), **kwargs, payload_range=(0.2, 0.1))
+    with pytest.raises(ValueError, match="expected \\(low, high\\)"):
+        EstimatedStatePolicy(LQRPolicy(), **kwargs, payload_range=0.1)
+
+
 def test_bad_identification_settings_are_refused():
     from flexlink_gym.estimation import PayloadIdentifyingFilter
 
@@ -533,6 +557,8 @@ def test_a_run_gets_the_filter_its_training_calls_for(ranges, identify, bank, da
     policy = EstimatedStatePolicy.for_run(inner, sensors={})
     assert policy.identify_payload == identify and policy.refine_payload == identify and policy.damping_ratios == bank
     assert policy.params.length == 0.9
+    assert policy.payload_range == ((min(ranges["payload_mass_range"]), max(ranges["payload_mass_range"])) if identify
+                                    else None)
     if damping is not None:
         assert policy.params.damping_ratio == damping
     else:
