@@ -262,9 +262,10 @@ class EstimatedStatePolicy:
         return self._filters[key]
 
     def prepare(self, targets) -> None:
-        """Make the filters of `targets` [rad] now (with `payload_range`, their gains too), ahead of a run."""
-        for target in np.atleast_1d(np.asarray(targets, dtype=np.float64)):
-            self.kalman_filter(target)
+        """Make the filters of `targets` [rad] now (with `payload_range`, their gains too), ahead of a run; each target
+        as the float32 observation carries it, which is the filter's key."""
+        for target in np.atleast_1d(np.asarray(targets, dtype=np.float32)):
+            self.kalman_filter(np.float64(target))
 
     def estimate(self, obs2: np.ndarray, state, starts: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """(new filter states (N, memory_size), estimates x̂ (N, S)) after the sensor observations obs2 (N, D)."""

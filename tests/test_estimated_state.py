@@ -333,12 +333,14 @@ def test_a_payload_range_builds_the_gains_before_the_move_and_changes_no_torque(
     kwargs = {"identify_payload": True, "refine_payload": True}
     ahead = EstimatedStatePolicy(LQRPolicy(), **kwargs, payload_range=(0.0, 0.1))
     ahead.prepare(SHORT.target)
-    cells = ahead.kalman_filter(SHORT.target)._filters
+    assert list(ahead._filters) == [float(np.float32(SHORT.target))]  # the observation's float32 target
+    cells = ahead.kalman_filter(float(np.float32(SHORT.target)))._filters
     assert sorted(cells) == pytest.approx(np.linspace(0.0, 0.1, 11).tolist())
     lazy = EstimatedStatePolicy(LQRPolicy(), **kwargs)
-    run = rollout(ahead, SHORT, SENSORS, plant, seed=2)
-    assert len(cells) == 11 and len(lazy.kalman_filter(SHORT.target)._filters) == 1
-    assert np.array_equal(run.torque, rollout(lazy, SHORT, SENSORS, plant, seed=2).torque)
+    run, lazy_run = rollout(ahead, SHORT, SENSORS, plant, seed=2), rollout(lazy, SHORT, SENSORS, plant, seed=2)
+    assert len(ahead._filters) == 1 and len(cells) == 11
+    assert len(lazy._filters[float(np.float32(SHORT.target))]._filters) < 11  # built as the estimate reached them
+    assert np.array_equal(run.torque, lazy_run.torque)
     with pytest.raises(ValueError, match="payload_range=.* is invalid without identify_payload"):
         EstimatedStatePolicy(LQRPolicy(), payload_range=(0.0, 0.1))
     with pytest.raises(ValueError, match=r"payload_range\[1\]=0.1 is invalid"):
