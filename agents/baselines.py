@@ -177,8 +177,9 @@ class EstimatedStatePolicy:
     `refine_payload`, refined by every later reading, in motion as at rest), and with
     `damping_ratios` too the damping is weighed online by a bank of filters over those ratios
     (`estimation.MultipleModelFilter`). With `payload_range` (low, high) [kg] each target's identifying filter
-    builds the gains of those payloads when it is made (`PayloadIdentifyingFilter.prepare`, about 1 s), so that no
-    step of a move solves a Riccati equation; `prepare(targets)` makes the filters of known targets ahead of a run.
+    builds the gains of those payloads when it is made (`PayloadIdentifyingFilter.prepare`, about 1 s for the
+    73 cells of 0–0.72 kg with a bank of four), so that no step of a move solves a Riccati equation;
+    `prepare(targets)` makes the filters of known targets ahead of a run.
 
     FlexLink-v0 must be made with `observation="sensors", sensors=sensors`. The recurrent state
     (SB3's protocol) is the filter state, an array (N, kalman_filter(target).memory_size), or the pair (filter
