@@ -38,10 +38,10 @@ paper manoeuvre of the 0.3-ratio payload plant (ξ 0.01) under its own LQR on th
 default sensors. Rows: `lqg`'s filter of that plant, and the identifying filter (payload unknown)
 with one assumed damping or a bank of four, the payload identified once or refined by every
 reading; the last row is the refined bank with its gains built ahead (`prepare`) over the
-training range of the payload policy. Each row gives the mean and the worst step of the replays after the first (the filters
-cached), the worst step of the first replay (cold: gains built as the estimate moves), the mean
-against a Pendulum-v1 step (`gym.make`) timed in the same run, and the mean as a share of the
-5 ms control step, a lab's budget for the whole controller.
+training range of the payload policy. Each row gives the mean and the worst step of the replays
+after the first (the filters cached), the worst step of the first replay (cold: gains built as
+the estimate moves), the mean against a Pendulum-v1 step (`gym.make`) timed in the same run,
+and the mean as a share of the 5 ms control step, a lab's budget for the whole controller.
 `--optimal --compiled-only` prints instead `min_cost` uncompiled (the reference) against
 `min_cost(compiled=True)` on the check manoeuvres and two payload plants, all served by ONE
 compiled library, whose one-time compile is timed on its own row; each row lists every start's

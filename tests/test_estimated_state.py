@@ -332,14 +332,15 @@ def test_a_payload_range_builds_the_gains_before_the_move_and_changes_no_torque(
     plant = LinkParams().replace(payload_mass=0.05)
     kwargs = {"identify_payload": True, "refine_payload": True}
     ahead = EstimatedStatePolicy(LQRPolicy(), **kwargs, payload_range=(0.0, 0.1))
+    key = float(np.float32(SHORT.target))  # the target as the float32 observation carries it
     ahead.prepare(SHORT.target)
-    assert list(ahead._filters) == [float(np.float32(SHORT.target))]  # the observation's float32 target
-    cells = ahead.kalman_filter(float(np.float32(SHORT.target)))._filters
+    assert list(ahead._filters) == [key]
+    cells = ahead.kalman_filter(key)._filters
     assert sorted(cells) == pytest.approx(np.linspace(0.0, 0.1, 11).tolist())
     lazy = EstimatedStatePolicy(LQRPolicy(), **kwargs)
     run, lazy_run = rollout(ahead, SHORT, SENSORS, plant, seed=2), rollout(lazy, SHORT, SENSORS, plant, seed=2)
     assert len(ahead._filters) == 1 and len(cells) == 11
-    assert len(lazy._filters[float(np.float32(SHORT.target))]._filters) < 11  # built as the estimate reached them
+    assert len(lazy._filters[key]._filters) < 11  # built as the estimate reached them
     assert np.array_equal(run.torque, lazy_run.torque)
     with pytest.raises(ValueError, match="payload_range=.* is invalid without identify_payload"):
         EstimatedStatePolicy(LQRPolicy(), payload_range=(0.0, 0.1))
