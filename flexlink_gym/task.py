@@ -373,6 +373,22 @@ class TaskBatch:
                 else task.strain_gains.copy()  # (1 or B, n) [1/m]
 
 
+def _check_obs_noise_std(value: Any, n: int) -> tuple[float, np.ndarray | None]:
+    """(the core's std, the per-component scale or None) of `obs_noise_std`: one std [SI] for every state
+    component, or 2+2n of them in the state's order [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n] (rad, modal, rad/s, modal/s)."""
+    if np.ndim(value) == 0:
+        return check_real("obs_noise_std", value, 0.0), None
+    size = 2 + 2 * n
+    try:
+        scale = np.array(value, dtype=np.float64)
+    except (TypeError, ValueError):
+        scale = None
+    if scale is None or scale.shape != (size,) or not (np.all(np.isfinite(scale)) and np.all(scale >= 0)):
+        raise ValueError(f"obs_noise_std={value!r} is invalid: expected a finite number >= 0, or {size} of them, one "
+                         f"per state component [θ, a_1..a_{n}, θ̇, ȧ_1..ȧ_{n}] [SI]")
+    return (1.0, scale) if np.any(scale > 0) else (0.0, None)
+
+
 class FlexLinkTask:
     """Validated task settings, spaces and the batched reset/step of FlexLink-v0.
 
@@ -384,7 +400,7 @@ class FlexLinkTask:
                  control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, episode_duration: float = 1.0,
                  theta0_range: Sequence[float] = (-0.5, 0.5), move_range: Sequence[float] = (-0.6, 0.6),
                  payload_mass_range: Sequence[float] | None = None, damping_ratio_range: Sequence[float] | None = None,
-                 hub_inertia_range: Sequence[float] | None = None, obs_noise_std: float = 0.0,
+                 hub_inertia_range: Sequence[float] | None = None, obs_noise_std: float | Sequence[float] = 0.0,
                  w_band: float = REWARD_WEIGHTS["w_band"], w_guide: float = REWARD_WEIGHTS["w_guide"],
                  w_effort: float = REWARD_WEIGHTS["w_effort"], w_torque_rate: float = REWARD_WEIGHTS["w_torque_rate"],
                  w_peak: float = REWARD_WEIGHTS["w_peak"], w_peak4: float = REWARD_WEIGHTS["w_peak4"],
@@ -425,7 +441,6 @@ class FlexLinkTask:
         self.damping_ratio_range = check_range("damping_ratio_range", damping_ratio_range, 0.0, 1.0, high_open=True,
                                           optional=True)
         self.hub_inertia_range = check_range("hub_inertia_range", hub_inertia_range, 0.0, low_open=True, optional=True)
-        self.obs_noise_std = check_real("obs_noise_std", obs_noise_std, 0.0)
         self.weights = {name: check_real(name, value, 0.0) for name, value in
                         (("w_band", w_band), ("w_guide", w_guide), ("w_effort", w_effort),
                          ("w_torque_rate", w_torque_rate), ("w_peak", w_peak), ("w_peak4", w_peak4),
@@ -438,6 +453,8 @@ class FlexLinkTask:
         self.n = self.link.n
         self.state_size = 2 + 2 * self.n
         self.state_index = ObservationLayout(self.n)
+        # the core adds obs_noise_std·z to the state; a per-component std scales z before (obs_noise_scale)
+        self.obs_noise_std, self.obs_noise_scale = _check_obs_noise_std(obs_noise_std, self.n)
         self.obs_index = self.state_index if self.sensors is None else sensor_model.SensorLayout(
             self.sensors.accelerometer)
         self.obs_size = self.obs_index.size
@@ -602,6 +619,8 @@ class FlexLinkTask:
         if self.sensors is None:
             if self.obs_noise_std > 0:
                 batch.noise[rows] = rng.standard_normal((k, self.state_size))
+                if self.obs_noise_scale is not None:
+                    batch.noise[rows] *= self.obs_noise_scale
             _observe_rows(batch.x, batch.ep, self.cfg, batch.noise, batch.obs, rows)
             return
         if self.per_row_gains:
@@ -638,8 +657,11 @@ class FlexLinkTask:
         if self.obs_noise_std > 0 or (self.sensors is not None and self.sensor_noisy):
             if noise_rows is None:
                 rng.standard_normal(out=batch.noise)
+                if self.obs_noise_scale is not None:
+                    batch.noise *= self.obs_noise_scale
             elif noise_rows.size:
-                batch.noise[noise_rows] = rng.standard_normal((noise_rows.size, batch.noise.shape[1]))
+                z = rng.standard_normal((noise_rows.size, batch.noise.shape[1]))
+                batch.noise[noise_rows] = z if self.obs_noise_scale is None else z * self.obs_noise_scale
         core.step_inplace(batch.x, batch.tau, self.control_dt, self.substeps, batch.coef)
         self.evaluate(batch, cfg)
 

@@ -176,6 +176,10 @@ def test_bad_reset_options_raise(options, match):
     (dict(move_range=(-1.5, 1.5)), "move_range"),
     (dict(episode_duration=0.0123), "episode_duration"),
     (dict(obs_noise_std=-0.1), "obs_noise_std"),
+    (dict(obs_noise_std=[1e-3] * (S - 1)), r"obs_noise_std=.*6 of them"),
+    (dict(obs_noise_std=[1e-3] * (S - 1) + [-1e-3]), "obs_noise_std"),
+    (dict(obs_noise_std=[1e-3] * (S - 1) + [float("nan")]), "obs_noise_std"),
+    (dict(obs_noise_std="0.1"), "obs_noise_std"),
     (dict(w_band=-1.0), "w_band"),
     (dict(w_torque_rate=float("nan")), "w_torque_rate"),
     (dict(w_failure=-0.5), "w_failure"),
@@ -356,6 +360,36 @@ def test_observation_noise_on_state_only_info_keeps_truth():
     noise = obs[:S] - info["state"]
     assert 0.001 < np.std(noise) < 0.05
     assert obs[S] == np.float32(0.5) and obs[S + 1] == 0.0 and obs[S + 2] == np.float32(0.005)
+
+
+def test_per_component_observation_noise_has_each_components_std():
+    """obs_noise_std with one std per state component [θ, a_1, a_2, θ̇, ȧ_1, ȧ_2]: over 1000 steps at rest the
+    sample std of each component's noise (obs − info["state"]) is within 10 % of its own std (4.5 standard
+    errors of a 1000-draw std), its mean within 4 standard errors of 0, and a zero std leaves θ exact."""
+    sigma = np.array([0.0, 2e-5, 5e-6, 4e-3, 2e-3, 1e-3])
+    env = FlexLinkEnv(obs_noise_std=sigma)
+    hold = np.array([FlexibleLink(LinkParams()).holding_torque(0.3)])
+    noise = []
+    for episode in range(5):
+        env.reset(seed=episode, options={"theta0": 0.3, "target": 0.3})
+        for _ in range(200):
+            obs, _, terminated, truncated, info = env.step(hold)
+            noise.append(obs[:S].astype(np.float64) - info["state"])
+            assert obs[0] == np.float32(info["state"][0])
+    noise = np.array(noise)
+    assert noise.shape == (1000, S)
+    np.testing.assert_allclose(noise[:, 1:].std(axis=0), sigma[1:], rtol=0.10)
+    assert np.all(np.abs(noise[:, 1:].mean(axis=0)) < 4 * sigma[1:] / np.sqrt(len(noise)))
+
+
+def test_one_std_repeated_per_component_equals_the_scalar_form():
+    scalar, per_component = FlexLinkEnv(obs_noise_std=1e-3), FlexLinkEnv(obs_noise_std=[1e-3] * S)
+    o1, _ = scalar.reset(seed=3)
+    o2, _ = per_component.reset(seed=3)
+    np.testing.assert_array_equal(o1, o2)
+    for tau in np.random.default_rng(0).uniform(-30, 30, 50):
+        np.testing.assert_array_equal(scalar.step(np.array([tau]))[0], per_component.step(np.array([tau]))[0])
+    assert FlexLinkEnv(obs_noise_std=[0.0] * S).task.obs_noise_std == 0.0  # all zero: no noise drawn
 
 
 def test_reward_terms_are_the_closed_form_after_env_steps():

@@ -95,6 +95,26 @@ def test_same_step_vector_env_of_one_equals_single_env():
     assert resets >= 3 and failures >= 1
 
 
+def test_per_component_noise_in_every_row_across_autoresets():
+    """Rows that step while others reset draw their noise scaled per component too: with θ's std 0, every
+    row's θ is the true one, and no other component's noise exceeds 6 of its stds (where the state is inside
+    the observation bounds, which clip it)."""
+    sigma = np.array([0.0, 2e-5, 5e-6, 4e-3, 2e-3, 1e-3])
+    envs = gym.make_vec("FlexLink-v0", num_envs=3, obs_noise_std=sigma)
+    low, high = envs.single_observation_space.low[1:S], envs.single_observation_space.high[1:S]
+    envs.reset(seed=4)
+    resets = 0
+    for act in mixed_actions():
+        obs, _, terminated, truncated, info = envs.step(np.repeat(act, 3, axis=0) * [[1.0], [0.5], [0.2]])
+        x = info["state"]
+        np.testing.assert_array_equal(obs[:, 0], x[:, 0].astype(np.float32))
+        inside = (x[:, 1:S] > low) & (x[:, 1:S] < high)
+        error = np.abs(obs[:, 1:S] - x[:, 1:S]) - 1e-6 * np.abs(x[:, 1:S])  # less float32 rounding
+        assert np.all(error[inside] < np.broadcast_to(6 * sigma[1:], error.shape)[inside])
+        resets += int(np.sum(terminated | truncated))
+    assert resets >= 3
+
+
 def test_next_step_autoreset_semantics():
     envs = FlexLinkVectorEnv(num_envs=3, episode_duration=0.05)  # 10 steps
     obs, _ = envs.reset(seed=0, options={"theta0": [0.0, 0.1, 0.2], "target": 0.3})
