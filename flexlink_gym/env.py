@@ -213,8 +213,7 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     | `payload_mass_range`  | `None`      | (low, high) [kg] per episode, or None: `params.payload_mass`      |
     | `damping_ratio_range` | `None`      | (low, high) [-] per episode (all modes), or None: `params`        |
     | `hub_inertia_range`   | `None`      | (low, high) [kg·m²] per episode, or None: `params.hub_inertia`    |
-    | `obs_noise_std`       | 0.0         | std of Gaussian noise on the state part of the observation (SI):  |
-    |                       |             | one for all, or 2+2n in the state's order [θ, a_i, θ̇, ȧ_i]        |
+    | `obs_noise_std`       | 0.0         | std of Gaussian noise on the observed state (SI): one, or 2+2n in [θ, a_i, θ̇, ȧ_i] order |
     | `w_band`, `w_guide`, `w_effort` | 1, 0.0125, 0.005 | reward weights (see Rewards)          |
     | `w_torque_rate`, `w_peak`, `w_peak4` | 5, 0.125, 1 | reward weights (see Rewards)          |
     | `w_failure`           | 1.0         | scale of the failure cost (see Rewards)                           |

@@ -373,7 +373,7 @@ def test_per_component_observation_noise_has_each_components_std():
     for episode in range(5):
         env.reset(seed=episode, options={"theta0": 0.3, "target": 0.3})
         for _ in range(200):
-            obs, _, terminated, truncated, info = env.step(hold)
+            obs, _, _, _, info = env.step(hold)
             noise.append(obs[:S].astype(np.float64) - info["state"])
             assert obs[0] == np.float32(info["state"][0])
     noise = np.array(noise)
