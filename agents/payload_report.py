@@ -29,7 +29,9 @@ certainty equivalence) on the same points, in five rows. `ppo_kf` identifies the
 root strain of the episode's first observation, the link at rest, refines it with every later reading,
 in motion as at rest (recursive prediction-error identification), and runs a bank of Kalman filters of
 that plant at the damping ratios FILTER_BANK, weighed by the likelihood of their innovations
-(`flexlink_gym.estimation.PayloadIdentifyingFilter` with `damping_ratios` and `refine_payload`).
+(`flexlink_gym.estimation.PayloadIdentifyingFilter` with `damping_ratios` and `refine_payload`). Each row that
+identifies the payload reports its payload at the end (`final_estimate` [kg]) and, in the JSON, the RMS error of
+its state estimate against the true state, per component (`estimate_rms_error`).
 `ppo_kf_once` is the same without the refinement: the payload of the first reading throughout.
 `ppo_kf_fixed` refines the payload too but runs the one filter of that plant with ξ = FILTER_DAMPING.
 `ppo_kf_nominal` runs `lqg`'s filter of the
@@ -82,6 +84,7 @@ from .evaluate.suite import DAMPING_RATIOS as GRID_DAMPING_RATIOS
 from .evaluate.suite import PAYLOAD_RATIOS as GRID_PAYLOAD_RATIOS
 from .evaluate.suite import payload_plant
 from .run_files import write_json
+from .sensor_report import EstimateRecorder, SensorRun
 
 CONTROLLERS = ("lqr", "lqi", "adaptive_lqr", "oracle_lqr")
 HELDOUT_PAYLOAD_RATIOS = (0.2, 0.5)
@@ -176,17 +179,22 @@ def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict, lea
     """{controller: metrics} of one plant and manoeuvre; `policies` holds the nominal lqr, lqi, adaptive_lqr;
     `learned` maps further names to policies of trained runs (`FlexLinkPolicy`), run in their own env kwargs,
     or to functions of the plant that return one. A row that identifies the payload also gets its `final_estimate`
-    [kg], at the episode's last step."""
+    [kg], at the episode's last step, and `estimate_rms_error`: the RMS over the episode of its state estimate's
+    error, one per component [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n] (rad, m, rad/s, m/s; `sensor_report.SensorRun`)."""
     out = {}
     for name, policy in (learned or {}).items():
         if not hasattr(policy, "predict"):
             policy = policy(params)
         identifies = getattr(policy, "identify_payload", False)
         if identifies:
-            policy = _EstimateRecorder(policy)
-        out[name] = dict(rollout(policy, manoeuvre, policy.env_kwargs, params).metrics)
+            states = EstimateRecorder(policy)
+            policy = _EstimateRecorder(states)
+        run = rollout(policy, manoeuvre, policy.env_kwargs, params)
+        out[name] = dict(run.metrics)
         if identifies:
             out[name]["final_estimate"] = policy.estimates[-1]
+            estimates = SensorRun(run, np.array(states.estimates)).metrics(FlexibleLink(params))
+            out[name]["estimate_rms_error"] = estimates["estimate_rms_error"]
     for name in CONTROLLERS:
         policy = OracleLQRPolicy(params) if name == "oracle_lqr" else policies[name]
         if name == "adaptive_lqr":

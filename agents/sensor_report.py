@@ -23,7 +23,8 @@ The sensor noise is drawn from the env's generator, so each row repeats bit for 
 (`SensorKalmanFilter.estimate` of the recurrent state, predicted through the delay) against the
 true state `info["state"]` of that observation, for k = 0..K−1 (the K control steps):
 `estimate_rms_theta` [rad], `estimate_rms_tip_deflection` (v_t = φ(L)·a) [m] and
-`estimate_rms_theta_dot` [rad/s], RMS over the episode.
+`estimate_rms_theta_dot` [rad/s], RMS over the episode, and `estimate_rms_error`, the RMS of each state
+component [θ, a_1..a_n, θ̇, ȧ_1..ȧ_n] (rad, m, rad/s, m/s).
 
 **Figure** (`--figure PNG`): the true and the estimated tip deflection v_t of `lqg` (default
 sensors) over the paper manoeuvre, and their difference; with `--policy RUN`, also the true v_t
@@ -97,17 +98,20 @@ DRAW_METRICS = ("settling_time", "residual_tip_amplitude", "final_angle_error", 
 
 
 class EstimateRecorder:
-    """Passes `predict()` of an `LQGPolicy` through and records the filter's estimate x̂_k (2+2n,)
-    after each observation (the first row of a batch)."""
+    """Passes `predict()` of an `EstimatedStatePolicy` (e.g. `LQGPolicy`) through and records the filter's
+    estimate x̂_k (2+2n,) after each observation (the first row of a batch); its `env_kwargs` are the policy's."""
 
-    def __init__(self, policy: LQGPolicy):
+    def __init__(self, policy: EstimatedStatePolicy):
         self.policy, self.estimates = policy, []
+        self.env_kwargs = policy.env_kwargs
+        self.identify_payload = policy.identify_payload
 
     def predict(self, obs, state=None, episode_start=None, deterministic=True):
         action, state = self.policy.predict(obs, state, episode_start, deterministic)
+        filter_state = state[0] if self.policy.has_memory else state
         obs = np.asarray(obs, dtype=np.float64).reshape(-1, self.policy.layout.size)
         kf = self.policy.kalman_filter(float(obs[0, self.policy.layout.target]))
-        self.estimates.append(kf.estimate(np.asarray(state)[:1])[0])
+        self.estimates.append(kf.estimate(np.asarray(filter_state)[:1])[0])
         return action, state
 
 
@@ -132,6 +136,7 @@ class SensorRun:
             out["estimate_rms_theta"] = rms(err[:, lay.theta])
             out["estimate_rms_tip_deflection"] = rms(link.tip_deflection(err))
             out["estimate_rms_theta_dot"] = rms(err[:, lay.theta_dot])
+            out["estimate_rms_error"] = np.sqrt(np.mean(np.square(err), axis=0)).tolist()
         return out
 
 

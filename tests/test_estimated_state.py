@@ -401,6 +401,41 @@ def test_on_estimate_rows_on_one_payload_point():
         assert got[name]["final_angle_error"] == pytest.approx(got["ppo_kf_true"]["final_angle_error"], rel=0.01)
 
 
+def test_on_estimate_reports_the_rms_error_of_the_state_estimate():
+    """payload_report's `estimate_rms_error` of ppo_kf, here the shipped payload run (a policy with memory, so its
+    recurrent state is the pair (filter state, history)), is the RMS over the episode of the filter's estimate
+    after each observation against info["state"] of that observation, stepped by hand. θ's error stays within
+    one count of the 8192-count encoder (0.77 mrad)."""
+    import gymnasium as gym
+
+    from agents import payload_report as pr
+    from agents.baselines import AdaptiveLQRPolicy, LQIPolicy
+    from agents.policy import load_policy
+    from agents.rollout import eval_env_kwargs
+
+    params = pr.plant(0.3, 0.0)
+    full_state = load_policy(ROOT / "agents" / "pretrained_payload", sensors={}).policy
+    policies = {"lqr": LQRPolicy(), "lqi": LQIPolicy(), "adaptive_lqr": AdaptiveLQRPolicy()}
+    got = pr.evaluate_point(params, SHORT, policies, {"ppo_kf": pr.estimated_rows(full_state)["ppo_kf"]})["ppo_kf"]
+
+    policy = pr.estimated_rows(full_state)["ppo_kf"]
+    assert policy.has_memory
+    env = gym.make("FlexLink-v0", **eval_env_kwargs(policy.env_kwargs, SHORT, params))
+    obs, info = env.reset(seed=0, options={"theta0": SHORT.theta0, "target": SHORT.target})
+    state, start, done, err = None, True, False, []
+    while not done:
+        action, state = policy.predict(obs, state=state, episode_start=np.array([start]))
+        kf = policy.kalman_filter(float(obs[policy.layout.target]))
+        err.append(kf.estimate(np.asarray(state[0]))[0] - info["state"])
+        start = False
+        obs, _, terminated, truncated, info = env.step(np.asarray(action, np.float32).reshape(1))
+        done = terminated or truncated
+    err = np.array(err)
+    assert err.shape == (60, 6)
+    assert got["estimate_rms_error"] == pytest.approx(np.sqrt(np.mean(err**2, axis=0)).tolist(), rel=1e-12)
+    assert 0 < got["estimate_rms_error"][0] < 2 * np.pi / 8192
+
+
 def test_the_filter_damping_tuning_counts_the_cases_meeting_the_targets():
     """The nominal LQR, on the true state and on the identified plant's estimate, misses the 2 mrad target at every
     tuning case (its gain knows no payload), so it counts 0 of 12 both ways; a sensor run is refused by the CLI."""
