@@ -49,7 +49,7 @@ FlexLink-v0:
   n_epochs: 10
   gamma: 0.995               # horizon ~200 steps = one episode: residual vibration is paid late
   gae_lambda: 0.99           # ~70-step advantage window: the critic does not see the payload (see the top)
-  learning_rate: lin_1e-4    # annealed to 0 (ppo.yml: lin_3e-4; not measured apart from gae_lambda and critic_steps)
+  learning_rate: lin_1e-4    # annealed to 0 (ppo.yml: lin_3e-4); lin_2e-4 lost on four seeds (README, Training PPO)
   clip_range: 0.2
   ent_coef: 0.0
   vf_coef: 0.5
