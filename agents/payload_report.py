@@ -187,14 +187,14 @@ def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict, lea
             policy = policy(params)
         identifies = getattr(policy, "identify_payload", False)
         if identifies:
-            states = EstimateRecorder(policy)
-            policy = _EstimateRecorder(states)
+            recorder = EstimateRecorder(policy)
+            policy = _EstimateRecorder(recorder)
         run = rollout(policy, manoeuvre, policy.env_kwargs, params)
         out[name] = dict(run.metrics)
         if identifies:
             out[name]["final_estimate"] = policy.estimates[-1]
-            estimates = SensorRun(run, np.array(states.estimates)).metrics(FlexibleLink(params))
-            out[name]["estimate_rms_error"] = estimates["estimate_rms_error"]
+            estimation = SensorRun(run, np.array(recorder.estimates)).metrics(FlexibleLink(params))
+            out[name]["estimate_rms_error"] = estimation["estimate_rms_error"]
     for name in CONTROLLERS:
         policy = OracleLQRPolicy(params) if name == "oracle_lqr" else policies[name]
         if name == "adaptive_lqr":

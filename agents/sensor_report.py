@@ -104,7 +104,6 @@ class EstimateRecorder:
     def __init__(self, policy: EstimatedStatePolicy):
         self.policy, self.estimates = policy, []
         self.env_kwargs = policy.env_kwargs
-        self.identify_payload = policy.identify_payload
 
     def predict(self, obs, state=None, episode_start=None, deterministic=True):
         action, state = self.policy.predict(obs, state, episode_start, deterministic)
