@@ -118,7 +118,7 @@ class WarmStart:
 
 
 #: env kwargs that draw the plant of each episode (off on a demonstration's own plant)
-PLANT_RANGES = ("payload_mass_range", "damping_ratio_range", "hub_inertia_range")
+PLANT_RANGES = ("payload_mass_range", "payload_low_fraction", "damping_ratio_range", "hub_inertia_range")
 
 
 def draw_manoeuvres(env_kwargs: Mapping[str, Any], count: int, seed: int) -> tuple[np.ndarray, np.ndarray]:

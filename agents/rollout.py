@@ -35,8 +35,8 @@ from flexlink_gym.task import FlexLinkTask
 
 FE_ELEMENTS = 10  # elements of the FE plant of the evaluation
 #: env kwargs that draw a random plant or add noise: switched off for evaluation
-RANDOMISATION_OFF = {"payload_mass_range": None, "damping_ratio_range": None, "hub_inertia_range": None,
-                     "obs_noise_std": 0.0}
+RANDOMISATION_OFF = {"payload_mass_range": None, "payload_low_fraction": 0.0, "damping_ratio_range": None,
+                     "hub_inertia_range": None, "obs_noise_std": 0.0}
 
 
 @dataclass

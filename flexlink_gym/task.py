@@ -399,8 +399,8 @@ class FlexLinkTask:
     def __init__(self, params: LinkParams | Mapping[str, Any] | None = None, max_torque: float = MAX_TORQUE,
                  control_dt: float = CONTROL_DT, sim_dt: float = SIM_DT, episode_duration: float = 1.0,
                  theta0_range: Sequence[float] = (-0.5, 0.5), move_range: Sequence[float] = (-0.6, 0.6),
-                 payload_mass_range: Sequence[float] | None = None, damping_ratio_range: Sequence[float] | None = None,
-                 hub_inertia_range: Sequence[float] | None = None, obs_noise_std: float | Sequence[float] = 0.0,
+                 payload_mass_range: Sequence[float] | None = None, payload_low_fraction: float = 0.0,
+                 damping_ratio_range: Sequence[float] | None = None, hub_inertia_range: Sequence[float] | None = None, obs_noise_std: float | Sequence[float] = 0.0,
                  w_band: float = REWARD_WEIGHTS["w_band"], w_guide: float = REWARD_WEIGHTS["w_guide"],
                  w_effort: float = REWARD_WEIGHTS["w_effort"], w_torque_rate: float = REWARD_WEIGHTS["w_torque_rate"],
                  w_peak: float = REWARD_WEIGHTS["w_peak"], w_peak4: float = REWARD_WEIGHTS["w_peak4"],
@@ -438,6 +438,10 @@ class FlexLinkTask:
             raise ValueError(f"move_range={move_range!r} is invalid: with theta0_range={theta0_range!r} the target "
                              f"would reach [{lo:g}, {hi:g}], outside [-{ANGLE_LIMIT:g}, {ANGLE_LIMIT:g}] rad")
         self.payload_mass_range = check_range("payload_mass_range", payload_mass_range, 0.0, optional=True)
+        self.payload_low_fraction = check_real("payload_low_fraction", payload_low_fraction, 0.0, 1.0)
+        if self.payload_low_fraction > 0.0 and self.payload_mass_range is None:
+            raise ValueError(f"payload_low_fraction={payload_low_fraction!r} is invalid without payload_mass_range: "
+                             "expected 0.0, or a payload_mass_range whose low end it selects")
         self.damping_ratio_range = check_range("damping_ratio_range", damping_ratio_range, 0.0, 1.0, high_open=True,
                                           optional=True)
         self.hub_inertia_range = check_range("hub_inertia_range", hub_inertia_range, 0.0, low_open=True, optional=True)
@@ -582,7 +586,8 @@ class FlexLinkTask:
         """Start new episodes in rows `rows` (int array): draws, static rest at θ0, observation.
 
         Draw order (fixed, so a stream does not depend on the options): θ0, move, then the payload
-        mass, damping ratio and hub inertia of those ranges that are set. θ0 ~ U(theta0_range),
+        mass (and, with payload_low_fraction > 0, whether it is the range's low end instead), damping
+        ratio and hub inertia of those ranges that are set. θ0 ~ U(theta0_range),
         target = θ0 + U(move_range); options override the drawn values.
         """
         k = rows.size
@@ -590,6 +595,9 @@ class FlexLinkTask:
         move = rng.uniform(*self.move_range, size=k)
         if self.payload_mass_range is not None:
             batch.payload_mass[rows] = rng.uniform(*self.payload_mass_range, size=k)
+            if self.payload_low_fraction > 0.0:  # drawn only then, so that the default stream is unchanged
+                low = rng.uniform(size=k) < self.payload_low_fraction
+                batch.payload_mass[rows[low]] = self.payload_mass_range[0]
         if self.damping_ratio_range is not None:
             batch.damping_ratio[rows] = rng.uniform(*self.damping_ratio_range, size=k)
         if self.hub_inertia_range is not None:

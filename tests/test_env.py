@@ -169,6 +169,8 @@ def test_bad_reset_options_raise(options, match):
     (dict(max_torque=1e300), "max_torque"),
     (dict(payload_mass_range=(0.5, 0.1)), "payload_mass_range"),
     (dict(payload_mass_range=(-0.1, 0.5)), "payload_mass_range"),
+    (dict(payload_mass_range=(0.0, 0.5), payload_low_fraction=1.5), "payload_low_fraction"),
+    (dict(payload_low_fraction=0.2), "payload_low_fraction.*without payload_mass_range"),
     (dict(damping_ratio_range=(0.0, 1.5)), "damping_ratio_range"),
     (dict(hub_inertia_range=(0.0, 0.2)), "hub_inertia_range"),
     (dict(hub_inertia_range=0.1), "hub_inertia_range"),
@@ -337,6 +339,28 @@ def test_domain_randomisation_draws_payloads_and_changes_the_physics():
         tips.append(step_info["tip_deflection"])
     assert len({d[0] for d in drawn}) == 3
     assert len(set(np.round(tips, 9))) == 3  # different payloads bend the link differently
+
+
+def test_payload_low_fraction_puts_that_share_of_episodes_at_the_range_low_end():
+    """Bernoulli(f) draws: the share at the low end is f within 4 binomial standard errors, the
+    rest are U(low, high) (mean (low + high)/2 within 4 standard errors), and f = 0 keeps the
+    stream of the env without the option bit for bit."""
+    from flexlink_gym.vector_env import FlexLinkVectorEnv
+    n, f, lo, hi = 4000, 0.25, 0.1, 0.7
+    venv = FlexLinkVectorEnv(n, payload_mass_range=(lo, hi), payload_low_fraction=f, damping_ratio_range=(0.0, 0.03))
+    _, info = venv.reset(seed=3)
+    m = np.asarray(info["payload_mass"])
+    at_low = m == lo
+    assert abs(at_low.mean() - f) < 4 * np.sqrt(f * (1 - f) / n)
+    rest = m[~at_low]
+    assert rest.min() > lo and rest.max() <= hi
+    assert abs(rest.mean() - (lo + hi) / 2) < 4 * (hi - lo) / np.sqrt(12 * rest.size)
+    plain = [FlexLinkVectorEnv(8, payload_mass_range=(lo, hi), damping_ratio_range=(0.0, 0.03), **extra)
+             for extra in ({}, {"payload_low_fraction": 0.0})]
+    (o0, i0), (o1, i1) = (e.reset(seed=5) for e in plain)
+    np.testing.assert_array_equal(o0, o1)
+    np.testing.assert_array_equal(i0["payload_mass"], i1["payload_mass"])
+    np.testing.assert_array_equal(i0["damping_ratio"], i1["damping_ratio"])
 
 
 def test_randomised_holding_torque_and_hub_inertia():
