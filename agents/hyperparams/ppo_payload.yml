@@ -60,6 +60,7 @@ FlexLink-v0:
   env_kwargs:
     move_range: [-0.9, 0.9]              # covers every evaluation manoeuvre (up to 0.8 rad)
     payload_mass_range: [0.0, 0.72]      # tip payload per episode [kg]: m_p/m from 0 to 0.5 (m = 1.445 kg)
+    # uniform: payload_low_fraction 0.25 (a quarter of the episodes payload-free) lost on two seeds (README)
     damping_ratio_range: [0.0, 0.03]     # modal damping per episode
     # a failure costs 0.02 x the worst live step (~5.7) for every step left: still far above any live
     # step of a move, but early failures no longer swamp VecNormalize's running return scale
