@@ -211,7 +211,7 @@ class FlexLinkEnv(BatchRendering, gym.Env):
     | `theta0_range`        | (-0.5, 0.5) | start angle distribution [rad]                                    |
     | `move_range`          | (-0.6, 0.6) | target − θ0 distribution [rad]                                    |
     | `payload_mass_range`  | `None`      | (low, high) [kg] per episode, or None: `params.payload_mass`      |
-    | `payload_low_fraction` | 0.0        | share [0, 1] of episodes whose payload is `payload_mass_range`'s low end, not a uniform draw |
+    | `payload_low_fraction` | 0.0       | share [0, 1] of episodes at `payload_mass_range`'s low end        |
     | `damping_ratio_range` | `None`      | (low, high) [-] per episode (all modes), or None: `params`        |
     | `hub_inertia_range`   | `None`      | (low, high) [kg·m²] per episode, or None: `params.hub_inertia`    |
     | `obs_noise_std`       | 0.0         | std of Gaussian noise on the observed state (SI): one, or 2+2n in [θ, a_i, θ̇, ȧ_i] order |
