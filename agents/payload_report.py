@@ -110,7 +110,7 @@ def plant(ratio: float, damping: float) -> LinkParams:
     return payload_plant(LinkParams(), ratio, damping)
 
 
-class _EstimateRecorder:
+class _PayloadEstimateRecorder:
     """Passes predict() through and records the payload estimate (state[:, 0], or the filter state's with a pair)
     of each step."""
 
@@ -188,7 +188,7 @@ def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict, lea
         identifies = getattr(policy, "identify_payload", False)
         if identifies:
             recorder = EstimateRecorder(policy)
-            policy = _EstimateRecorder(recorder)
+            policy = _PayloadEstimateRecorder(recorder)
         run = rollout(policy, manoeuvre, policy.env_kwargs, params)
         out[name] = dict(run.metrics)
         if identifies:
@@ -198,7 +198,7 @@ def evaluate_point(params: LinkParams, manoeuvre: Manoeuvre, policies: dict, lea
     for name in CONTROLLERS:
         policy = OracleLQRPolicy(params) if name == "oracle_lqr" else policies[name]
         if name == "adaptive_lqr":
-            policy = _EstimateRecorder(policy)
+            policy = _PayloadEstimateRecorder(policy)
         metrics = dict(rollout(policy, manoeuvre, {}, params).metrics)
         if name == "adaptive_lqr":
             metrics["estimate_time"] = convergence_time(policy.estimates, params.payload_mass, params.link_mass)
