@@ -22,7 +22,9 @@ states the noise visits, so the clone learns to correct its own errors). Then:
   the demonstrations, and the networks are fitted again for `dagger_epochs` passes over all of them,
   that many times (DAgger, Ross et al. 2011: the clone learns the expert's correction at the states
   its own errors lead to, which noise on the expert's action does not reach);
-- PPO trains from there.
+- PPO trains from there; with `bc_steps` > 0 the actor also keeps stepping towards the
+  demonstrations' actions after each PPO update, ever more weakly until `bc_steps` env steps
+  (`behaviour_cloning_callback`: PPO fine-tuned from a clone otherwise first unlearns it).
 
 With `payload_plants: true` the demonstrations are payload-aware: each manoeuvre comes with the
 plant the training env draws for it at the same reset (its payload mass, damping ratio and hub
@@ -78,6 +80,11 @@ class WarmStart:
     # rounds of the clone's own rollouts, labelled by the expert and added to the demonstrations (MLP policies)
     dagger_rounds: int = 0
     dagger_epochs: int = 10  # passes over all the demonstrations after each round
+    # behaviour cloning beside PPO (MLP policies): after each PPO update from critic_steps until bc_steps env steps,
+    # bc_batches minibatches (batch_size) of the demonstrations' action error step the actor with an Adam of its
+    # own, at PPO's current learning rate x (1 - steps / bc_steps); 0 turns it off
+    bc_steps: int = 0
+    bc_batches: int = 10
 
     @classmethod
     def from_mapping(cls, value: Mapping[str, Any] | None) -> "WarmStart":
@@ -88,7 +95,8 @@ class WarmStart:
             raise ValueError(f"warm_start: unknown key(s) {unknown}; expected some of {list(cls.field_names())}")
         kw = dict(value)
         for name, low in (("manoeuvres", 1), ("rollouts", 1), ("epochs", 1), ("batch_size", 1), ("seed", 0),
-                          ("critic_steps", 0), ("dagger_rounds", 0), ("dagger_epochs", 1)):
+                          ("critic_steps", 0), ("dagger_rounds", 0), ("dagger_epochs", 1), ("bc_steps", 0),
+                          ("bc_batches", 1)):
             if name in kw:
                 kw[name] = check_integer(f"warm_start.{name}", kw[name], low)
         for name, low_open in (("noise", False), ("learning_rate", True), ("value_weight", False)):
@@ -367,12 +375,13 @@ def join_demonstrations(parts: list) -> Demonstrations:
 
 
 def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: WarmStart, seed: int,
-               verbose: int = 0, recorded=None, record_to=None) -> dict[str, Any]:
+               verbose: int = 0, recorded=None, record_to=None, demonstrations_to=None) -> dict[str, Any]:
     """Fit `model`'s policy and value networks (and `venv`'s VecNormalize statistics) to the
     demonstrations; returns a report (sizes, expert returns, losses, times).
 
     recorded: a demonstrations.npz whose plans are used instead of solving (checked to be this warm
-    start's: same inputs, same drawn manoeuvres); record_to: where to record the plans used.
+    start's: same inputs, same drawn manoeuvres); record_to: where to record the plans used; demonstrations_to: a
+    list that receives the demonstrations fitted last (for `behaviour_cloning_callback`).
     """
     import torch
     from stable_baselines3.common.vec_env import VecNormalize
@@ -384,6 +393,9 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     if settings.dagger_rounds and is_recurrent(policy):  # refused before any plan is solved
         raise ValueError(f"warm_start.dagger_rounds={settings.dagger_rounds} is invalid for a recurrent policy: "
                          "expected 0 (the clone's own rollouts are run for MLP policies only)")
+    if settings.bc_steps and is_recurrent(policy):
+        raise ValueError(f"warm_start.bc_steps={settings.bc_steps} is invalid for a recurrent policy: expected 0 "
+                         "(behaviour cloning beside PPO steps MLP policies only)")
     t0 = time.time()
     theta0, target, plants = draw_episodes(env_kwargs, settings.manoeuvres, settings.seed)
     plants = plants if settings.payload_plants else None
@@ -480,6 +492,8 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
         history += fitted
     N = int(demo.alive.sum())
     policy.set_training_mode(False)
+    if demonstrations_to is not None:
+        demonstrations_to.append(demo)
     clean = expert.noise == 0.0
     report = {
         "settings": {k: (list(v) if isinstance(v, tuple) else v) for k, v in dataclasses.asdict(settings).items()},
@@ -613,6 +627,56 @@ def hold_actor_callback(policy, until_steps: int):
                 p.requires_grad_(trainable)
 
     return HoldActor()
+
+
+def behaviour_cloning_callback(policy, demo: Demonstrations, settings: WarmStart, seed: int):
+    """An SB3 callback that steps the actor of an MLP policy towards the demonstrations' actions after each
+    PPO update, from `settings.critic_steps` (the actor's release) until `settings.bc_steps` env steps: each
+    time `settings.bc_batches` minibatches of the mean action's squared error, with an Adam of its own at PPO's
+    current learning rate x (1 - steps / bc_steps). The observations are normalised by the training env's
+    VecNormalize as they are then. It logs `train/bc_action_mse` [squared action units] and `train/bc_weight`."""
+    import torch
+    from stable_baselines3.common.callbacks import BaseCallback
+    from stable_baselines3.common.vec_env import VecNormalize
+
+    from .vec_env import find_wrapper
+
+    K, B, D = demo.observations.shape
+    alive = demo.alive.reshape(-1)
+    obs = demo.observations.reshape(K * B, D)[alive]
+    actions = torch.as_tensor(demo.actions.reshape(-1)[alive][:, None], dtype=torch.float32)
+    rng = np.random.default_rng(seed)
+    opt = torch.optim.Adam(actor_parameters(policy), lr=1e-4)
+
+    class BehaviourCloning(BaseCallback):
+        def _on_step(self) -> bool:
+            return True
+
+        def _on_rollout_start(self) -> None:  # the first rollout's start comes before any update: nothing to do
+            steps = self.model.num_timesteps
+            if steps == 0 or steps < settings.critic_steps or steps >= settings.bc_steps:
+                return
+            weight = 1.0 - steps / settings.bc_steps
+            lr = float(self.model.lr_schedule(self.model._current_progress_remaining)) * weight
+            for group in opt.param_groups:
+                group["lr"] = lr
+            vecnorm = find_wrapper(self.model.get_env(), VecNormalize)
+            policy.set_training_mode(True)
+            total = 0.0
+            for _ in range(settings.bc_batches):
+                idx = rng.integers(0, len(obs), settings.batch_size)
+                x = vecnorm.normalize_obs(obs[idx]) if vecnorm is not None and vecnorm.norm_obs else obs[idx]
+                mean = policy.get_distribution(torch.as_tensor(np.asarray(x, np.float32))).distribution.mean
+                loss = torch.mean((mean - actions[idx]) ** 2)
+                opt.zero_grad()
+                loss.backward()
+                opt.step()
+                total += float(loss.detach())
+            policy.set_training_mode(False)
+            self.logger.record("train/bc_action_mse", total / settings.bc_batches)
+            self.logger.record("train/bc_weight", weight)
+
+    return BehaviourCloning()
 
 
 def record_run_plans(run_dir, verbose: int = 1) -> dict[str, Any]:

@@ -152,7 +152,11 @@ def resolve(args: TrainArgs) -> tuple[Path, dict[str, Any]]:
     if hp.get("warm_start"):
         from .demonstrations import WarmStart
 
-        WarmStart.from_mapping(hp["warm_start"])
+        warm = WarmStart.from_mapping(hp["warm_start"])
+        done_steps = latest_model(run_dir)[2] if args.resume is not None else None
+        if done_steps is not None and done_steps < warm.bc_steps:  # the demonstrations live in the first session
+            raise ValueError(f"warm_start.bc_steps={warm.bc_steps} is invalid for a run resumed at {done_steps} "
+                             f"steps: expected at most {done_steps} (a resumed run has no demonstrations to clone)")
     if args.demonstrations is not None:
         demonstrations_file(args.demonstrations, hp)
     if hp.get("final_model", "last") not in ("last", "best"):
@@ -216,6 +220,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         from .demonstrations import WarmStart
 
         warm = WarmStart.from_mapping(hp["warm_start"])
+    demonstrations: list = []  # the warm start's, for behaviour cloning beside PPO
     if resuming:
         from .run_files import load_model
 
@@ -235,7 +240,8 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
             recorded = demonstrations_file(args.demonstrations, hp) if args.demonstrations is not None else None
             try:
                 report = warm_start(model, venv, agent, env_kwargs, warm, seed, verbose=args.verbose,
-                                    recorded=recorded, record_to=run.demonstrations)
+                                    recorded=recorded, record_to=run.demonstrations,
+                                    demonstrations_to=demonstrations)
             except KeyboardInterrupt:
                 print(f"\ninterrupted during the warm start: no model was saved ({run_dir} holds its config only; the "
                       "plans solved so far are in the optimal-control cache). Start again with the same command and "
@@ -273,6 +279,10 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         from .demonstrations import hold_actor_callback
 
         callbacks.append(hold_actor_callback(model.policy, warm.critic_steps))
+    if warm is not None and warm.bc_steps > 0 and demonstrations:
+        from .demonstrations import behaviour_cloning_callback
+
+        callbacks.append(behaviour_cloning_callback(model.policy, demonstrations[0], warm, seed))
 
     remaining = total - int(model.num_timesteps)
     if args.verbose:

@@ -146,12 +146,15 @@ def test_dagger_rounds_need_an_mlp_policy(plans, monkeypatch):
     model = RecurrentPPO("MlpLstmPolicy", venv, n_steps=32, batch_size=64, seed=0, device="cpu")
     with pytest.raises(ValueError, match="warm_start.dagger_rounds=1 is invalid for a recurrent policy"):
         warm_start(model, venv, agent, SHORT, WarmStart(manoeuvres=2, rollouts=2, epochs=1, dagger_rounds=1), seed=0)
+    with pytest.raises(ValueError, match="warm_start.bc_steps=10 is invalid for a recurrent policy"):
+        warm_start(model, venv, agent, SHORT, WarmStart(manoeuvres=2, rollouts=2, epochs=1, bc_steps=10), seed=0)
 
 
 @pytest.mark.parametrize("value, field", [
     ({"manoeuvres": 0}, "manoeuvres"), ({"noise": -0.1}, "noise"), ({"learning_rate": 0}, "learning_rate"),
     ({"plan_starts": []}, "plan_starts"), ({"epoch": 3}, "epoch"), ("yes", "warm_start"),
     ({"dagger_rounds": -1}, "dagger_rounds"), ({"dagger_epochs": 0}, "dagger_epochs"),
+    ({"bc_steps": -1}, "bc_steps"), ({"bc_batches": 0}, "bc_batches"),
 ])
 def test_warm_start_settings_reject_bad_values(value, field):
     with pytest.raises(ValueError, match=field):
@@ -173,13 +176,23 @@ def test_train_py_warm_starts_and_keeps_the_exploration_noise(tmp_path):
         [sys.executable, str(root / "train.py"), "--timesteps", "1024", "--n-envs", "4", "--out", str(run), "--no-eval",
          "--no-progress-bar", "--env-kwargs", "episode_duration=0.4", "--hyperparams", "n_steps=128", "batch_size=128",
          "n_epochs=2", "policy_kwargs={net_arch: [16], log_std_init: -2.0}",
-         "warm_start={manoeuvres: 2, rollouts: 2, epochs: 2}"],
+         "warm_start={manoeuvres: 2, rollouts: 2, epochs: 2, bc_steps: 2048, bc_batches: 2}"],
         cwd=root, capture_output=True, text=True, timeout=300)
     assert res.returncode == 0, res.stderr[-2000:]
     report = json.loads((run / "warm_start.json").read_text())
     assert report["plans"] == 2 and report["samples"] > 0 and len(report["history"]) == 2
     log_std = PPO.load(run / "model.zip", device="cpu").policy.log_std.detach().numpy()
     assert np.all(log_std == np.float32(-2.0))
+    # behaviour cloning beside PPO: after the first update (512 steps) and the second, at weights 1 - steps / 2048
+    import csv
+
+    with open(next((run / "logs").glob("*/progress.csv"))) as f:
+        weights = [float(r["train/bc_weight"]) for r in csv.DictReader(f) if r.get("train/bc_weight")]
+    np.testing.assert_allclose(weights, [1 - 512 / 2048], rtol=1e-6)
+    # a resumed run has no demonstrations: refused before bc_steps, with the field and the run's steps
+    res = subprocess.run([sys.executable, str(root / "train.py"), "--resume", str(run), "--timesteps", "2048"],
+                         cwd=root, capture_output=True, text=True, timeout=300)
+    assert res.returncode == 2 and "warm_start.bc_steps=2048 is invalid for a run resumed at 1024 steps" in res.stderr
 
 
 def test_hold_actor_keeps_the_clone_while_the_critic_learns():
@@ -213,3 +226,36 @@ def test_plan_hessian_is_validated_and_keys_only_the_new_plans():
     exact, fast = WarmStart.from_mapping({}), WarmStart.from_mapping({"plan_hessian": "objective"})
     assert "plan_hessian" not in plans_key({}, exact)  # the key of every run recorded before the setting
     assert plans_key({}, fast)["plan_hessian"] == "objective"
+
+
+def test_behaviour_cloning_beside_ppo_pulls_the_actor_to_the_demonstrations(plans):
+    """The same PPO run (seed, updates) with and without the callback: with it, the actor's mean action is
+    nearer the demonstrations' actions (squared error, [-1, 1] action units); outside its window (bc_steps
+    reached before the first update) it leaves the run bit for bit as it was."""
+    import torch
+    from stable_baselines3 import PPO
+
+    from agents.demonstrations import actor_parameters, behaviour_cloning_callback
+    from agents.vec_env import make_training_env
+
+    agent = AgentSettings(max_torque_rate=10.0, drop=("time",), angle_error=True)
+    demo = rollout_expert(plans, SHORT, agent, rollouts=4, noise=0.2, seed=0)
+    obs = demo.observations.reshape(-1, demo.observations.shape[-1])[demo.alive.reshape(-1)]
+    target = demo.actions.reshape(-1)[demo.alive.reshape(-1)]
+
+    def run(settings):
+        torch.manual_seed(0)
+        venv = make_training_env(4, SHORT, seed=0, agent=agent)
+        model = PPO("MlpPolicy", venv, n_steps=32, batch_size=64, n_epochs=2, learning_rate=1e-3, seed=0,
+                    device="cpu")
+        model.learn(1024, callback=None if settings is None else behaviour_cloning_callback(model.policy, demo,
+                                                                                             settings, seed=0))
+        with torch.no_grad():
+            mean = model.policy.get_distribution(torch.as_tensor(obs)).distribution.mean.numpy()[:, 0]
+        return float(np.mean((mean - target) ** 2)), [p.detach().clone() for p in actor_parameters(model.policy)]
+
+    plain, plain_actor = run(None)
+    cloned, _ = run(WarmStart(bc_steps=1024, bc_batches=100, batch_size=256))
+    assert cloned < 0.5 * plain
+    _, outside_actor = run(WarmStart(bc_steps=100, bc_batches=20, batch_size=256))
+    assert all(torch.equal(a, b) for a, b in zip(plain_actor, outside_actor))
