@@ -98,6 +98,8 @@ harness:
     # keeps the demonstrations' statistics
     warm_start: {manoeuvres: 192, plan_hessian: objective, rollouts: 16, noise: 0.3, epochs: 30,
                  critic_steps: 500000, payload_plants: true, freeze_normalization: true}
+    # bc_steps: 12e6 with bc_batches: 10 (cloning beside PPO) was tried on five seeds (README, "An unknown
+    # payload: a learned controller"): a gain on the nominal link and the frontier on most seeds, not yet the sweep
     # model.zip is the best of the 12 evaluations of training by the mean return over the four evaluation
     # manoeuvres on the nominal link and on these three payload plants [payload/link mass, damping ratio]
     # (16 episodes an evaluation; the held-out manoeuvres and the report's grid and held-out plants are not
