@@ -220,7 +220,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         from .demonstrations import WarmStart
 
         warm = WarmStart.from_mapping(hp["warm_start"])
-    demonstrations: list = []  # the warm start's, for behaviour cloning beside PPO
+    fitted_demonstrations: list = []  # the warm start's, for behaviour cloning beside PPO
     if resuming:
         from .run_files import load_model
 
@@ -241,7 +241,7 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
             try:
                 report = warm_start(model, venv, agent, env_kwargs, warm, seed, verbose=args.verbose,
                                     recorded=recorded, record_to=run.demonstrations,
-                                    demonstrations_to=demonstrations)
+                                    demonstrations_to=fitted_demonstrations)
             except KeyboardInterrupt:
                 print(f"\ninterrupted during the warm start: no model was saved ({run_dir} holds its config only; the "
                       "plans solved so far are in the optimal-control cache). Start again with the same command and "
@@ -279,10 +279,10 @@ def train(args: TrainArgs, resolved: tuple[Path, dict[str, Any]] | None = None) 
         from .demonstrations import hold_actor_callback
 
         callbacks.append(hold_actor_callback(model.policy, warm.critic_steps))
-    if warm is not None and warm.bc_steps > 0 and demonstrations:
+    if warm is not None and warm.bc_steps > 0 and fitted_demonstrations:
         from .demonstrations import behaviour_cloning_callback
 
-        callbacks.append(behaviour_cloning_callback(model.policy, demonstrations[0], warm, seed))
+        callbacks.append(behaviour_cloning_callback(model.policy, fitted_demonstrations[0], warm, seed))
 
     remaining = total - int(model.num_timesteps)
     if args.verbose:
