@@ -448,7 +448,7 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
     def fit(demo: Demonstrations, epochs: int) -> list:
         K, B, D = demo.observations.shape
         flat_obs = demo.observations.reshape(K * B, D)
-        norm_obs = vecnorm.normalize_obs(flat_obs).astype(np.float32) if vecnorm is not None and vecnorm.norm_obs else flat_obs
+        norm_obs = np.asarray(normalized_obs(vecnorm, flat_obs), np.float32)
         rewards = demo.rewards
         if vecnorm is not None and vecnorm.norm_reward:
             rewards = np.clip(rewards / reward_std, -vecnorm.clip_reward, vecnorm.clip_reward)
@@ -466,7 +466,7 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
                             settings, epochs, rng, verbose)
 
     def clone(obs: np.ndarray) -> np.ndarray:  # the clone's mean action, deterministic, on the agent's observations
-        x = vecnorm.normalize_obs(obs) if vecnorm is not None and vecnorm.norm_obs else obs
+        x = normalized_obs(vecnorm, obs)
         with torch.no_grad():
             mean = policy.get_distribution(torch.as_tensor(np.asarray(x, dtype=np.float32))).distribution.mean
         return np.clip(mean.numpy()[:, 0], -1.0, 1.0)
@@ -512,6 +512,11 @@ def warm_start(model, venv, agent, env_kwargs: Mapping[str, Any], settings: Warm
               f"{report['expert_return_mean_noise_free']:.2f} noise-free, {N} samples, "
               f"{report['total_time_s']:.0f} s", flush=True)
     return report
+
+
+def normalized_obs(vecnorm, obs: np.ndarray) -> np.ndarray:
+    """`obs` as the policy sees it: normalised by `vecnorm` (a VecNormalize, or None) when it normalises them."""
+    return vecnorm.normalize_obs(obs) if vecnorm is not None and vecnorm.norm_obs else obs
 
 
 def _log_epoch(history: list, epoch: int, loss_a: float, loss_v: float, epochs: int, verbose: int) -> None:
@@ -665,7 +670,7 @@ def behaviour_cloning_callback(policy, demo: Demonstrations, settings: WarmStart
             total = 0.0
             for _ in range(settings.bc_batches):
                 idx = rng.integers(0, len(obs), settings.batch_size)
-                x = vecnorm.normalize_obs(obs[idx]) if vecnorm is not None and vecnorm.norm_obs else obs[idx]
+                x = normalized_obs(vecnorm, obs[idx])
                 mean = policy.get_distribution(torch.as_tensor(np.asarray(x, np.float32))).distribution.mean
                 loss = torch.mean((mean - actions[idx]) ** 2)
                 opt.zero_grad()

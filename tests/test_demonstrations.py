@@ -183,7 +183,8 @@ def test_train_py_warm_starts_and_keeps_the_exploration_noise(tmp_path):
     assert report["plans"] == 2 and report["samples"] > 0 and len(report["history"]) == 2
     log_std = PPO.load(run / "model.zip", device="cpu").policy.log_std.detach().numpy()
     assert np.all(log_std == np.float32(-2.0))
-    # behaviour cloning beside PPO: after the first update (512 steps) and the second, at weights 1 - steps / 2048
+    # behaviour cloning beside PPO: after the first update only (512 steps), at weight 1 - steps / 2048; the second
+    # update ends the run
     import csv
 
     with open(next((run / "logs").glob("*/progress.csv"))) as f:
