@@ -102,6 +102,7 @@ harness:
     # payload: a learned controller"): a gain on the nominal link and the frontier on most seeds, not yet the sweep
     # config; with payload_mass_range [0, 0.8] as well (the same section), 8 more cost grid points than the sweep
     # over five seeds (10 more frontier points, as other plans give too), one residual point fewer: the next candidate
+    # (up to 1.0 kg, on two seeds: every held-out point within 1 mm, fewer frontier and cost points)
     # model.zip is the best of the 48 evaluations of training by the mean return over the four evaluation
     # manoeuvres on the nominal link and on these three payload plants [payload/link mass, damping ratio]
     # (16 episodes an evaluation; the held-out manoeuvres and the report's grid and held-out plants are not
