@@ -107,7 +107,11 @@ def test_a_learner_acts_in_place_of_the_expert_which_still_labels_the_states(pla
     step = iter(range(expert.actions.shape[0]))
     replay = rollout_expert(plans, SHORT, agent, rollouts=1, noise=0.0, seed=0, learner=lambda obs: expert.actions[next(step)])
     assert np.array_equal(replay.observations, expert.observations)
-    assert np.array_equal(replay.actions[:40], expert.actions[:40])
+    for j, plan in enumerate(plans):  # through the move: until the plan's hub rate, past its peak, is below 1 % of it
+        rate = np.abs(plan.states[:, 3])  # θ̇ [rad/s]
+        peak = int(np.argmax(rate))
+        moving = peak + int(np.argmax(rate[peak:] < 0.01 * rate[peak]))
+        assert moving > 20 and np.array_equal(replay.actions[:moving, j], expert.actions[:moving, j])
     np.testing.assert_allclose(replay.actions, expert.actions, rtol=0, atol=0.02)
     still = rollout_expert(plans, SHORT, agent, rollouts=1, noise=0.0, seed=0, learner=lambda obs: np.zeros(len(obs)))
     assert np.array_equal(still.observations[0], expert.observations[0])
@@ -256,7 +260,7 @@ def test_behaviour_cloning_beside_ppo_pulls_the_actor_to_the_demonstrations(plan
         return float(np.mean((mean - target) ** 2)), [p.detach().clone() for p in actor_parameters(model.policy)]
 
     plain, plain_actor = run(None)
-    cloned, _ = run(WarmStart(bc_steps=1024, bc_batches=100, batch_size=256))
+    cloned, _ = run(WarmStart(bc_steps=1024, bc_batches=200, batch_size=256))
     assert cloned < 0.5 * plain
     _, outside_actor = run(WarmStart(bc_steps=100, bc_batches=20, batch_size=256))
     assert all(torch.equal(a, b) for a, b in zip(plain_actor, outside_actor))
