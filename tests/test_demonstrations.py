@@ -9,6 +9,7 @@ import pytest
 import flexlink_gym  # noqa: F401  (registers FlexLink-v0)
 from agents.config import AgentSettings
 from agents.demonstrations import WarmStart, draw_manoeuvres, expert_plans, rollout_expert, warm_start
+from flexlink_gym.task import ObservationLayout
 from flexlink_gym.wrappers import VectorGravityFeedforwardAction, VectorTorqueRateAction
 
 SHORT = {"episode_duration": 0.4}  # 80 control steps: a move and its settling
@@ -108,7 +109,7 @@ def test_a_learner_acts_in_place_of_the_expert_which_still_labels_the_states(pla
     replay = rollout_expert(plans, SHORT, agent, rollouts=1, noise=0.0, seed=0, learner=lambda obs: expert.actions[next(step)])
     assert np.array_equal(replay.observations, expert.observations)
     for j, plan in enumerate(plans):  # through the move: until the plan's hub rate, past its peak, is below 1 % of it
-        rate = np.abs(plan.states[:, 3])  # θ̇ [rad/s]
+        rate = np.abs(plan.states[:, ObservationLayout((plan.states.shape[1] - 2) // 2).theta_dot])  # θ̇ [rad/s]
         peak = int(np.argmax(rate))
         moving = peak + int(np.argmax(rate[peak:] < 0.01 * rate[peak]))
         assert moving > 20 and np.array_equal(replay.actions[:moving, j], expert.actions[:moving, j])
