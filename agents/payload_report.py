@@ -96,8 +96,8 @@ TABLE_METRICS = ("final_angle_error", "residual_tip_amplitude", "settling_time",
                  "torque_variation")
 NEVER = 2.0  # [s] the settling time scored for a run that never settles
 MAX_TORQUE_VARIATION = 300.0  # [N·m] the tuning's constraint (the issue's target)
-#: the damping ratio `ppo_kf_fixed`'s identifying filter assumes: the middle of the payload config's range 0 .. 0.03,
-#: the best single value on the tuning set (`--tune-filter`; see the README)
+#: the damping ratio `ppo_kf_fixed`'s identifying filter assumes: the middle of the payload config's range 0 .. 0.03
+#: (on the tuning set, `--tune-filter`, 0 and 0.02 meet more cases and the bank more than any one value: the README)
 FILTER_DAMPING = 0.015
 FILTER_DAMPINGS = (0.0, 0.005, 0.01, 0.015, 0.02, 0.03)  # the fixed candidates of `tune_filter_damping`
 #: the damping ratios `ppo_kf`'s bank of filters weighs (`flexlink_gym.estimation.MultipleModelFilter`): the payload

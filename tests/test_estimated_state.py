@@ -124,7 +124,7 @@ def test_a_history_policy_runs_on_the_estimate():
 
     policy = load_policy(ROOT / "agents" / "pretrained_payload", sensors={})
     assert policy.has_memory
-    # the run randomised the payload (0-0.72 kg) and the damping (0-0.03): the payload is identified at rest, then
+    # the run randomised the payload (0-0.8 kg) and the damping (0-0.03): the payload is identified at rest, then
     # refined, and a bank weighs four dampings over that range; the nominal run gets lqg's filter
     assert policy.identify_payload and policy.refine_payload and policy.damping_ratios == (0.0, 0.01, 0.02, 0.03)
     nominal = load_policy(ROOT / "agents" / "pretrained", sensors={})

@@ -22,7 +22,7 @@ def test_the_payload_run_loads_safely_with_its_history_as_state():
     assert not list(RUN.rglob("*.pkl"))
     policy = load_policy(RUN)
     env_kwargs = policy.env_kwargs
-    assert env_kwargs["payload_mass_range"] == [0.0, 0.72] and "params" not in env_kwargs  # never told the payload
+    assert env_kwargs["payload_mass_range"] == [0.0, 0.8] and "params" not in env_kwargs  # never told the payload
     from flexlink_gym.task import FlexLinkTask
 
     obs = np.zeros((1, FlexLinkTask().obs_size), dtype=np.float32)

@@ -27,6 +27,11 @@
 # cached), 320 s on an AMD EPYC; PPO's 12M steps 869-993 s two at a time on the first, 1624 s beside two others
 # on the second.
 #
+# Last, two changes, each tried on five seeds at 12M steps (README): cloning beside PPO (warm_start.bc_steps) and
+# payloads drawn up to 0.8 kg. Together, summed over the five seeds on the AMD EPYC: 50 grid points within 1.5x the
+# frontier (40 before), 57 within 1.3x the optimum's cost (49), 25 held-out points within 1 mm (24), 59 grid points
+# within 1 mm (60), and the nominal link at 1.34-1.47x the frontier (1.43-1.60x).
+#
 # The settings below were chosen with 24 plans:
 #
 # Why PPO unlearned the clone, and what each setting below does about it:
@@ -59,7 +64,10 @@ FlexLink-v0:
   policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-2.0)"
   env_kwargs:
     move_range: [-0.9, 0.9]              # covers every evaluation manoeuvre (up to 0.8 rad)
-    payload_mass_range: [0.0, 0.72]      # tip payload per episode [kg]: m_p/m from 0 to 0.5 (m = 1.445 kg)
+    # tip payload per episode [kg]: m_p/m from 0 to 0.55 (m = 1.445 kg), just past the held-out points' 0.5 (0.7225 kg);
+    # against [0, 0.72] more grid points within the frontier and cost targets; [0, 1.0] settles the held-out points
+    # better and the grid's frontier and cost worse (README, "An unknown payload: a learned controller")
+    payload_mass_range: [0.0, 0.8]
     # uniform: payload_low_fraction 0.25 (a quarter of the episodes payload-free) lost on two seeds (README)
     damping_ratio_range: [0.0, 0.03]     # modal damping per episode
     # a failure costs 0.02 x the worst live step (~5.7) for every step left: still far above any live
@@ -95,14 +103,12 @@ harness:
     # are solved with the objective-only Hessian (plan_hessian: objective, ~4x faster than the exact one;
     # they are demonstrations, not the reported optima): 192 plans and the fit took 218 s cold over both
     # cores. The actor is held for 0.5M steps while the critic fits the clone's returns; the normaliser
-    # keeps the demonstrations' statistics
+    # keeps the demonstrations' statistics. Then, beside PPO, 10 minibatches of the demonstrations after each update
+    # pull the actor to the expert's actions, with a weight that fades to 0 at 12M steps (bc_steps): PPO otherwise
+    # unlearns the clone's speed on the nominal link (README)
     warm_start: {manoeuvres: 192, plan_hessian: objective, rollouts: 16, noise: 0.3, epochs: 30,
-                 critic_steps: 500000, payload_plants: true, freeze_normalization: true}
-    # bc_steps: 12e6 with bc_batches: 10 (cloning beside PPO) was tried on five seeds (README, "An unknown
-    # payload: a learned controller"): a gain on the nominal link and the frontier on most seeds, not yet the sweep
-    # config; with payload_mass_range [0, 0.8] as well (the same section), 8 more cost grid points than the sweep
-    # over five seeds (10 more frontier points, as other plans give too), one residual point fewer: the next candidate
-    # (up to 1.0 kg, on two seeds: every held-out point within 1 mm, fewer frontier and cost points)
+                 critic_steps: 500000, payload_plants: true, freeze_normalization: true,
+                 bc_steps: 12000000, bc_batches: 10}
     # model.zip is the best of the 48 evaluations of training by the mean return over the four evaluation
     # manoeuvres on the nominal link and on these three payload plants [payload/link mass, damping ratio]
     # (16 episodes an evaluation; the held-out manoeuvres and the report's grid and held-out plants are not

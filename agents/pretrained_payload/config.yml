@@ -26,7 +26,7 @@ hyperparams:
     - 0.9
     payload_mass_range:
     - 0.0
-    - 0.72
+    - 0.8
     damping_ratio_range:
     - 0.0
     - 0.03
@@ -61,6 +61,8 @@ hyperparams:
     critic_steps: 500000
     payload_plants: true
     freeze_normalization: true
+    bc_steps: 12000000
+    bc_batches: 10
   final_model: best
   eval_plants:
   - - 0.1
@@ -76,7 +78,7 @@ env_kwargs:
   - 0.9
   payload_mass_range:
   - 0.0
-  - 0.72
+  - 0.8
   damping_ratio_range:
   - 0.0
   - 0.03
