@@ -128,7 +128,7 @@ def test_load_policy_of_a_payload_run_keeps_the_history_as_memory(tmp_path):
     assert res.returncode == 0, res.stderr[-2000:]
     policy = load_policy(run_dir)
     assert policy.has_memory and policy.agent.history == 8
-    assert policy.env_kwargs["payload_mass_range"] == [0.0, 0.72]
+    assert policy.env_kwargs["payload_mass_range"] == [0.0, 0.8]
     run = rollout(policy, SHORT, policy.env_kwargs)
     torques = training_stack_torques(policy.model, policy.vecnormalize, policy.agent, policy.env_kwargs,
                                      run.torque.size)

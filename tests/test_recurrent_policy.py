@@ -34,12 +34,16 @@ def test_ppo_payload_lstm_yml_is_the_payload_config_with_an_lstm_in_place_of_the
     assert cfg.algorithm(lstm) is RecurrentPPO and cfg.algorithm(payload).__name__ == "PPO"
     assert lstm["env_wrapper"] == payload["env_wrapper"][:-1]  # no HistoryObservation
     assert cfg.AgentSettings.from_hyperparams(lstm).history is None
-    differ = ("policy", "policy_kwargs", "env_wrapper", "warm_start", "n_timesteps")
+    differ = ("policy", "policy_kwargs", "env_wrapper", "warm_start", "n_timesteps", "env_kwargs")
     same = {k: v for k, v in payload.items() if k not in differ}
     assert {k: lstm[k] for k in same} == same
-    # the warm start and the length the LSTM was measured with: the payload config's earlier 24 plans (exact
-    # Hessian, the default) and 3M steps
-    earlier = {k: v for k, v in payload["warm_start"].items() if k != "plan_hessian"}
+    # the payload draw, the warm start and the length the LSTM was measured with: the payload config's earlier
+    # draw up to 0.72 kg, 24 plans (exact Hessian, the default), no cloning beside PPO, and 3M steps
+    assert {**lstm["env_kwargs"], "payload_mass_range": None} == {**payload["env_kwargs"], "payload_mass_range": None}
+    assert (lstm["env_kwargs"]["payload_mass_range"], payload["env_kwargs"]["payload_mass_range"]) == ([0.0, 0.72],
+                                                                                                      [0.0, 0.8])
+    later = ("plan_hessian", "bc_steps", "bc_batches")
+    earlier = {k: v for k, v in payload["warm_start"].items() if k not in later}
     assert lstm["warm_start"] == {**earlier, "manoeuvres": 24}
     assert (lstm["n_timesteps"], payload["n_timesteps"]) == (3e6, 12e6)
 
