@@ -64,9 +64,9 @@ FlexLink-v0:
   policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-2.0)"
   env_kwargs:
     move_range: [-0.9, 0.9]              # covers every evaluation manoeuvre (up to 0.8 rad)
-    # tip payload per episode [kg]: m_p/m from 0 to 0.55 (m = 1.445 kg), just past the held-out points' 0.5 (0.7225 kg);
-    # against [0, 0.72] more grid points within the frontier and cost targets; [0, 1.0] settles the held-out points
-    # better and the grid's frontier and cost worse (README, "An unknown payload: a learned controller")
+    # tip payload per episode [kg]: m_p/m from 0 to 0.55 (m = 1.445 kg), just past the held-out points' 0.5
+    # (0.7225 kg); against [0, 0.72] more grid points within the frontier and cost targets; [0, 1.0] settles the
+    # held-out points better and the grid's frontier and cost worse (README, "An unknown payload: a learned controller")
     payload_mass_range: [0.0, 0.8]
     # uniform: payload_low_fraction 0.25 (a quarter of the episodes payload-free) lost on two seeds (README)
     damping_ratio_range: [0.0, 0.03]     # modal damping per episode

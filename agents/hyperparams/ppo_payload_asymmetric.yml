@@ -1,5 +1,6 @@
 # Ablation of ppo_payload.yml as it was when measured, with 24 exact-Hessian warm-start plans and 3M steps (it
-# now has 192, 12M, cloning beside PPO and payloads to 0.8 kg): the same config with an asymmetric critic (CriticState appends the true state
+# now has 192, 12M, cloning beside PPO and payloads to 0.8 kg):
+# the same config with an asymmetric critic (CriticState appends the true state
 # [θ, a, θ̇, ȧ] for the value network; PrivilegedCriticPolicy zeroes it on the actor's side; load_policy runs the
 # actor from raw observations). The payload itself is not among the critic's inputs.
 #

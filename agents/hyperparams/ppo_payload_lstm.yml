@@ -1,5 +1,6 @@
 # Ablation of ppo_payload.yml as it was when measured, with 24 exact-Hessian warm-start plans and 3M steps (it
-# now has 192, 12M, cloning beside PPO and payloads to 0.8 kg): the same config with an LSTM as the memory in place of the history
+# now has 192, 12M, cloning beside PPO and payloads to 0.8 kg):
+# the same config with an LSTM as the memory in place of the history
 # (sb3-contrib's RecurrentPPO, `policy: MlpLstmPolicy`): the agent sees the current observation only, and its
 # LSTM (64 cells, a separate one for the critic) carries what it has seen since the episode began. The warm
 # start fits the LSTM over whole demonstrations; load_policy threads its (hidden, cell) state through SB3's

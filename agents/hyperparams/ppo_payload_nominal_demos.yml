@@ -1,5 +1,6 @@
 # Ablation of ppo_payload.yml as it was when measured, with 24 exact-Hessian warm-start plans and 3M steps (it
-# now has 192, 12M, cloning beside PPO and payloads to 0.8 kg): the same config with nominal demonstrations (warm_start.payload_plants: false:
+# now has 192, 12M, cloning beside PPO and payloads to 0.8 kg):
+# the same config with nominal demonstrations (warm_start.payload_plants: false:
 # each plan is the nominal link's min_cost plan, tracked by the nominal LQR gain).
 #
 #   python -m agents.sweep --config agents/hyperparams/ppo_payload_nominal_demos.yml --seeds 0 1 \

@@ -1,5 +1,6 @@
 # Ablation of ppo_payload.yml as it was when measured, with 24 exact-Hessian warm-start plans and 3M steps (it
-# now has 192, 12M, cloning beside PPO and payloads to 0.8 kg): the same config with a privileged critic that sees the true state AND the plant
+# now has 192, 12M, cloning beside PPO and payloads to 0.8 kg):
+# the same config with a privileged critic that sees the true state AND the plant
 # (CriticState(plant=True) appends [θ, a, θ̇, ȧ] and the episode's payload mass [kg] and damping ratio for the value
 # network; PrivilegedCriticPolicy zeroes all 8 entries on the actor's side; load_policy runs the actor from raw
 # observations). The critic then knows what the actor must infer from its history.

@@ -1,8 +1,8 @@
 # PPO for FlexLink-v0 from the sensors, carrying a tip payload it is not told: ppo_sensors.yml (hub encoder
 # and root strain gauge, a 32-step history, a privileged critic that sees the true state, demonstrations
 # recorded through the sensor model) with ppo_payload.yml's randomisation as it was when measured (payload
-# 0-0.72 kg, m_p/m 0-0.5, damping 0-0.03, never observed), payload-aware demonstrations (each plan its plant's own min_cost plan,
-# tracked by that plant's LQR gain) and best-model selection over three payload plants.
+# 0-0.72 kg, m_p/m 0-0.5, damping 0-0.03, never observed), payload-aware demonstrations (each plan its plant's
+# own min_cost plan, tracked by that plant's LQR gain) and best-model selection over three payload plants.
 #
 #   python -m agents.sweep --config agents/hyperparams/ppo_sensors_payload.yml --seeds 0 1 2 3 4 \
 #       --out sweeps/sensors_payload --cpus-per-trial 1 --quick-eval
