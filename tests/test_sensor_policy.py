@@ -50,7 +50,8 @@ def test_ppo_sensors_yml_is_the_default_config_on_the_sensor_observation_with_a_
     assert cfg.resolve_policy_kwargs(sensors["policy_kwargs"]) == {**cfg.resolve_policy_kwargs(default["policy_kwargs"]),
                                                                    "critic_inputs": 6}
     assert sensors["warm_start"] == {**default["warm_start"], "freeze_normalization": True, "critic_steps": 500000,
-                                     "manoeuvres": 192, "plan_hessian": "objective"}
+                                     "manoeuvres": 192, "plan_hessian": "objective",
+                                     "bc_steps": 6000000, "bc_batches": 10}
     assert (sensors["gae_lambda"], sensors["learning_rate"], sensors["n_timesteps"]) == (0.99, "lin_1e-4", 6e6)
     differ = ("env_kwargs", "env_wrapper", "policy", "policy_kwargs", "warm_start", "gae_lambda", "learning_rate",
               "n_timesteps")

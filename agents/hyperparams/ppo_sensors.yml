@@ -58,9 +58,9 @@ FlexLink-v0:
     # 15 lets the expert follow every optimum of the demonstrations (10 made it fail on 1-2 large moves of 48)
     - flexlink_gym.wrappers.TorqueRateAction: {max_torque_rate: 15.0}
     # a time-invariant feedback law (the time limit is bootstrapped through) that also sees θ − target
-    # fine_error (tanh((θ − target) / δ) appended), tried with δ = 5 mrad on five seeds: small_down came closer to
-    # the full-state policy on four, the other manoeuvres fell behind it (10 of 30 within 1.15× against 19); with
-    # 20 mrad (seeds 2 and 4) nearly all fell behind (README, Sensors); not used
+    # fine_error (tanh((θ − target) / δ) appended), tried with δ = 5 mrad on five seeds before the cloning beside
+    # PPO: small_down came closer to the full-state policy on four, the other manoeuvres fell behind it (10 of 30
+    # within 1.15× against 19); with 20 mrad (seeds 2 and 4) nearly all fell behind (README, Sensors); not used
     - flexlink_gym.wrappers.AgentObservation: {drop: [time], angle_error: true}
     # memory: the last 32 agent observations and actions (32·6 + 32 = 224 inputs), 160 ms, 1.3 periods of the
     # first flexible mode of the free hub (8.4 Hz, 0.119 s). The sensors give no rates and one strain for two modes: the network
@@ -81,9 +81,9 @@ harness:
     stop_on_target: null       # {metric: threshold}: stop once every eval mean is at or below it
     # training-only shaping (flexlink_gym.wrappers.PrecisionReward): potential-based progress towards the
     # target and calm (tip vibration) terms; with gamma 1 an episode's shaping is Φ(end) − Φ(start). With the
-    # settling-band log potential added (w_settle: 2.0, five seeds) every seed was ahead of lqg on every manoeuvre
-    # at reset seed 0 (over 20 noise draws: seed 3 alone), but small_down came no closer to the full-state policy
-    # and 17 of 30 were within 1.15× (README, Sensors); not used
+    # settling-band log potential added (w_settle: 2.0, five seeds, before the cloning beside PPO) every seed was
+    # ahead of lqg on every manoeuvre at reset seed 0 (over 20 noise draws: seed 3 alone), but small_down came no
+    # closer to the full-state policy and 17 of 30 were within 1.15× (README, Sensors); not used
     reward_shaping: {w_progress: 50.0, w_calm: 20.0, gamma: 1.0}
     torch_threads: 1
     # behaviour cloning before PPO (agents/demonstrations.py) as in ppo.yml, the demonstrations recorded through the
@@ -91,9 +91,13 @@ harness:
     # the clone's eval return (actor held, the critic-only phase) fell from -108 to -146 within 250k steps.
     # 192 plans (ppo.yml: 48), solved with the objective-only Hessian (~4x faster; demonstrations, not reported
     # optima): on seed 0 the clone's eval return went from -111 (48 plans) to -70, and the run's paper-manoeuvre
-    # settling from 0.390 s to 0.260 s; the five-seed sweep is in the README (Sensors)
+    # settling from 0.390 s to 0.260 s. Then, beside PPO (bc_steps, as in ppo_payload.yml), 10 minibatches of the
+    # demonstrations after each update pull the actor to the expert's actions, with a weight that fades to 0 at
+    # 6M steps: without it PPO fell below the clone after the actor's release on four seeds of five, and the
+    # sweep settled within 1.15x the full-state policy on 19 of 30 seed-manoeuvres; with it, on 30 of 30 (README,
+    # Sensors)
     warm_start: {manoeuvres: 192, plan_hessian: objective, rollouts: 8, noise: 0.3, epochs: 30, critic_steps: 500000,
-                 freeze_normalization: true}
+                 freeze_normalization: true, bc_steps: 6000000, bc_batches: 10}
     # model.zip is the best of the 24 evaluations of training (mean return over the four evaluation
     # manoeuvres; the held-out ones are not among them), the end of training last_model.zip: PPO can still
     # unlearn the clone late (in the 48-plan sweep, seed 2 fell from -68 at 0.5M steps to -197 at the end)

@@ -1,7 +1,7 @@
-timesteps: 6000000
-seed: 4
+timesteps: null
+seed: 3
 n_envs: null
-out: sweeps/sensors/seed_4
+out: sweeps/sensors/seed_3
 resume: null
 config: agents/hyperparams/ppo_sensors.yml
 env_kwargs: {}

@@ -1,9 +1,9 @@
 env_id: FlexLink-v0
 algo: ppo
-seed: 4
+seed: 3
 hyperparams:
   n_envs: 32
-  n_timesteps: 6000000
+  n_timesteps: 6000000.0
   policy: PrivilegedCriticPolicy
   normalize:
     norm_obs: true
@@ -59,6 +59,8 @@ hyperparams:
     epochs: 30
     critic_steps: 500000
     freeze_normalization: true
+    bc_steps: 6000000
+    bc_batches: 10
   final_model: best
   checkpoint_seconds: 60.0
 env_kwargs:
