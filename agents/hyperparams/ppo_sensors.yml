@@ -94,8 +94,8 @@ harness:
     # settling from 0.390 s to 0.260 s. Then, beside PPO (bc_steps, as in ppo_payload.yml), 10 minibatches of the
     # demonstrations after each update pull the actor to the expert's actions, with a weight that fades to 0 at
     # 6M steps: without it PPO fell below the clone after the actor's release on four seeds of five, and the
-    # sweep settled within 1.15x the full-state policy on 19 of 30 seed-manoeuvres; with it, on 30 of 30 (README,
-    # Sensors)
+    # sweep settled within 1.15x the full-state policy on 19 of 30 seed-manoeuvres at reset seed 0; with it, on 30
+    # of 30 (README, Sensors)
     warm_start: {manoeuvres: 192, plan_hessian: objective, rollouts: 8, noise: 0.3, epochs: 30, critic_steps: 500000,
                  freeze_normalization: true, bc_steps: 6000000, bc_batches: 10}
     # model.zip is the best of the 24 evaluations of training (mean return over the four evaluation
