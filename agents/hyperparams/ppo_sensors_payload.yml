@@ -14,6 +14,8 @@
 # manoeuvres (ppo_sensors.yml's clone: -111); PPO's 3M steps took that to -194.
 # With 192 objective-Hessian plans (seed 0; the README gives the --hyperparams override) the clone settles at 6 of
 # the 12 grid points (3 within 1 mm of residual) and at none of the held-out points; PPO lowered it from there.
+# With those plans, the cloning beside PPO, payloads to 0.8 kg and 6M steps (seeds 0 and 1; README) 2 and 7 grid
+# points settle within 2 mrad and 1 mm, and 0 and 1 within 1.5x the frontier: it still fails.
 #
 # Below: ppo_sensors.yml's settings and comments as they were when measured (3M steps; it now has 6M), with
 # env_kwargs (the payload range), warm_start (24 plans on their plants, 16 rollouts each, as ppo_payload.yml) and
