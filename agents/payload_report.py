@@ -38,10 +38,11 @@ its state estimate against the true state, per component (`estimate_rms_error`).
 nominal link. `ppo_kf_true` runs the filter of the point's true plant: it knows the payload and the
 damping, so it is a reference, never the row to beat.
 
-**The limits of each grid plant** (`--limits`): that plant's `min_cost` optimum of the paper
-manoeuvre (FlexLink-v0's default reward, disk-cached) gives every controller its `cost_ratio`
-(−return over −the optimum's return); a learned row also gets its `time_optimal_ratio` (settling
-time over that plant's time-optimal duration at the run's own peak |v_t|, `optimal.time_optimal_ratio`).
+**The limits of each point's plant** (`--limits`, on the grid and at the held-out points): that
+plant's `min_cost` optimum of the point's manoeuvre (FlexLink-v0's default reward, disk-cached)
+gives every controller its `cost_ratio` (−return over −the optimum's return); a learned row also
+gets its `time_optimal_ratio` (settling time over that plant's time-optimal duration at the run's
+own peak |v_t|, `optimal.time_optimal_ratio`).
 
 **Tuning** (`tune`): on its own set, payload ratios {0.1, 0.25, 0.4} × ξ ∈ {0, 0.02} × the paper
 and `large_up` manoeuvres (none of them a report point), stepped by `LinkSimulator.rollout`.
@@ -243,18 +244,18 @@ def add_limits(points: list[dict], learned=(), log=print) -> None:
             if name in learned:
                 m["time_optimal_ratio"] = optimal.time_optimal_ratio(
                     m["settling_time"], m["max_tip_deflection"], params, man.theta0, man.target, cache=True)
-        log(f"  limits of m_p/m {p['payload_ratio']}, ξ {p['damping_ratio']}: min_cost return {best.ret:.2f} "
-            f"({time.time() - start:.0f} s)")
+        log(f"  limits of {p['manoeuvre']} at m_p/m {p['payload_ratio']}, ξ {p['damping_ratio']}: min_cost return "
+            f"{best.ret:.2f} ({time.time() - start:.0f} s)")
 
 
 def limits_table(points: list[dict]) -> str:
     names = list(points[0]["controllers"])
-    lines = ["| m_p/m | ξ | min_cost return | " + " | ".join(f"{n} cost ratio" for n in names)
-             + " | time-optimal ratio |", "|---" * (len(names) + 4) + "|"]
+    lines = ["| manoeuvre | m_p/m | ξ | min_cost return | " + " | ".join(f"{n} cost ratio" for n in names)
+             + " | time-optimal ratio |", "|---" * (len(names) + 5) + "|"]
     for p in points:
         ratios = [p["controllers"][n].get("time_optimal_ratio") for n in names if "time_optimal_ratio" in
                   p["controllers"][n]]
-        lines.append(f"| {p['payload_ratio']} | {p['damping_ratio']} | {p['min_cost_return']:.2f} | "
+        lines.append(f"| {p['manoeuvre']} | {p['payload_ratio']} | {p['damping_ratio']} | {p['min_cost_return']:.2f} | "
                      + " | ".join(_fmt(p["controllers"][n]["cost_ratio"]) for n in names)
                      + f" | {', '.join(_fmt(r) for r in ratios)} |")
     return "\n".join(lines)
@@ -439,7 +440,8 @@ def main(argv=None) -> int:
     parser.add_argument("--reset-seeds", nargs="+", type=int, default=None, metavar="SEED",
                         help="with --tune-filter: the reset seeds (sensor noise draws) of each tuning case (default 0)")
     parser.add_argument("--limits", action="store_true",
-                        help="solve each grid plant's min_cost (and, for --policy, its frontier) for the cost ratios")
+                        help="solve each grid and held-out plant's min_cost (and, for --policy, its frontier) for the "
+                             "cost ratios")
     args = parser.parse_args(argv)
     learned = {}
     if args.policy is not None:
@@ -487,9 +489,10 @@ def main(argv=None) -> int:
     print(table(result["heldout"]))
     print("\n" + summary(result["heldout"]))
     if args.limits:
-        print("\nThe limits of each grid plant (paper manoeuvre):\n")
-        add_limits(result["grid"], learned)
-        print("\n" + limits_table(result["grid"]))
+        for points, title in ((result["grid"], "grid plant"), (result["heldout"], "held-out point")):
+            print(f"\nThe limits of each {title}:\n")
+            add_limits(points, learned)
+            print("\n" + limits_table(points))
     for name in learned:
         print(f"\n{name} on the grid:\n\n{comparison(result['grid'], name)}")
         print(f"\n{name} on the held-out points:\n\n{comparison(result['heldout'], name)}")

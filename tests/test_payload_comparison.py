@@ -1,10 +1,11 @@
-"""agents.payload_report.comparison: the counts of the learned row against the classical payload answers."""
+"""agents.payload_report: the counts of the learned row against the classical payload answers, and the
+limits of each point solved on that point's own manoeuvre and plant."""
 
 from __future__ import annotations
 
 import pytest
 
-from agents.payload_report import comparison, main
+from agents.payload_report import add_limits, comparison, limits_table, main, plant
 
 
 def _m(settling, residual, final=1e-3, tip=0.1, variation=100.0):
@@ -38,3 +39,34 @@ def test_policy_must_be_a_run_directory(tmp_path, capsys):
     with pytest.raises(SystemExit):
         main(["--policy", str(tmp_path / "missing")])
     assert "is invalid: not a directory" in capsys.readouterr().err
+
+
+def test_limits_are_solved_on_each_points_own_manoeuvre_and_plant(monkeypatch):
+    from flexlink_gym import optimal
+    from flexlink_gym.manoeuvres import HELDOUT_MANOEUVRES
+
+    solved, bounded = [], []
+
+    class Optimum:
+        ret = -50.0
+
+    def min_cost(params, theta0, target, **kw):
+        solved.append((params, theta0, target))
+        return Optimum()
+
+    def time_optimal_ratio(settling, peak, params, theta0, target, **kw):
+        bounded.append((params, theta0, target, settling, peak))
+        return 1.25
+
+    monkeypatch.setattr(optimal, "min_cost", min_cost)
+    monkeypatch.setattr(optimal, "time_optimal_ratio", time_optimal_ratio)
+    points = [{"payload_ratio": 0.5, "damping_ratio": 0.02, "manoeuvre": "heldout_down",
+               "controllers": {"ppo": {**_m(0.4, 1e-4), "return": -75.0}, "lqi": {**_m(0.6, 2e-4), "return": -100.0}}}]
+    add_limits(points, learned={"ppo": None}, log=lambda *_: None)
+    man = HELDOUT_MANOEUVRES["heldout_down"]
+    assert solved == [(plant(0.5, 0.02), man.theta0, man.target)]
+    assert bounded == [(plant(0.5, 0.02), man.theta0, man.target, 0.4, 0.1)]  # the learned row only
+    ppo, lqi = points[0]["controllers"]["ppo"], points[0]["controllers"]["lqi"]
+    assert (ppo["cost_ratio"], ppo["time_optimal_ratio"], lqi["cost_ratio"]) == (1.5, 1.25, 2.0)
+    assert "time_optimal_ratio" not in lqi
+    assert limits_table(points).splitlines()[-1] == "| heldout_down | 0.5 | 0.02 | -50.00 | 1.50 | 2.00 | 1.25 |"
