@@ -1,7 +1,7 @@
 """The shipped payload run, agents/pretrained_payload (seed 4 of the committed five-seed sweep of
 agents/hyperparams/ppo_payload.yml): it loads without unpickling, keeps its history as SB3's
 recurrent state, and reproduces its committed payload report (`payload_report.json`, written by
-`python -m agents.payload_report --policy agents/pretrained_payload --json ...`) point for point."""
+`python -m agents.payload_report --policy agents/pretrained_payload --limits --json ...`) point for point."""
 
 import json
 from pathlib import Path
