@@ -66,7 +66,8 @@ FlexLink-v0:
     move_range: [-0.9, 0.9]              # covers every evaluation manoeuvre (up to 0.8 rad)
     # tip payload per episode [kg]: m_p/m from 0 to 0.55 (m = 1.445 kg), just past the held-out points' 0.5
     # (0.7225 kg); against [0, 0.72] more grid points within the frontier and cost targets; [0, 1.0] settles the
-    # held-out points better and the grid's frontier and cost worse (README, "An unknown payload: a learned controller")
+    # held-out points better and the grid's frontier and cost worse; [0, 0.9] (seeds 0, 3) gains on neither and
+    # settles the nominal link later (README, "An unknown payload: a learned controller")
     payload_mass_range: [0.0, 0.8]
     # uniform: payload_low_fraction 0.25 (a quarter of the episodes payload-free) lost on two seeds (README)
     damping_ratio_range: [0.0, 0.03]     # modal damping per episode
