@@ -38,11 +38,12 @@ its state estimate against the true state, per component (`estimate_rms_error`).
 nominal link. `ppo_kf_true` runs the filter of the point's true plant: it knows the payload and the
 damping, so it is a reference, never the row to beat.
 
-**The limits of each point's plant** (`--limits`, on the grid and at the held-out points): that
-plant's `min_cost` optimum of the point's manoeuvre (FlexLink-v0's default reward, disk-cached)
-gives every controller its `cost_ratio` (−return over −the optimum's return); a learned row also
-gets its `time_optimal_ratio` (settling time over that plant's time-optimal duration at the run's
-own peak |v_t|, `optimal.time_optimal_ratio`).
+**The limits of each point's plant** (`--limits`, on the grid and at the held-out points), as the
+evaluation solves them (`agents.evaluate.suite.add_plant_limits`): that plant's `min_cost` optimum
+of the point's manoeuvre (FlexLink-v0's default reward, disk-cached) gives every controller its
+`cost_ratio` (−return over −the optimum's return), and the plant's frontier its
+`time_optimal_ratio` (settling time over the plant's time-optimal duration at the run's own peak
+|v_t|, `optimal.time_optimal_ratio`).
 
 **Tuning** (`tune`): on its own set, payload ratios {0.1, 0.25, 0.4} × ξ ∈ {0, 0.02} × the paper
 and `large_up` manoeuvres (none of them a report point), stepped by `LinkSimulator.rollout`.
@@ -225,39 +226,34 @@ def report(learned: dict | None = None) -> dict:
     return {"grid": grid, "heldout": heldout, "settings": settings}
 
 
-def add_limits(points: list[dict], learned=(), log=print) -> None:
-    """Each point's `min_cost_return`, each controller's `cost_ratio` and each learned row's
-    `time_optimal_ratio`, on that point's plant (solves are disk-cached)."""
+def add_limits(points: list[dict], log=print) -> None:
+    """Each point's `limits` and `min_cost_return`, and each controller's `cost_ratio` and
+    `time_optimal_ratio`, on that point's plant and manoeuvre: the evaluation's own limits
+    (`agents.evaluate.suite.add_plant_limits`, FlexLink-v0's default reward; solves are disk-cached)."""
     import time
 
-    from flexlink_gym import optimal
+    from .evaluate.suite import PlantCase, add_plant_limits
 
+    moves = {"paper_manoeuvre": PAPER_MANOEUVRE, **HELDOUT_MANOEUVRES}
+    cases = [PlantCase(moves[p["manoeuvre"]], plant(p["payload_ratio"], p["damping_ratio"]), p["controllers"],
+                       p.setdefault("limits", {})) for p in points]
+    start = time.time()
+    add_plant_limits(cases, {})
     for p in points:
-        man = {"paper_manoeuvre": PAPER_MANOEUVRE, **HELDOUT_MANOEUVRES}[p["manoeuvre"]]
-        params = plant(p["payload_ratio"], p["damping_ratio"])
-        start = time.time()
-        best = optimal.min_cost(params, man.theta0, man.target, env_kwargs={"episode_duration": man.horizon},
-                                rigid_durations=(0.25,), cache=True)
-        p["min_cost_return"] = best.ret
-        for name, m in p["controllers"].items():
-            m["cost_ratio"] = m["return"] / best.ret
-            if name in learned:
-                m["time_optimal_ratio"] = optimal.time_optimal_ratio(
-                    m["settling_time"], m["max_tip_deflection"], params, man.theta0, man.target, cache=True)
-        log(f"  limits of {p['manoeuvre']} at m_p/m {p['payload_ratio']}, ξ {p['damping_ratio']}: min_cost return "
-            f"{best.ret:.2f} ({time.time() - start:.0f} s)")
+        p["min_cost_return"] = p["limits"]["min_cost_return"]
+    log(f"  the limits of {len(points)} plants ({time.time() - start:.0f} s)")
 
 
 def limits_table(points: list[dict]) -> str:
+    """Per point: the plant's min_cost return, then each controller's cost ratio / time-optimal ratio."""
     names = list(points[0]["controllers"])
-    lines = ["| manoeuvre | m_p/m | ξ | min_cost return | " + " | ".join(f"{n} cost ratio" for n in names)
-             + " | time-optimal ratio |", "|---" * (len(names) + 5) + "|"]
+    lines = ["| manoeuvre | m_p/m | ξ | min_cost return | " + " | ".join(names) + " |",
+             "|---" * (len(names) + 4) + "|"]
     for p in points:
-        ratios = [p["controllers"][n].get("time_optimal_ratio") for n in names if "time_optimal_ratio" in
-                  p["controllers"][n]]
+        ms = [p["controllers"][n] for n in names]
+        cells = [f"{_fmt(m.get('cost_ratio'))} / {_fmt(m.get('time_optimal_ratio'))}" for m in ms]
         lines.append(f"| {p['manoeuvre']} | {p['payload_ratio']} | {p['damping_ratio']} | {p['min_cost_return']:.2f} | "
-                     + " | ".join(_fmt(p["controllers"][n]["cost_ratio"]) for n in names)
-                     + f" | {', '.join(_fmt(r) for r in ratios)} |")
+                     + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -490,8 +486,8 @@ def main(argv=None) -> int:
     print("\n" + summary(result["heldout"]))
     if args.limits:
         for points, title in ((result["grid"], "grid plant"), (result["heldout"], "held-out point")):
-            print(f"\nThe limits of each {title}:\n")
-            add_limits(points, learned)
+            print(f"\nThe limits of each {title} (cost ratio / time-optimal ratio):\n")
+            add_limits(points)
             print("\n" + limits_table(points))
     for name in learned:
         print(f"\n{name} on the grid:\n\n{comparison(result['grid'], name)}")

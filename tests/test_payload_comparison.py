@@ -41,32 +41,23 @@ def test_policy_must_be_a_run_directory(tmp_path, capsys):
     assert "is invalid: not a directory" in capsys.readouterr().err
 
 
-def test_limits_are_solved_on_each_points_own_manoeuvre_and_plant(monkeypatch):
-    from flexlink_gym import optimal
+def test_limits_are_the_evaluations_on_each_points_own_manoeuvre_and_plant(monkeypatch):
+    from agents.evaluate import suite
     from flexlink_gym.manoeuvres import HELDOUT_MANOEUVRES
 
-    solved, bounded = [], []
+    solved = []
 
-    class Optimum:
-        ret = -50.0
+    def add_plant_limits(cases, env_kwargs, workers=None):  # the evaluation's limits, stubbed
+        for c in cases:
+            solved.append((c.manoeuvre, c.params, env_kwargs))
+            c.limits["min_cost_return"] = -50.0
+            for m in c.controllers.values():
+                m["cost_ratio"], m["time_optimal_ratio"] = m["return"] / -50.0, m["settling_time"] / 0.32
 
-    def min_cost(params, theta0, target, **kw):
-        solved.append((params, theta0, target))
-        return Optimum()
-
-    def time_optimal_ratio(settling, peak, params, theta0, target, **kw):
-        bounded.append((params, theta0, target, settling, peak))
-        return 1.25
-
-    monkeypatch.setattr(optimal, "min_cost", min_cost)
-    monkeypatch.setattr(optimal, "time_optimal_ratio", time_optimal_ratio)
+    monkeypatch.setattr(suite, "add_plant_limits", add_plant_limits)
     points = [{"payload_ratio": 0.5, "damping_ratio": 0.02, "manoeuvre": "heldout_down",
                "controllers": {"ppo": {**_m(0.4, 1e-4), "return": -75.0}, "lqi": {**_m(0.6, 2e-4), "return": -100.0}}}]
-    add_limits(points, learned={"ppo": None}, log=lambda *_: None)
-    man = HELDOUT_MANOEUVRES["heldout_down"]
-    assert solved == [(plant(0.5, 0.02), man.theta0, man.target)]
-    assert bounded == [(plant(0.5, 0.02), man.theta0, man.target, 0.4, 0.1)]  # the learned row only
-    ppo, lqi = points[0]["controllers"]["ppo"], points[0]["controllers"]["lqi"]
-    assert (ppo["cost_ratio"], ppo["time_optimal_ratio"], lqi["cost_ratio"]) == (1.5, 1.25, 2.0)
-    assert "time_optimal_ratio" not in lqi
-    assert limits_table(points).splitlines()[-1] == "| heldout_down | 0.5 | 0.02 | -50.00 | 1.50 | 2.00 | 1.25 |"
+    add_limits(points, log=lambda *_: None)
+    assert solved == [(HELDOUT_MANOEUVRES["heldout_down"], plant(0.5, 0.02), {})]  # the env's default reward
+    assert points[0]["min_cost_return"] == points[0]["limits"]["min_cost_return"] == -50.0
+    assert limits_table(points).splitlines()[-1] == "| heldout_down | 0.5 | 0.02 | -50.00 | 1.50 / 1.25 | 2.00 / 1.88 |"
