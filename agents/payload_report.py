@@ -227,9 +227,10 @@ def report(learned: dict | None = None) -> dict:
 
 
 def add_limits(points: list[dict], log=print) -> None:
-    """Each point's `limits` and `min_cost_return`, and each controller's `cost_ratio` and
-    `time_optimal_ratio`, on that point's plant and manoeuvre: the evaluation's own limits
-    (`agents.evaluate.suite.add_plant_limits`, FlexLink-v0's default reward; solves are disk-cached)."""
+    """Each point's `limits` (time_optimal_duration [s], time_optimal_peak [m], min_cost_return) and each
+    controller's `cost_ratio` and `time_optimal_ratio`, on that point's plant and manoeuvre: the
+    evaluation's own limits (`agents.evaluate.suite.add_plant_limits`, FlexLink-v0's default reward;
+    solves are disk-cached)."""
     import time
 
     from .evaluate.suite import PlantCase, add_plant_limits
@@ -239,8 +240,6 @@ def add_limits(points: list[dict], log=print) -> None:
                        p.setdefault("limits", {})) for p in points]
     start = time.time()
     add_plant_limits(cases, {})
-    for p in points:
-        p["min_cost_return"] = p["limits"]["min_cost_return"]
     log(f"  the limits of {len(points)} plants ({time.time() - start:.0f} s)")
 
 
@@ -252,8 +251,8 @@ def limits_table(points: list[dict]) -> str:
     for p in points:
         ms = [p["controllers"][n] for n in names]
         cells = [f"{_fmt(m.get('cost_ratio'))} / {_fmt(m.get('time_optimal_ratio'))}" for m in ms]
-        lines.append(f"| {p['manoeuvre']} | {p['payload_ratio']} | {p['damping_ratio']} | {p['min_cost_return']:.2f} | "
-                     + " | ".join(cells) + " |")
+        lines.append(f"| {p['manoeuvre']} | {p['payload_ratio']} | {p['damping_ratio']} | "
+                     f"{p['limits']['min_cost_return']:.2f} | " + " | ".join(cells) + " |")
     return "\n".join(lines)
 
 
@@ -436,8 +435,8 @@ def main(argv=None) -> int:
     parser.add_argument("--reset-seeds", nargs="+", type=int, default=None, metavar="SEED",
                         help="with --tune-filter: the reset seeds (sensor noise draws) of each tuning case (default 0)")
     parser.add_argument("--limits", action="store_true",
-                        help="solve each grid and held-out plant's min_cost (and, for --policy, its frontier) for the "
-                             "cost ratios")
+                        help="solve each grid and held-out plant's min_cost optimum and frontier: every row's cost "
+                             "ratio and time-optimal ratio")
     args = parser.parse_args(argv)
     learned = {}
     if args.policy is not None:

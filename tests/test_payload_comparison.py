@@ -59,5 +59,4 @@ def test_limits_are_the_evaluations_on_each_points_own_manoeuvre_and_plant(monke
                "controllers": {"ppo": {**_m(0.4, 1e-4), "return": -75.0}, "lqi": {**_m(0.6, 2e-4), "return": -100.0}}}]
     add_limits(points, log=lambda *_: None)
     assert solved == [(HELDOUT_MANOEUVRES["heldout_down"], plant(0.5, 0.02), {})]  # the env's default reward
-    assert points[0]["min_cost_return"] == points[0]["limits"]["min_cost_return"] == -50.0
     assert limits_table(points).splitlines()[-1] == "| heldout_down | 0.5 | 0.02 | -50.00 | 1.50 / 1.25 | 2.00 / 1.88 |"
