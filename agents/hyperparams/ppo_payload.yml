@@ -106,7 +106,8 @@ harness:
     # cores. The actor is held for 0.5M steps while the critic fits the clone's returns; the normaliser
     # keeps the demonstrations' statistics. Then, beside PPO, 10 minibatches of the demonstrations after each update
     # pull the actor to the expert's actions, with a weight that fades to 0 at 12M steps (bc_steps): PPO otherwise
-    # unlearns the clone's speed on the nominal link (README); 20 minibatches settled it later (seeds 0 and 1)
+    # unlearns the clone's speed on the nominal link (README); 20 minibatches settled it later (seeds 0 and 1).
+    # epochs 60 (five seeds) gained held-out points and lost frontier points (README)
     warm_start: {manoeuvres: 192, plan_hessian: objective, rollouts: 16, noise: 0.3, epochs: 30,
                  critic_steps: 500000, payload_plants: true, freeze_normalization: true,
                  bc_steps: 12000000, bc_batches: 10}
