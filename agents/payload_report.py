@@ -233,10 +233,9 @@ def add_limits(points: list[dict], log=print) -> None:
     solves are disk-cached)."""
     import time
 
-    from .evaluate.suite import PlantCase, add_plant_limits
+    from .evaluate.suite import ALL_MANOEUVRES, PlantCase, add_plant_limits
 
-    moves = {"paper_manoeuvre": PAPER_MANOEUVRE, **HELDOUT_MANOEUVRES}
-    cases = [PlantCase(moves[p["manoeuvre"]], plant(p["payload_ratio"], p["damping_ratio"]), p["controllers"],
+    cases = [PlantCase(ALL_MANOEUVRES[p["manoeuvre"]], plant(p["payload_ratio"], p["damping_ratio"]), p["controllers"],
                        p.setdefault("limits", {})) for p in points]
     start = time.time()
     add_plant_limits(cases, {})
