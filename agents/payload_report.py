@@ -21,7 +21,8 @@ runs the same episodes as the row `ppo`, through the same loop (its memory, if a
 SB3's state and episode_start), in the run's own env kwargs with randomisation off and the
 point's plant. `comparison` then counts the points where it is ahead of `lqi` and of
 `adaptive_lqr` on both settling time and residual, and those meeting the payload targets
-(settles, final error ≤ 2 mrad, residual ≤ 1 mm, max tip ≤ 150 mm, torque variation ≤ 300 N·m).
+(settles, final error ≤ 2 mrad, residual ≤ 1 mm, max tip ≤ 150 mm, torque variation ≤ 300 N·m;
+with `--limits` also settling ≤ 1.5× and cost ≤ 1.3× the point's own limits).
 
 **A full-state run from the sensors** (`--on-estimate RUN`, e.g. agents/pretrained_payload): the run is fed
 a Kalman estimate of the state from the default sensors (`agents.baselines.EstimatedStatePolicy`,
@@ -293,12 +294,16 @@ def summary(points: list[dict]) -> str:
 #: the payload targets of a learned controller at every point: metric -> bound (settling: it settles)
 PAYLOAD_TARGETS = {"final_angle_error": 2e-3, "residual_tip_amplitude": 1e-3, "max_tip_deflection": 0.150,
                    "torque_variation": 300.0}
+#: the targets against each point's own limits (`add_limits`): settling ÷ frontier, cost ÷ optimum; None misses
+RATIO_TARGETS = {"time_optimal_ratio": 1.5, "cost_ratio": 1.3}
 
 
 def comparison(points: list[dict], name: str, rivals=("lqi", "adaptive_lqr")) -> str:
     """For controller `name`: the points where it beats every rival on both settling time (an unsettled
-    rival is beaten by any settled run) and residual, and the points meeting each payload target."""
-    ahead, met = 0, {key: 0 for key in ("settles", *PAYLOAD_TARGETS)}
+    rival is beaten by any settled run) and residual, and the points meeting each payload target; with
+    the points' limits (`add_limits`) also those within 1.5× the frontier and 1.3× the optimum's cost."""
+    ratios = RATIO_TARGETS if all("cost_ratio" in p["controllers"][name] for p in points) else {}
+    ahead, met = 0, {key: 0 for key in ("settles", *PAYLOAD_TARGETS, *ratios)}
     for p in points:
         m = p["controllers"][name]
         settle = NEVER if m["settling_time"] is None else m["settling_time"]
@@ -311,12 +316,16 @@ def comparison(points: list[dict], name: str, rivals=("lqi", "adaptive_lqr")) ->
         met["settles"] += m["settling_time"] is not None
         for key, bound in PAYLOAD_TARGETS.items():
             met[key] += m[key] <= bound
+        for key, bound in ratios.items():
+            met[key] += m.get(key) is not None and m[key] <= bound
     n = len(points)
-    lines = [f"| {name} | ahead of {' and '.join(rivals)} (settling and residual) | settles | final ≤ 2 mrad | "
-             "residual ≤ 1 mm | max tip ≤ 150 mm | torque variation ≤ 300 N·m |", "|---|---|---|---|---|---|---|",
-             f"| points | {ahead}/{n} | {met['settles']}/{n} | " + " | ".join(f"{met[k]}/{n}" for k in PAYLOAD_TARGETS)
-             + " |"]
-    return "\n".join(lines)
+    head = (f"| {name} | ahead of {' and '.join(rivals)} (settling and residual) | settles | final ≤ 2 mrad | "
+            "residual ≤ 1 mm | max tip ≤ 150 mm | torque variation ≤ 300 N·m |"
+            + (" settling ≤ 1.5× the frontier | cost ≤ 1.3× the optimum |" if ratios else ""))
+    keys = (*PAYLOAD_TARGETS, *ratios)
+    return "\n".join([head, "|---" * (len(keys) + 3) + "|",
+                      f"| points | {ahead}/{n} | {met['settles']}/{n} | " + " | ".join(f"{met[k]}/{n}" for k in keys)
+                      + " |"])
 
 
 # ---------------------------------------------------------------------------------------------

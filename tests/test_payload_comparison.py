@@ -29,6 +29,20 @@ def test_ahead_needs_both_settling_and_residual_against_both_rivals():
     assert row == "| points | 2/4 | 3/4 | 3/4 | 4/4 | 3/4 | 3/4 |"
 
 
+def test_with_limits_the_comparison_counts_the_frontier_and_cost_targets():
+    def run(frontier, cost):  # ahead of both rivals, every other target met
+        return {**_m(0.3, 1e-4), "time_optimal_ratio": frontier, "cost_ratio": cost}
+
+    rivals = {"lqi": _m(0.5, 2e-4), "adaptive_lqr": _m(0.4, 3e-4)}
+    points = [{"controllers": {"ppo": run(f, c), **rivals}}
+              for f, c in [(1.5, 1.3), (1.51, 1.2), (None, 1.31), (1.2, None)]]  # on the bound counts; None misses
+    head, _, row = comparison(points, "ppo").splitlines()
+    assert head.endswith("| settling ≤ 1.5× the frontier | cost ≤ 1.3× the optimum |")
+    assert row == "| points | 4/4 | 4/4 | 4/4 | 4/4 | 4/4 | 4/4 | 2/4 | 2/4 |"
+    points[0]["controllers"]["ppo"].pop("cost_ratio")  # a point without limits: no ratio columns
+    assert comparison(points, "ppo").splitlines()[-1] == "| points | 4/4 | 4/4 | 4/4 | 4/4 | 4/4 | 4/4 |"
+
+
 def test_model_file_needs_a_policy(capsys):
     with pytest.raises(SystemExit):
         main(["--model-file", "last_model.zip"])
