@@ -60,7 +60,7 @@ FlexLink-v0:
   vf_coef: 0.5
   max_grad_norm: 0.5
   # log_std_init -2: std 0.135 of the [-1, 1] action = 2 N·m per step of exploration torque rate (kept
-  # fixed through training: warm_start.freeze_log_std)
+  # fixed through training: warm_start.freeze_log_std); -2.5, -3 and -1.5 (seeds 0, 3) settled no sooner (README)
   policy_kwargs: "dict(net_arch=dict(pi=[64, 64], vf=[64, 64]), activation_fn=nn.Tanh, log_std_init=-2.0)"
   env_kwargs:
     move_range: [-0.9, 0.9]              # covers every evaluation manoeuvre (up to 0.8 rad)
