@@ -84,6 +84,7 @@ from flexlink_gym.payload_control import (LQI_WEIGHTS, PAYLOAD_LQR_WEIGHTS, Adap
 from .baselines import AdaptiveLQRPolicy, EstimatedStatePolicy, LQIPolicy, LQRPolicy, OracleLQRPolicy, damping_bank
 from .rollout import rollout
 from .evaluate.suite import DAMPING_RATIOS as GRID_DAMPING_RATIOS
+from .evaluate.suite import FINAL_ERROR_TARGET, RESIDUAL_TARGET
 from .evaluate.suite import PAYLOAD_RATIOS as GRID_PAYLOAD_RATIOS
 from .evaluate.suite import payload_plant
 from .run_files import write_json
@@ -98,7 +99,7 @@ TUNING_MANOEUVRES = (PAPER_MANOEUVRE, EVALUATION_MANOEUVRES["large_up"])
 TABLE_METRICS = ("final_angle_error", "residual_tip_amplitude", "settling_time", "max_tip_deflection",
                  "torque_variation")
 NEVER = 2.0  # [s] the settling time scored for a run that never settles
-MAX_TORQUE_VARIATION = 300.0  # [N·m] the tuning's constraint (the issue's target)
+MAX_TORQUE_VARIATION = 300.0  # [N·m] the tuning's constraint (a payload target of the learned row too)
 #: the damping ratio `ppo_kf_fixed`'s identifying filter assumes: the middle of the payload config's range 0 .. 0.03
 #: (on the tuning set, `--tune-filter`, 0 and 0.02 meet more cases and the bank more than any one value: the README)
 FILTER_DAMPING = 0.015
@@ -166,8 +167,8 @@ def tune_filter_damping(full_state_policies: list, dampings=(*FILTER_DAMPINGS, F
             met = 0
             for (params, _, man), seed in itertools.product(_tuning_cases(), reset_seeds):
                 m = rollout(policy, man, getattr(policy, "env_kwargs", {}), params, seed=seed).metrics
-                met += (m["settling_time"] is not None and m["final_angle_error"] <= 2e-3
-                        and m["residual_tip_amplitude"] <= 1e-3)
+                met += (m["settling_time"] is not None and m["final_angle_error"] <= FINAL_ERROR_TARGET
+                        and m["residual_tip_amplitude"] <= RESIDUAL_TARGET)
             counts.append(met)
         out[xi] = counts
         n = len(counts) * len(list(_tuning_cases())) * len(reset_seeds)
@@ -283,8 +284,8 @@ def summary(points: list[dict]) -> str:
     for name in points[0]["controllers"]:
         ms = [p["controllers"][name] for p in points]
         settled = [m["settling_time"] is not None for m in ms]
-        final = [m["final_angle_error"] <= 2e-3 for m in ms]
-        resid = [m["residual_tip_amplitude"] <= 1e-3 for m in ms]
+        final = [m["final_angle_error"] <= FINAL_ERROR_TARGET for m in ms]
+        resid = [m["residual_tip_amplitude"] <= RESIDUAL_TARGET for m in ms]
         both = [a and b and c for a, b, c in zip(settled, final, resid)]
         lines.append(f"| {name} | {sum(settled)}/{len(ms)} | {sum(final)}/{len(ms)} | {sum(resid)}/{len(ms)} | "
                      f"{sum(both)}/{len(ms)} |")
@@ -292,8 +293,8 @@ def summary(points: list[dict]) -> str:
 
 
 #: the payload targets of a learned controller at every point: metric -> bound (settling: it settles)
-PAYLOAD_TARGETS = {"final_angle_error": 2e-3, "residual_tip_amplitude": 1e-3, "max_tip_deflection": 0.150,
-                   "torque_variation": 300.0}
+PAYLOAD_TARGETS = {"final_angle_error": FINAL_ERROR_TARGET, "residual_tip_amplitude": RESIDUAL_TARGET,
+                   "max_tip_deflection": 0.150, "torque_variation": MAX_TORQUE_VARIATION}
 #: the targets against each point's own limits (`add_limits`): settling ÷ frontier, cost ÷ optimum; None misses
 RATIO_TARGETS = {"time_optimal_ratio": 1.5, "cost_ratio": 1.3}
 

@@ -284,7 +284,7 @@ def _point_case(man: Manoeuvre, point: dict, env_kwargs: Mapping[str, Any]) -> P
 
 # --- the summaries -------------------------------------------------------------------------------
 
-#: the grid summary's targets per point (the payload issue's): final error, residual
+#: the payload targets per point of the grid summary and the payload report: final error, residual
 FINAL_ERROR_TARGET, RESIDUAL_TARGET = 2e-3, 1e-3  # [rad], [m]
 
 
