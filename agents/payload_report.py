@@ -279,8 +279,9 @@ def table(points: list[dict]) -> str:
 
 
 def summary(points: list[dict]) -> str:
-    """Per controller: points settled, and those meeting final error ≤ 2 mrad and residual ≤ 1 mm."""
-    lines = ["| controller | settled | final ≤ 2 mrad | residual ≤ 1 mm | all three |", "|---|---|---|---|---|"]
+    """Per controller: points settled, and those meeting the final-error and residual targets."""
+    lines = [f"| controller | settled | {TARGET_LABELS['final_angle_error']} | "
+             f"{TARGET_LABELS['residual_tip_amplitude']} | all three |", "|---|---|---|---|---|"]
     for name in points[0]["controllers"]:
         ms = [p["controllers"][name] for p in points]
         settled = [m["settling_time"] is not None for m in ms]
@@ -297,12 +298,21 @@ PAYLOAD_TARGETS = {"final_angle_error": FINAL_ERROR_TARGET, "residual_tip_amplit
                    "max_tip_deflection": 0.150, "torque_variation": MAX_TORQUE_VARIATION}
 #: the targets against each point's own limits (`add_limits`): settling ÷ frontier, cost ÷ optimum; None misses
 RATIO_TARGETS = {"time_optimal_ratio": 1.5, "cost_ratio": 1.3}
+#: the table headers of the targets, written from their bounds
+TARGET_LABELS = {
+    "final_angle_error": f"final ≤ {FINAL_ERROR_TARGET * 1e3:g} mrad",
+    "residual_tip_amplitude": f"residual ≤ {RESIDUAL_TARGET * 1e3:g} mm",
+    "max_tip_deflection": f"max tip ≤ {PAYLOAD_TARGETS['max_tip_deflection'] * 1e3:g} mm",
+    "torque_variation": f"torque variation ≤ {PAYLOAD_TARGETS['torque_variation']:g} N·m",
+    "time_optimal_ratio": f"settling ≤ {RATIO_TARGETS['time_optimal_ratio']:g}× the frontier",
+    "cost_ratio": f"cost ≤ {RATIO_TARGETS['cost_ratio']:g}× the optimum",
+}
 
 
 def comparison(points: list[dict], name: str, rivals=("lqi", "adaptive_lqr")) -> str:
     """For controller `name`: the points where it beats every rival on both settling time (an unsettled
     rival is beaten by any settled run) and residual, and the points meeting each payload target; with
-    the points' limits (`add_limits`) also those within 1.5× the frontier and 1.3× the optimum's cost."""
+    the points' limits (`add_limits`) also those meeting `RATIO_TARGETS` (settling ÷ frontier, cost ÷ optimum)."""
     ratios = RATIO_TARGETS if all("cost_ratio" in p["controllers"][name] for p in points) else {}
     ahead, met = 0, {key: 0 for key in ("settles", *PAYLOAD_TARGETS, *ratios)}
     for p in points:
@@ -320,10 +330,9 @@ def comparison(points: list[dict], name: str, rivals=("lqi", "adaptive_lqr")) ->
         for key, bound in ratios.items():
             met[key] += m.get(key) is not None and m[key] <= bound
     n = len(points)
-    head = (f"| {name} | ahead of {' and '.join(rivals)} (settling and residual) | settles | final ≤ 2 mrad | "
-            "residual ≤ 1 mm | max tip ≤ 150 mm | torque variation ≤ 300 N·m |"
-            + (" settling ≤ 1.5× the frontier | cost ≤ 1.3× the optimum |" if ratios else ""))
     keys = (*PAYLOAD_TARGETS, *ratios)
+    head = (f"| {name} | ahead of {' and '.join(rivals)} (settling and residual) | settles | "
+            + "".join(f"{TARGET_LABELS[k]} | " for k in keys).rstrip())
     return "\n".join([head, "|---" * (len(keys) + 3) + "|",
                       f"| points | {ahead}/{n} | {met['settles']}/{n} | " + " | ".join(f"{met[k]}/{n}" for k in keys)
                       + " |"])
