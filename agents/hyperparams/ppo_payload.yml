@@ -51,8 +51,8 @@ FlexLink-v0:
   normalize: {norm_obs: true, norm_reward: true}   # obs scales span 0.38 .. 140 (bounds); gamma follows PPO's
   n_steps: 128               # rollout 128 x 32 = 4096 steps (~20 episodes of 200 steps)
   batch_size: 1024
-  n_epochs: 10
-  gamma: 0.995               # horizon ~200 steps = one episode: residual vibration is paid late
+  n_epochs: 10               # 5 (seeds 0, 3) lost frontier, cost and residual points (README)
+  gamma: 0.995               # horizon ~200 steps = one episode; 0.998 (seeds 0, 3) settled the nominal link later
   gae_lambda: 0.99           # ~70-step advantage window: the critic does not see the payload (see the top)
   learning_rate: lin_1e-4    # annealed to 0 (ppo.yml: lin_3e-4); lin_2e-4 lost on four seeds (README, Training PPO)
   clip_range: 0.2
