@@ -50,7 +50,7 @@ FlexLink-v0:
   policy: MlpPolicy
   normalize: {norm_obs: true, norm_reward: true}   # obs scales span 0.38 .. 140 (bounds); gamma follows PPO's
   n_steps: 128               # rollout 128 x 32 = 4096 steps (~20 episodes of 200 steps)
-  batch_size: 1024
+  batch_size: 1024           # 512 (seeds 0, 3) gained a frontier and a cost point on each: not yet a sweep (README)
   n_epochs: 10               # 5 (seeds 0, 3) lost frontier, cost and residual points (README)
   gamma: 0.995               # horizon ~200 steps = one episode; 0.998 (seeds 0, 3) settled the nominal link later
   gae_lambda: 0.99           # ~70-step advantage window: the critic does not see the payload (see the top)
@@ -95,6 +95,7 @@ harness:
     stop_on_target: null       # {metric: threshold}: stop once every eval mean is at or below it
     # training-only shaping (flexlink_gym.wrappers.PrecisionReward): potential-based progress towards the
     # target and calm (tip vibration) terms; with gamma 1 an episode's shaping is Φ(end) − Φ(start)
+    # w_progress 100 (seeds 0, 3) met no missed target on either seed (README)
     reward_shaping: {w_progress: 50.0, w_calm: 20.0, gamma: 1.0}
     torch_threads: 1
     # payload-aware behaviour cloning: 192 drawn manoeuvres, each on the plant (payload, damping) the training
