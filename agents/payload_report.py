@@ -454,8 +454,9 @@ def main(argv=None) -> int:
                         help="with --tune-filter: the reset seeds (sensor noise draws) of each tuning case (default 0)")
     parser.add_argument("--limits", action="store_true",
                         help="solve each grid and held-out plant's min_cost optimum and frontier: every row's cost "
-                             "ratio and time-optimal ratio, and the learned rows' counts within 1.5x the frontier "
-                             "and 1.3x the cost")
+                             "ratio and time-optimal ratio, and the learned rows' counts within "
+                             f"{RATIO_TARGETS['time_optimal_ratio']:g}x the frontier and "
+                             f"{RATIO_TARGETS['cost_ratio']:g}x the cost")
     args = parser.parse_args(argv)
     learned = {}
     if args.policy is not None:
